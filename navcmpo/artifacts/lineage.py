@@ -1,0 +1,39 @@
+"""The attributes every artifact records at its root (DESIGN section 5)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import datetime, timezone
+from typing import Any
+
+import navcmpo
+from navcmpo.artifacts.schemas import CURRENT_VERSIONS
+
+PARTIAL, COMPLETE = "partial", "complete"
+
+
+def recipe_id(kind: str, config: dict, parents: list[dict]) -> str:
+    """A deterministic id: the same kind, config and inputs give the same id."""
+    blob = json.dumps({"kind": kind, "config": config, "parents": [p.get("id") for p in parents]}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def root_attrs(kind: str, config: dict, parents: list[dict] | None = None, **extra: Any) -> dict:
+    parents = list(parents or [])
+    return {
+        "schema": kind,
+        "schema_version": CURRENT_VERSIONS[kind],
+        "id": recipe_id(kind, config, parents),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "producer": f"navcmpo {navcmpo.__version__}",
+        "config": config,
+        "parents": parents,
+        "state": PARTIAL,
+        **extra,
+    }
+
+
+def parent_ref(path: str, attrs: dict) -> dict:
+    """How a child artifact names one of its inputs."""
+    return {"path": str(path), "schema": attrs.get("schema"), "id": attrs.get("id")}

@@ -1,0 +1,283 @@
+"""Typed configuration for every stage, and the presets `tiny`, `default`, `paper`.
+
+A config is resolved in layers: the pydantic defaults, then the preset file
+(`navcmpo/presets/<name>.yaml`), then an optional user YAML file, then dotted
+overrides (`stage1.lr=3e-4`) and options of the command line. Unknown keys are
+errors, so a typo never silently falls back to a default. The resolved config
+is stored in every artifact (`NavcmpoConfig.model_dump(mode="json")`).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from navcmpo.errors import ConfigError
+
+PRESET_DIR = Path(__file__).parent / "presets"
+PRESETS = ("tiny", "default", "paper")
+FAMILIES = ("cluttered-easy", "cluttered-hard", "home", "commercial")
+ROBOTS = ("dingo", "go2")
+METHODS = ("navcmp", "navdp", "flownav", "mp1")
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class SimConfig(Section):
+    """Simulator, camera images and episode rules (DESIGN sections 3-4)."""
+
+    image_height: int = Field(64, ge=8)
+    image_width: int = Field(64, ge=8)
+    rgb_history: int = Field(4, ge=1, description="RGB frames in an observation, the last is current")
+    history_stride: int = Field(1, ge=1, description="planning steps between history frames")
+    control_hz: float = Field(10.0, gt=0, description="controller and kinematics rate")
+    plan_interval_s: float = Field(0.5, gt=0, description="time one planned trajectory is followed")
+    max_episode_s: float = Field(120.0, gt=0)
+    success_radius: float = Field(1.0, gt=0)
+    stuck_window_s: float = Field(15.0, gt=0, description="window for stuck detection")
+    stuck_distance: float = Field(0.1, ge=0, description="stuck if moved less than this in the window")
+    grid_resolution: float = Field(0.05, gt=0)
+    depth_min: float = 0.1
+    depth_max: float = 5.0
+
+
+class DataBuildConfig(Section):
+    """`navcmpo data build`: which scenes, how many episodes, which robot."""
+
+    families: list[str] = Field(default_factory=lambda: list(FAMILIES))
+    num_scenes: int = Field(2, ge=1, description="scenes per family")
+    episodes_per_scene: int = Field(4, ge=1)
+    robot: str = "dingo"
+    recovery_fraction: float = Field(0.3, ge=0, le=1, description="episodes started off the expert path")
+    max_frames_per_episode: int = Field(400, ge=2)
+    workers: int = Field(1, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> "DataBuildConfig":
+        _check_names("family", self.families, FAMILIES)
+        _check_names("robot", [self.robot], ROBOTS)
+        return self
+
+
+class LabelConfig(Section):
+    """`navcmpo data label`: OPP, trajectories, augmentation, critic scores."""
+
+    num_aug: int = Field(4, ge=0, description="augmented trajectories per frame")
+    waypoints: int = 24
+    spacing: float = 0.1
+    opp_sectors: int = 12
+    opp_max: float = 5.0
+    safety_margin: float = Field(0.1, ge=0, description="d_safe = robot radius + margin")
+    lambda_c: float = 5.0
+    lambda_g: float = 0.1
+    rotate_max: float = math.pi / 3
+    lateral_max: float = Field(0.6, ge=0, description="largest lateral offset of an augmented path")
+    workers: int = Field(1, ge=1)
+
+
+class ModelConfig(Section):
+    """Backbone shared by all methods (encoders, fusion, decoder, heads)."""
+
+    encoder: Literal["compact", "dinov2"] = "compact"
+    rgb_weights: str | None = Field(None, description="local DINOv2 HF dir or .pth for the RGB encoder")
+    depth_weights: str | None = Field(None, description="local DINOv2/Depth-Anything .pth for depth")
+    freeze_rgb: bool = True
+    encoder_width: int = Field(32, ge=4, description="channels of the compact CNN encoder")
+    d_model: int = Field(64, ge=8)
+    n_heads: int = Field(4, ge=1)
+    fusion_layers: int = Field(1, ge=1)
+    num_queries: int = Field(16, ge=1)
+    decoder_layers: int = Field(2, ge=1)
+    ffn_mult: int = Field(4, ge=1)
+    dropout: float = Field(0.0, ge=0, lt=1)
+    waypoints: int = 24
+
+
+class GeneratorConfig(Section):
+    """The trajectory generator; `method` selects a row of the paper's table."""
+
+    method: str = "navcmp"
+    steps: int | None = Field(None, ge=1, description="sampling steps; None = the method's default")
+    flow_ratio: float = Field(0.75, ge=0, le=1, description="MeanFlow: fraction of the batch with r = t")
+    t_mu: float = -0.4
+    t_sigma: float = 1.0
+    adaptive_p: float = 1.0
+    adaptive_c: float = 1e-2
+    ddpm_train_steps: int = 10
+    dispersive_weight: float = 0.5
+    dispersive_tau: float = 1.0
+
+    @model_validator(mode="after")
+    def _check(self) -> "GeneratorConfig":
+        _check_names("method", [self.method], METHODS)
+        return self
+
+    @property
+    def default_steps(self) -> int:
+        return {"navcmp": 5, "navdp": 10, "flownav": 5, "mp1": 1}[self.method]
+
+    @property
+    def sample_steps(self) -> int:
+        return self.steps if self.steps is not None else self.default_steps
+
+
+class Stage1Config(Section):
+    """`navcmpo train stage1`: supervised pre-training (paper eq. Stage1)."""
+
+    iters: int = Field(2000, ge=1)
+    batch_size: int = Field(32, ge=1)
+    lr: float = Field(3e-4, gt=0)
+    weight_decay: float = Field(1e-4, ge=0)
+    warmup_iters: int = Field(100, ge=0)
+    lr_end_factor: float = Field(0.1, gt=0, le=1)
+    grad_clip: float = Field(1.0, gt=0)
+    ema_decay: float = Field(0.0, ge=0, lt=1, description="0 disables EMA")
+    ckpt_every: int = Field(500, ge=1)
+    log_every: int = Field(10, ge=1)
+    num_workers: int = Field(0, ge=0)
+    w_gen: float = 1.0
+    w_opp: float = 0.5
+    w_critic: float = 0.2
+    w_aux: float = 0.5
+    opp: bool = True
+
+
+class PlanConfig(Section):
+    """Inference: candidates, steps, CGTR (DESIGN section 3)."""
+
+    candidates: int = Field(16, ge=1)
+    cgtr: bool = True
+    eta: float = Field(0.4, ge=0)
+    delta: float = Field(1.0, gt=0)
+
+
+class EvalConfig(Section):
+    """`navcmpo eval`: the point-goal benchmark."""
+
+    families: list[str] = Field(default_factory=lambda: list(FAMILIES))
+    episodes: int = Field(10, ge=1, description="episodes per family")
+    scenes_per_family: int = Field(3, ge=1)
+    robot: str = "dingo"
+    workers: int = Field(1, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> "EvalConfig":
+        _check_names("family", self.families, FAMILIES)
+        _check_names("robot", [self.robot], ROBOTS)
+        return self
+
+
+class ProfileConfig(Section):
+    """`navcmpo profile`: latency of one planning step."""
+
+    repeats: int = Field(20, ge=1)
+    warmup: int = Field(3, ge=0)
+    device: str = "cpu"
+
+
+class NavcmpoConfig(Section):
+    preset: str = "default"
+    seed: int = 0
+    sim: SimConfig = Field(default_factory=SimConfig)
+    data: DataBuildConfig = Field(default_factory=DataBuildConfig)
+    labels: LabelConfig = Field(default_factory=LabelConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    generator: GeneratorConfig = Field(default_factory=GeneratorConfig)
+    stage1: Stage1Config = Field(default_factory=Stage1Config)
+    plan: PlanConfig = Field(default_factory=PlanConfig)
+    eval: EvalConfig = Field(default_factory=EvalConfig)
+    profile: ProfileConfig = Field(default_factory=ProfileConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+def _check_names(what: str, given: list[str], valid: tuple[str, ...]) -> None:
+    for name in given:
+        if name not in valid:
+            raise ValueError(f"unknown {what} {name!r}; valid: {', '.join(valid)}")
+
+
+def _deep_merge(base: dict, update: dict) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist; pass an existing YAML file")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {path} is not valid YAML: {exc}".splitlines()[0]) from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping, found {type(data).__name__}")
+    return data
+
+
+def parse_override(text: str) -> dict:
+    """`stage1.lr=3e-4` -> {"stage1": {"lr": 0.0003}} (the value is parsed as YAML)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"override {text!r} is not KEY=VALUE; write e.g. stage1.lr=3e-4")
+    value = yaml.safe_load(raw) if raw.strip() else None
+    out: dict = {}
+    node = out
+    parts = key.strip().split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+    return out
+
+
+def load_config(
+    preset: str | None = None,
+    config_file: str | Path | None = None,
+    overrides: list[str] | None = None,
+    values: dict | None = None,
+) -> NavcmpoConfig:
+    """Resolve preset -> file -> dotted overrides -> `values` (nested dict, e.g. from CLI options).
+
+    `preset` given here wins over a `preset:` key in the file; with neither, `default`.
+    """
+    file_data = _read_yaml(Path(config_file)) if config_file else {}
+    name = preset or file_data.get("preset") or "default"
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
+    data = _read_yaml(PRESET_DIR / f"{name}.yaml")
+    data = _deep_merge(data, file_data)
+    for text in overrides or []:
+        data = _deep_merge(data, parse_override(text))
+    data = _deep_merge(data, values or {})
+    data["preset"] = name
+    try:
+        return NavcmpoConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"]) or "config"
+        raise ConfigError(f"invalid config value at {where}: {err['msg']}") from exc
+
+
+def config_from_dict(data: dict) -> NavcmpoConfig:
+    """Rebuild a config stored in an artifact or checkpoint."""
+    try:
+        return NavcmpoConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"]) or "config"
+        raise ConfigError(f"stored config is invalid at {where}: {err['msg']}") from exc

@@ -1,0 +1,38 @@
+# GPU: the paper's backbone (NavDP-sized). DINOv2 weights load from local files
+# given as model.rgb_weights / model.depth_weights; without them the ViTs start random.
+sim:
+  image_height: 224
+  image_width: 224
+  rgb_history: 8
+  history_stride: 1
+data:
+  num_scenes: 10
+  episodes_per_scene: 20
+labels:
+  num_aug: 8
+model:
+  encoder: dinov2
+  freeze_rgb: true
+  d_model: 384
+  n_heads: 8
+  fusion_layers: 2
+  num_queries: 128
+  decoder_layers: 16
+  ffn_mult: 4
+  dropout: 0.1
+stage1:
+  iters: 100000
+  batch_size: 128
+  lr: 1.0e-4
+  warmup_iters: 1000
+  lr_end_factor: 0.5
+  ema_decay: 0.999
+  ckpt_every: 5000
+  num_workers: 8
+plan:
+  candidates: 16
+eval:
+  episodes: 100
+  scenes_per_family: 10
+profile:
+  device: cuda

@@ -1,0 +1,36 @@
+# For tests: seconds on 2 cores. Values not listed take the pydantic defaults.
+sim:
+  image_height: 32
+  image_width: 32
+  rgb_history: 2
+  max_episode_s: 30.0
+data:
+  families: [cluttered-easy]
+  num_scenes: 1
+  episodes_per_scene: 2
+  max_frames_per_episode: 60
+labels:
+  num_aug: 2
+model:
+  encoder: compact
+  encoder_width: 8
+  d_model: 32
+  n_heads: 2
+  num_queries: 4
+  decoder_layers: 1
+  ffn_mult: 2
+stage1:
+  iters: 20
+  batch_size: 8
+  warmup_iters: 2
+  ckpt_every: 10
+  log_every: 5
+plan:
+  candidates: 4
+eval:
+  families: [cluttered-easy]
+  episodes: 2
+  scenes_per_family: 1
+profile:
+  repeats: 3
+  warmup: 1

@@ -1,0 +1,1 @@
+"""The `navcmpo` command line: a thin typer layer over the `navcmpo` library."""

@@ -1,0 +1,87 @@
+"""Shared CLI plumbing: error handling, config options, printing.
+
+Commands import torch, pybullet and transformers inside their bodies, never at
+module level, so `navcmpo --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from navcmpo.errors import NavcmpoError
+
+STATE = {"debug": False}
+
+PresetOpt = typer.Option(None, "--preset", "-p", help="Preset: tiny, default or paper.")
+ConfigOpt = typer.Option(None, "--config", "-c", help="YAML file with config values (nested like --dry-run prints).")
+SetOpt = typer.Option(None, "--set", help="Override one value, e.g. --set stage1.lr=3e-4 (repeatable).")
+DryRunOpt = typer.Option(False, "--dry-run", help="Print the resolved config and exit.")
+OverwriteOpt = typer.Option(False, "--overwrite", help="Replace an existing output.")
+
+
+def fail(message: str, code: int = 2) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def handle_errors(fn):
+    """Turn NavcmpoError into one line on stderr and exit 2 (a traceback with --debug)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except NavcmpoError as exc:
+            if STATE["debug"]:
+                raise
+            fail(str(exc))
+        except KeyboardInterrupt:
+            typer.echo("interrupted; rerun with --resume where the command supports it", err=True)
+            raise typer.Exit(130)
+
+    return wrapper
+
+
+def resolve_config(preset: Optional[str], config: Optional[Path], sets: Optional[list[str]], values: Optional[dict] = None):
+    """Build the config from preset, file, --set overrides and explicit option values (None = not given)."""
+    from navcmpo.config import load_config
+
+    return load_config(preset=preset, config_file=config, overrides=sets or [], values=_drop_none(values or {}))
+
+
+def _drop_none(d: dict) -> dict:
+    out = {}
+    for key, value in d.items():
+        if isinstance(value, dict):
+            value = _drop_none(value)
+            if value:
+                out[key] = value
+        elif value is not None:
+            out[key] = value
+    return out
+
+
+def dry_run_exit(cfg, dry_run: bool) -> None:
+    if dry_run:
+        typer.echo(cfg.to_yaml().rstrip())
+        raise typer.Exit(0)
+
+
+def echo_table(rows: list[list[str]], header: list[str]) -> None:
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    line = "  ".join(h.ljust(w) for h, w in zip(header, widths))
+    typer.echo(line)
+    typer.echo("  ".join("-" * w for w in widths))
+    for r in rows:
+        typer.echo("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+
+
+def not_yet(command: str, issue: int) -> None:
+    """For commands whose implementation has not landed: say so, exit non-zero."""
+    typer.echo(f"error: `navcmpo {command}` is not implemented in this version yet (tracked in issue {issue})", err=True)
+    sys.exit(2)

@@ -1,0 +1,39 @@
+import pytest
+
+from navcmpo.config import PRESETS, load_config, parse_override
+from navcmpo.errors import ConfigError
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_presets_validate(name):
+    cfg = load_config(name)
+    assert cfg.preset == name
+    assert cfg.to_dict()["preset"] == name
+
+
+def test_layers_apply_in_order(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("preset: tiny\nstage1:\n  lr: 0.01\n  iters: 7\n")
+    cfg = load_config(config_file=f, overrides=["stage1.lr=0.02"], values={"stage1": {"batch_size": 3}})
+    assert cfg.preset == "tiny" and cfg.stage1.iters == 7
+    assert cfg.stage1.lr == 0.02 and cfg.stage1.batch_size == 3
+
+
+def test_override_parsing():
+    assert parse_override("a.b=3") == {"a": {"b": 3}}
+    with pytest.raises(ConfigError):
+        parse_override("nokey")
+
+
+@pytest.mark.parametrize(
+    "override, fragment",
+    [("stage1.lrr=1", "stage1.lrr"), ("generator.method=foo", "unknown method"), ("data.robot=spot", "unknown robot")],
+)
+def test_bad_values_are_named(override, fragment):
+    with pytest.raises(ConfigError, match=fragment):
+        load_config("tiny", overrides=[override])
+
+
+def test_unknown_preset_lists_valid():
+    with pytest.raises(ConfigError, match="tiny, default, paper"):
+        load_config("huge")
