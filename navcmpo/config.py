@@ -166,6 +166,7 @@ class EvalConfig(Section):
     scenes_per_family: int = Field(3, ge=1)
     robot: str = "dingo"
     workers: int = Field(1, ge=1)
+    seed: int = Field(0, ge=0, description="seed of the episode sets and of the policy's sampling noise")
 
     @model_validator(mode="after")
     def _check(self) -> "EvalConfig":
@@ -180,6 +181,8 @@ class ProfileConfig(Section):
     repeats: int = Field(20, ge=1)
     warmup: int = Field(3, ge=0)
     device: str = "cpu"
+    batch: int = Field(1, ge=1, description="observations planned at once (1 = one robot)")
+    threads: int | None = Field(None, ge=1, description="torch intra-op threads; None = torch's default")
 
 
 class NavcmpoConfig(Section):

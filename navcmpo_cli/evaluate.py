@@ -2,14 +2,182 @@
 
 from __future__ import annotations
 
-from navcmpo_cli.common import not_yet
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from navcmpo_cli.common import (
+    ConfigOpt,
+    DryRunOpt,
+    OverwriteOpt,
+    PresetOpt,
+    SetOpt,
+    dry_run_exit,
+    echo_table,
+    handle_errors,
+    resolve_config,
+)
 
 
-def eval_command() -> None:
+def _progress(record: dict, done: int, total: int) -> None:
+    extra = f" ({record['reason']})" if record["reason"] else ""
+    typer.echo(f"[{done}/{total}] {record['family']} scene {record['scene']}: {record['termination']}{extra}, "
+               f"{record['steps']} steps, {record['path_length']:.1f}/{record['geodesic_length']:.1f} m", err=True)
+
+
+@handle_errors
+def eval_command(
+    policy: str = typer.Option(..., "--policy", help="A checkpoint directory, `expert` (privileged planner) or `straight`."),
+    scene: Optional[str] = typer.Option(None, "--scene", help="cluttered-easy, cluttered-hard, home, commercial or all (default: the config's eval.families)."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per family."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the episode sets and the policy noise."),
+    robot: Optional[str] = typer.Option(None, "--robot", help="dingo or go2."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Sampling steps (default: the checkpoint's)."),
+    candidates: Optional[int] = typer.Option(None, "--candidates", help="Candidates per planning step."),
+    cgtr: Optional[bool] = typer.Option(None, "--cgtr/--no-cgtr", help="Critic-guided refinement on or off."),
+    eta: Optional[float] = typer.Option(None, "--eta", help="CGTR step size."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (one simulator each)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Results HDF5 (navcmpo.eval v1)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Summary JSON (default: next to --out)."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Directory for PNG figures (episode maps, sweep curves)."),
+    plot_with: Optional[list[Path]] = typer.Option(None, "--plot-with", help="Other results files of the same episodes to overlay on the maps (repeatable)."),
+    sweep: Optional[str] = typer.Option(None, "--sweep", help="steps=1,2,5,10 (with and without CGTR) or eta=0,0.2,0.4."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    dry_run: bool = DryRunOpt,
+    overwrite: bool = OverwriteOpt,
+) -> None:
     """Point-goal benchmark in PyBullet: SR, SPL, collisions per scene family, for a checkpoint, expert or straight."""
-    not_yet("eval", 6)
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.eval.episodes import check_families
+
+    if episodes is not None and episodes < 1:
+        raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")
+    families = check_families([scene]) if scene else None
+    cfg = resolve_config(preset, config, sets, {"eval": {"families": families, "episodes": episodes, "seed": seed,
+                                                         "robot": robot, "workers": workers}})
+    dry_run_exit(cfg, dry_run)
+    if out is None:
+        raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")
+    plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta}
+    if sweep:
+        return _eval_sweep(cfg, policy, sweep, plan, out, json_path, plot, overwrite)
+    from navcmpo.eval.results import table_rows
+
+    summary, result = _eval_one(cfg, policy, plan, out, json_path, overwrite)
+    header, rows = table_rows([summary])
+    echo_table(rows, header)
+    if plot is not None:
+        _plot_maps(plot, result, plot_with or [], cfg)
 
 
-def profile_command() -> None:
+def _eval_one(cfg, policy: str, plan: dict, out: Path, json_path: Optional[Path], overwrite: bool):
+    from navcmpo.eval.benchmark import run_benchmark
+    from navcmpo.eval.results import build_summary, ensure_new, write_results, write_summary
+
+    json_path = json_path or out.with_suffix(".json")
+    ensure_new([out, json_path], overwrite)
+    result = run_benchmark(cfg, policy, plan=plan, progress=_progress)
+    write_results(out, result.records, result.meta, result.env_config.to_dict(), result.parents, overwrite=overwrite)
+    summary = build_summary(result.records, result.meta)
+    write_summary(json_path, summary, overwrite=overwrite)
+    typer.echo(f"wrote {out} and {json_path}", err=True)
+    return summary, result
+
+
+def _plot_maps(plot: Path, result, others: list[Path], cfg) -> None:
+    from navcmpo.eval.plots import plot_results_maps
+    from navcmpo.eval.results import read_results
+
+    runs = {result.meta["method"] or result.meta["policy"]: result.records}
+    for path in others:
+        records, attrs = read_results(path)
+        runs[attrs.get("method") or attrs["policy"]] = records
+    written = plot_results_maps(plot, runs, result.env_config, result.meta["robot"])
+    typer.echo(f"wrote {len(written)} episode maps to {plot}", err=True)
+
+
+def _eval_sweep(cfg, policy: str, text: str, plan: dict, out: Path, json_path, plot, overwrite: bool) -> None:
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.eval.agents import is_checkpoint_spec
+    from navcmpo.eval.plots import plot_sweep
+    from navcmpo.eval.results import table_rows
+    from navcmpo.eval.sweep import parse_sweep, sweep_points, sweep_series, tagged_path
+
+    param, values = parse_sweep(text)
+    if not is_checkpoint_spec(policy):
+        raise NavcmpoError(f"--sweep {param} needs a checkpoint policy; {policy!r} has no {param}")
+    points = sweep_points(param, values, {k: v for k, v in plan.items() if k not in ("steps", "cgtr", "eta")})
+    summaries = []
+    for point in points:
+        tag = point.tag(param)
+        typer.echo(f"sweep {param}: {tag}", err=True)
+        summary, _ = _eval_one(cfg, policy, point.plan, tagged_path(out, tag),
+                               tagged_path(json_path, tag) if json_path else None, overwrite)
+        summary["label"] = f"{point.label} {param}={point.value:g}"
+        summaries.append(summary)
+    header, rows = table_rows(summaries)
+    echo_table(rows, header)
+    plot_dir = plot or out.parent
+    xs, series = sweep_series(param, points, summaries)
+    if param == "eta":
+        series = {"SR": series["CGTR"], "SPL": sweep_series(param, points, summaries, "spl")[1]["CGTR"]}
+    png = plot_sweep(plot_dir / f"sweep_{param}.png", xs, series, xlabel=param, ylabel="%" if param == "eta" else "SR (%)",
+                     title=f"{policy}: average over {', '.join(summaries[0]['families'])}")
+    typer.echo(f"wrote {png}", err=True)
+
+
+@handle_errors
+def profile_command(
+    policy: Optional[list[str]] = typer.Option(None, "--policy", help="Checkpoint directory to time (repeatable)."),
+    method: Optional[list[str]] = typer.Option(None, "--method", help="Build a random-weight model of this method on --preset (repeatable): navcmp, navdp, flownav, mp1."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Sampling steps (default: each method's)."),
+    candidates: Optional[int] = typer.Option(None, "--candidates", help="Candidates per planning step."),
+    cgtr: Optional[bool] = typer.Option(None, "--cgtr/--no-cgtr", help="CGTR on or off (default: each policy's)."),
+    repeats: Optional[int] = typer.Option(None, "--repeats", help="Timed planning steps after warm-up."),
+    warmup: Optional[int] = typer.Option(None, "--warmup", help="Untimed planning steps first."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch intra-op threads."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Profile HDF5 (navcmpo.profile v1)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Profile JSON (default: next to --out)."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    dry_run: bool = DryRunOpt,
+    overwrite: bool = OverwriteOpt,
+) -> None:
     """Latency of one planning step, broken down (encode, generate, CGTR, rank), for several policies in one run."""
-    not_yet("profile", 6)
+    from navcmpo.errors import NavcmpoError
+
+    cfg = resolve_config(preset, config, sets, {"profile": {"repeats": repeats, "warmup": warmup, "device": device,
+                                                            "threads": threads}})
+    dry_run_exit(cfg, dry_run)
+    if out is None:
+        raise NavcmpoError("--out PROFILE.h5 is required")
+    if not policy and not method:
+        raise NavcmpoError("nothing to profile; pass --policy CKPT_DIR or --method M (repeatable)")
+    from navcmpo.eval.profile import build_entries, check_device, profile_policies, write_profile
+    from navcmpo.eval.results import ensure_new
+
+    json_path = json_path or out.with_suffix(".json")
+    ensure_new([out, json_path], overwrite)
+    dev = check_device(cfg.profile.device)
+    if cfg.profile.threads:
+        import torch
+
+        torch.set_num_threads(cfg.profile.threads)
+    entries = build_entries(cfg, policy or [], method or [], {"steps": steps, "candidates": candidates, "cgtr": cgtr})
+    doc, raws = profile_policies(entries, repeats=cfg.profile.repeats, warmup=cfg.profile.warmup, device=dev,
+                                 batch=cfg.profile.batch)
+    write_profile(out, doc, raws, cfg.to_dict(), json_path=json_path, overwrite=overwrite)
+    typer.echo(f"device {doc['device']} ({doc['device_name']}), {doc['threads']} threads, {doc['repeats']} repeats", err=True)
+    rows = [[p["name"], p["method"], p["steps"], p["candidates"], "on" if p["cgtr"] else "off", f"{p['median_ms']:.1f}",
+             f"{p['p10_ms']:.1f}-{p['p90_ms']:.1f}", f"{p['breakdown_ms']['encode']:.1f}",
+             f"{p['breakdown_ms']['generate']:.1f} ({p['breakdown_ms']['generate_per_step']:.1f}/step)",
+             f"{p['breakdown_ms']['cgtr']:.1f}", f"{p['breakdown_ms']['rank']:.1f}", f"{p['ratio_to_first']:.2f}"]
+            for p in doc["policies"]]
+    echo_table(rows, ["policy", "method", "steps", "K", "CGTR", "median ms", "p10-p90", "encode", "generate",
+                      "cgtr", "rank", "ratio"])
+    typer.echo(f"wrote {out} and {json_path}", err=True)

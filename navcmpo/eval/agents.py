@@ -1,0 +1,127 @@
+"""Agents the benchmark drives: `expert`, `straight` and a checkpoint's NavPolicy.
+
+An agent has `reset(seed)` (called at the start of every episode) and
+`act(obs, env) -> (24,3)` float32 robot-frame trajectory. `last_ms` is the
+wall time of the latest `act` (the planning latency of that step).
+The observation history (the last N RGB frames) is kept by NavEnv and reset
+with the episode, so a policy agent plans on `obs` as it comes.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from navcmpo.errors import NavcmpoError
+from navcmpo.frames import resample_arclength
+
+REFERENCE_AGENTS = ("expert", "straight")
+
+
+class Agent:
+    name = "agent"
+    method: str | None = None
+
+    def __init__(self) -> None:
+        self.last_ms = 0.0
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start of an episode; `seed` fixes the agent's sampling noise for it."""
+
+    def act(self, obs: dict, env) -> np.ndarray:
+        t0 = time.perf_counter()
+        traj = np.asarray(self._plan(obs, env), dtype=np.float32).reshape(24, 3)
+        self.last_ms = 1e3 * (time.perf_counter() - t0)
+        return traj
+
+    def _plan(self, obs: dict, env) -> np.ndarray:
+        raise NotImplementedError
+
+
+class ExpertAgent(Agent):
+    """The privileged planner (geodesic field on the true map): the benchmark's upper bound."""
+
+    name = "expert"
+
+    def _plan(self, obs: dict, env) -> np.ndarray:
+        return env.expert_action()
+
+
+class StraightAgent(Agent):
+    """Drives straight at the goal, blind to obstacles: the benchmark's floor."""
+
+    name = "straight"
+
+    def _plan(self, obs: dict, env) -> np.ndarray:
+        goal = np.asarray(obs["goal"], dtype=np.float64).reshape(2)
+        return straight_trajectory(goal)
+
+
+def straight_trajectory(goal_robot: np.ndarray, spacing: float = 0.1, n: int = 24) -> np.ndarray:
+    """(n,3) waypoints on the segment from the robot to the goal (robot frame), stopping at the goal."""
+    heading = float(np.arctan2(goal_robot[1], goal_robot[0]))
+    return resample_arclength(np.stack([np.zeros(2), goal_robot]), spacing, n, start_yaw=heading)
+
+
+class PolicyAgent(Agent):
+    """A NavPolicy (any method): plans on a batch of one; `plan` = keyword overrides for NavPolicy.plan."""
+
+    def __init__(self, policy, plan: dict | None = None, name: str = "policy", method: str | None = None) -> None:
+        super().__init__()
+        self.policy = policy
+        self.plan = {k: v for k, v in (plan or {}).items() if v is not None}
+        self.name = name
+        self.method = method
+
+    def reset(self, seed: int | None = None) -> None:
+        import torch
+
+        if seed is not None:
+            # The generators draw their noise from torch's global RNG; seeding per episode
+            # makes an episode's result independent of the worker and of episode order.
+            torch.manual_seed(int(seed))
+
+    def _plan(self, obs: dict, env) -> np.ndarray:
+        import torch
+
+        batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None], "goal": np.asarray(obs["goal"], np.float32)[None]}
+        with torch.no_grad():
+            result = self.policy.plan(batch, **self.plan)
+        return np.asarray(result.trajectory)[0]
+
+
+def resolve_plan(cfg, plan: dict) -> dict:
+    """steps, candidates, cgtr, eta as a policy of config `cfg` runs them with the overrides `plan` (None = config)."""
+    cgtr = plan.get("cgtr")
+    if cgtr is None:
+        cgtr = cfg.plan.cgtr if cfg.plan.cgtr is not None else cfg.generator.method == "navcmp"
+    return {"steps": int(plan.get("steps") or cfg.generator.sample_steps),
+            "candidates": int(plan.get("candidates") or cfg.plan.candidates),
+            "cgtr": bool(cgtr), "eta": float(cfg.plan.eta if plan.get("eta") is None else plan["eta"])}
+
+
+def is_checkpoint_spec(spec: str) -> bool:
+    return spec not in REFERENCE_AGENTS
+
+
+def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, object | None]:
+    """`expert`, `straight` or a checkpoint directory -> (agent, checkpoint config or None).
+
+    A path that is not a checkpoint gives one line naming it (from load_policy).
+    """
+    if spec == "expert":
+        return ExpertAgent(), None
+    if spec == "straight":
+        return StraightAgent(), None
+    path = Path(spec)
+    if not path.exists():
+        raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert or straight")
+    if not path.is_dir():
+        raise NavcmpoError(f"--policy {spec}: not a directory; pass a checkpoint dir, expert or straight")
+    from navcmpo.models.checkpoint import load_policy
+
+    policy, ckpt_cfg = load_policy(path, device="cpu")
+    policy.eval()
+    return PolicyAgent(policy, plan, name=str(path), method=ckpt_cfg.generator.method), ckpt_cfg

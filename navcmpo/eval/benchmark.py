@@ -1,0 +1,212 @@
+"""The benchmark runner: episodes over `workers` processes, one NavEnv each.
+
+Every episode is reset to its spec (scene, start, goal) and seeded with its
+own seed, so results do not depend on the worker layout or on the order in
+which episodes run. An exception inside an episode is recorded with
+termination "error" and its reason; the worker rebuilds its env and goes on.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from navcmpo.eval.agents import is_checkpoint_spec, load_agent, resolve_plan
+from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes, check_families
+from navcmpo.eval.metrics import spl
+
+
+@dataclass
+class BenchmarkResult:
+    records: list[dict]  # one per episode, ordered by spec index (see navcmpo.eval.results)
+    meta: dict  # policy, method, robot, seed, families, settings
+    env_config: object  # the NavcmpoConfig the envs ran with
+    parents: list[dict]  # lineage: the checkpoint's reference, if any
+
+
+def _reason(exc: BaseException) -> str:
+    text = f"{type(exc).__name__}: {exc}".strip()
+    return text.splitlines()[0][:300]
+
+
+def _max_steps(cfg) -> int:
+    # A safety net above the env's own time limit, so a broken env can never loop forever.
+    return int(math.ceil(cfg.sim.max_episode_s / cfg.sim.plan_interval_s)) + 10
+
+
+def _record(spec: EpisodeSpec, info: dict, steps: int, step_ms: list[float], path, termination: str, reason: str) -> dict:
+    success = termination == "success"
+    path = np.asarray(path, dtype=np.float64).reshape(-1, 3) if path is not None and len(path) else np.asarray([spec.start])
+    geo = float(info.get("geodesic_length", spec.geodesic_length)) if info else spec.geodesic_length
+    straight = float(np.hypot(spec.goal[0] - spec.start[0], spec.goal[1] - spec.start[1]))
+    driven = float(info.get("path_length", 0.0)) if info else 0.0
+    return {
+        "index": spec.index, "family": spec.family, "scene": spec.scene, "start": np.asarray(spec.start),
+        "goal": np.asarray(spec.goal), "success": success, "spl": spl(success, geo, driven),
+        "spl_straight": spl(success, straight, driven), "geodesic_length": geo, "path_length": driven,
+        "straight_length": straight, "collisions": int(info.get("collisions", 0)) if info else 0, "steps": steps,
+        "termination": termination, "reason": reason, "step_ms": step_ms,
+        "planning_ms": float(np.median(step_ms)) if step_ms else float("nan"), "path": path,
+    }
+
+
+def run_episode(env, agent, spec: EpisodeSpec, max_steps: int) -> dict:
+    """Drive one episode to its end; returns its record (see navcmpo.eval.results)."""
+    options = {"scene": (spec.family, spec.scene), "start": np.asarray(spec.start), "goal": np.asarray(spec.goal)}
+    obs, info = env.reset(seed=spec.seed, options=options)
+    agent.reset(spec.seed)
+    step_ms: list[float] = []
+    termination = None
+    for _ in range(max_steps):
+        action = agent.act(obs, env)
+        step_ms.append(agent.last_ms)
+        obs, _reward, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            termination = info.get("termination") or ("timeout" if truncated else "stuck")
+            break
+    return _record(spec, info, len(step_ms), step_ms, env.path, termination or "timeout", "")
+
+
+class _Worker:
+    """One process's env + agent; rebuilds the env after an episode raised."""
+
+    def __init__(self, cfg, robot: str, policy: str, plan: dict, threads: int | None) -> None:
+        if threads:
+            import torch
+
+            torch.set_num_threads(threads)
+        self.cfg, self.robot = cfg, robot
+        self.agent, _ = load_agent(policy, cfg, plan)
+        self.env = None
+        self.max_steps = _max_steps(cfg)
+
+    def _env(self, spec: EpisodeSpec):
+        if self.env is None:
+            from navcmpo.sim.env import NavEnv
+
+            self.env = NavEnv(self.cfg, robot=self.robot, family=spec.family, scene_seed=spec.scene)
+        return self.env
+
+    def run(self, spec: EpisodeSpec) -> dict:
+        env = None
+        try:
+            env = self._env(spec)
+            return run_episode(env, self.agent, spec, self.max_steps)
+        except Exception as exc:  # an episode that raises is a result, not the end of the run
+            path = getattr(env, "path", None) if env is not None else None
+            self.close()
+            try:
+                return _record(spec, {}, 0, [], path, "error", _reason(exc))
+            except Exception:
+                return _record(spec, {}, 0, [], None, "error", _reason(exc))
+
+    def close(self) -> None:
+        if self.env is not None:
+            try:
+                self.env.close()
+            finally:
+                self.env = None
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(args) -> None:
+    global _WORKER
+    _WORKER = _Worker(*args)
+
+
+def _run_chunk(chunk: list[EpisodeSpec]) -> list[dict]:
+    return [_WORKER.run(spec) for spec in chunk]
+
+
+def _chunks(specs: list[EpisodeSpec], workers: int) -> list[list[EpisodeSpec]]:
+    """Contiguous runs of one scene (an env switches scenes rarely), cut so every worker has work."""
+    by_scene: dict[tuple, list[EpisodeSpec]] = {}
+    for s in specs:
+        by_scene.setdefault((s.family, s.scene), []).append(s)
+    size = max(1, math.ceil(len(specs) / (2 * workers)))
+    return [group[i:i + size] for group in by_scene.values() for i in range(0, len(group), size)]
+
+
+def run_specs(cfg, specs: list[EpisodeSpec], policy: str, plan: dict, robot: str, workers: int = 1,
+              progress: Callable[[dict, int, int], None] | None = None) -> list[dict]:
+    """Run `specs` with `workers` processes; returns records ordered by spec index."""
+    records: list[dict] = []
+
+    def done(record: dict) -> None:
+        records.append(record)
+        if progress is not None:
+            progress(record, len(records), len(specs))
+
+    if workers <= 1 or len(specs) <= 1:
+        worker = _Worker(cfg, robot, policy, plan, None)
+        try:
+            for spec in specs:
+                done(worker.run(spec))
+        finally:
+            worker.close()
+    else:
+        # spawn: a fresh interpreter per worker (no inherited torch threads or PyBullet clients).
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=((cfg, robot, policy, plan, 1),)) as pool:
+            for chunk in pool.imap_unordered(_run_chunk, _chunks(specs, workers)):
+                for r in chunk:
+                    done(r)
+    return sorted(records, key=lambda r: r["index"])
+
+
+def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
+                  seed: int | None = None, robot: str | None = None, plan: dict | None = None,
+                  workers: int | None = None, progress=None) -> BenchmarkResult:
+    """Evaluate `policy` (expert | straight | checkpoint dir) on the benchmark sets.
+
+    None arguments take cfg.eval's values; `plan` = NavPolicy.plan overrides
+    (steps, candidates, cgtr, eta). For a checkpoint the envs use the
+    checkpoint's observation settings (image size, RGB history).
+    """
+    ev = cfg.eval
+    families = check_families(families or ev.families)
+    episodes = ev.episodes if episodes is None else episodes
+    seed = ev.seed if seed is None else seed
+    robot = robot or ev.robot
+    plan = {k: v for k, v in (plan or {}).items() if v is not None}
+    agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
+    env_cfg = env_config(cfg, ckpt_cfg)
+    specs = benchmark_episodes(env_cfg, families, seed, episodes, robot)
+    records = run_specs(env_cfg, specs, policy, plan, robot, workers or ev.workers, progress)
+    meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed), "families": families,
+            "settings": settings(agent, ckpt_cfg, plan, episodes, ev.scenes_per_family)}
+    return BenchmarkResult(records, meta, env_cfg, checkpoint_parents(policy))
+
+
+def checkpoint_parents(policy: str) -> list[dict]:
+    """[parent_ref] of a checkpoint policy (its config.json), [] for expert/straight."""
+    if not is_checkpoint_spec(policy):
+        return []
+    from navcmpo.artifacts import parent_ref, read_json
+
+    return [parent_ref(policy, read_json(Path(policy) / "config.json", "navcmpo.checkpoint"))]
+
+
+def env_config(cfg, ckpt_cfg):
+    """The run's config with the checkpoint's observation fields (the model needs the shapes it was trained on)."""
+    if ckpt_cfg is None:
+        return cfg
+    keep = ("image_height", "image_width", "rgb_history", "history_stride")
+    sim = cfg.sim.model_copy(update={k: getattr(ckpt_cfg.sim, k) for k in keep})
+    return cfg.model_copy(update={"sim": sim})
+
+
+def settings(agent, ckpt_cfg, plan: dict, episodes: int, scenes: int) -> dict:
+    """The planner settings the run used (None where the agent has none)."""
+    out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes),
+           "steps": None, "candidates": None, "cgtr": None, "eta": None}
+    if ckpt_cfg is not None:
+        out.update(resolve_plan(ckpt_cfg, plan))
+    return out

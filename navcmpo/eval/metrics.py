@@ -1,0 +1,75 @@
+"""Benchmark metrics: SR, SPL (geodesic and NavDP's straight-line variant), summaries.
+
+SPL follows Anderson et al. 2018: S * l / max(l, p) with l the shortest path
+length and p the driven path length. `spl` uses the geodesic shortest path,
+`spl_straight` the straight-line start-goal distance (NavDP's benchmark).
+
+An episode record is a dict with at least `family`, `success` (bool), `spl`,
+`spl_straight`, `collisions`, `termination` and `step_ms` (list of planning
+times of its steps, ms).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+SUMMARY_KEYS = ("sr", "spl", "spl_straight", "collisions_per_episode", "episodes", "latency_ms")
+
+
+def spl(success: bool, shortest: float, driven: float) -> float:
+    """S * l / max(l, p); 0 for a failure. A non-positive or infinite l gives 0 (undefined episode)."""
+    if not success or not np.isfinite(shortest) or shortest <= 0:
+        return 0.0
+    return float(shortest / max(shortest, driven))
+
+
+def path_length(poses: np.ndarray) -> float:
+    """Length of a driven path, poses (P,2+) world: the sum of XY segment lengths."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if len(poses) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum())
+
+
+def _median(values: Sequence[float]) -> float | None:
+    return float(np.median(values)) if len(values) else None
+
+
+def summarize(records: Iterable[dict]) -> dict:
+    """Rates over a set of episodes -> {sr, spl, spl_straight, collisions_per_episode, episodes, latency_ms, errors}.
+
+    Errored episodes count as failures (the policy did not reach the goal) and are
+    counted separately under `errors`. latency_ms = median over all planning steps.
+    """
+    records = list(records)
+    n = len(records)
+    steps = [t for r in records for t in r.get("step_ms", [])]
+    if n == 0:
+        return {"sr": 0.0, "spl": 0.0, "spl_straight": 0.0, "collisions_per_episode": 0.0, "episodes": 0,
+                "latency_ms": None, "errors": 0}
+    return {
+        "sr": float(np.mean([bool(r["success"]) for r in records])),
+        "spl": float(np.mean([r["spl"] for r in records])),
+        "spl_straight": float(np.mean([r["spl_straight"] for r in records])),
+        "collisions_per_episode": float(np.mean([r["collisions"] for r in records])),
+        "episodes": n,
+        "latency_ms": _median(steps),
+        "errors": sum(r["termination"] == "error" for r in records),
+    }
+
+
+def summarize_families(records: Sequence[dict], families: Sequence[str]) -> tuple[dict, dict]:
+    """Per-family summaries and their average.
+
+    The average of the rates is the mean over families (as the paper's "Average"
+    column), so a family with more episodes does not dominate; `episodes` and
+    `errors` are totals and `latency_ms` the median over all steps.
+    """
+    per = {f: summarize(r for r in records if r["family"] == f) for f in families}
+    present = [s for s in per.values() if s["episodes"] > 0]
+    avg = summarize(records)
+    for key in ("sr", "spl", "spl_straight", "collisions_per_episode"):
+        avg[key] = float(np.mean([s[key] for s in present])) if present else 0.0
+    return per, avg

@@ -1,0 +1,127 @@
+"""Figures (PNG, matplotlib Agg): top-down episode maps and the sweep curves.
+
+- episode map: occupancy grid, the driven path of each policy in its own
+  colour, the geodesic shortest path dashed, start and goal (the paper's
+  trajectory figure);
+- sweep: SR (and SPL) versus a planner setting, one curve per variant
+  (the paper's steps-with/without-CGTR and eta figures).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:cyan")
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def grid_extent(shape: tuple[int, int], origin, resolution: float) -> tuple[float, float, float, float]:
+    """imshow extent (xmin, xmax, ymin, ymax) of an (H,W) grid whose cell (0,0) is centred at `origin`.
+
+    Row index = y, column index = x (NavEnv's grids); drawn with origin='lower'.
+    """
+    h, w = shape
+    x0, y0 = float(origin[0]) - resolution / 2, float(origin[1]) - resolution / 2
+    return (x0, x0 + w * resolution, y0, y0 + h * resolution)
+
+
+def plot_episode_map(out: str | Path, occupancy: np.ndarray, origin, resolution: float, paths: dict[str, np.ndarray],
+                     start, goal, *, reference: np.ndarray | None = None, title: str = "",
+                     success: dict[str, bool] | None = None) -> Path:
+    """One episode's top-down map; paths = {policy label: (P,2+) world}. Returns the PNG path."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=110)
+    ax.imshow(np.asarray(occupancy, dtype=float), origin="lower", cmap="Greys", vmin=0, vmax=1.4,
+              extent=grid_extent(np.shape(occupancy), origin, resolution), interpolation="nearest")
+    if reference is not None and len(reference):
+        ax.plot(reference[:, 0], reference[:, 1], "k--", lw=1.0, label="shortest path")
+    for (label, path), colour in zip(paths.items(), COLOURS * 4):
+        path = np.asarray(path)
+        mark = "" if success is None else (" (ok)" if success.get(label) else " (fail)")
+        ax.plot(path[:, 0], path[:, 1], color=colour, lw=1.8, label=f"{label}{mark}")
+    ax.plot(start[0], start[1], "o", color="tab:green", ms=8, mec="k", label="start")
+    ax.plot(goal[0], goal[1], "*", color="gold", ms=14, mec="k", label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    return _save(fig, plt, out)
+
+
+def plot_sweep(out: str | Path, xs: list[float], series: dict[str, list[float]], *, xlabel: str,
+               ylabel: str = "SR (%)", title: str = "") -> Path:
+    """Curves of a metric (rates in [0,1], drawn in %) versus a setting, one per label."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=110)
+    for (label, ys), colour in zip(series.items(), COLOURS * 4):
+        ax.plot(xs, 100 * np.asarray(ys, dtype=float), "o-", color=colour, label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_xticks(xs)
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    return _save(fig, plt, out)
+
+
+def _save(fig, plt, out: str | Path) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def plot_results_maps(out_dir: str | Path, runs: dict[str, list[dict]], cfg, robot: str, *,
+                      limit: int | None = None) -> list[Path]:
+    """A map per episode of the first run, overlaying every run's driven path of the same episode.
+
+    runs = {label: records}; runs are matched by start/goal, so they must come
+    from the same episode set (same families, episodes, seed, robot).
+    """
+    from navcmpo.sim.expert import plan_path
+    from navcmpo.sim.geometry import SceneGeometry
+    from navcmpo.sim.robots import get_robot
+    from navcmpo.sim.scenes import generate_scene
+
+    radius = get_robot(robot).radius
+    labels = list(runs)
+    first = runs[labels[0]][: limit or None]
+    cache: dict[tuple, object] = {}
+    written = []
+    for rec in first:
+        key = (rec["family"], int(rec["scene"]))
+        if key not in cache:
+            cache = {key: SceneGeometry.from_spec(generate_scene(*key), resolution=cfg.sim.grid_resolution)}
+        geometry = cache[key]
+        paths, ok = {}, {}
+        for label in labels:
+            match = _matching(runs[label], rec)
+            if match is not None:
+                paths[label], ok[label] = np.asarray(match["path"]), bool(match["success"])
+        reference = plan_path(geometry, np.asarray(rec["start"])[:2], np.asarray(rec["goal"])[:2], radius)
+        title = f"{rec['family']} scene {rec['scene']} episode {rec['index']}  geodesic {rec['geodesic_length']:.1f} m"
+        out = Path(out_dir) / f"episode_{int(rec['index']):04d}_{rec['family']}.png"
+        written.append(plot_episode_map(out, geometry.occupancy, geometry.origin, geometry.resolution, paths,
+                                        rec["start"], rec["goal"], reference=reference, title=title, success=ok))
+    return written
+
+
+def _matching(records: list[dict], rec: dict) -> dict | None:
+    for r in records:
+        if (r["family"] == rec["family"] and np.allclose(r["start"], rec["start"], atol=1e-6)
+                and np.allclose(r["goal"], rec["goal"], atol=1e-6)):
+            return r
+    return None

@@ -1,0 +1,186 @@
+"""Latency of one planning step, broken down into encode / generate / CGTR / rank.
+
+Each policy plans on the same synthetic observation (latency does not depend
+on the pixel values or the weights): `warmup` untimed calls, then `repeats`
+timed ones. The wall time of a call is measured around `policy.plan(...,
+profile=True)` (with a CUDA synchronise on a GPU); the breakdown is the median
+over repeats of `PlanResult.timings_ms`.
+
+Shapes: B observations per call (ProfileConfig.batch), N RGB frames, H x W images.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from navcmpo.artifacts import write_h5, write_json
+from navcmpo.errors import NavcmpoError
+
+PROFILE_KIND = "navcmpo.profile"
+BREAKDOWN_KEYS = ("encode", "generate", "cgtr", "rank")
+
+
+@dataclass
+class ProfileEntry:
+    """One policy to time: `plan` holds the keyword overrides (steps, candidates, cgtr)."""
+
+    name: str
+    policy: object
+    cfg: object  # NavcmpoConfig the policy was built with
+    plan: dict = field(default_factory=dict)
+
+    @property
+    def method(self) -> str:
+        return self.cfg.generator.method
+
+    def resolved(self) -> dict:
+        """steps, candidates, cgtr as they will run (None in `plan` = the policy's config)."""
+        from navcmpo.eval.agents import resolve_plan
+
+        res = resolve_plan(self.cfg, self.plan)
+        return {"steps": res["steps"], "candidates": res["candidates"], "cgtr": res["cgtr"]}
+
+
+# Per-step delta statistics for a random-weight model (latency does not depend on them).
+RANDOM_STATS = {"delta_mean": [0.1, 0.0, 0.0], "delta_std": [0.02, 0.02, 0.05]}
+
+
+def build_entries(cfg, checkpoints: list[str], methods: list[str], plan: dict) -> list[ProfileEntry]:
+    """Checkpoints (loaded) then random-weight models of `methods` built on cfg's preset."""
+    from navcmpo.config import METHODS
+
+    entries = []
+    for path in checkpoints:
+        from navcmpo.eval.agents import load_agent
+
+        agent, ckpt_cfg = load_agent(path, cfg, plan)
+        entries.append(ProfileEntry(path, agent.policy, ckpt_cfg, dict(plan)))
+    for method in methods:
+        if method not in METHODS:
+            raise NavcmpoError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+        from navcmpo.models.policy import build_policy
+
+        mcfg = cfg.model_copy(update={"generator": cfg.generator.model_copy(update={"method": method})})
+        entries.append(ProfileEntry(method, build_policy(mcfg, RANDOM_STATS), mcfg, dict(plan)))
+    return entries
+
+
+def timing_stats(samples_ms) -> dict:
+    """{median_ms, p10_ms, p90_ms} of a list of timings."""
+    a = np.asarray(samples_ms, dtype=np.float64)
+    if a.size == 0:
+        raise ValueError("no timing samples")
+    p10, med, p90 = np.percentile(a, [10, 50, 90])
+    return {"median_ms": float(med), "p10_ms": float(p10), "p90_ms": float(p90)}
+
+
+def synthetic_observation(cfg, batch: int = 1, seed: int = 0) -> dict:
+    """obs dict: rgb (B,N,H,W,3) uint8, depth (B,H,W) float32 in [0.1, 5], goal (B,2) float32 4 m ahead."""
+    rng = np.random.default_rng(seed)
+    s = cfg.sim
+    rgb = rng.integers(0, 256, (batch, s.rgb_history, s.image_height, s.image_width, 3), dtype=np.uint8)
+    depth = rng.uniform(s.depth_min, s.depth_max, (batch, s.image_height, s.image_width)).astype(np.float32)
+    goal = np.tile(np.array([[4.0, 0.5]], dtype=np.float32), (batch, 1))
+    return {"rgb": rgb, "depth": depth, "goal": goal}
+
+
+def check_device(device: str) -> str:
+    """'cpu' or 'cuda[:i]' when available; otherwise a one-line error."""
+    import torch
+
+    if device == "cpu":
+        return device
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise NavcmpoError(f"--device {device}: no CUDA GPU is available here (torch {torch.__version__}); use --device cpu")
+        return device
+    raise NavcmpoError(f"unknown device {device!r}; use cpu or cuda")
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        import torch
+
+        torch.cuda.synchronize()
+
+
+def time_policy(entry: ProfileEntry, obs: dict, repeats: int, warmup: int, device: str) -> dict:
+    """Run warm-up then timed plans: {"samples_ms" (R,), "timings" {key: (R,)}, "generate_steps" (R,T)}."""
+    import torch
+
+    kwargs = {k: v for k, v in entry.plan.items() if v is not None}
+    samples, parts, gen_steps = [], {k: [] for k in BREAKDOWN_KEYS}, []
+    with torch.no_grad():
+        for i in range(warmup + repeats):
+            _sync(device)
+            t0 = time.perf_counter()
+            result = entry.policy.plan(obs, profile=True, **kwargs)
+            _sync(device)
+            wall = 1e3 * (time.perf_counter() - t0)
+            if i < warmup:
+                continue
+            samples.append(wall)
+            timings = result.timings_ms or {}
+            for key in BREAKDOWN_KEYS:
+                parts[key].append(float(timings.get(key, 0.0)))
+            gen_steps.append([float(t) for t in timings.get("generate_steps", [])])
+    return {"samples_ms": samples, "timings": parts, "generate_steps": gen_steps}
+
+
+def summarize_entry(entry: ProfileEntry, timed: dict) -> dict:
+    """One `policies` item of the profile document (ratio_to_first filled by the caller)."""
+    res = entry.resolved()
+    breakdown = {k: float(np.median(v)) for k, v in timed["timings"].items()}
+    steps = [s for s in timed["generate_steps"] if s]
+    per_step = float(np.median([np.mean(s) for s in steps])) if steps else breakdown["generate"] / max(res["steps"], 1)
+    breakdown["generate_per_step"] = per_step
+    return {"name": entry.name, "method": entry.method, **res, **timing_stats(timed["samples_ms"]),
+            "breakdown_ms": breakdown, "ratio_to_first": None}
+
+
+def profile_policies(entries: list[ProfileEntry], *, repeats: int, warmup: int, device: str = "cpu",
+                     batch: int = 1) -> tuple[dict, list[dict]]:
+    """Time every entry on a synthetic observation of its own shapes; returns (document, raw timings per entry)."""
+    import torch
+
+    if not entries:
+        raise NavcmpoError("nothing to profile; pass --policy CKPT_DIR or --method M")
+    raws, items = [], []
+    for entry in entries:
+        entry.policy.to(device).eval()
+        timed = time_policy(entry, synthetic_observation(entry.cfg, batch), repeats, warmup, device)
+        raws.append(timed)
+        items.append(summarize_entry(entry, timed))
+    first = items[0]["median_ms"]
+    for item in items:
+        item["ratio_to_first"] = float(item["median_ms"] / first) if first > 0 else None
+    device_name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
+    doc = {"schema": PROFILE_KIND, "schema_version": 1, "device": device, "device_name": device_name,
+           "threads": int(torch.get_num_threads()), "repeats": int(repeats), "warmup": int(warmup),
+           "batch": int(batch), "policies": items}
+    return doc, raws
+
+
+def write_profile(out: str | Path, doc: dict, raws: list[dict], config: dict, *, json_path=None, overwrite: bool = False) -> Path:
+    """HDF5: policies/<i>/{latency_ms (R,), encode, generate, cgtr, rank (R,), generate_steps (R,T)} + attrs."""
+    import json
+
+    attrs = {"device": doc["device"], "device_name": doc["device_name"], "threads": doc["threads"],
+             "repeats": doc["repeats"], "warmup": doc["warmup"], "batch": doc["batch"]}
+    with write_h5(out, PROFILE_KIND, config, overwrite=overwrite, attrs=attrs) as f:
+        for i, (item, raw) in enumerate(zip(doc["policies"], raws)):
+            g = f.create_group(f"policies/{i}")
+            g.attrs["summary"] = json.dumps(item)
+            g.create_dataset("latency_ms", data=np.asarray(raw["samples_ms"], dtype=np.float64))
+            for key, values in raw["timings"].items():
+                g.create_dataset(key, data=np.asarray(values, dtype=np.float64))
+            steps = [s for s in raw["generate_steps"] if s]
+            if steps and len({len(s) for s in steps}) == 1:
+                g.create_dataset("generate_steps", data=np.asarray(steps, dtype=np.float64))
+    if json_path is not None:
+        write_json(json_path, doc, overwrite=overwrite)
+    return Path(out)

@@ -1,0 +1,120 @@
+"""Benchmark results: the `navcmpo.eval` v1 HDF5 file, the summary JSON and the table rows.
+
+Episode records (one dict per episode, from `navcmpo.eval.benchmark`) hold:
+`family` str, `scene` int (scene seed), `start` (3,) world pose, `goal` (2,)
+world xy, `success` bool, `spl`, `spl_straight`, `geodesic_length`,
+`path_length`, `straight_length`, `collisions` int, `steps` int,
+`termination` str (success|timeout|stuck|error), `reason` str ("" unless
+error), `planning_ms` (median per step), `step_ms` list (E_i,), `path` (P,3).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from navcmpo.artifacts import open_h5, read_attrs, write_h5, write_json
+from navcmpo.errors import ArtifactError
+from navcmpo.eval.metrics import summarize_families
+
+EVAL_KIND = "navcmpo.eval"
+SUMMARY_KIND = "navcmpo.eval_summary"
+_FLOAT_KEYS = ("spl", "spl_straight", "geodesic_length", "path_length", "straight_length", "planning_ms")
+_INT_KEYS = ("scene", "collisions", "steps")
+_STR_KEYS = ("family", "termination", "reason")
+
+
+def ensure_new(paths: list, overwrite: bool) -> None:
+    """Refuse before a long run when an output exists and --overwrite is not given."""
+    for path in paths:
+        if path is not None and Path(path).exists() and not overwrite:
+            raise ArtifactError(f"{path} already exists; pass --overwrite to replace it")
+
+
+def write_results(path: str | Path, records: list[dict], meta: dict, config: dict, parents: list[dict] | None = None,
+                  *, overwrite: bool = False) -> Path:
+    """Write episodes/*, paths/<i> and step_ms/<i>; meta = {policy, method, robot, seed, families}."""
+    import h5py
+
+    attrs = {"policy": meta["policy"], "method": meta.get("method") or "", "robot": meta["robot"],
+             "seed": int(meta["seed"]), "families": ",".join(meta["families"])}
+    with write_h5(path, EVAL_KIND, config, parents, overwrite=overwrite, attrs=attrs) as f:
+        ep = f.create_group("episodes")
+        text = h5py.string_dtype()
+        for key in _STR_KEYS:
+            ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=object), dtype=text)
+        for key in _FLOAT_KEYS:
+            ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=np.float64).reshape(-1))
+        for key in _INT_KEYS:
+            ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=np.int64).reshape(-1))
+        ep.create_dataset("success", data=np.array([bool(r["success"]) for r in records], dtype=bool).reshape(-1))
+        ep.create_dataset("start", data=np.array([r["start"] for r in records], dtype=np.float64).reshape(-1, 3))
+        ep.create_dataset("goal", data=np.array([r["goal"] for r in records], dtype=np.float64).reshape(-1, 2))
+        paths, steps = f.create_group("paths"), f.create_group("step_ms")
+        for i, r in enumerate(records):
+            paths.create_dataset(str(i), data=np.asarray(r["path"], dtype=np.float64).reshape(-1, 3))
+            steps.create_dataset(str(i), data=np.asarray(r["step_ms"], dtype=np.float64).reshape(-1))
+    return Path(path)
+
+
+def read_results(path: str | Path) -> tuple[list[dict], dict]:
+    """Records and root attrs of a committed results file (the inverse of write_results)."""
+    f = open_h5(path, EVAL_KIND)
+    with f:
+        attrs = read_attrs(f)
+        ep = f["episodes"]
+        n = ep["success"].shape[0]
+        cols = {k: [v.decode() if isinstance(v, bytes) else str(v) for v in ep[k][()]] for k in _STR_KEYS}
+        cols.update({k: ep[k][()].tolist() for k in (*_FLOAT_KEYS, *_INT_KEYS)})
+        cols["success"] = ep["success"][()].tolist()
+        starts, goals = ep["start"][()], ep["goal"][()]
+        records = []
+        for i in range(n):
+            r = {k: cols[k][i] for k in cols}
+            r.update(start=starts[i], goal=goals[i], path=f["paths"][str(i)][()], step_ms=f["step_ms"][str(i)][()].tolist())
+            records.append(r)
+    attrs["method"] = attrs.get("method") or None
+    attrs["families"] = [s for s in str(attrs.get("families", "")).split(",") if s]
+    return records, attrs
+
+
+def build_summary(records: list[dict], meta: dict) -> dict:
+    """The summary document (schema navcmpo.eval_summary v1); meta as for write_results, plus `settings`."""
+    per, avg = summarize_families(records, meta["families"])
+    return {
+        "schema": SUMMARY_KIND,
+        "schema_version": 1,
+        "policy": meta["policy"],
+        "method": meta.get("method"),
+        "robot": meta["robot"],
+        "seed": int(meta["seed"]),
+        "families": per,
+        "average": avg,
+        "settings": meta.get("settings", {}),
+    }
+
+
+def write_summary(path: str | Path, summary: dict, *, overwrite: bool = False) -> Path:
+    return write_json(path, summary, overwrite=overwrite)
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows like the paper's main table: SR / SPL (%) per family, average, latency (ms)."""
+    families = list(summaries[0]["families"]) if summaries else []
+    header = ["Method", *[f"{f} SR / SPL" for f in families], "Average SR / SPL", "Inference (ms)"]
+    rows = []
+    for s in summaries:
+        cells = [s.get("label") or s["method"] or s["policy"]]
+        for f in families:
+            fam = s["families"][f]
+            cells.append(f"{_pct(fam['sr'])} / {_pct(fam['spl'])}" if fam["episodes"] else "-")
+        avg = s["average"]
+        cells.append(f"{_pct(avg['sr'])} / {_pct(avg['spl'])}")
+        cells.append("-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}")
+        rows.append(cells)
+    return header, rows

@@ -1,0 +1,50 @@
+import math
+
+import numpy as np
+import pytest
+
+from navcmpo.eval.metrics import path_length, spl, summarize, summarize_families
+
+
+def test_straight_corridor_gives_spl_one():
+    # Driving the shortest path exactly: l_path == l_geo.
+    xs = np.linspace(0.0, 8.0, 81)
+    path = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], axis=1)
+    assert path_length(path) == pytest.approx(8.0)
+    assert spl(True, 8.0, path_length(path)) == pytest.approx(1.0)
+
+
+def test_known_detour_gives_the_ratio():
+    # A wall between start (0,0) and goal (4,0): the geodesic goes round it (6 m),
+    # the driven path takes a wider detour of 3 + 4 + 3 = 10 m.
+    path = np.array([[0, 0, 0], [0, 3, 0], [4, 3, 0], [4, 0, 0]], float)
+    driven = path_length(path)
+    assert driven == pytest.approx(10.0)
+    assert spl(True, 6.0, driven) == pytest.approx(0.6)
+    assert spl(True, 4.0, driven) == pytest.approx(0.4)  # spl_straight with the 4 m line
+
+
+def test_failure_and_degenerate_cases():
+    assert spl(False, 5.0, 5.0) == 0.0
+    assert spl(True, 0.0, 1.0) == 0.0
+    assert spl(True, math.inf, 1.0) == 0.0
+    # Shorter than the geodesic (cutting corners within the success radius) is capped at 1.
+    assert spl(True, 5.0, 4.0) == 1.0
+
+
+def _rec(family, success, spl_v, collisions=0, termination=None, step_ms=(10.0,)):
+    return {"family": family, "success": success, "spl": spl_v, "spl_straight": spl_v / 2, "collisions": collisions,
+            "termination": termination or ("success" if success else "timeout"), "step_ms": list(step_ms)}
+
+
+def test_summaries_average_over_families():
+    recs = [_rec("home", True, 0.8, 1), _rec("home", False, 0.0, 3, "error"),
+            _rec("commercial", True, 1.0, 0, step_ms=(20.0, 30.0)), _rec("commercial", True, 0.6),
+            _rec("commercial", True, 0.2)]
+    per, avg = summarize_families(recs, ["home", "commercial"])
+    assert per["home"]["sr"] == 0.5 and per["home"]["errors"] == 1 and per["home"]["collisions_per_episode"] == 2
+    assert per["commercial"]["sr"] == 1.0 and per["commercial"]["spl"] == pytest.approx(0.6)
+    assert avg["sr"] == pytest.approx(0.75)  # mean of the families, not of the 5 episodes
+    assert avg["episodes"] == 5 and avg["errors"] == 1
+    assert avg["latency_ms"] == pytest.approx(10.0)  # median over all 6 steps
+    assert summarize([])["episodes"] == 0
