@@ -1,0 +1,1 @@
+"""Datasets: build (simulator), ingest (external), labels and the training loader."""

@@ -1,0 +1,347 @@
+"""Labels of an episodes store (DESIGN section 3): OPP, trajectories, critic scores.
+
+- OPP: per 30-degree sector around the robot (sector 0 centred on the heading,
+  counter-clockwise), the XY distance to the nearest obstacle point, clipped
+  at `opp_max`. A scene without obstacle points gives `opp_max` everywhere.
+- Expert trajectory: the episode's own future poses (`frames/pose`) resampled
+  at 0.1 m arc length (`frames.resample_arclength`) in the robot frame. Where
+  the episode ends within the horizon, the remaining waypoints stay at the
+  episode's last position with the last path heading.
+- Augmented trajectories: `navcmpo.data.augment`.
+- Critic: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|),
+  unsafe = fraction of waypoints whose XY distance D to the nearest obstacle
+  point is below d_safe. `unsafe` is stored too, so a loader can rescore a
+  trajectory for another goal without the point cloud.
+
+All nearest-neighbour work goes through scipy's cKDTree, vectorised over
+poses and waypoints. Shapes: N frames, P points, A augmentations, W
+waypoints, S sectors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from navcmpo.frames import wrap_angle
+
+_PAIR_BUDGET = 2_000_000  # (pose, point) pairs held at once by opp_labels
+
+
+def obstacle_tree(points: np.ndarray) -> cKDTree | None:
+    """KD-tree over the XY of (P,3) obstacle points; None for an empty cloud."""
+    pts = np.asarray(points, dtype=np.float64)
+    xy = pts.reshape(-1, pts.shape[-1])[:, :2] if pts.size else np.zeros((0, 2))
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    if len(xy) == 0:
+        return None
+    return cKDTree(np.unique(xy, axis=0))  # obstacle surfaces repeat XY at many heights
+
+
+def _as_tree(tree_or_points) -> cKDTree | None:
+    if tree_or_points is None or isinstance(tree_or_points, cKDTree):
+        return tree_or_points
+    return obstacle_tree(tree_or_points)
+
+
+def opp_labels(tree_or_points, poses: np.ndarray, sectors: int = 12, max_dist: float = 5.0) -> np.ndarray:
+    """(N,3) world poses -> (N,S) nearest obstacle XY distance per sector, clipped at max_dist."""
+    tree = _as_tree(tree_or_points)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    out = np.full((len(poses), sectors), float(max_dist))
+    if tree is None or len(poses) == 0:
+        return out
+    width = 2 * np.pi / sectors
+    # Chunk the poses so that the list of (pose, point) pairs within max_dist stays bounded.
+    probe = tree.query_ball_point(poses[:: max(1, len(poses) // 16), :2], max_dist, return_length=True)
+    chunk = int(max(1, _PAIR_BUDGET // max(1.0, float(np.max(probe)))))
+    for lo in range(0, len(poses), chunk):
+        p = poses[lo : lo + chunk]
+        pairs = cKDTree(p[:, :2]).sparse_distance_matrix(tree, max_dist, output_type="ndarray")
+        i, j, d = pairs["i"], pairs["j"], pairs["v"]
+        rel = tree.data[j] - p[i, :2]
+        bearing = np.mod(np.arctan2(rel[:, 1], rel[:, 0]) - p[i, 2] + width / 2, 2 * np.pi)
+        sector = np.minimum((bearing // width).astype(np.int64), sectors - 1)
+        flat = out[lo : lo + chunk].reshape(-1)
+        np.minimum.at(flat, i * sectors + sector, d)
+        out[lo : lo + chunk] = flat.reshape(-1, sectors)
+    return out
+
+
+def unsafe_fraction(traj_world: np.ndarray, tree, d_safe: float) -> np.ndarray:
+    """(..., W, 2+) world waypoints -> (...) fraction with obstacle distance D < d_safe."""
+    tree = _as_tree(tree)
+    xy = np.asarray(traj_world, dtype=np.float64)[..., :2]
+    if tree is None:
+        return np.zeros(xy.shape[:-2])
+    d, _ = tree.query(xy.reshape(-1, 2), distance_upper_bound=d_safe)  # beyond d_safe -> inf
+    return (d < d_safe).reshape(xy.shape[:-1]).mean(axis=-1)
+
+
+def critic_from_unsafe(unsafe, traj, goal_xy, lambda_c: float, lambda_g: float) -> np.ndarray:
+    """Critic score from unsafe fractions (...), waypoints (..., W, 2+) and goal (..., 2) in one frame."""
+    traj = np.asarray(traj, dtype=np.float64)
+    goal = np.asarray(goal_xy, dtype=np.float64)
+    gain = np.linalg.norm(goal - traj[..., 0, :2], axis=-1) - np.linalg.norm(goal - traj[..., -1, :2], axis=-1)
+    return -lambda_c * np.asarray(unsafe) + lambda_g * gain
+
+
+def critic_scores(traj_world, tree, goal_xy, d_safe: float, lambda_c: float = 5.0, lambda_g: float = 0.1) -> np.ndarray:
+    """(..., W, 2+) world waypoints, goal (..., 2) broadcastable to traj[..., 0, :2] -> scores (...)."""
+    return critic_from_unsafe(unsafe_fraction(traj_world, tree, d_safe), traj_world, goal_xy, lambda_c, lambda_g)
+
+
+def to_world(traj: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(N, ..., W, 3) robot-frame poses, one frame pose (N,3) each -> world (N, ..., W, 3)."""
+    traj = np.asarray(traj, dtype=np.float64)
+    shape = (len(poses),) + (1,) * (traj.ndim - 2)
+    x, y, yaw = (np.asarray(poses, np.float64)[:, k].reshape(shape) for k in range(3))
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack(
+        [c * traj[..., 0] - s * traj[..., 1] + x, s * traj[..., 0] + c * traj[..., 1] + y, wrap_angle(traj[..., 2] + yaw)],
+        axis=-1,
+    )
+
+
+def episode_bounds(episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) episode index, contiguous runs -> (N,) first frame and (N,) one past the last frame of each frame's run."""
+    episode = np.asarray(episode)
+    n = len(episode)
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(episode) != 0) + 1]).astype(np.int64)
+    ends = np.concatenate([starts[1:], [n]]).astype(np.int64)
+    run = np.repeat(np.arange(len(starts)), ends - starts)
+    return starts[run], ends[run]
+
+
+def arc_lengths(poses: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    """(N,) distance travelled since the start of each frame's episode."""
+    step = np.linalg.norm(np.diff(np.asarray(poses)[:, :2], axis=0), axis=1)
+    step[np.diff(np.asarray(episode)) != 0] = 0.0
+    cum = np.concatenate([[0.0], np.cumsum(step)])
+    first, _ = episode_bounds(episode)
+    return cum - cum[first]
+
+
+# ---------------------------------------------------------------- labelling a store
+
+_CTX: dict = {}  # per-process labelling context (set by _init_worker or label_store)
+_TREES: dict = {}  # scene index -> cKDTree | None, cached per process
+
+
+def _init_worker(ctx: dict) -> None:
+    _CTX.clear()
+    _CTX.update(ctx)
+    _TREES.clear()
+
+
+def _scene_tree(k: int):
+    if k not in _TREES:
+        import zarr
+
+        root = zarr.open_group(_CTX["path"], mode="r")
+        _TREES[k] = obstacle_tree(root[f"scenes/{k}/points"][:])
+    return _TREES[k]
+
+
+def _expert_at(f: int) -> np.ndarray:
+    """(W,3) robot-frame expert trajectory of frame f from its episode's future poses."""
+    from navcmpo.frames import poses_to_robot, resample_arclength
+
+    c = _CTX
+    end = int(c["ends"][f])
+    horizon = c["s"][f] + c["W"] * c["spacing"]
+    stop = min(end, f + int(np.searchsorted(c["s"][f:end], horizon, side="left")) + 1)
+    world = resample_arclength(c["poses"][f:stop, :2], c["spacing"], c["W"], start_yaw=c["poses"][f, 2])
+    return poses_to_robot(world, c["poses"][f])
+
+
+def _augment_scene(expert, poses, tree, rng) -> np.ndarray:
+    """(n,W,3) expert trajectories of frames of one scene -> (n,A,W,3)."""
+    from navcmpo.data.augment import augment_trajectories
+    from navcmpo.frames import world_to_robot
+
+    c = _CTX
+    A, kinds = c["A"], c["kinds"]
+    near = None
+    if tree is not None and "obstacle" in [kinds[a % len(kinds)] for a in range(A)]:
+        near = tree.query_ball_point(poses[:, :2], c["W"] * c["spacing"])
+    out = np.empty((len(expert), A, c["W"], 3))
+    for k in range(len(expert)):
+        obstacles = world_to_robot(tree.data[near[k]], poses[k]) if near is not None and near[k] else None
+        out[k] = augment_trajectories(
+            expert[k], rng, A, kinds=kinds, rotate_max=c["rotate_max"], lateral_max=c["lateral_max"],
+            spacing=c["spacing"], obstacles=obstacles,
+        )
+    return out
+
+
+def _label_chunk(bounds: tuple[int, int]) -> dict:
+    """Labels of frames [start, stop): a dict of float32 arrays plus delta sums."""
+    from navcmpo.frames import trajectory_to_deltas
+
+    c = _CTX
+    start, stop = bounds
+    idx = np.arange(start, stop)
+    poses = c["poses"][idx]
+    episode = c["episode"][idx]
+    rng = np.random.default_rng([c["seed"], start])  # fixed chunking: same labels for any worker count
+    expert = np.stack([_expert_at(int(f)) for f in idx])
+    aug = np.empty((len(idx), c["A"], c["W"], 3))
+    opp = np.empty((len(idx), c["S"]))
+    unsafe_e, unsafe_a = np.empty(len(idx)), np.empty((len(idx), c["A"]))
+    scene = c["scene"][episode]
+    for k in np.unique(scene):
+        m = scene == k
+        tree = _scene_tree(int(k))
+        opp[m] = opp_labels(tree, poses[m], c["S"], c["opp_max"])
+        aug[m] = _augment_scene(expert[m], poses[m], tree, rng)
+        unsafe_e[m] = unsafe_fraction(to_world(expert[m], poses[m]), tree, c["d_safe"])
+        unsafe_a[m] = unsafe_fraction(to_world(aug[m], poses[m]), tree, c["d_safe"])
+    goal = c["goal"][episode]
+    world_e, world_a = to_world(expert, poses), to_world(aug, poses)
+    deltas = trajectory_to_deltas(expert).reshape(-1, 3)
+    f32 = np.float32
+    return {
+        "opp": opp.astype(f32),
+        "traj_expert": expert.astype(f32),
+        "traj_aug": aug.astype(f32),
+        "unsafe_expert": unsafe_e.astype(f32),
+        "unsafe_aug": unsafe_a.astype(f32),
+        "critic_expert": critic_from_unsafe(unsafe_e, world_e, goal, c["lambda_c"], c["lambda_g"]).astype(f32),
+        "critic_aug": critic_from_unsafe(unsafe_a, world_a, goal[:, None], c["lambda_c"], c["lambda_g"]).astype(f32),
+        "_sum": deltas.sum(axis=0),
+        "_sumsq": (deltas**2).sum(axis=0),
+        "_count": len(deltas),
+    }
+
+
+def store_robots(root) -> list[str]:
+    """Robot names recorded in an episodes store (root attr `robot`, episodes attrs or `episodes/robot`)."""
+    for attrs in (root.attrs, root["episodes"].attrs):
+        value = attrs.get("robot")
+        if value:
+            return [value] if isinstance(value, str) else sorted(set(value))
+    if "robot" in dict(root["episodes"].arrays()):
+        return sorted({str(v) for v in np.asarray(root["episodes/robot"][:]).reshape(-1)})
+    return []
+
+
+def safety_distance(root, cfg) -> tuple[float, list[str], float]:
+    """d_safe = robot radius + cfg.labels.safety_margin; the largest radius when a store mixes robots.
+
+    Returns (d_safe, robot names, radius). A store without a robot record uses cfg.data.robot.
+    """
+    names = store_robots(root) or [cfg.data.robot]
+    if cfg.labels.robot_radius is not None:
+        radius = float(cfg.labels.robot_radius)
+    else:
+        from navcmpo.sim.robots import get_robot
+
+        radius = max(float(get_robot(n).radius) for n in names)
+    return radius + float(cfg.labels.safety_margin), names, radius
+
+
+def _context(path, root, cfg, d_safe: float) -> dict:
+    from navcmpo.errors import ArtifactError
+
+    lc = cfg.labels
+    poses = np.asarray(root["frames/pose"][:], dtype=np.float64)[:, :3]
+    episode = np.asarray(root["frames/episode"][:], dtype=np.int64)
+    goal = np.asarray(root["episodes/goal"][:], dtype=np.float64)[:, :2]
+    scene = np.asarray(root["episodes/scene"][:], dtype=np.int64)
+    if len(episode) and (episode.min() < 0 or episode.max() >= len(goal)):
+        raise ArtifactError(f"{path}: frames/episode refers to episodes outside episodes/goal (0..{len(goal) - 1})")
+    have = set(dict(root["scenes"].groups())) if "scenes" in dict(root.groups()) else set()
+    missing = sorted({int(k) for k in scene[np.unique(episode)]} - {int(k) for k in have if k.isdigit()})
+    if missing:
+        raise ArtifactError(f"{path}: scenes {missing} have no scenes/<k>/points; rebuild or re-ingest the store")
+    _, ends = episode_bounds(episode)
+    return {
+        "path": str(path), "poses": poses, "episode": episode, "ends": ends,
+        "s": arc_lengths(poses, episode), "goal": goal, "scene": scene, "seed": int(cfg.seed),
+        "W": lc.waypoints, "spacing": lc.spacing, "A": lc.num_aug, "kinds": tuple(lc.aug_kinds),
+        "rotate_max": lc.rotate_max, "lateral_max": lc.lateral_max, "S": lc.opp_sectors,
+        "opp_max": lc.opp_max, "d_safe": d_safe, "lambda_c": lc.lambda_c, "lambda_g": lc.lambda_g,
+    }
+
+
+def _create_arrays(group, n: int, lc) -> dict:
+    ch, A, W = lc.chunk_frames, lc.num_aug, lc.waypoints
+    shapes = {
+        "opp": (n, lc.opp_sectors), "traj_expert": (n, W, 3), "traj_aug": (n, A, W, 3),
+        "critic_expert": (n,), "critic_aug": (n, A), "unsafe_expert": (n,), "unsafe_aug": (n, A),
+    }
+    return {
+        name: group.create_array(name, shape=shape, chunks=(max(1, min(ch, n)),) + tuple(max(1, s) for s in shape[1:]),
+                                 dtype="float32", fill_value=0.0)
+        for name, shape in shapes.items()
+    }
+
+
+def _run_chunks(ctx: dict, n: int, lc, progress: bool):
+    """Yield (start, stop, result) for consecutive chunks, in processes when lc.workers > 1."""
+    bounds = [(lo, min(n, lo + lc.chunk_frames)) for lo in range(0, n, lc.chunk_frames)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc="label", unit="frame")
+    try:
+        if lc.workers <= 1 or len(bounds) <= 1:
+            _init_worker(ctx)
+            results = map(_label_chunk, bounds)
+            yield from _progress(bounds, results, bar)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(lc.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                     initargs=(ctx,)) as pool:
+                yield from _progress(bounds, pool.map(_label_chunk, bounds), bar)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _progress(bounds, results, bar):
+    for (lo, hi), res in zip(bounds, results):
+        if bar is not None:
+            bar.update(hi - lo)
+        yield lo, hi, res
+
+
+def label_store(path, cfg, *, overwrite: bool = False, progress: bool = False) -> None:
+    """Write the `labels` group (navcmpo.labels v1) of the episodes store at `path`.
+
+    Frames are labelled in chunks of cfg.labels.chunk_frames (in cfg.labels.workers
+    processes) and written as they come, so only the small per-frame pose and
+    index arrays are held whole. Refuses an existing `labels` group unless
+    `overwrite`.
+    """
+    from navcmpo.artifacts import commit_subgroup, create_subgroup, open_zarr, parent_ref
+
+    lc = cfg.labels
+    root = open_zarr(path, "navcmpo.episodes")
+    d_safe, robots, radius = safety_distance(root, cfg)
+    ctx = _context(path, root, cfg, d_safe)
+    n = len(ctx["poses"])
+    group = create_subgroup(path, "labels", "navcmpo.labels", cfg.to_dict(), [parent_ref(str(path), dict(root.attrs))],
+                            overwrite=overwrite)
+    arrays = _create_arrays(group, n, lc)
+    total, total_sq, count = np.zeros(3), np.zeros(3), 0
+    unsafe_sum = np.zeros(2)
+    for lo, hi, res in _run_chunks(ctx, n, lc, progress):
+        for name, arr in arrays.items():
+            arr[lo:hi] = res[name]
+        total, total_sq, count = total + res["_sum"], total_sq + res["_sumsq"], count + res["_count"]
+        unsafe_sum += [res["unsafe_expert"].sum(), res["unsafe_aug"].mean(axis=1).sum() if lc.num_aug else 0.0]
+    mean = total / max(count, 1)
+    std = np.sqrt(np.maximum(total_sq / max(count, 1) - mean**2, 0.0))
+    group.attrs.update(
+        opp_max=float(lc.opp_max), d_safe=float(d_safe), lambda_c=float(lc.lambda_c), lambda_g=float(lc.lambda_g),
+        delta_mean=mean.tolist(), delta_std=np.maximum(std, 1e-6).tolist(), robot=robots, robot_radius=radius,
+        num_aug=lc.num_aug, aug_kinds=list(lc.aug_kinds), waypoints=lc.waypoints, spacing=lc.spacing,
+        opp_sectors=lc.opp_sectors, frames=n,
+        unsafe_expert_mean=float(unsafe_sum[0] / max(n, 1)), unsafe_aug_mean=float(unsafe_sum[1] / max(n, 1)),
+    )
+    commit_subgroup(group, path, "labels")
