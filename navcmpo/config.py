@@ -79,7 +79,21 @@ class LabelConfig(Section):
     lambda_g: float = 0.1
     rotate_max: float = math.pi / 3
     lateral_max: float = Field(0.6, ge=0, description="largest lateral offset of an augmented path")
+    aug_kinds: list[str] = Field(
+        default_factory=lambda: ["rotate", "lateral", "obstacle", "arc"],
+        description="augmentations, cycled over the num_aug slots (navcmpo.data.augment.AUG_KINDS)",
+    )
+    robot_radius: float | None = Field(None, gt=0, description="None = the radius of the store's robot")
+    later_goal_prob: float = Field(0.5, ge=0, le=1, description="loader: chance of a goal at a later frame")
+    chunk_frames: int = Field(256, ge=1, description="frames labelled per task (and per zarr chunk)")
     workers: int = Field(1, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> "LabelConfig":
+        _check_names("augmentation", self.aug_kinds, ("rotate", "lateral", "obstacle", "arc"))
+        if self.num_aug and not self.aug_kinds:
+            raise ValueError("aug_kinds is empty but num_aug > 0; list at least one augmentation")
+        return self
 
 
 class ModelConfig(Section):
