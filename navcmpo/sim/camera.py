@@ -1,0 +1,124 @@
+"""RGB-D camera: a scene built into PyBullet (DIRECT, one client per renderer) and rendered with the CPU TinyRenderer.
+
+Only visual shapes are created: the robot is kinematic (navcmpo.sim.control) and
+collides with the ESDF, so PyBullet is used as a renderer. Depth is linearised
+from the depth buffer to metres along the optical axis and set to 0 outside
+[depth_min, depth_max]. Shapes: rgb (H, W, 3) uint8, depth (H, W) float32.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from navcmpo.sim.robots import Embodiment
+from navcmpo.sim.scenes import SceneSpec
+
+NEAR, FAR = 0.05, 12.0
+FLOOR_TILE = 4.0  # metres; each floor tile carries the whole texture
+TEXTURE_PX = 64
+
+
+def _texture(seed: int, kind: str) -> np.ndarray:
+    """(T, T, 3) uint8 texture: blotchy noise for the floor, stripes with noise for walls."""
+    rng = np.random.default_rng([seed, 0 if kind == "floor" else 1])
+    coarse = rng.uniform(0.55, 1.0, (8, 8, 1))
+    img = np.kron(coarse, np.ones((TEXTURE_PX // 8, TEXTURE_PX // 8, 1)))
+    img = img * rng.uniform(0.85, 1.0, (TEXTURE_PX, TEXTURE_PX, 1))
+    if kind == "wall":
+        img *= 0.8 + 0.2 * (np.arange(TEXTURE_PX) // 8 % 2)[None, :, None]
+    return np.clip(np.repeat(img, 3, axis=2) * 255, 0, 255).astype(np.uint8)
+
+
+class Renderer:
+    """One PyBullet DIRECT client holding the visual scene; `set_scene` rebuilds it."""
+
+    def __init__(self, height: int, width: int, depth_min: float = 0.1, depth_max: float = 5.0):
+        import pybullet
+
+        self.p = pybullet
+        self.client = pybullet.connect(pybullet.DIRECT)
+        self.h, self.w = int(height), int(width)
+        self.depth_min, self.depth_max = float(depth_min), float(depth_max)
+        self._tmp = Path(tempfile.mkdtemp(prefix="navcmpo-tex-"))
+        self.spec: SceneSpec | None = None
+
+    def close(self) -> None:
+        if self.client is not None and self.p.isConnected(self.client):
+            self.p.disconnect(self.client)
+        self.client = None
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def _load_texture(self, seed: int, kind: str) -> int:
+        from PIL import Image
+
+        path = self._tmp / f"{kind}-{seed}.png"
+        Image.fromarray(_texture(seed, kind)).save(path)
+        return self.p.loadTexture(str(path), physicsClientId=self.client)
+
+    def _add_body(self, shape: int, x: float, y: float, z: float, yaw: float = 0.0) -> int:
+        quat = self.p.getQuaternionFromEuler([0, 0, yaw])
+        return self.p.createMultiBody(0, -1, shape, [x, y, z], quat, physicsClientId=self.client)
+
+    def set_scene(self, spec: SceneSpec) -> None:
+        p, cid = self.p, self.client
+        p.resetSimulation(physicsClientId=cid)
+        floor_tex = self._load_texture(spec.texture_seed, "floor")
+        wall_tex = self._load_texture(spec.texture_seed, "wall")
+        xmin, ymin, xmax, ymax = spec.bounds
+        half = FLOOR_TILE / 2
+        tile = p.createVisualShape(p.GEOM_BOX, halfExtents=[half, half, 0.01], rgbaColor=[*spec.floor_color, 1],
+                                   physicsClientId=cid)
+        for x in np.arange(xmin, xmax, FLOOR_TILE):
+            for y in np.arange(ymin, ymax, FLOOR_TILE):
+                body = self._add_body(tile, x + half, y + half, -0.01)
+                p.changeVisualShape(body, -1, textureUniqueId=floor_tex, physicsClientId=cid)
+        for ob in spec.obstacles:
+            rgba = [*ob["color"], 1.0]
+            if ob["kind"] == "cylinder":
+                vis = p.createVisualShape(p.GEOM_CYLINDER, radius=ob["radius"], length=ob["height"], rgbaColor=rgba,
+                                          physicsClientId=cid)
+                yaw = 0.0
+            else:
+                ext = [ob["size"][0] / 2, ob["size"][1] / 2, ob["height"] / 2]
+                vis = p.createVisualShape(p.GEOM_BOX, halfExtents=ext, rgbaColor=rgba, physicsClientId=cid)
+                yaw = ob["yaw"]
+            body = self._add_body(vis, ob["center"][0], ob["center"][1], ob["height"] / 2, yaw)
+            if ob["role"] == "wall":
+                p.changeVisualShape(body, -1, textureUniqueId=wall_tex, physicsClientId=cid)
+        self.spec = spec
+
+    def render(self, pose, robot: Embodiment, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (H, W, 3) uint8 and depth (H, W) float32 metres from the robot at `pose` (x, y, yaw).
+
+        `t` (seconds) adds the embodiment's body sway at that time.
+        """
+        world_cam = _pose_matrix(pose) @ robot.base_to_camera(t)
+        eye = world_cam[:3, 3]
+        target = eye + world_cam[:3, 2]
+        up = -world_cam[:3, 1]
+        p = self.p
+        view = p.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist(), physicsClientId=self.client)
+        proj = p.computeProjectionMatrixFOV(robot.vfov_deg(self.h, self.w), self.w / self.h, NEAR, FAR,
+                                            physicsClientId=self.client)
+        _, _, rgba, zbuf, _ = p.getCameraImage(
+            self.w, self.h, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
+            lightDirection=[0.4, 0.3, 1.0], flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(self.h, self.w, 4)[..., :3].copy()
+        zbuf = np.asarray(zbuf, dtype=np.float64).reshape(self.h, self.w)
+        depth = FAR * NEAR / (FAR - (FAR - NEAR) * zbuf)
+        depth[(depth < self.depth_min) | (depth > self.depth_max)] = 0.0
+        return rgb, depth.astype(np.float32)
+
+
+def _pose_matrix(pose) -> np.ndarray:
+    """(4, 4) world transform of a planar pose (x, y, yaw) on the floor."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    out = np.eye(4)
+    out[:2, :2] = [[c, -s], [s, c]]
+    out[:2, 3] = pose[0], pose[1]
+    return out

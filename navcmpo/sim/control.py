@@ -1,0 +1,87 @@
+"""Unicycle kinematics with contact blocking, and a pure-pursuit tracker for planned trajectories.
+
+The robot is a disc of the embodiment's radius. A control step whose
+translation would move the disc into an obstacle (ESDF below the radius, and
+lower than before the step) is blocked: the rotation happens, the translation
+does not, and the step counts as a collision.
+Shapes: W waypoints.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from navcmpo.frames import poses_to_world, world_to_robot, wrap_angle
+from navcmpo.sim.geometry import SceneGeometry
+from navcmpo.sim.robots import Embodiment
+
+LOOKAHEAD = 0.4  # metres
+TURN_IN_PLACE = 0.8  # heading error (rad) above which the robot turns without driving
+TURN_GAIN = 2.0
+STOP_GAIN = 1.0  # v <= STOP_GAIN * remaining distance, so the robot stops at a trajectory's end
+
+
+def step_unicycle(geometry: SceneGeometry, robot: Embodiment, pose: np.ndarray, v: float, w: float, dt: float):
+    """One kinematic step; returns (new pose (3,), collided bool)."""
+    v = float(np.clip(v, 0.0, robot.v_max))
+    w = float(np.clip(w, -robot.w_max, robot.w_max))
+    yaw_mid = pose[2] + 0.5 * w * dt
+    new = np.array([pose[0] + v * dt * math.cos(yaw_mid), pose[1] + v * dt * math.sin(yaw_mid),
+                    float(wrap_angle(pose[2] + w * dt))])
+    if v > 0:
+        e_new, e_old = geometry.esdf_at(new[:2]), geometry.esdf_at(pose[:2])
+        if e_new < robot.radius and e_new < e_old:
+            return np.array([pose[0], pose[1], new[2]]), True
+    return new, False
+
+
+class Tracker:
+    """Pure pursuit along one trajectory fixed in the world at the pose where it was planned."""
+
+    def __init__(self, robot: Embodiment, traj_robot: np.ndarray, pose: np.ndarray):
+        traj = np.asarray(traj_robot, dtype=np.float64).reshape(-1, 3)
+        self.robot = robot
+        self.path = np.concatenate([np.asarray(pose, float)[None, :2], poses_to_world(traj, pose)[:, :2]])
+        seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
+        self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        self.progress = 0  # index of the last waypoint passed (monotonic)
+
+    def command(self, pose: np.ndarray) -> tuple[float, float]:
+        """(v, w) for the current pose."""
+        d = np.linalg.norm(self.path - pose[:2], axis=1)
+        ahead = np.arange(len(self.path)) >= self.progress
+        self.progress = int(np.argmin(np.where(ahead, d, np.inf)))
+        remaining = self.s[-1] - self.s[self.progress] + d[self.progress]
+        if self.s[-1] < 1e-3 or remaining < 0.02:
+            return 0.0, 0.0
+        far = np.nonzero(ahead & (d >= LOOKAHEAD))[0]
+        far = far[far > self.progress]
+        target = self.path[far[0]] if len(far) else self.path[-1]
+        local = world_to_robot(target, pose)
+        alpha = math.atan2(local[1], local[0])
+        if abs(alpha) > TURN_IN_PLACE:
+            return 0.0, TURN_GAIN * alpha
+        dist = max(math.hypot(*local), 1e-6)
+        kappa = 2.0 * local[1] / dist ** 2
+        v = min(self.robot.v_max * (1.0 - 0.5 * abs(alpha) / TURN_IN_PLACE), STOP_GAIN * remaining)
+        if abs(kappa) * v > self.robot.w_max:
+            v = self.robot.w_max / abs(kappa)
+        return v, kappa * v
+
+
+def follow(geometry: SceneGeometry, robot: Embodiment, traj_robot, pose, steps: int, dt: float):
+    """Follow a (W, 3) robot-frame trajectory for `steps` control steps.
+
+    Returns (poses (steps, 3) after each step, collisions int).
+    """
+    tracker = Tracker(robot, traj_robot, pose)
+    pose = np.asarray(pose, dtype=np.float64)
+    out, hits = np.zeros((steps, 3)), 0
+    for k in range(steps):
+        v, w = tracker.command(pose)
+        pose, hit = step_unicycle(geometry, robot, pose, v, w, dt)
+        hits += int(hit)
+        out[k] = pose
+    return out, hits

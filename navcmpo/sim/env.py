@@ -1,0 +1,180 @@
+"""`NavEnv`: point-goal navigation in a procedural PyBullet scene (gymnasium API).
+
+Observation (dict): `rgb` (N, H, W, 3) uint8, oldest -> newest, N = cfg.sim.rgb_history,
+one frame per planning step with stride cfg.sim.history_stride, padded at the start by
+repeating the first frame; `depth` (H, W) float32 metres (0 invalid); `goal` (2,)
+float32 in the robot frame. Action: (24, 3) float32 robot-frame trajectory, followed
+by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
+Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal with progress =
+decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
+below d_safe = radius + cfg.labels.safety_margin, goal = 1 within 0.5 m.
+Episodes end on success (within cfg.sim.success_radius; terminated), when stuck
+(moved < stuck_distance over stuck_window_s; terminated) or at the time limit (truncated).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import gymnasium as gym
+import numpy as np
+
+from navcmpo.frames import path_length, world_to_robot
+from navcmpo.sim.camera import Renderer
+from navcmpo.sim.control import follow
+from navcmpo.sim.episodes import distance_range, sample_start_goal
+from navcmpo.sim.expert import expert_trajectory, plan_path, straight_trajectory
+from navcmpo.sim.geometry import SceneGeometry
+from navcmpo.sim.robots import get_robot
+from navcmpo.sim.scenes import check_family, generate_scene
+
+REWARD_WEIGHTS = {"progress": 5.0, "safety": 50.0, "goal": 20.0}
+GOAL_BONUS_RADIUS = 0.5
+WAYPOINTS = 24
+
+
+class NavEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(self, cfg, robot: str = "dingo", family: str = "cluttered-easy", scene_seed: int = 0,
+                 render_mode: str | None = None):
+        check_family(family)
+        self.cfg, self.robot, self.render_mode = cfg, get_robot(robot), render_mode
+        sim = cfg.sim
+        self.h, self.w = sim.image_height, sim.image_width
+        self.ctrl_steps = max(1, int(round(sim.plan_interval_s * sim.control_hz)))
+        self.dt = sim.plan_interval_s / self.ctrl_steps
+        self.d_safe = self.robot.radius + cfg.labels.safety_margin
+        self.observation_space = gym.spaces.Dict({
+            "rgb": gym.spaces.Box(0, 255, (sim.rgb_history, self.h, self.w, 3), np.uint8),
+            "depth": gym.spaces.Box(0.0, sim.depth_max, (self.h, self.w), np.float32),
+            "goal": gym.spaces.Box(-np.inf, np.inf, (2,), np.float32),
+        })
+        self.action_space = gym.spaces.Box(-10.0, 10.0, (WAYPOINTS, 3), np.float32)
+        self.renderer = Renderer(self.h, self.w, sim.depth_min, sim.depth_max)
+        self.scene = (family, int(scene_seed))
+        self.geometry: SceneGeometry | None = None
+        self._loaded = None
+        self.pose = np.zeros(3)
+        self.goal = np.zeros(2)
+
+    # ------------------------------------------------------------ scene and episode
+    def _load_scene(self, family: str, seed: int) -> None:
+        check_family(family)
+        self.scene = (family, int(seed))
+        if self._loaded != self.scene:
+            spec = generate_scene(family, seed)
+            self.geometry = SceneGeometry.from_spec(spec, self.cfg.sim.grid_resolution)
+            self.renderer.set_scene(spec)
+            self._loaded = self.scene
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        options = options or {}
+        self._load_scene(*options.get("scene", self.scene))
+        radius = self.robot.radius
+        if "start" in options and "goal" in options:
+            self.pose = np.asarray(options["start"], dtype=np.float64).copy()
+            self.goal = np.asarray(options["goal"], dtype=np.float64)[:2].copy()
+        else:
+            cap = 0.5 * self.robot.v_max * self.cfg.sim.max_episode_s
+            self.pose, self.goal, _ = sample_start_goal(self.geometry, self.scene[0], self.np_random, radius,
+                                                        distance_range(self.scene[0], cap))
+        self._field = self.geometry.geodesic(self.goal, radius)
+        self.geodesic_length = self._geodesic_to_goal(self.pose)
+        self.t, self.collisions, self.path_length = 0.0, 0, 0.0
+        self._path = [self.pose.copy()]
+        self._plan_poses = [self.pose.copy()]
+        self._last_geo = self.geodesic_length
+        self.expert_path = None
+        keep = self.cfg.sim.history_stride * (self.cfg.sim.rgb_history - 1) + 1
+        self._frames: deque = deque(maxlen=keep)
+        obs = self._observe()
+        return obs, self._info(False, {"progress": 0.0, "safety": 0.0, "goal": 0.0}, None)
+
+    @property
+    def path(self) -> np.ndarray:
+        """(T, 3) driven poses so far at the control rate, the start first."""
+        return np.asarray(self._path)
+
+    def _geodesic_to_goal(self, pose) -> float:
+        d = float(self._field.distance_at(pose[:2]))
+        if np.isfinite(d):
+            return d
+        cell = self.geometry.nearest_free_cell(pose[:2], self.robot.radius)  # the robot touches an obstacle
+        if cell is not None and np.isfinite(self._field.distance[cell]):
+            near = self.geometry.cell_to_world(np.array(cell))
+            return float(self._field.distance[cell] + np.linalg.norm(near - pose[:2]))
+        return float(np.linalg.norm(self.goal - pose[:2]))
+
+    # ------------------------------------------------------------ observation
+    def _observe(self) -> dict:
+        rgb, depth = self.renderer.render(self.pose, self.robot, self.t)
+        self._frames.append(rgb)
+        n, stride = self.cfg.sim.rgb_history, self.cfg.sim.history_stride
+        last = len(self._frames) - 1
+        idx = [max(0, last - stride * (n - 1 - k)) for k in range(n)]
+        self._depth = depth
+        return {"rgb": np.stack([self._frames[i] for i in idx]), "depth": depth,
+                "goal": world_to_robot(self.goal, self.pose).astype(np.float32)}
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._frames[-1].copy()
+        return None
+
+    # ------------------------------------------------------------ dynamics
+    def step(self, action):
+        traj = np.nan_to_num(np.asarray(action, dtype=np.float64).reshape(WAYPOINTS, 3))
+        poses, hits = follow(self.geometry, self.robot, traj, self.pose, self.ctrl_steps, self.dt)
+        self.path_length += path_length(np.concatenate([self.pose[None], poses]))
+        self._path.extend(poses)
+        self.pose = poses[-1].copy()
+        self.t += self.cfg.sim.plan_interval_s
+        self.collisions += hits
+        self._plan_poses.append(self.pose.copy())
+        geo = self._geodesic_to_goal(self.pose)
+        dist = float(np.linalg.norm(self.goal - self.pose[:2]))
+        terms = {"progress": self._last_geo - geo,
+                 "safety": -1.0 if float(self.geometry.esdf_at(self.pose[:2])) < self.d_safe else 0.0,
+                 "goal": 1.0 if dist < GOAL_BONUS_RADIUS else 0.0}
+        self._last_geo = geo
+        reward = float(sum(REWARD_WEIGHTS[k] * v for k, v in terms.items()))
+        termination = self._termination(dist)
+        obs = self._observe()
+        truncated = termination == "timeout"
+        return obs, reward, termination in ("success", "stuck"), truncated, self._info(hits > 0, terms, termination)
+
+    def _termination(self, dist: float) -> str | None:
+        sim = self.cfg.sim
+        if dist < sim.success_radius:
+            return "success"
+        window = int(round(sim.stuck_window_s / sim.plan_interval_s))
+        if len(self._plan_poses) > window:
+            moved = np.linalg.norm(self._plan_poses[-1][:2] - self._plan_poses[-1 - window][:2])
+            if moved < sim.stuck_distance:
+                return "stuck"
+        if self.t >= sim.max_episode_s - 1e-9:
+            return "timeout"
+        return None
+
+    def _info(self, collided: bool, terms: dict, termination) -> dict:
+        return {"pose": self.pose.copy(), "goal": self.goal.copy(),
+                "distance_to_goal": float(np.linalg.norm(self.goal - self.pose[:2])),
+                "geodesic_to_goal": float(self._last_geo), "collisions": int(self.collisions),
+                "collided": bool(collided), "path_length": float(self.path_length),
+                "reward_terms": {k: float(v) for k, v in terms.items()}, "termination": termination,
+                "geodesic_length": float(self.geodesic_length), "scene": self.scene, "time": float(self.t)}
+
+    # ------------------------------------------------------------ privileged expert
+    def expert_action(self) -> np.ndarray:
+        """(24, 3) float32: the expert's trajectory from the current pose (replanned every call)."""
+        self.expert_path = plan_path(self.geometry, self.pose[:2], self.goal, self.robot.radius)
+        if self.expert_path is None:  # no free path (never for sampled episodes): head for the goal
+            return straight_trajectory(world_to_robot(self.goal, self.pose))
+        return expert_trajectory(self.geometry, self.expert_path, self.pose)
+
+    def close(self):
+        if getattr(self, "renderer", None) is not None:
+            self.renderer.close()
+            self.renderer = None
