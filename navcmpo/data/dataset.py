@@ -1,0 +1,181 @@
+"""The Stage 1 training loader over a labelled episodes store.
+
+An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmentations):
+- `rgb` (N,H,W,3) uint8, oldest -> newest, frames f - stride*(N-1) ... f with
+  stride = cfg.sim.history_stride recorded frames; history slots before the
+  episode's first frame are zeros (NavDP's padding).
+- `depth` (H,W) float32 metres of frame f; NaN/inf and values outside
+  [sim.depth_min, sim.depth_max] become 0 (invalid), their count is `depth_invalid`.
+- `goal` (2,) float32 in the robot frame of f: the episode goal, or with
+  probability cfg.labels.later_goal_prob the position of a later frame of the
+  same episode (as NavDP samples goals). A later goal is drawn only among
+  frames at least one trajectory horizon (W * spacing) further along the
+  path, so the expert trajectory label still leads towards it.
+- `traj` (24,3), `traj_aug` (A,24,3), `opp` (12,) from the labels group, and
+  `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
+  stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
+- `frame` () int64 index of f in the store.
+
+Window indices and goal ranges are computed once in the constructor; images
+and labels are read per item from the Zarr chunks (never the whole store).
+The Zarr handles are opened lazily in each process, so the dataset works with
+DataLoader workers.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+from navcmpo.data.labels import critic_from_unsafe, episode_bounds
+from navcmpo.errors import NavcmpoError
+from navcmpo.frames import world_to_robot
+
+
+def _episode_goals(root) -> np.ndarray:
+    return np.asarray(root["episodes/goal"][:], dtype=np.float64)[:, :2]
+
+
+def split_episodes(path, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
+    """Random split of the store's episodes into (train, val) episode indices.
+
+    With val_fraction > 0 and at least two episodes, each side gets at least one.
+    """
+    from navcmpo.artifacts import open_zarr
+
+    if not 0 <= val_fraction < 1:
+        raise NavcmpoError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    root = open_zarr(path, "navcmpo.episodes")
+    used = np.unique(np.asarray(root["frames/episode"][:]))
+    perm = np.random.default_rng(seed).permutation(used)
+    n_val = int(round(len(used) * val_fraction))
+    if val_fraction > 0 and len(used) > 1:
+        n_val = min(max(n_val, 1), len(used) - 1)
+    return sorted(int(e) for e in perm[n_val:]), sorted(int(e) for e in perm[:n_val])
+
+
+class NavDataset(torch.utils.data.Dataset):
+    """Frames of a labelled episodes store as training items (see the module docstring)."""
+
+    def __init__(self, path, cfg, episodes=None, *, later_goal_prob: float | None = None):
+        from navcmpo.artifacts import open_subgroup, open_zarr
+
+        self.path, self.cfg = str(path), cfg
+        root = open_zarr(path, "navcmpo.episodes")
+        labels = open_subgroup(path, "labels", "navcmpo.labels", hint=f"run `navcmpo data label {path}`")
+        self.poses = np.asarray(root["frames/pose"][:], dtype=np.float64)[:, :3]
+        episode = np.asarray(root["frames/episode"][:], dtype=np.int64)
+        if labels["opp"].shape[0] != len(episode):
+            raise NavcmpoError(
+                f"{path}: labels cover {labels['opp'].shape[0]} frames but the store has {len(episode)}; "
+                f"run `navcmpo data label {path} --overwrite`"
+            )
+        self.goals = _episode_goals(root)
+        attrs = dict(labels.attrs)
+        self.lambda_c, self.lambda_g = float(attrs["lambda_c"]), float(attrs["lambda_g"])
+        self._stats = {"delta_mean": list(attrs["delta_mean"]), "delta_std": list(attrs["delta_std"])}
+        self.unsafe_expert = np.asarray(labels["unsafe_expert"][:], dtype=np.float64)
+        self.unsafe_aug = np.asarray(labels["unsafe_aug"][:], dtype=np.float64)
+        self.later_goal_prob = cfg.labels.later_goal_prob if later_goal_prob is None else float(later_goal_prob)
+        self.index = self._select(episode, episodes)
+        self.episode = episode[self.index]
+        self._windows(episode, float(attrs.get("waypoints", 24)) * float(attrs.get("spacing", 0.1)))
+        self._handles = None
+        self._pid = None
+        self._rng = None
+
+    def _select(self, episode: np.ndarray, episodes) -> np.ndarray:
+        if episodes is None:
+            index = np.arange(len(episode))
+        else:
+            wanted = np.asarray(sorted(set(int(e) for e in episodes)), dtype=np.int64)
+            unknown = np.setdiff1d(wanted, np.unique(episode))
+            if len(unknown):
+                raise NavcmpoError(f"{self.path}: episodes {unknown.tolist()} are not in the store")
+            index = np.flatnonzero(np.isin(episode, wanted))
+        if len(index) == 0:
+            raise NavcmpoError(f"{self.path}: no frames selected; the store or the episode list is empty")
+        return index
+
+    def _windows(self, episode: np.ndarray, horizon: float) -> None:
+        """History indices (M,N) with -1 for padding, and later-goal frame ranges [lo, hi) per item."""
+        starts, ends = episode_bounds(episode)
+        n_hist, stride = self.cfg.sim.rgb_history, self.cfg.sim.history_stride
+        hist = self.index[:, None] + stride * np.arange(-(n_hist - 1), 1)[None, :]
+        self.history = np.where(hist >= starts[self.index, None], hist, -1)
+        # Distance along the whole frame sequence, monotone, so one searchsorted serves all episodes.
+        step = np.linalg.norm(np.diff(self.poses[:, :2], axis=0), axis=1)
+        step[np.diff(episode) != 0] = 0.0
+        cum = np.concatenate([[0.0], np.cumsum(step)])
+        self.later_lo = np.searchsorted(cum, cum[self.index] + horizon, side="left")
+        self.later_hi = ends[self.index]
+
+    @property
+    def stats(self) -> dict:
+        return {k: list(v) for k, v in self._stats.items()}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state.update(_handles=None, _pid=None, _rng=None)  # each worker opens its own handles
+        return state
+
+    def _open(self):
+        if self._handles is None or self._pid != os.getpid():
+            import zarr
+
+            root = zarr.open_group(self.path, mode="r")
+            self._handles = {
+                "rgb": root["frames/rgb"], "depth": root["frames/depth"], "opp": root["labels/opp"],
+                "traj": root["labels/traj_expert"], "traj_aug": root["labels/traj_aug"],
+            }
+            self._pid = os.getpid()
+            self._rng = np.random.default_rng(torch.initial_seed())  # distinct per DataLoader worker and epoch
+        return self._handles
+
+    def _goal(self, i: int, f: int) -> np.ndarray:
+        """(2,) goal in the world frame for item i at frame f."""
+        lo, hi = int(self.later_lo[i]), int(self.later_hi[i])
+        if lo < hi and self._rng.random() < self.later_goal_prob:
+            return self.poses[self._rng.integers(lo, hi), :2]
+        return self.goals[self.episode[i]]
+
+    def _depth(self, h, f: int) -> tuple[np.ndarray, int]:
+        depth = np.asarray(h["depth"][f], dtype=np.float32)
+        sim = self.cfg.sim
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(depth) | (depth < sim.depth_min) | (depth > sim.depth_max)
+        invalid = int(np.count_nonzero(bad & (depth != 0)))
+        depth[bad] = 0.0
+        return depth, invalid
+
+    def __getitem__(self, i: int) -> dict:
+        h = self._open()
+        f = int(self.index[i])
+        hist = self.history[i]
+        valid = hist >= 0
+        rgb = np.zeros((len(hist), *h["rgb"].shape[1:]), dtype=np.uint8)
+        rgb[valid] = h["rgb"].oindex[hist[valid]]
+        depth, invalid = self._depth(h, f)
+        goal = world_to_robot(self._goal(i, f), self.poses[f])
+        traj = np.asarray(h["traj"][f], dtype=np.float64)
+        aug = np.asarray(h["traj_aug"][f], dtype=np.float64)
+        crit_e = critic_from_unsafe(self.unsafe_expert[f], traj, goal, self.lambda_c, self.lambda_g)
+        crit_a = critic_from_unsafe(self.unsafe_aug[f], aug, goal[None], self.lambda_c, self.lambda_g)
+        f32 = torch.float32
+        return {
+            "rgb": torch.from_numpy(rgb),
+            "depth": torch.from_numpy(depth),
+            "goal": torch.as_tensor(goal, dtype=f32),
+            "traj": torch.as_tensor(traj, dtype=f32),
+            "traj_aug": torch.as_tensor(aug, dtype=f32),
+            "critic_expert": torch.as_tensor(crit_e, dtype=f32),
+            "critic_aug": torch.as_tensor(crit_a, dtype=f32),
+            "opp": torch.as_tensor(np.asarray(h["opp"][f]), dtype=f32),
+            "depth_invalid": torch.as_tensor(invalid, dtype=torch.int64),
+            "frame": torch.as_tensor(f, dtype=torch.int64),
+        }

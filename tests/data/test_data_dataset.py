@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from navcmpo.data.dataset import NavDataset, split_episodes
+from navcmpo.data.labels import label_store
+from navcmpo.errors import NavcmpoError
+from navcmpo.frames import robot_to_world, world_to_robot
+
+
+def _labelled(make_store, tiny_cfg, name="l.zarr"):
+    cfg = tiny_cfg.model_copy(update={"labels": tiny_cfg.labels.model_copy(update={"robot_radius": 0.3})})
+    path = make_store(name)
+    label_store(path, cfg)
+    return path, cfg
+
+
+def test_store_without_labels_says_run_label(synthetic_store, tiny_cfg):
+    with pytest.raises(NavcmpoError, match="run `navcmpo data label"):
+        NavDataset(synthetic_store, tiny_cfg)
+
+
+def test_item_shapes_and_episode_goal_in_robot_frame(make_store, tiny_cfg):
+    path, cfg = _labelled(make_store, tiny_cfg)
+    ds = NavDataset(path, cfg, later_goal_prob=0.0)
+    root = zarr.open_group(str(path), mode="r")
+    A, N = cfg.labels.num_aug, cfg.sim.rgb_history
+    item = ds[5]
+    assert item["rgb"].shape == (N, 16, 16, 3) and item["rgb"].dtype == torch.uint8
+    assert item["depth"].shape == (16, 16) and item["depth"].dtype == torch.float32
+    assert item["traj"].shape == (24, 3) and item["traj_aug"].shape == (A, 24, 3)
+    assert item["opp"].shape == (12,) and item["critic_aug"].shape == (A,) and item["critic_expert"].shape == ()
+    pose = root["frames/pose"][5].astype(float)
+    goal = root["episodes/goal"][0].astype(float)
+    np.testing.assert_allclose(item["goal"].numpy(), world_to_robot(goal, pose), atol=1e-5)
+    # with the episode goal the recomputed critic equals the one stored by `data label`
+    assert float(item["critic_expert"]) == pytest.approx(float(root["labels/critic_expert"][5]), abs=1e-4)
+    np.testing.assert_allclose(item["critic_aug"].numpy(), root["labels/critic_aug"][5], atol=1e-4)
+    assert ds.stats.keys() == {"delta_mean", "delta_std"}
+
+
+def test_history_is_zero_padded_and_depth_sanitised(make_store, tiny_cfg):
+    path, cfg = _labelled(make_store, tiny_cfg)
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"rgb_history": 3, "history_stride": 2})})
+    ds = NavDataset(path, cfg)
+    rgb = zarr.open_group(str(path), mode="r")["frames/rgb"]
+    item = ds[2]  # frames 0 (pad: -2), 0 and 2 -> slot 0 is padding
+    assert item["rgb"][0].sum() == 0
+    np.testing.assert_array_equal(item["rgb"][1].numpy(), rgb[0])
+    np.testing.assert_array_equal(item["rgb"][2].numpy(), rgb[2])
+    assert int(ds[0]["depth_invalid"]) == 1 and float(ds[0]["depth"][0, 0]) == 0.0  # NaN
+    assert int(ds[1]["depth_invalid"]) == 1 and float(ds[1]["depth"][0, 1]) == 0.0  # inf
+    first = ds.history[np.flatnonzero(ds.index == 30)[0]]  # first frame of episode 1 never reads episode 0
+    assert np.all(first[:-1] == -1) and first[-1] == 30
+
+
+def test_later_goals_come_from_the_same_episode(make_store, tiny_cfg):
+    path, cfg = _labelled(make_store, tiny_cfg)
+    ds = NavDataset(path, cfg, episodes=[1], later_goal_prob=1.0)
+    poses = zarr.open_group(str(path), mode="r")["frames/pose"][:].astype(float)
+    assert len(ds) == 30 and set(ds.episode) == {1}
+    later = 0
+    for i in range(len(ds)):
+        item = ds[i]
+        f = int(item["frame"])
+        g = robot_to_world(item["goal"].numpy().astype(float), poses[f])
+        d = np.linalg.norm(poses[:, :2] - g, axis=1)
+        j = int(np.argmin(d))
+        if d[j] < 1e-4:
+            later += 1
+            assert 30 <= j < 60 and j > f
+    assert later > 0
+
+
+def test_dataloader_with_two_workers_and_split(make_store, tiny_cfg):
+    path, cfg = _labelled(make_store, tiny_cfg)
+    train, val = split_episodes(path, 0.34, seed=0)
+    assert sorted(train + val) == [0, 1, 2] and len(val) == 1
+    ds = NavDataset(path, cfg, episodes=train)
+    loader = torch.utils.data.DataLoader(ds, batch_size=8, num_workers=2, shuffle=True)
+    frames = []
+    for batch in loader:
+        assert batch["rgb"].shape[1:] == (cfg.sim.rgb_history, 16, 16, 3)
+        frames.extend(batch["frame"].tolist())
+    assert sorted(frames) == sorted(ds.index.tolist())
