@@ -4,18 +4,61 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Optional
 
 import typer
 
 from navcmpo_cli.common import handle_errors, not_yet
+from navcmpo_cli.common import ConfigOpt, DryRunOpt, OverwriteOpt, PresetOpt, SetOpt, dry_run_exit, resolve_config
 
 app = typer.Typer(help="Build, ingest, label and inspect navigation datasets.", no_args_is_help=True)
 
 
 @app.command("build")
-def build_command() -> None:
+@handle_errors
+def build_command(
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="The episodes store to write (PATH.zarr)."),
+    scenes: Optional[str] = typer.Option(None, "--scenes", help="Comma list of families or `all`: cluttered-easy, cluttered-hard, home, commercial."),
+    num_scenes: Optional[int] = typer.Option(None, "--num-scenes", help="Scenes per family."),
+    episodes_per_scene: Optional[int] = typer.Option(None, "--episodes-per-scene", help="Expert episodes per scene."),
+    robot: Optional[str] = typer.Option(None, "--robot", help="dingo or go2."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of scenes and episodes (same seed + config = same arrays)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes, one PyBullet client each."),
+    resume: bool = typer.Option(False, "--resume", help="Finish a partial store left by an interrupted build."),
+    no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    dry_run: bool = DryRunOpt,
+    overwrite: bool = OverwriteOpt,
+) -> None:
     """Drive the privileged expert in PyBullet scenes and record an episodes store (RGB-D, poses, point clouds)."""
-    not_yet("data build", 3)
+    import time
+
+    from navcmpo.config import FAMILIES
+    from navcmpo.errors import NavcmpoError
+
+    families = None
+    if scenes is not None:
+        families = list(FAMILIES) if scenes.strip() == "all" else [f.strip() for f in scenes.split(",") if f.strip()]
+        bad = [f for f in families if f not in FAMILIES]
+        if bad or not families:
+            raise NavcmpoError(f"--scenes {scenes!r}: unknown family {bad[0] if bad else '(none)'}; valid: {', '.join(FAMILIES)} or all")
+    values = {"seed": seed, "data": {"families": families, "num_scenes": num_scenes, "robot": robot,
+                                     "episodes_per_scene": episodes_per_scene, "workers": workers}}
+    cfg = resolve_config(preset, config, sets, values)
+    dry_run_exit(cfg, dry_run)
+    if out is None:
+        raise NavcmpoError("--out PATH.zarr is required (where the episodes store goes)")
+    from navcmpo.artifacts import describe
+    from navcmpo.data.build import build_dataset
+
+    t0 = time.perf_counter()
+    path = build_dataset(cfg, out, resume=resume, overwrite=overwrite, progress=not no_progress)
+    counts = describe(path)["counts"]
+    secs = time.perf_counter() - t0
+    typer.echo(f"wrote {path}: {counts['scenes']} scenes, {counts['episodes']} episodes, {counts['frames']} frames "
+               f"in {secs:.1f} s ({counts['frames'] / max(secs, 1e-9):.1f} frames/s)")
 
 
 @app.command("ingest")

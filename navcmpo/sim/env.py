@@ -59,7 +59,8 @@ class NavEnv(gym.Env):
         self.goal = np.zeros(2)
 
     # ------------------------------------------------------------ scene and episode
-    def _load_scene(self, family: str, seed: int) -> None:
+    def load_scene(self, family: str, seed: int) -> None:
+        """Switch to scene (family, seed); the next reset samples or takes an episode in it."""
         check_family(family)
         self.scene = (family, int(seed))
         if self._loaded != self.scene:
@@ -71,7 +72,7 @@ class NavEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         options = options or {}
-        self._load_scene(*options.get("scene", self.scene))
+        self.load_scene(*options.get("scene", self.scene))
         radius = self.robot.radius
         if "start" in options and "goal" in options:
             self.pose = np.asarray(options["start"], dtype=np.float64).copy()

@@ -1,0 +1,256 @@
+"""`navcmpo data build`: drive the privileged expert in procedural scenes and record an episodes store.
+
+One task per scene, in the order of cfg.data.families x cfg.data.num_scenes
+(scene index k). Each scene is built by one process (a PyBullet client per
+process); results are appended in scene order, so any worker count gives the
+same arrays. Seeds derive from (cfg.seed, family, scene number) only.
+
+A recorded frame is one planning interval: the observation the policy would
+see (newest RGB, depth), the pose at that instant and the expert's planned
+trajectory from it. A fraction of episodes (cfg.data.recovery_fraction) starts
+off the expert path with a perturbed heading, so the expert must recover.
+
+Resume: after each scene its arrays are appended and the root attribute
+`build_progress` records scenes/frames/episodes/trace counts; `--resume`
+truncates every array to those counts and continues with the next scene.
+Shapes: N frames, E episodes, M trace poses, W = 24 waypoints.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from navcmpo.sim.scenes import FAMILY_CODES
+
+TERMINATIONS = {None: 0, "success": 1, "stuck": 2, "timeout": 3}  # 0 = max_frames_per_episode reached
+FRAME_CHUNK = 64
+
+
+@dataclass(frozen=True)
+class SceneTask:
+    index: int  # scene index k in the store
+    family: str
+    number: int  # scene number within its family
+    seed: int  # scene seed for generate_scene
+
+
+def scene_tasks(cfg) -> list[SceneTask]:
+    tasks = []
+    for family in cfg.data.families:
+        for i in range(cfg.data.num_scenes):
+            state = np.random.SeedSequence([cfg.seed, FAMILY_CODES[family], i]).generate_state(1)[0]
+            tasks.append(SceneTask(len(tasks), family, i, int(state & 0x7FFFFFFF)))
+    return tasks
+
+
+class SceneBuilder:
+    """Builds the episodes of one scene after another with one reusable NavEnv (one PyBullet client)."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.env = None
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+    def build(self, task: SceneTask) -> dict:
+        from navcmpo.sim.env import NavEnv
+
+        cfg = self.cfg
+        if self.env is None:
+            self.env = NavEnv(cfg, robot=cfg.data.robot, family=task.family, scene_seed=task.seed)
+        self.env.load_scene(task.family, task.seed)
+        rng = np.random.default_rng([cfg.seed, FAMILY_CODES[task.family], task.number, 1])
+        episodes = [self._episode(task, rng) for _ in range(cfg.data.episodes_per_scene)]
+        out = {key: np.concatenate([e[key] for e in episodes]) for key in episodes[0] if key in _FRAME_KEYS + _TRACE_KEYS}
+        out["frame_episode"] = np.concatenate([np.full(len(e["rgb"]), j, np.int64) for j, e in enumerate(episodes)])
+        out["trace_episode"] = np.concatenate([np.full(len(e["trace_pose"]), j, np.int64) for j, e in enumerate(episodes)])
+        for key in _EPISODE_KEYS:
+            out[key] = np.stack([e[key] for e in episodes])
+        geom = self.env.geometry
+        out.update(points=geom.points, spec=geom.spec.to_json(), family=task.family, seed=task.seed, index=task.index)
+        return out
+
+    def _episode(self, task: SceneTask, rng) -> dict:
+        from navcmpo.sim.episodes import distance_range, perturb_start, sample_start_goal
+        from navcmpo.sim.expert import plan_path
+
+        env, cfg = self.env, self.cfg
+        radius = env.robot.radius
+        horizon = min(cfg.sim.max_episode_s, cfg.data.max_frames_per_episode * cfg.sim.plan_interval_s)
+        start, goal, _ = sample_start_goal(env.geometry, task.family, rng, radius,
+                                           distance_range(task.family, 0.5 * env.robot.v_max * horizon))
+        recovery = False
+        if rng.random() < cfg.data.recovery_fraction:
+            path = plan_path(env.geometry, start[:2], goal, radius)
+            moved = None if path is None else perturb_start(env.geometry, path, rng, radius)
+            if moved is not None:
+                start, recovery = moved, True
+        obs, info = env.reset(options={"start": start, "goal": goal})
+        rec = {k: [] for k in _FRAME_KEYS}
+        for _ in range(cfg.data.max_frames_per_episode):
+            action = env.expert_action()
+            for key, value in (("rgb", obs["rgb"][-1]), ("depth", obs["depth"]), ("pose", env.pose),
+                               ("expert", action), ("time", env.t)):
+                rec[key].append(value)
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        out = {k: np.asarray(v, dtype=_DTYPES[k]) for k, v in rec.items()}
+        out.update(trace_pose=env.path.astype(np.float32), start=start.astype(np.float32),
+                   goal=goal.astype(np.float32), recovery=recovery, success=info["termination"] == "success",
+                   termination=TERMINATIONS[info["termination"]], geodesic=np.float32(info["geodesic_length"]),
+                   num_frames=len(out["rgb"]))
+        return out
+
+
+_FRAME_KEYS = ["rgb", "depth", "pose", "expert", "time"]
+_TRACE_KEYS = ["trace_pose"]
+_EPISODE_KEYS = ["start", "goal", "recovery", "success", "termination", "geodesic", "num_frames"]
+_DTYPES = {"rgb": np.uint8, "depth": np.float32, "pose": np.float32, "expert": np.float32, "time": np.float32}
+
+# ---------------------------------------------------------------- worker processes
+_WORKER: SceneBuilder | None = None
+
+
+def _init_worker(cfg_dict: dict) -> None:
+    global _WORKER
+    from navcmpo.config import config_from_dict
+
+    _WORKER = SceneBuilder(config_from_dict(cfg_dict))
+
+
+def _build_in_worker(task: SceneTask) -> dict:
+    return _WORKER.build(task)
+
+
+def _ordered_results(cfg, tasks: list[SceneTask]):
+    """Yield scene results in task order; at most 2 x workers scenes are in flight or waiting."""
+    if cfg.data.workers == 1 or len(tasks) <= 1:
+        builder = SceneBuilder(cfg)
+        try:
+            for task in tasks:
+                yield builder.build(task)
+        finally:
+            builder.close()
+        return
+    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited PyBullet or thread state
+    with ctx.Pool(min(cfg.data.workers, len(tasks)), _init_worker, (cfg.to_dict(),)) as pool:
+        todo, pending = deque(tasks), deque()
+        while todo or pending:
+            while todo and len(pending) < 2 * cfg.data.workers:
+                pending.append(pool.apply_async(_build_in_worker, (todo.popleft(),)))
+            yield pending.popleft().get()
+
+
+# ---------------------------------------------------------------- the store
+def _layout(cfg) -> dict:
+    """name -> (per-row shape, dtype, chunk rows) of every appendable array."""
+    h, w = cfg.sim.image_height, cfg.sim.image_width
+    f32, i64 = np.float32, np.int64
+    return {
+        "frames/rgb": ((h, w, 3), np.uint8, FRAME_CHUNK), "frames/depth": ((h, w), f32, FRAME_CHUNK),
+        "frames/pose": ((3,), f32, 4096), "frames/episode": ((), i64, 4096), "frames/expert": ((24, 3), f32, 1024),
+        "frames/time": ((), f32, 4096),
+        "episodes/scene": ((), i64, 1024), "episodes/goal": ((2,), f32, 1024), "episodes/start": ((3,), f32, 1024),
+        "episodes/frame_start": ((), i64, 1024), "episodes/num_frames": ((), i64, 1024),
+        "episodes/success": ((), np.bool_, 1024), "episodes/recovery": ((), np.bool_, 1024),
+        "episodes/termination": ((), np.int8, 1024), "episodes/geodesic": ((), f32, 1024),
+        "trace/pose": ((3,), f32, 8192), "trace/episode": ((), i64, 8192),
+    }
+
+
+class EpisodeWriter:
+    """Appends finished scenes to a (partial) episodes store and records progress for --resume."""
+
+    def __init__(self, group, cfg, robot, resumed: bool):
+        self.group, self.layout = group, _layout(cfg)
+        if resumed:
+            self._truncate(dict(group.attrs.get("build_progress") or {}))
+            return
+        for name, (shape, dtype, chunk) in self.layout.items():
+            group.require_group(name.split("/")[0]).create_array(
+                name.split("/")[1], shape=(0, *shape), chunks=(chunk, *shape), dtype=dtype)
+        group.require_group("scenes")
+        rob = group.require_group(f"robots/{robot.name}")
+        rob.create_array("intrinsics", data=robot.intrinsics(cfg.sim.image_height, cfg.sim.image_width))
+        rob.create_array("base_to_camera", data=robot.base_to_camera())
+        rob.attrs.update(robot.to_dict())
+        group["episodes"].attrs["termination_codes"] = {str(v): str(k) for k, v in TERMINATIONS.items()}
+        self._set_progress(0, 0, 0, 0)
+
+    def _set_progress(self, scenes: int, frames: int, episodes: int, trace: int) -> None:
+        self.scenes_done, self.frames, self.episodes, self.trace = scenes, frames, episodes, trace
+        self.group.attrs["build_progress"] = {"scenes": scenes, "frames": frames, "episodes": episodes, "trace": trace}
+
+    def _truncate(self, progress: dict) -> None:
+        """Drop whatever a killed build appended after its last completed scene."""
+        counts = {k: int(progress.get(k, 0)) for k in ("frames", "episodes", "trace")}
+        for name, (shape, _, _) in self.layout.items():
+            arr = self.group[name]
+            arr.resize((counts[name.split("/")[0]], *shape))
+        done = int(progress.get("scenes", 0))
+        scenes = self.group["scenes"]
+        for key in list(scenes.group_keys()):
+            if int(key) >= done:
+                del scenes[key]
+        self._set_progress(done, counts["frames"], counts["episodes"], counts["trace"])
+
+    def append_scene(self, r: dict) -> None:
+        g, n_ep = self.group, len(r["num_frames"])
+        starts = self.frames + np.concatenate([[0], np.cumsum(r["num_frames"])[:-1]])
+        values = {
+            "frames/rgb": r["rgb"], "frames/depth": r["depth"], "frames/pose": r["pose"],
+            "frames/episode": self.episodes + r["frame_episode"], "frames/expert": r["expert"], "frames/time": r["time"],
+            "episodes/scene": np.full(n_ep, r["index"]), "episodes/goal": r["goal"], "episodes/start": r["start"],
+            "episodes/frame_start": starts, "episodes/num_frames": r["num_frames"], "episodes/success": r["success"],
+            "episodes/recovery": r["recovery"], "episodes/termination": r["termination"],
+            "episodes/geodesic": r["geodesic"],
+            "trace/pose": r["trace_pose"], "trace/episode": self.episodes + r["trace_episode"],
+        }
+        for name, value in values.items():
+            g[name].append(np.asarray(value, dtype=self.layout[name][1]), axis=0)
+        scene = g["scenes"].create_group(str(r["index"]))
+        scene.create_array("points", data=r["points"], chunks=(65536, 3))
+        scene.attrs.update(spec=r["spec"], family=r["family"], seed=int(r["seed"]))
+        # Progress is written last: a build killed before this line redoes the whole scene.
+        self._set_progress(self.scenes_done + 1, self.frames + len(r["rgb"]), self.episodes + n_ep,
+                           self.trace + len(r["trace_pose"]))
+
+    def finish(self) -> None:
+        self.group.attrs["counts"] = {"scenes": self.scenes_done, "frames": self.frames, "episodes": self.episodes}
+
+
+def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
+    """Build the episodes store `out` (navcmpo.episodes v1); returns its path."""
+    from navcmpo.artifacts import commit_zarr, create_zarr
+    from navcmpo.sim.robots import get_robot
+
+    robot = get_robot(cfg.data.robot)
+    group, resumed = create_zarr(out, "navcmpo.episodes", cfg.to_dict(), overwrite=overwrite, resume=resume,
+                                 attrs={"robot": robot.name})
+    writer = EpisodeWriter(group, cfg, robot, resumed)
+    tasks = scene_tasks(cfg)[writer.scenes_done:]
+    bar = _progress_bar(len(tasks) + writer.scenes_done, writer.scenes_done, progress)
+    try:
+        for result in _ordered_results(cfg, tasks):
+            writer.append_scene(result)
+            bar.set_postfix(frames=writer.frames, episodes=writer.episodes, refresh=False)
+            bar.update(1)
+    finally:
+        bar.close()
+    writer.finish()
+    return commit_zarr(group, out)
+
+
+def _progress_bar(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="scene", desc="data build", disable=not enabled)
