@@ -71,6 +71,8 @@ class SceneBuilder:
         episodes = [self._episode(task, rng) for _ in range(cfg.data.episodes_per_scene)]
         out = {key: np.concatenate([e[key] for e in episodes]) for key in episodes[0] if key in _FRAME_KEYS + _TRACE_KEYS}
         out["frame_episode"] = np.concatenate([np.full(len(e["rgb"]), j, np.int64) for j, e in enumerate(episodes)])
+        trace_start = np.cumsum([0] + [len(e["trace_pose"]) for e in episodes[:-1]])
+        out["trace_index"] = out["trace_index"] + trace_start[out["frame_episode"]]  # row within the scene's trace
         out["trace_episode"] = np.concatenate([np.full(len(e["trace_pose"]), j, np.int64) for j, e in enumerate(episodes)])
         for key in _EPISODE_KEYS:
             out[key] = np.stack([e[key] for e in episodes])
@@ -98,7 +100,7 @@ class SceneBuilder:
         for _ in range(cfg.data.max_frames_per_episode):
             action = env.expert_action()
             for key, value in (("rgb", obs["rgb"][-1]), ("depth", obs["depth"]), ("pose", env.pose),
-                               ("expert", action), ("time", env.t)):
+                               ("expert", action), ("time", env.t), ("trace_index", len(env.path) - 1)):
                 rec[key].append(value)
             obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated:
@@ -111,10 +113,11 @@ class SceneBuilder:
         return out
 
 
-_FRAME_KEYS = ["rgb", "depth", "pose", "expert", "time"]
+_FRAME_KEYS = ["rgb", "depth", "pose", "expert", "time", "trace_index"]
 _TRACE_KEYS = ["trace_pose"]
 _EPISODE_KEYS = ["start", "goal", "recovery", "success", "termination", "geodesic", "num_frames"]
-_DTYPES = {"rgb": np.uint8, "depth": np.float32, "pose": np.float32, "expert": np.float32, "time": np.float32}
+_DTYPES = {"rgb": np.uint8, "depth": np.float32, "pose": np.float32, "expert": np.float32, "time": np.float32,
+           "trace_index": np.int64}
 
 # ---------------------------------------------------------------- worker processes
 _WORKER: SceneBuilder | None = None
@@ -158,7 +161,7 @@ def _layout(cfg) -> dict:
     return {
         "frames/rgb": ((h, w, 3), np.uint8, FRAME_CHUNK), "frames/depth": ((h, w), f32, FRAME_CHUNK),
         "frames/pose": ((3,), f32, 4096), "frames/episode": ((), i64, 4096), "frames/expert": ((24, 3), f32, 1024),
-        "frames/time": ((), f32, 4096),
+        "frames/time": ((), f32, 4096), "frames/trace_index": ((), i64, 4096),
         "episodes/scene": ((), i64, 1024), "episodes/goal": ((2,), f32, 1024), "episodes/start": ((3,), f32, 1024),
         "episodes/frame_start": ((), i64, 1024), "episodes/num_frames": ((), i64, 1024),
         "episodes/success": ((), np.bool_, 1024), "episodes/recovery": ((), np.bool_, 1024),
@@ -209,6 +212,7 @@ class EpisodeWriter:
         values = {
             "frames/rgb": r["rgb"], "frames/depth": r["depth"], "frames/pose": r["pose"],
             "frames/episode": self.episodes + r["frame_episode"], "frames/expert": r["expert"], "frames/time": r["time"],
+            "frames/trace_index": self.trace + r["trace_index"],
             "episodes/scene": np.full(n_ep, r["index"]), "episodes/goal": r["goal"], "episodes/start": r["start"],
             "episodes/frame_start": starts, "episodes/num_frames": r["num_frames"], "episodes/success": r["success"],
             "episodes/recovery": r["recovery"], "episodes/termination": r["termination"],

@@ -8,6 +8,7 @@ by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
 Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal with progress =
 decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
 below d_safe = radius + cfg.labels.safety_margin, goal = 1 within 0.5 m.
+`reset(options={"spec": SceneSpec})` runs in a hand-made scene instead of a generated one.
 Episodes end on success (within cfg.sim.success_radius; terminated), when stuck
 (moved < stuck_distance over stuck_window_s; terminated) or at the time limit (truncated).
 """
@@ -26,7 +27,7 @@ from navcmpo.sim.episodes import distance_range, sample_start_goal
 from navcmpo.sim.expert import expert_trajectory, plan_path, straight_trajectory
 from navcmpo.sim.geometry import SceneGeometry
 from navcmpo.sim.robots import get_robot
-from navcmpo.sim.scenes import check_family, generate_scene
+from navcmpo.sim.scenes import SceneSpec, check_family, generate_scene
 
 REWARD_WEIGHTS = {"progress": 5.0, "safety": 50.0, "goal": 20.0}
 GOAL_BONUS_RADIUS = 0.5
@@ -60,19 +61,27 @@ class NavEnv(gym.Env):
 
     # ------------------------------------------------------------ scene and episode
     def load_scene(self, family: str, seed: int) -> None:
-        """Switch to scene (family, seed); the next reset samples or takes an episode in it."""
+        """Switch to the generated scene (family, seed); the next reset samples or takes an episode in it."""
         check_family(family)
-        self.scene = (family, int(seed))
-        if self._loaded != self.scene:
-            spec = generate_scene(family, seed)
-            self.geometry = SceneGeometry.from_spec(spec, self.cfg.sim.grid_resolution)
-            self.renderer.set_scene(spec)
-            self._loaded = self.scene
+        if self._loaded != (family, int(seed)):
+            self.load_spec(generate_scene(family, seed))
+            self._loaded = self.scene  # generated scenes are cached by key; custom specs always reload
+
+    def load_spec(self, spec: SceneSpec) -> None:
+        """Switch to any scene spec (e.g. a hand-made layout); `scene` becomes (spec.family, spec.seed)."""
+        check_family(spec.family)
+        self.scene = (spec.family, int(spec.seed))
+        self.geometry = SceneGeometry.from_spec(spec, self.cfg.sim.grid_resolution)
+        self.renderer.set_scene(spec)
+        self._loaded = None
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         options = options or {}
-        self.load_scene(*options.get("scene", self.scene))
+        if "spec" in options:
+            self.load_spec(options["spec"])
+        else:
+            self.load_scene(*options.get("scene", self.scene))
         radius = self.robot.radius
         if "start" in options and "goal" in options:
             self.pose = np.asarray(options["start"], dtype=np.float64).copy()
