@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 
 from navcmpo.errors import NavcmpoError
-from navcmpo.frames import resample_arclength
 
 REFERENCE_AGENTS = ("expert", "straight")
 
@@ -55,14 +54,9 @@ class StraightAgent(Agent):
     name = "straight"
 
     def _plan(self, obs: dict, env) -> np.ndarray:
-        goal = np.asarray(obs["goal"], dtype=np.float64).reshape(2)
-        return straight_trajectory(goal)
+        from navcmpo.sim.expert import straight_trajectory
 
-
-def straight_trajectory(goal_robot: np.ndarray, spacing: float = 0.1, n: int = 24) -> np.ndarray:
-    """(n,3) waypoints on the segment from the robot to the goal (robot frame), stopping at the goal."""
-    heading = float(np.arctan2(goal_robot[1], goal_robot[0]))
-    return resample_arclength(np.stack([np.zeros(2), goal_robot]), spacing, n, start_yaw=heading)
+        return straight_trajectory(np.asarray(obs["goal"], dtype=np.float64).reshape(2))
 
 
 class PolicyAgent(Agent):
@@ -74,21 +68,21 @@ class PolicyAgent(Agent):
         self.plan = {k: v for k, v in (plan or {}).items() if v is not None}
         self.name = name
         self.method = method
+        self.seed, self.step = None, 0
 
     def reset(self, seed: int | None = None) -> None:
-        import torch
-
-        if seed is not None:
-            # The generators draw their noise from torch's global RNG; seeding per episode
-            # makes an episode's result independent of the worker and of episode order.
-            torch.manual_seed(int(seed))
+        self.seed, self.step = seed, 0
 
     def _plan(self, obs: dict, env) -> np.ndarray:
         import torch
 
         batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None], "goal": np.asarray(obs["goal"], np.float32)[None]}
+        # The noise of step i of an episode comes from (episode seed, i): an episode's result does not
+        # depend on the worker it ran in nor on the episodes before it.
+        seed = None if self.seed is None else int(np.random.SeedSequence([self.seed, self.step]).generate_state(1)[0])
+        self.step += 1
         with torch.no_grad():
-            result = self.policy.plan(batch, **self.plan)
+            result = self.policy.plan(batch, seed=seed, **self.plan)
         return np.asarray(result.trajectory)[0]
 
 
@@ -120,6 +114,9 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
         raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert or straight")
     if not path.is_dir():
         raise NavcmpoError(f"--policy {spec}: not a directory; pass a checkpoint dir, expert or straight")
+    if not (path / "model.safetensors").is_file():
+        raise NavcmpoError(f"--policy {spec}: no model.safetensors in this directory; pass a checkpoint dir "
+                           "written by `navcmpo train stage1`, or expert / straight")
     from navcmpo.models.checkpoint import load_policy
 
     policy, ckpt_cfg = load_policy(path, device="cpu")

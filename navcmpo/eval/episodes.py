@@ -67,21 +67,25 @@ def episode_seed(family: str, seed: int, k: int) -> int:
 
 
 def family_episodes(family: str, seed: int, episodes: int, scenes: int, radius: float, start_index: int = 0,
-                    grid_resolution: float = 0.05) -> list[EpisodeSpec]:
-    """The family's episode set; builds each scene's geometry once."""
-    from navcmpo.sim.episodes import sample_start_goal
+                    grid_resolution: float = 0.05, cap: float | None = None) -> list[EpisodeSpec]:
+    """The family's episode set; builds each scene's geometry once.
+
+    cap: the longest geodesic a robot can drive in the time limit (the range shrinks to it).
+    """
+    from navcmpo.sim.episodes import distance_range, sample_start_goal
     from navcmpo.sim.geometry import SceneGeometry
     from navcmpo.sim.scenes import generate_scene
 
     if episodes < 1:
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")
     seeds = scene_seeds(family, seed, min(scenes, episodes))
+    dist_range = distance_range(family, cap)
     out: list[EpisodeSpec | None] = [None] * episodes
     for j, scene in enumerate(seeds):
         geometry = SceneGeometry.from_spec(generate_scene(family, scene), resolution=grid_resolution)
         for k in range(j, episodes, len(seeds)):
             ep_seed = episode_seed(family, seed, k)
-            start, goal, geo = sample_start_goal(geometry, family, np.random.default_rng(ep_seed), radius)
+            start, goal, geo = sample_start_goal(geometry, family, np.random.default_rng(ep_seed), radius, dist_range)
             out[k] = EpisodeSpec(start_index + k, family, scene, k, tuple(float(v) for v in np.asarray(start)[:3]),
                                  tuple(float(v) for v in np.asarray(goal)[:2]), float(geo), ep_seed)
     return out  # type: ignore[return-value]
@@ -91,9 +95,11 @@ def benchmark_episodes(cfg, families: list[str], seed: int, episodes: int, robot
     """All families' sets, indexed 0..E-1 in family order."""
     from navcmpo.sim.robots import get_robot
 
-    radius = get_robot(robot).radius
+    body = get_robot(robot)
+    # The same cap as NavEnv's own sampling: half the time limit at full speed.
+    cap = 0.5 * body.v_max * cfg.sim.max_episode_s
     specs: list[EpisodeSpec] = []
     for family in check_families(families):
-        specs += family_episodes(family, seed, episodes, cfg.eval.scenes_per_family, radius, len(specs),
-                                 cfg.sim.grid_resolution)
+        specs += family_episodes(family, seed, episodes, cfg.eval.scenes_per_family, body.radius, len(specs),
+                                 cfg.sim.grid_resolution, cap)
     return specs

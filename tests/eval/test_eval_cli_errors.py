@@ -1,0 +1,54 @@
+import pytest
+from typer.testing import CliRunner
+
+from navcmpo_cli.main import app
+
+runner = CliRunner()
+
+
+def _one_line_error(result, *fragments):
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("args, fragments", [
+    (["--scene", "mars"], ["unknown scene family 'mars'", "home"]),
+    (["--episodes", "0"], ["--episodes 0"]),
+    (["--sweep", "gamma=1"], ["--sweep"]),
+])
+def test_eval_bad_input(tmp_path, args, fragments):
+    result = runner.invoke(app, ["eval", "--policy", "expert", "--preset", "tiny", "--out", str(tmp_path / "r.h5"), *args])
+    _one_line_error(result, *fragments)
+    assert not (tmp_path / "r.h5").exists()
+
+
+def test_eval_checkpoint_dir_without_model(tmp_path):
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "config.json").write_text("{}")
+    result = runner.invoke(app, ["eval", "--policy", str(tmp_path / "ckpt"), "--preset", "tiny", "--out", str(tmp_path / "r.h5")])
+    _one_line_error(result, "no model.safetensors")
+    result = runner.invoke(app, ["eval", "--policy", str(tmp_path / "nowhere"), "--preset", "tiny", "--out", str(tmp_path / "r.h5")])
+    _one_line_error(result, "no such checkpoint directory")
+
+
+def test_eval_refuses_to_overwrite_before_running(tmp_path):
+    (tmp_path / "r.h5").write_text("old")
+    result = runner.invoke(app, ["eval", "--policy", "expert", "--preset", "tiny", "--out", str(tmp_path / "r.h5")])
+    _one_line_error(result, "--overwrite")
+    assert (tmp_path / "r.h5").read_text() == "old"
+
+
+def test_profile_bad_input(tmp_path):
+    out = ["--preset", "tiny", "--out", str(tmp_path / "p.h5")]
+    _one_line_error(runner.invoke(app, ["profile", *out]), "nothing to profile")
+    _one_line_error(runner.invoke(app, ["profile", "--method", "nope", *out]), "unknown method 'nope'")
+    _one_line_error(runner.invoke(app, ["profile", "--method", "navcmp", "--device", "tpu", *out]), "unknown device")
+
+
+def test_dry_run_prints_the_eval_config():
+    result = runner.invoke(app, ["eval", "--policy", "expert", "--preset", "tiny", "--episodes", "3", "--seed", "7", "--dry-run"])
+    assert result.exit_code == 0, result.output
+    assert "episodes: 3" in result.output and "seed: 7" in result.output

@@ -1,0 +1,106 @@
+"""Episode sets, the runner and the reference agents against A's simulator (tiny/default presets)."""
+
+import numpy as np
+import pytest
+
+from navcmpo.config import load_config
+from navcmpo.eval.agents import ExpertAgent, StraightAgent
+from navcmpo.eval.benchmark import _Worker, run_episode, run_specs
+from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes, scene_seeds
+
+
+def test_episode_sets_are_deterministic(tiny_cfg):
+    fams = ["cluttered-easy", "home"]
+    a = benchmark_episodes(tiny_cfg, fams, 0, 2, "dingo")
+    b = benchmark_episodes(tiny_cfg, fams, 0, 2, "dingo")
+    c = benchmark_episodes(tiny_cfg, fams, 1, 2, "dingo")
+    assert a == b and a != c
+    assert [s.index for s in a] == [0, 1, 2, 3] and [s.family for s in a] == ["cluttered-easy"] * 2 + ["home"] * 2
+    # benchmark scenes are held out from the small seeds `data build` uses
+    assert all(s >= 1000 for s in scene_seeds("home", 0, 10))
+
+
+def test_cluttered_episodes_are_longer_than_indoor():
+    from navcmpo.sim.episodes import distance_range
+
+    cfg = load_config("default", overrides=["eval.scenes_per_family=2"])
+    specs = benchmark_episodes(cfg, ["cluttered-hard", "commercial"], 0, 2, "dingo")
+    assert len({s.scene for s in specs if s.family == "cluttered-hard"}) == 2  # several scenes per family
+    cap = 0.5 * 0.5 * cfg.sim.max_episode_s
+    for s in specs:
+        lo, hi = distance_range(s.family)
+        assert lo - 1e-6 <= s.geodesic_length <= min(hi, max(cap, hi)) + 1e-6
+    clutter = min(s.geodesic_length for s in specs if s.family == "cluttered-hard")
+    indoor = max(s.geodesic_length for s in specs if s.family == "commercial")
+    assert clutter > indoor
+
+
+def _wall_scene():
+    from navcmpo.sim.scenes import SceneSpec, _perimeter, _wall
+
+    rng = np.random.default_rng(0)
+    # a 12 x 8 m room; a wall across x = 6 from y = 0 to y = 4.5 leaves a 3.5 m gap at the top
+    obstacles = _perimeter(rng, 12.0, 8.0) + [_wall(rng, 6.0, 0.0, 6.0, 4.5)]
+    return SceneSpec("home", 424242, (0.0, 0.0, 12.0, 8.0), obstacles)
+
+
+def _built_env(cfg, spec):
+    from navcmpo.sim.env import NavEnv
+    from navcmpo.sim.geometry import SceneGeometry
+
+    class BuiltSceneEnv(NavEnv):
+        def load_scene(self, family, seed):
+            if self._loaded != (spec.family, spec.seed):
+                self.scene = (spec.family, spec.seed)
+                self.geometry = SceneGeometry.from_spec(spec, cfg.sim.grid_resolution)
+                self.renderer.set_scene(spec)
+                self._loaded = self.scene
+
+    return BuiltSceneEnv(cfg, robot="dingo", family="home", scene_seed=spec.seed)
+
+
+def test_expert_succeeds_and_straight_fails_behind_a_wall(tiny_cfg):
+    spec = _wall_scene()
+    env = _built_env(tiny_cfg, spec)
+    ep = EpisodeSpec(0, "home", spec.seed, 0, (3.0, 2.0, 0.0), (9.0, 2.0), float("nan"), 5)
+    try:
+        expert = run_episode(env, ExpertAgent(), ep, 200)
+        straight = run_episode(env, StraightAgent(), ep, 200)
+    finally:
+        env.close()
+    assert expert["success"] and expert["termination"] == "success", expert["termination"]
+    # the geodesic goes round the wall: well above the 6 m straight line
+    assert expert["geodesic_length"] > 7.5 and expert["straight_length"] == pytest.approx(6.0)
+    assert 0.5 < expert["spl"] <= 1.0 and expert["spl_straight"] < expert["spl"]
+    assert not straight["success"] and straight["termination"] in ("stuck", "timeout")
+    assert straight["spl"] == 0.0 and straight["collisions"] > 0
+
+
+def test_an_episode_that_raises_is_recorded_and_the_run_goes_on(tiny_cfg, monkeypatch):
+    from navcmpo.sim.env import NavEnv
+
+    specs = benchmark_episodes(tiny_cfg, ["cluttered-easy"], 0, 2, "dingo")
+    bad_goal = np.asarray(specs[0].goal)
+    original = NavEnv.step
+
+    def flaky_step(self, action):
+        if np.allclose(self.goal, bad_goal) and self.t > 1.0:
+            raise RuntimeError("physics exploded")
+        return original(self, action)
+
+    monkeypatch.setattr(NavEnv, "step", flaky_step)
+    records = run_specs(tiny_cfg, specs, "expert", {}, "dingo", workers=1)
+    assert [r["termination"] for r in records] == ["error", "success"]
+    assert records[0]["reason"] == "RuntimeError: physics exploded" and not records[0]["success"]
+    assert records[0]["path"].shape[1] == 3 and len(records[0]["path"]) > 1  # the path driven until the error
+
+
+def test_worker_rebuilds_its_env_after_an_error(tiny_cfg):
+    worker = _Worker(tiny_cfg, "dingo", "expert", {}, None)
+    bad = EpisodeSpec(0, "cluttered-easy", 1, 0, (1.0, 1.0), (2.0, 2.0), 1.0, 1)  # a pose without yaw
+    try:
+        assert worker.run(bad)["termination"] == "error" and worker.env is None
+        good = benchmark_episodes(tiny_cfg, ["cluttered-easy"], 0, 1, "dingo")[0]
+        assert worker.run(good)["termination"] == "success"
+    finally:
+        worker.close()
