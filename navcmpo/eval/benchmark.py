@@ -55,9 +55,14 @@ def _record(spec: EpisodeSpec, info: dict, steps: int, step_ms: list[float], pat
     }
 
 
-def run_episode(env, agent, spec: EpisodeSpec, max_steps: int) -> dict:
-    """Drive one episode to its end; returns its record (see navcmpo.eval.results)."""
+def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None) -> dict:
+    """Drive one episode to its end; returns its record (see navcmpo.eval.results).
+
+    scene_spec: a hand-made SceneSpec to run in instead of the generated scene (spec.family, spec.scene).
+    """
     options = {"scene": (spec.family, spec.scene), "start": np.asarray(spec.start), "goal": np.asarray(spec.goal)}
+    if scene_spec is not None:
+        options["spec"] = scene_spec
     obs, info = env.reset(seed=spec.seed, options=options)
     agent.reset(spec.seed)
     step_ms: list[float] = []

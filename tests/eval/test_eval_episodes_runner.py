@@ -35,37 +35,28 @@ def test_cluttered_episodes_are_longer_than_indoor():
     assert clutter > indoor
 
 
+def _box(cx, cy, sx, sy):
+    return {"kind": "box", "center": [cx, cy], "size": [sx, sy], "yaw": 0.0, "height": 1.6,
+            "color": [0.7, 0.4, 0.3], "role": "wall"}
+
+
 def _wall_scene():
-    from navcmpo.sim.scenes import SceneSpec, _perimeter, _wall
+    from navcmpo.sim.scenes import SceneSpec
 
-    rng = np.random.default_rng(0)
     # a 12 x 8 m room; a wall across x = 6 from y = 0 to y = 4.5 leaves a 3.5 m gap at the top
-    obstacles = _perimeter(rng, 12.0, 8.0) + [_wall(rng, 6.0, 0.0, 6.0, 4.5)]
-    return SceneSpec("home", 424242, (0.0, 0.0, 12.0, 8.0), obstacles)
-
-
-def _built_env(cfg, spec):
-    from navcmpo.sim.env import NavEnv
-    from navcmpo.sim.geometry import SceneGeometry
-
-    class BuiltSceneEnv(NavEnv):
-        def load_scene(self, family, seed):
-            if self._loaded != (spec.family, spec.seed):
-                self.scene = (spec.family, spec.seed)
-                self.geometry = SceneGeometry.from_spec(spec, cfg.sim.grid_resolution)
-                self.renderer.set_scene(spec)
-                self._loaded = self.scene
-
-    return BuiltSceneEnv(cfg, robot="dingo", family="home", scene_seed=spec.seed)
+    room = [_box(6, 0, 12.2, 0.2), _box(6, 8, 12.2, 0.2), _box(0, 4, 0.2, 8.2), _box(12, 4, 0.2, 8.2)]
+    return SceneSpec("home", 424242, (0.0, 0.0, 12.0, 8.0), room + [_box(6.0, 2.25, 0.2, 4.7)])
 
 
 def test_expert_succeeds_and_straight_fails_behind_a_wall(tiny_cfg):
+    from navcmpo.sim.env import NavEnv
+
     spec = _wall_scene()
-    env = _built_env(tiny_cfg, spec)
+    env = NavEnv(tiny_cfg, robot="dingo", family=spec.family, scene_seed=spec.seed)
     ep = EpisodeSpec(0, "home", spec.seed, 0, (3.0, 2.0, 0.0), (9.0, 2.0), float("nan"), 5)
     try:
-        expert = run_episode(env, ExpertAgent(), ep, 200)
-        straight = run_episode(env, StraightAgent(), ep, 200)
+        expert = run_episode(env, ExpertAgent(), ep, 200, scene_spec=spec)
+        straight = run_episode(env, StraightAgent(), ep, 200, scene_spec=spec)
     finally:
         env.close()
     assert expert["success"] and expert["termination"] == "success", expert["termination"]
