@@ -32,6 +32,7 @@ from navcmpo.sim.scenes import SceneSpec, check_family, generate_scene
 REWARD_WEIGHTS = {"progress": 5.0, "safety": 50.0, "goal": 20.0}
 GOAL_BONUS_RADIUS = 0.5
 WAYPOINTS = 24
+GOAL_LIMIT = 1000.0  # metres; a finite bound for the goal's observation space
 
 
 class NavEnv(gym.Env):
@@ -49,7 +50,7 @@ class NavEnv(gym.Env):
         self.observation_space = gym.spaces.Dict({
             "rgb": gym.spaces.Box(0, 255, (sim.rgb_history, self.h, self.w, 3), np.uint8),
             "depth": gym.spaces.Box(0.0, sim.depth_max, (self.h, self.w), np.float32),
-            "goal": gym.spaces.Box(-np.inf, np.inf, (2,), np.float32),
+            "goal": gym.spaces.Box(-GOAL_LIMIT, GOAL_LIMIT, (2,), np.float32),
         })
         self.action_space = gym.spaces.Box(-10.0, 10.0, (WAYPOINTS, 3), np.float32)
         self.renderer = Renderer(self.h, self.w, sim.depth_min, sim.depth_max)

@@ -76,7 +76,10 @@ def _smooth(geometry: SceneGeometry, pts: np.ndarray, radius: float) -> np.ndarr
 
 
 def plan_path(geometry: SceneGeometry, start_xy, goal_xy, radius: float) -> np.ndarray | None:
-    """(P, 2) world path from start to goal, collision-free for a disc of `radius`; None if unreachable."""
+    """(P, 2) world path from start to goal, collision-free for a disc of `radius`; None if unreachable.
+
+    A goal too close to an obstacle is replaced by the nearest free cell within 1 m (None beyond that).
+    """
     start_xy, goal_xy = np.asarray(start_xy, float)[:2], np.asarray(goal_xy, float)[:2]
     field = geometry.field(goal_xy, radius, clearance_cost=True)
     start = geometry.nearest_free_cell(start_xy, radius)
@@ -84,7 +87,10 @@ def plan_path(geometry: SceneGeometry, start_xy, goal_xy, radius: float) -> np.n
         return None
     cells = _cell_path(field, start, geometry.occupancy.shape[1])
     pts = geometry.cell_to_world(cells[::DECIMATE] if len(cells) > DECIMATE else cells)
-    pts = np.concatenate([start_xy[None], pts[1:], geometry.cell_to_world(cells[-1])[None], goal_xy[None]])
+    ends = [geometry.cell_to_world(cells[-1])[None]]
+    if geometry.esdf_at(goal_xy) >= radius:  # else the path ends at the free cell nearest to the goal
+        ends.append(goal_xy[None])
+    pts = np.concatenate([start_xy[None], pts[1:], *ends])
     pts = _shortcut(geometry, pts, radius)
     return _smooth(geometry, pts, radius)
 

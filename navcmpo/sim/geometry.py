@@ -73,6 +73,13 @@ def surface_points(spec: SceneSpec, spacing: float = POINT_SPACING, layer: float
     return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 3), np.float32)
 
 
+# 16-connected moves (dr, dc) with the cells each passes through; knight moves bring the grid
+# metric within ~3% of Euclidean (8-connected: up to 8%). Undirected: the reverse moves are implied.
+_MOVES = [((0, 1), []), ((1, 0), []), ((1, 1), [(1, 0), (0, 1)]), ((1, -1), [(1, 0), (0, -1)]),
+          ((1, 2), [(0, 1), (1, 1)]), ((2, 1), [(1, 0), (1, 1)]), ((1, -2), [(0, -1), (1, -1)]),
+          ((2, -1), [(1, 0), (1, -1)])]
+
+
 @dataclass
 class GeodesicField:
     """Shortest-path distances (metres) to one goal on a grid; inf where unreachable."""
@@ -108,8 +115,9 @@ class SceneGeometry:
     def from_spec(cls, spec: SceneSpec, resolution: float = 0.05) -> "SceneGeometry":
         xmin, ymin, xmax, ymax = spec.bounds
         pad = 2 * resolution
-        xs = np.arange(xmin - pad + resolution / 2, xmax + pad, resolution)
-        ys = np.arange(ymin - pad + resolution / 2, ymax + pad, resolution)
+        # Cell centres on multiples of the resolution from the bounds, so round coordinates hit centres.
+        xs = xmin - pad + resolution * np.arange(int(round((xmax - xmin + 2 * pad) / resolution)) + 1)
+        ys = ymin - pad + resolution * np.arange(int(round((ymax - ymin + 2 * pad) / resolution)) + 1)
         occ = np.zeros((len(ys), len(xs)), bool)
         for ob in spec.obstacles:
             e = _half_extent(ob) + resolution
@@ -161,7 +169,7 @@ class SceneGeometry:
 
     # ------------------------------------------------------------ graphs
     def _graph(self, radius: float, clearance_cost: bool) -> csr_matrix:
-        """8-connected grid graph over cells with ESDF >= radius; edge weight = metres (x clearance cost)."""
+        """16-connected grid graph over cells with ESDF >= radius; edge weight = metres (x clearance cost)."""
         key = (round(radius, 4), clearance_cost)
         if key in self._graphs:
             return self._graphs[key]
@@ -173,12 +181,12 @@ class SceneGeometry:
             cost += CLEAR_WEIGHT * short ** CLEAR_POWER
         idx = np.arange(h * w).reshape(h, w)
         rows, cols, wts = [], [], []
-        for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        for (dr, dc), via in _MOVES:
             a = (slice(0, h - dr), slice(max(0, -dc), w - max(0, dc)))
             b = (slice(dr, h), slice(max(0, dc), w - max(0, -dc)))
             ok = free[a] & free[b]
-            if dr and dc:  # no diagonal squeezing between two blocked cells
-                ok &= free[b[0], a[1]] & free[a[0], b[1]]
+            for vr, vc in via:  # cells the move passes through must be free too
+                ok &= free[a[0].start + vr:a[0].stop + vr, a[1].start + vc:a[1].stop + vc]
             length = self.resolution * math.hypot(dr, dc)
             rows.append(idx[a][ok])
             cols.append(idx[b][ok])

@@ -1,0 +1,81 @@
+"""NavEnv: gymnasium API, the expert reaches goals, straight fails behind a wall, vector envs."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from navcmpo.sim.env import NavEnv
+from navcmpo.sim.expert import straight_trajectory
+from navcmpo.sim.scenes import SceneSpec
+from tests.sim.test_sim_geometry import box
+
+INFO_KEYS = {"pose", "goal", "distance_to_goal", "geodesic_to_goal", "collisions", "collided", "path_length",
+             "reward_terms", "termination", "geodesic_length", "scene"}
+
+
+@pytest.fixture
+def env(tiny_cfg):
+    e = NavEnv(tiny_cfg, robot="dingo", family="cluttered-easy", scene_seed=0, render_mode="rgb_array")
+    yield e
+    e.close()
+
+
+def wall_spec():
+    """A wall across a 10 x 6 m room with a gap at the top; start left, goal right of it."""
+    return SceneSpec("home", 0, (0.0, 0.0, 10.0, 6.0), [box(5.0, 2.25, 0.2, 4.5, role="wall")])
+
+
+def run(env, policy, options, max_steps=80):
+    obs, info = env.reset(options=options)
+    for _ in range(max_steps):
+        obs, reward, term, trunc, info = env.step(policy(obs))
+        if term or trunc:
+            break
+    return info
+
+
+def test_env_checker_passes(env):
+    check_env(env, skip_render_check=False)
+
+
+def test_observation_and_info(env, tiny_cfg):
+    obs, info = env.reset(seed=3)
+    sim = tiny_cfg.sim
+    assert obs["rgb"].shape == (sim.rgb_history, sim.image_height, sim.image_width, 3)
+    assert np.array_equal(obs["rgb"][0], obs["rgb"][-1])  # padded by repeating the first frame
+    assert INFO_KEYS <= set(info) and info["scene"] == ("cluttered-easy", 0)
+    obs2, info2 = env.reset(seed=3)
+    assert np.array_equal(info["pose"], info2["pose"]) and np.array_equal(obs["depth"], obs2["depth"])
+    progress = 0.0
+    for _ in range(14):  # the expert may turn in place first (up to ~6 s), then drives to the goal
+        obs, _, _, _, info = env.step(env.expert_action())
+        progress += info["reward_terms"]["progress"]
+    assert not np.array_equal(obs["rgb"][-1], obs["rgb"][0])
+    assert info["path_length"] > 0 and set(info["reward_terms"]) == {"progress", "safety", "goal"}
+    assert progress > 0.3 and info["geodesic_to_goal"] < info["geodesic_length"]
+    assert len(env.path) == 1 + 14 * env.ctrl_steps
+
+
+def test_expert_succeeds_and_straight_fails_behind_a_wall(env):
+    options = {"spec": wall_spec(), "start": np.array([2.0, 2.0, 0.0]), "goal": np.array([8.0, 2.0])}
+    info = run(env, lambda obs: env.expert_action(), options)
+    assert info["termination"] == "success" and info["collisions"] == 0
+    assert info["path_length"] >= info["geodesic_length"] - 1.2  # success 1 m before the goal
+    info = run(env, lambda obs: straight_trajectory(obs["goal"]), options)
+    assert info["termination"] in ("stuck", "timeout") and info["collisions"] > 0
+
+
+def test_random_family_scene_via_options(env):
+    obs, info = env.reset(seed=1, options={"scene": ("commercial", 2)})
+    assert info["scene"] == ("commercial", 2) and env.geometry.spec.family == "commercial"
+    assert np.isfinite(info["geodesic_length"]) and info["geodesic_length"] > 0
+
+
+def test_vector_env(tiny_cfg):
+    venv = gym.vector.SyncVectorEnv([lambda s=s: NavEnv(tiny_cfg, scene_seed=s) for s in range(2)])
+    obs, _ = venv.reset(seed=0)
+    assert obs["rgb"].shape[0] == 2 and obs["goal"].shape == (2, 2)
+    obs, reward, term, trunc, info = venv.step(venv.action_space.sample())
+    assert reward.shape == (2,) and "collisions" in info
+    venv.close()
