@@ -62,15 +62,67 @@ def build_command(
 
 
 @app.command("ingest")
-def ingest_command() -> None:
+@handle_errors
+def ingest_command(
+    src: Path = typer.Argument(..., help="Root folder of the dataset."),
+    fmt: str = typer.Option(..., "--format", "-f", help="navdp-v0.1 or navdp-lerobot."),
+    out: Path = typer.Option(..., "--out", "-o", help="The episodes store to write (PATH.zarr)."),
+    strict: bool = typer.Option(False, "--strict", help="Fail on the first damaged frame or file instead of skipping it."),
+    no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    dry_run: bool = DryRunOpt,
+    overwrite: bool = OverwriteOpt,
+) -> None:
     """Convert an external RGB-D navigation dataset (NavDP layouts) into an episodes store."""
-    not_yet("data ingest", 4)
+    import time
+
+    cfg = resolve_config(preset, config, sets)
+    dry_run_exit(cfg, dry_run)
+    from navcmpo.data.ingest import ingest_dataset
+
+    t0 = time.perf_counter()
+    summary = ingest_dataset(src, out, fmt, cfg, strict=strict, overwrite=overwrite, progress=not no_progress)
+    typer.echo(
+        f"wrote {summary['out']}: {summary['scenes']} scenes, {summary['episodes']} episodes, {summary['frames']} frames "
+        f"in {time.perf_counter() - t0:.1f} s; skipped {summary['skipped_frames']} frames and "
+        f"{summary['skipped_episodes']} episodes; {summary['depth_out_of_range']} depth pixels out of range set to 0"
+    )
+    for line in summary["damaged"]:
+        typer.echo(f"  damaged: {line}")
 
 
 @app.command("label")
-def label_command() -> None:
+@handle_errors
+def label_command(
+    path: Path = typer.Argument(..., help="The episodes store (PATH.zarr); the labels group is written inside it."),
+    augment: Optional[int] = typer.Option(None, "--augment", "-a", help="Augmented trajectories per frame (labels.num_aug)."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="Processes (labels.workers)."),
+    no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    dry_run: bool = DryRunOpt,
+    overwrite: bool = OverwriteOpt,
+) -> None:
     """Add OPP labels, expert and augmented trajectories and critic scores to an episodes store."""
-    not_yet("data label", 4)
+    import time
+
+    cfg = resolve_config(preset, config, sets, {"labels": {"num_aug": augment, "workers": workers}})
+    dry_run_exit(cfg, dry_run)
+    from navcmpo.artifacts import open_subgroup
+    from navcmpo.data.labels import label_store
+
+    t0 = time.perf_counter()
+    label_store(path, cfg, overwrite=overwrite, progress=not no_progress)
+    seconds = time.perf_counter() - t0
+    attrs = dict(open_subgroup(path, "labels", "navcmpo.labels").attrs)
+    typer.echo(
+        f"labelled {attrs['frames']} frames of {path} in {seconds:.1f} s ({attrs['frames'] / max(seconds, 1e-9):.0f} frames/s); "
+        f"A={attrs['num_aug']}, d_safe={attrs['d_safe']:.2f} m (robot {', '.join(attrs['robot'])}); "
+        f"unsafe waypoints: expert {attrs['unsafe_expert_mean']:.3f}, augmented {attrs['unsafe_aug_mean']:.3f}"
+    )
 
 
 @app.command("info")

@@ -74,6 +74,11 @@ class NavDataset(torch.utils.data.Dataset):
             )
         self.goals = _episode_goals(root)
         attrs = dict(labels.attrs)
+        missing = [k for k in ("lambda_c", "lambda_g", "delta_mean", "delta_std") if k not in attrs]
+        missing += [k for k in ("unsafe_expert", "unsafe_aug") if k not in dict(labels.arrays())]
+        if missing:
+            raise NavcmpoError(f"{path}: the labels group lacks {', '.join(missing)}; "
+                               f"run `navcmpo data label {path} --overwrite`")
         self.lambda_c, self.lambda_g = float(attrs["lambda_c"]), float(attrs["lambda_g"])
         self._stats = {"delta_mean": list(attrs["delta_mean"]), "delta_std": list(attrs["delta_std"])}
         self.unsafe_expert = np.asarray(labels["unsafe_expert"][:], dtype=np.float64)

@@ -148,10 +148,12 @@ def _expert_at(f: int) -> np.ndarray:
     from navcmpo.frames import poses_to_robot, resample_arclength
 
     c = _CTX
-    end = int(c["ends"][f])
-    horizon = c["s"][f] + c["W"] * c["spacing"]
-    stop = min(end, f + int(np.searchsorted(c["s"][f:end], horizon, side="left")) + 1)
-    world = resample_arclength(c["poses"][f:stop, :2], c["spacing"], c["W"], start_yaw=c["poses"][f, 2])
+    r = int(c["route_row"][f])
+    end = int(c["route_end"][r])
+    s = c["route_s"]
+    stop = min(end, r + int(np.searchsorted(s[r:end], s[r] + c["W"] * c["spacing"], side="left")) + 1)
+    path = np.concatenate([c["poses"][f : f + 1, :2], c["route_xy"][r + 1 : stop]])
+    world = resample_arclength(path, c["spacing"], c["W"], start_yaw=c["poses"][f, 2])
     return poses_to_robot(world, c["poses"][f])
 
 
@@ -255,14 +257,27 @@ def _context(path, root, cfg, d_safe: float) -> dict:
     missing = sorted({int(k) for k in scene[np.unique(episode)]} - {int(k) for k in have if k.isdigit()})
     if missing:
         raise ArtifactError(f"{path}: scenes {missing} have no scenes/<k>/points; rebuild or re-ingest the store")
-    _, ends = episode_bounds(episode)
     return {
-        "path": str(path), "poses": poses, "episode": episode, "ends": ends,
-        "s": arc_lengths(poses, episode), "goal": goal, "scene": scene, "seed": int(cfg.seed),
+        "path": str(path), "poses": poses, "episode": episode, **_route(root, poses, episode),
+        "goal": goal, "scene": scene, "seed": int(cfg.seed),
         "W": lc.waypoints, "spacing": lc.spacing, "A": lc.num_aug, "kinds": tuple(lc.aug_kinds),
         "rotate_max": lc.rotate_max, "lateral_max": lc.lateral_max, "S": lc.opp_sectors,
         "opp_max": lc.opp_max, "d_safe": d_safe, "lambda_c": lc.lambda_c, "lambda_g": lc.lambda_g,
     }
+
+
+def _route(root, poses: np.ndarray, episode: np.ndarray) -> dict:
+    """The driven path the expert labels follow: the dense `trace/pose` of `data build` when the
+    store has it (with `frames/trace_index`), else the frame poses themselves."""
+    arrays = dict(root["frames"].arrays())
+    if "trace_index" in arrays and "trace" in dict(root.groups()):
+        xy = np.asarray(root["trace/pose"][:], dtype=np.float64)[:, :2]
+        route_episode = np.asarray(root["trace/episode"][:], dtype=np.int64)
+        row = np.asarray(root["frames/trace_index"][:], dtype=np.int64)
+    else:
+        xy, route_episode, row = poses[:, :2], episode, np.arange(len(poses))
+    _, end = episode_bounds(route_episode)
+    return {"route_xy": xy, "route_s": arc_lengths(xy, route_episode), "route_end": end, "route_row": row}
 
 
 def _create_arrays(group, n: int, lc) -> dict:
