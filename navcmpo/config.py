@@ -119,7 +119,7 @@ class GeneratorConfig(Section):
 
     method: str = "navcmp"
     steps: int | None = Field(None, ge=1, description="sampling steps; None = the method's default")
-    flow_ratio: float = Field(0.75, ge=0, le=1, description="MeanFlow: fraction of the batch with r = t")
+    flow_ratio: float | None = Field(None, ge=0, le=1, description="MeanFlow: fraction of the batch with r = t; None = the method's (navcmp 0.75, mp1 0.5)")
     t_mu: float = -0.4
     t_sigma: float = 1.0
     adaptive_p: float = 1.0
@@ -127,6 +127,7 @@ class GeneratorConfig(Section):
     ddpm_train_steps: int = 10
     dispersive_weight: float = 0.5
     dispersive_tau: float = 1.0
+    ddpm_clip: float = Field(3.0, gt=0, description="DDPM clip_sample range in normalised-delta units")
 
     @model_validator(mode="after")
     def _check(self) -> "GeneratorConfig":
@@ -140,6 +141,19 @@ class GeneratorConfig(Section):
     @property
     def sample_steps(self) -> int:
         return self.steps if self.steps is not None else self.default_steps
+
+    @property
+    def mean_flow_ratio(self) -> float:
+        return self.flow_ratio if self.flow_ratio is not None else (0.5 if self.method == "mp1" else 0.75)
+
+    @property
+    def default_opp(self) -> bool:
+        """OPP and CGTR belong to NavCMP (the paper's table); baselines train and plan without them."""
+        return self.method == "navcmp"
+
+    @property
+    def default_cgtr(self) -> bool:
+        return self.method == "navcmp"
 
 
 class Stage1Config(Section):
@@ -160,14 +174,14 @@ class Stage1Config(Section):
     w_opp: float = 0.5
     w_critic: float = 0.2
     w_aux: float = 0.5
-    opp: bool = True
+    opp: bool | None = Field(None, description="OPP loss; None = the method's default (on for navcmp only)")
 
 
 class PlanConfig(Section):
     """Inference: candidates, steps, CGTR (DESIGN section 3)."""
 
     candidates: int = Field(16, ge=1)
-    cgtr: bool = True
+    cgtr: bool | None = Field(None, description="critic-guided refinement; None = the method's default (on for navcmp only)")
     eta: float = Field(0.4, ge=0)
     delta: float = Field(1.0, gt=0)
 

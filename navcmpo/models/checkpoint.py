@@ -1,0 +1,118 @@
+"""Checkpoint directories (DESIGN section 5): never unpickled.
+
+    DIR/model.safetensors          policy weights (EMA weights when EMA is on)
+    DIR/config.json                navcmpo.checkpoint v1: lineage, method, config, stats,
+                                   weights_format, iteration
+    DIR/trainer_state.safetensors  optimizer moments, raw weights, RNG states (for --resume)
+    DIR/trainer_state.json         the JSON part of the trainer state
+
+Each file is written to a temporary name and renamed; config.json goes last,
+so a directory whose config.json names iteration i holds the weights of i.
+`WEIGHTS_FORMAT` versions the tensor naming; `_MIGRATIONS[v]` turns a state
+dict of format v into format v+1, so old checkpoints keep loading
+(tests/models/test_checkpoint_compat.py loads a saved fixture).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from navcmpo.artifacts import read_json, root_attrs, write_json
+from navcmpo.artifacts.zarr_store import partial_path
+from navcmpo.config import config_from_dict
+from navcmpo.errors import ArtifactError, NavcmpoError
+
+KIND = "navcmpo.checkpoint"
+WEIGHTS_FORMAT = 1
+_MIGRATIONS: dict[int, callable] = {}  # format v -> fn(state_dict) -> state_dict of format v + 1
+
+
+def _save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+    from safetensors.torch import save_file
+
+    tmp = partial_path(path)
+    save_file({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}, str(tmp))
+    os.replace(tmp, path)
+
+
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path))
+    except Exception as exc:
+        raise ArtifactError(f"{path}: not a readable safetensors file ({exc})".splitlines()[0]) from exc
+
+
+def save_checkpoint(directory, policy, cfg, stats: dict, trainer_state: dict | None = None, *,
+                    weights: dict | None = None, iteration: int | None = None, parents: list | None = None,
+                    finished: bool = True) -> Path:
+    """Write a checkpoint directory; `weights` replaces the policy's own (e.g. EMA weights).
+
+    `trainer_state` = {"tensors": {name: tensor}, "meta": JSON-able dict}.
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    if trainer_state is not None:
+        _save_tensors(directory / "trainer_state.safetensors", trainer_state.get("tensors", {}))
+        tmp = partial_path(directory / "trainer_state.json")
+        tmp.write_text(json.dumps(trainer_state.get("meta", {}), indent=1) + "\n")
+        os.replace(tmp, directory / "trainer_state.json")
+    _save_tensors(directory / "model.safetensors", weights if weights is not None else policy.state_dict())
+    doc = root_attrs(KIND, cfg.to_dict(), parents, method=cfg.generator.method, stats=dict(stats),
+                     weights_format=WEIGHTS_FORMAT, iteration=iteration, finished=finished)
+    doc["state"] = "complete"
+    write_json(directory / "config.json", doc, overwrite=True)
+    return directory
+
+
+def read_checkpoint_meta(directory) -> dict:
+    """config.json of a checkpoint directory, checked; NavcmpoError when there is no model."""
+    directory = Path(directory)
+    if not (directory / "config.json").is_file() or not (directory / "model.safetensors").is_file():
+        raise NavcmpoError(f"{directory} holds no model (config.json + model.safetensors); "
+                           "give a checkpoint directory written by `navcmpo train stage1`")
+    return read_json(directory / "config.json", KIND)
+
+
+def _migrate(state: dict, fmt: int, where: Path) -> dict:
+    if fmt > WEIGHTS_FORMAT:
+        raise ArtifactError(f"{where}: weights_format {fmt} is newer than this navcmpo reads (v{WEIGHTS_FORMAT}); upgrade navcmpo")
+    while fmt < WEIGHTS_FORMAT:
+        state = _MIGRATIONS[fmt](state)
+        fmt += 1
+    return state
+
+
+def load_policy(directory, device: str | torch.device = "cpu"):
+    """(policy in eval mode on `device`, its config) from a checkpoint directory."""
+    from navcmpo.models.policy import build_policy
+
+    directory = Path(directory)
+    doc = read_checkpoint_meta(directory)
+    cfg = config_from_dict(doc["config"])
+    # weights come from the checkpoint: do not read the original pretrained files again
+    build_cfg = cfg.model_copy(deep=True)
+    build_cfg.model.rgb_weights = None
+    build_cfg.model.depth_weights = None
+    policy = build_policy(build_cfg, doc["stats"])
+    policy.cfg = cfg
+    state = _migrate(_load_tensors(directory / "model.safetensors"), int(doc.get("weights_format", 1)), directory)
+    missing, unexpected = policy.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ArtifactError(f"{directory}: weights do not match the {cfg.generator.method} model of its config "
+                            f"(missing {list(missing)[:3]}, unexpected {list(unexpected)[:3]})")
+    return policy.to(device).eval(), cfg
+
+
+def load_trainer_state(directory) -> dict | None:
+    """{"tensors", "meta"} written by `save_checkpoint`, or None when the directory has none."""
+    directory = Path(directory)
+    if not (directory / "trainer_state.safetensors").is_file() or not (directory / "trainer_state.json").is_file():
+        return None
+    meta = json.loads((directory / "trainer_state.json").read_text())
+    return {"tensors": _load_tensors(directory / "trainer_state.safetensors"), "meta": meta}

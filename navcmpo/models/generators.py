@@ -1,0 +1,203 @@
+"""Trajectory generators behind one interface (STYLE.md).
+
+    gen.loss(x0, cond) -> (loss, {term: float})
+    gen.sample(cond, steps, return_chain=False, ...) -> z0 (B, W, 3) [, chain (steps+1, B, W, 3)]
+
+A generator holds no parameters: it calls the policy's velocity network
+`net(z, times, cond) -> (out, features)` and differs only in what `out` means
+and how the chain is integrated. The policy and trainers never ask which one
+they hold. x0 and z are normalised per-step deltas (B, W, 3).
+
+- MeanFlow (navcmp; MP1 adds the dispersive loss and samples in 1 step):
+  z_t = (1-t) x + t eps, v = eps - x, net predicts the average velocity
+  u(z, r, t) from times (t, t - r); target v - (t - r) sg(du/dt) with du/dt
+  from `torch.func.jvp` on (z, r, t), tangents (v, 0, 1); only the decoder is
+  under the JVP (the condition is computed once, outside).
+- DDPM (navdp): epsilon prediction, squaredcos_cap_v2 betas, clip_sample.
+- Rectified flow matching (flownav): net predicts v, Euler steps from t=1 to 0.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+
+from navcmpo.models.layers import jvp_safe
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class Generator:
+    n_times = 1
+
+    def __init__(self, net: Callable, gcfg, waypoints: int = 24):
+        self.net, self.cfg, self.waypoints = net, gcfg, waypoints
+
+    def step(self, z: torch.Tensor, k: int, steps: int, cond, generator=None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def sample(self, cond, steps: int, return_chain: bool = False, noise: torch.Tensor | None = None,
+               guide: Callable | None = None, generator: torch.Generator | None = None,
+               step_times: list | None = None):
+        """Integrate from noise (t=1) to data in `steps` steps.
+
+        `guide(z) -> z` is applied once, to the state entering the last step
+        (the output of the penultimate step; for steps=1 the noise itself).
+        `step_times` (a list) receives the wall time of each step in ms.
+        """
+        B = cond.memory.shape[0]
+        z = noise if noise is not None else torch.randn(B, self.waypoints, 3, device=cond.memory.device, generator=generator)
+        chain = [z]
+        for k in range(steps):
+            if guide is not None and k == steps - 1:
+                z = guide(z)
+            t0 = time.perf_counter()
+            z = self.step(z, k, steps, cond, generator)
+            if step_times is not None:
+                _sync(z.device)
+                step_times.append(1000.0 * (time.perf_counter() - t0))
+            chain.append(z)
+        return (z, torch.stack(chain)) if return_chain else z
+
+
+def _logit_normal(n: int, mu: float, sigma: float, device) -> torch.Tensor:
+    return torch.sigmoid(torch.randn(n, device=device) * sigma + mu)
+
+
+class MeanFlow(Generator):
+    n_times = 2  # embeddings of t and t - r
+
+    def __init__(self, net, gcfg, waypoints: int = 24, dispersive: bool = False):
+        super().__init__(net, gcfg, waypoints)
+        self.dispersive = dispersive
+
+    def _u(self, z, r, t, cond):
+        return self.net(z, torch.stack([t, t - r], dim=1), cond)
+
+    def sample_times(self, n: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """(t, r) (n,) each: logit-normal pair, t = max, r = min; a fraction flow_ratio has r = t."""
+        a = _logit_normal(n, self.cfg.t_mu, self.cfg.t_sigma, device)
+        b = _logit_normal(n, self.cfg.t_mu, self.cfg.t_sigma, device)
+        t, r = torch.maximum(a, b), torch.minimum(a, b)
+        same = torch.rand(n, device=device) < self.cfg.mean_flow_ratio
+        return t, torch.where(same, t, r)
+
+    def target(self, z, r, t, v, cond):
+        """u (B, W, 3), sg(u_tgt), features: one JVP through the decoder only."""
+        def fn(z_, r_, t_):
+            return self._u(z_, r_, t_, cond)
+
+        with jvp_safe():
+            u, dudt, feats = torch.func.jvp(fn, (z, r, t), (v, torch.zeros_like(r), torch.ones_like(t)), has_aux=True)
+        u_tgt = v - (t - r).clamp(0.0, 1.0)[:, None, None] * dudt
+        return u, u_tgt.detach(), feats
+
+    def loss(self, x0: torch.Tensor, cond) -> tuple[torch.Tensor, dict]:
+        B = x0.shape[0]
+        eps = torch.randn_like(x0)
+        t, r = self.sample_times(B, x0.device)
+        z = (1 - t)[:, None, None] * x0 + t[:, None, None] * eps
+        u, u_tgt, feats = self.target(z, r, t, eps - x0, cond)
+        err = (u - u_tgt).pow(2).flatten(1).sum(1)  # (B,) sum of squares per sample, as MeanFlow
+        weight = 1.0 / (err.detach() + self.cfg.adaptive_c).pow(self.cfg.adaptive_p)
+        loss = (weight * err).mean()
+        terms = {"gen_mse": err.detach().mean().item() / x0[0].numel()}
+        if self.dispersive:
+            disp = dispersive_loss(feats, self.cfg.dispersive_tau)
+            loss = loss + self.cfg.dispersive_weight * disp
+            terms["dispersive"] = disp.item()
+        return loss, terms
+
+    def step(self, z, k, steps, cond, generator=None):
+        t = torch.full((z.shape[0],), 1.0 - k / steps, device=z.device)
+        r = torch.full_like(t, 1.0 - (k + 1) / steps)
+        u, _ = self._u(z, r, t, cond)
+        return z - (t - r)[:, None, None] * u
+
+
+def dispersive_loss(feats: torch.Tensor, tau: float = 1.0) -> torch.Tensor:
+    """MP1: log mean_ij exp(-D_ij / tau), D = squared distances of features (B, D) normalised by their max."""
+    d = torch.cdist(feats, feats).pow(2)
+    d = d / (d.detach().max() + 1e-8)
+    return torch.logsumexp(-d.flatten() / tau, dim=0) - math.log(d.numel())
+
+
+class FlowMatching(Generator):
+    """Rectified flow: net predicts v = eps - x at time t ~ U(0, 1); Euler from t=1 to 0."""
+
+    def loss(self, x0, cond):
+        eps = torch.randn_like(x0)
+        t = torch.rand(x0.shape[0], device=x0.device)
+        z = (1 - t)[:, None, None] * x0 + t[:, None, None] * eps
+        v, _ = self.net(z, t[:, None], cond)
+        mse = (v - (eps - x0)).pow(2).mean()
+        return mse, {"gen_mse": mse.item()}
+
+    def step(self, z, k, steps, cond, generator=None):
+        t = torch.full((z.shape[0],), 1.0 - k / steps, device=z.device)
+        v, _ = self.net(z, t[:, None], cond)
+        return z - v / steps
+
+
+def squaredcos_cap_v2(n: int, max_beta: float = 0.999) -> np.ndarray:
+    """Betas from alpha_bar(s) = cos^2(((s + 0.008) / 1.008) pi / 2) (Nichol & Dhariwal), (n,)."""
+    ab = lambda s: math.cos((s + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    return np.array([min(1 - ab((i + 1) / n) / ab(i / n), max_beta) for i in range(n)])
+
+
+class DDPM(Generator):
+    """NavDP's DDPM: epsilon prediction over ddpm_train_steps, ancestral sampling with clip_sample."""
+
+    def __init__(self, net, gcfg, waypoints: int = 24):
+        super().__init__(net, gcfg, waypoints)
+        self.n_train = gcfg.ddpm_train_steps
+        self.alpha_bar = torch.tensor(np.cumprod(1 - squaredcos_cap_v2(self.n_train)), dtype=torch.float32)
+
+    def _time(self, k: torch.Tensor) -> torch.Tensor:
+        return (k.float() / self.n_train)[:, None]
+
+    def loss(self, x0, cond):
+        k = torch.randint(0, self.n_train, (x0.shape[0],), device=x0.device)
+        ab = self.alpha_bar.to(x0.device)[k][:, None, None]
+        eps = torch.randn_like(x0)
+        eps_pred, _ = self.net(ab.sqrt() * x0 + (1 - ab).sqrt() * eps, self._time(k), cond)
+        mse = (eps_pred - eps).pow(2).mean()
+        return mse, {"gen_mse": mse.item()}
+
+    def timesteps(self, steps: int) -> list[int]:
+        """Descending train timesteps used by `steps` sampling steps (all of them when steps = n_train)."""
+        steps = min(steps, self.n_train)
+        return [int(round(x)) for x in np.linspace(self.n_train - 1, 0, steps)]
+
+    def step(self, z, k, steps, cond, generator=None):
+        ts = self.timesteps(steps)
+        t, prev = ts[k], (ts[k + 1] if k + 1 < len(ts) else -1)
+        ab_t = float(self.alpha_bar[t])
+        ab_prev = float(self.alpha_bar[prev]) if prev >= 0 else 1.0
+        beta = 1 - ab_t / ab_prev
+        eps, _ = self.net(z, self._time(torch.full((z.shape[0],), t, device=z.device)), cond)
+        x0 = ((z - math.sqrt(1 - ab_t) * eps) / math.sqrt(ab_t)).clamp(-self.cfg.ddpm_clip, self.cfg.ddpm_clip)
+        mean = (math.sqrt(ab_prev) * beta / (1 - ab_t)) * x0 + (math.sqrt(1 - beta) * (1 - ab_prev) / (1 - ab_t)) * z
+        if prev < 0:
+            return mean
+        var = (1 - ab_prev) / (1 - ab_t) * beta
+        noise = torch.randn(z.shape, device=z.device, generator=generator)
+        return mean + math.sqrt(max(var, 1e-20)) * noise
+
+
+def make_generator(gcfg, net: Callable, waypoints: int = 24) -> Generator:
+    """The generator of a method (DESIGN methods table); the only place that maps names to classes."""
+    table = {
+        "navcmp": lambda: MeanFlow(net, gcfg, waypoints),
+        "mp1": lambda: MeanFlow(net, gcfg, waypoints, dispersive=True),
+        "flownav": lambda: FlowMatching(net, gcfg, waypoints),
+        "navdp": lambda: DDPM(net, gcfg, waypoints),
+    }
+    return table[gcfg.method]()

@@ -1,0 +1,143 @@
+"""Fusion into the condition h, the point-goal token, and the heads on top.
+
+NavDP-style: RGB-history and depth tokens (learnable positional embeddings)
+are summarised by Q learnable queries in a small transformer decoder -> h
+(B, Q, D). The trajectory decoder reads W trajectory tokens; as the policy
+head its memory is [flow-time tokens, goal token, h] with a causal mask and it
+outputs a velocity per waypoint; as the critic (same weights) its memory is h
+only, no time tokens, no mask, mean-pooled to one score.
+
+Shapes: B batch, N history frames, H x W pixels, P tokens per image,
+Q queries, D width, W waypoints, n flow-time tokens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from navcmpo.models.encoders import build_image_encoders
+from navcmpo.models.layers import DecoderBlock, TimeEmbedding
+
+
+@dataclass
+class Condition:
+    """The encoded observation: h (B, Q, D) and the goal token (B, 1, D)."""
+
+    memory: torch.Tensor
+    goal: torch.Tensor
+
+    def repeat(self, k: int) -> "Condition":
+        """Each environment's condition k times (env-major): (B, ...) -> (B*k, ...)."""
+        return Condition(self.memory.repeat_interleave(k, 0), self.goal.repeat_interleave(k, 0))
+
+    @property
+    def pooled(self) -> torch.Tensor:
+        return self.memory.mean(1)
+
+
+def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
+
+
+class ObservationEncoder(nn.Module):
+    """rgb (B, N, H, W, 3) uint8, depth (B, H, W) metres -> h (B, Q, D)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        m, s = cfg.model, cfg.sim
+        self.rgb_enc, self.depth_enc, self.prep = build_image_encoders(m, s.depth_max)
+        self.prep.depth_min, self.prep.depth_max = s.depth_min, s.depth_max
+        self.image_hw = (s.image_height, s.image_width)
+        self.history = s.rgb_history
+        with torch.no_grad():
+            p_rgb = self.rgb_enc(torch.zeros(1, 3, *self.image_hw)).shape[1]
+            p_depth = self.depth_enc(torch.zeros(1, self.prep.depth_channels, *self.image_hw)).shape[1]
+        d = m.d_model
+        self.rgb_pe = nn.Parameter(torch.randn(self.history * p_rgb, d) * 0.02)
+        self.depth_pe = nn.Parameter(torch.randn(p_depth, d) * 0.02)
+        self.queries = nn.Parameter(torch.randn(m.num_queries, d) * 0.02)
+        self.blocks = nn.ModuleList(DecoderBlock(d, m.n_heads, m.ffn_mult, m.dropout) for _ in range(m.fusion_layers))
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        B = rgb.shape[0]
+        rgb_tok = self.rgb_enc(self.prep.rgb(rgb).flatten(0, 1))  # (B*N, P, D)
+        rgb_tok = rgb_tok.reshape(B, -1, rgb_tok.shape[-1]) + self.rgb_pe
+        depth_tok = self.depth_enc(self.prep.depth(depth)) + self.depth_pe
+        tokens = torch.cat([rgb_tok, depth_tok], dim=1)
+        x = self.queries.expand(B, -1, -1)
+        for blk in self.blocks:
+            x = blk(x, tokens)
+        return self.norm(x)
+
+
+class GoalEmbedding(nn.Module):
+    """Point goal (B, 2) robot frame -> token (B, 1, D) from (x, y, 1), coordinates clipped to +-10 m."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.lin = nn.Linear(3, d)
+
+    @staticmethod
+    def clip(goal: torch.Tensor) -> torch.Tensor:
+        return goal.float().clamp(-10.0, 10.0)
+
+    def forward(self, goal: torch.Tensor) -> torch.Tensor:
+        g = self.clip(goal)
+        return self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1)).unsqueeze(1)
+
+
+class TrajectoryDecoder(nn.Module):
+    """Shared decoder: `velocity(z, times, cond)` for the generator, `critic(z, memory)` for scoring."""
+
+    def __init__(self, mcfg, n_times: int):
+        super().__init__()
+        d, W = mcfg.d_model, mcfg.waypoints
+        self.embed = nn.Linear(3, d)
+        self.pe = nn.Parameter(torch.randn(W, d) * 0.02)
+        self.time = TimeEmbedding(d, n_times)
+        self.blocks = nn.ModuleList(DecoderBlock(d, mcfg.n_heads, mcfg.ffn_mult, mcfg.dropout) for _ in range(mcfg.decoder_layers))
+        self.norm = nn.LayerNorm(d)
+        self.vel_out = nn.Linear(d, 3)
+        self.critic_out = nn.Linear(d, 1)
+
+    def _run(self, z: torch.Tensor, mem: torch.Tensor, causal: bool) -> torch.Tensor:
+        x = self.embed(z) + self.pe
+        for blk in self.blocks:
+            x = blk(x, mem, causal=causal)
+        return self.norm(x)
+
+    def velocity(self, z: torch.Tensor, times: torch.Tensor, cond: Condition) -> tuple[torch.Tensor, torch.Tensor]:
+        """z (B, W, 3), times (B, n) -> (u (B, W, 3), features (B, D) for the dispersive loss)."""
+        mem = torch.cat([self.time(times), cond.goal, cond.memory], dim=1)
+        x = self._run(z, mem, causal=True)
+        return self.vel_out(x), x.mean(1)
+
+    def critic(self, z: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        """z (B, W, 3) normalised deltas, memory (B, Q, D) -> score (B,)."""
+        return self.critic_out(self._run(z, memory, causal=False).mean(1)).squeeze(-1)
+
+
+class OPPHead(nn.Module):
+    """Pooled h (B, D) -> nearest-obstacle distance per sector (B, S), metres."""
+
+    def __init__(self, d: int, sectors: int = 12):
+        super().__init__()
+        self.mlp = _mlp(d, d, sectors)
+
+    def forward(self, pooled: torch.Tensor) -> torch.Tensor:
+        return self.mlp(pooled)
+
+
+class AuxGoalHead(nn.Module):
+    """Goal token (B, 1, D) -> the clipped goal (B, 2): NavDP's auxiliary loss keeps position in the goal embedding."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.mlp = _mlp(d, d, 2)
+
+    def forward(self, goal_token: torch.Tensor) -> torch.Tensor:
+        return self.mlp(goal_token.squeeze(1))

@@ -1,0 +1,283 @@
+"""Stage 1: supervised pre-training of any method (paper eq. Stage1), one loop for all.
+
+    train_stage1(cfg, data, out, resume=False, overwrite=False, progress=True) -> out
+
+`out` becomes a checkpoint directory (navcmpo.models.checkpoint) plus
+`metrics.jsonl` (one JSON object per logged iteration). AdamW, linear warmup
+then linear decay to lr_end_factor, gradient clipping, optional EMA (its
+weights are the saved model). Checkpoints every ckpt_every iterations and at
+the end. `resume` continues from `out` and reproduces the uninterrupted loss
+curve: the data order is a pure function of (seed, iteration) and all RNG
+states, optimizer and scheduler are restored (exact with num_workers = 0;
+with workers the loader's worker seeds restart at the resume point).
+Under torchrun each rank takes its slice of every global batch and gradients
+are averaged by hand (navcmpo.train.distributed explains why no DDP wrapper).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from navcmpo.errors import NavcmpoError
+from navcmpo.train import distributed as dist_utils
+from navcmpo.train.state import EMA, load_optimizer_state, optimizer_state, rng_state, set_rng_state
+
+CKPT_FILES = ("config.json", "model.safetensors", "trainer_state.safetensors", "trainer_state.json", "metrics.jsonl")
+
+
+def lr_factor(it: int, warmup: int, total: int, end_factor: float) -> float:
+    """Multiplier of the base LR before update `it` (0-based): linear warmup, then linear decay."""
+    if warmup and it < warmup:
+        return (it + 1) / warmup
+    span = max(total - warmup, 1)
+    return 1.0 - (1.0 - end_factor) * min((it - warmup) / span, 1.0)
+
+
+class BatchOrder:
+    """Item indices of iteration i: epochs of seeded permutations, each rank its slice of the global batch."""
+
+    def __init__(self, n_items: int, batch: int, seed: int, rank: int = 0, world: int = 1):
+        self.n, self.batch, self.seed, self.rank, self.world = n_items, batch, seed, rank, world
+        self._perms: dict[int, np.ndarray] = {}
+
+    def _perm(self, epoch: int) -> np.ndarray:
+        if epoch not in self._perms:
+            self._perms = {epoch: np.random.default_rng([self.seed, epoch]).permutation(self.n)}
+        return self._perms[epoch]
+
+    def indices(self, it: int) -> list[int]:
+        start = (it * self.world + self.rank) * self.batch
+        pos = np.arange(start, start + self.batch)
+        return [int(self._perm(int(p // self.n))[p % self.n]) for p in pos]
+
+
+class _Batches(torch.utils.data.Sampler):
+    def __init__(self, order: BatchOrder, start: int, stop: int):
+        self.order, self.start, self.stop = order, start, stop
+
+    def __iter__(self):
+        return (self.order.indices(i) for i in range(self.start, self.stop))
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+
+def check_store(cfg, data: Path) -> list[dict]:
+    """Fail before training on a store without labels or with other image sizes; return parent refs."""
+    from navcmpo.artifacts import open_zarr, parent_ref
+
+    group = open_zarr(data, "navcmpo.episodes")
+    subgroups = dict(group.groups())
+    if "labels" not in subgroups:
+        raise NavcmpoError(f"{data} has no labels; run `navcmpo data label {data}` before training")
+    h, w = group["frames/rgb"].shape[1:3]
+    if (h, w) != (cfg.sim.image_height, cfg.sim.image_width):
+        made = (dict(group.attrs).get("config") or {}).get("preset")
+        raise NavcmpoError(f"{data} holds {h}x{w} images but the config expects {cfg.sim.image_height}x"
+                           f"{cfg.sim.image_width}; train with the store's preset (--preset {made}) or set "
+                           f"sim.image_height/sim.image_width to {h}/{w}")
+    return [parent_ref(str(data), dict(group.attrs)), parent_ref(str(data / "labels"), dict(subgroups["labels"].attrs))]
+
+
+def prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
+    if resume:
+        return
+    existing = [f for f in CKPT_FILES if (out / f).exists()]
+    if existing and not overwrite:
+        raise NavcmpoError(f"{out} already holds a checkpoint; pass --resume to continue it or --overwrite to replace it")
+    for f in existing:
+        (out / f).unlink()
+
+
+def check_resume(cfg, out: Path) -> dict:
+    """The stored trainer state of `out`, after checking it was trained with the same method, preset, model."""
+    from navcmpo.models.checkpoint import load_trainer_state, read_checkpoint_meta
+
+    doc = read_checkpoint_meta(out)
+    old = doc["config"]
+    if doc["method"] != cfg.generator.method or old.get("preset") != cfg.preset:
+        raise NavcmpoError(f"{out} holds a {doc['method']} checkpoint of preset {old.get('preset')}; cannot resume it "
+                           f"as {cfg.generator.method}/{cfg.preset}: use the same --method and --preset or a new --out")
+    if old.get("model") != cfg.model.model_dump(mode="json"):
+        raise NavcmpoError(f"{out} was trained with another model config; resume with the same config or use a new --out")
+    state = load_trainer_state(out)
+    if state is None:
+        raise NavcmpoError(f"{out} has no trainer state (trainer_state.*); it cannot be resumed, train into a new --out")
+    if state["meta"]["iteration"] >= cfg.stage1.iters:
+        raise NavcmpoError(f"{out} is already at iteration {state['meta']['iteration']} of {cfg.stage1.iters}; "
+                           "raise --iters to train further")
+    return state
+
+
+def make_optimizer(policy, cfg):
+    s1 = cfg.stage1
+    params = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=s1.lr, weight_decay=s1.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda it: lr_factor(it, s1.warmup_iters, s1.iters, s1.lr_end_factor))
+    return opt, sched
+
+
+def train_step(policy, batch: dict, opt, sched, grad_clip: float) -> dict:
+    """One update; gradients averaged over ranks. Returns the (rank-averaged) loss terms.
+
+    A non-finite loss on any rank returns terms with loss = nan before any update.
+    """
+    opt.zero_grad(set_to_none=True)
+    loss, terms = policy.compute_loss(batch)
+    keys = sorted(terms)
+    mean = dist_utils.all_reduce_mean(torch.tensor([terms[k] for k in keys], dtype=torch.float64, device=loss.device))
+    terms = dict(zip(keys, mean.tolist()))
+    if not all(math.isfinite(v) for v in terms.values()):
+        return {**terms, "loss": float("nan")}
+    loss.backward()
+    dist_utils.all_reduce_gradients(policy)
+    gnorm = torch.nn.utils.clip_grad_norm_([p for p in policy.parameters() if p.requires_grad], grad_clip)
+    opt.step()
+    sched.step()
+    terms["grad_norm"] = float(gnorm)
+    return terms
+
+
+def _device(device: str | None) -> str:
+    if device in (None, "auto"):
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+def _to(batch: dict, device: str) -> dict:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def train_stage1(cfg, data, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True,
+                 device: str | None = None) -> Path:
+    """Train `cfg.generator.method` on a labelled episodes store; returns the checkpoint directory `out`."""
+    from navcmpo.data.dataset import NavDataset
+    from navcmpo.models.policy import build_policy
+
+    data, out, device = Path(data), Path(out), _device(device)
+    info = dist_utils.init_distributed(device)
+    if device == "cuda":
+        device = f"cuda:{info.local_rank}"
+    if not data.exists():
+        raise NavcmpoError(f"{data} does not exist; give an episodes store built by `navcmpo data build`")
+    if info.main:
+        prepare_out(out, resume, overwrite)
+    state = check_resume(cfg, out) if resume else None
+    parents = check_store(cfg, data)
+    dataset = NavDataset(data, cfg)
+    stats = dict(dataset.stats)
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    policy = build_policy(cfg, stats).to(device)
+    dist_utils.broadcast_module(policy)
+    opt, sched = make_optimizer(policy, cfg)
+    ema = EMA(policy, cfg.stage1.ema_decay) if cfg.stage1.ema_decay > 0 else None
+    start = 0
+    if state is not None:
+        start = _restore(state, policy, opt, sched, ema, out)
+    run = _Run(cfg, policy, opt, sched, ema, stats, parents, out, info, start)
+    order = BatchOrder(len(dataset), cfg.stage1.batch_size, cfg.seed, info.rank, info.world)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=_Batches(order, start, cfg.stage1.iters), num_workers=cfg.stage1.num_workers,
+        generator=torch.Generator().manual_seed(cfg.seed + start), pin_memory=device.startswith("cuda"))
+    run.loop(loader, device, progress)
+    return out
+
+
+def _restore(state: dict, policy, opt, sched, ema, out: Path) -> int:
+    from navcmpo.models.checkpoint import _load_tensors
+
+    t, meta = state["tensors"], state["meta"]
+    raw = {k[len("model/"):]: v for k, v in t.items() if k.startswith("model/")}
+    policy.load_state_dict(raw or _load_tensors(out / "model.safetensors"))
+    if ema is not None:
+        ema.shadow = {k: v.to(policy.device) for k, v in _load_tensors(out / "model.safetensors").items()}
+    load_optimizer_state(opt, {k: v for k, v in t.items() if k.startswith("optim/")}, meta["optimizer"])
+    sched.load_state_dict(meta["scheduler"])
+    set_rng_state(t, meta["rng"])
+    return int(meta["iteration"])
+
+
+class _Run:
+    """The loop's state: logging, checkpointing, the NaN stop."""
+
+    def __init__(self, cfg, policy, opt, sched, ema, stats, parents, out, info, start):
+        self.cfg, self.policy, self.opt, self.sched, self.ema = cfg, policy, opt, sched, ema
+        self.stats, self.parents, self.out, self.info, self.it = stats, parents, out, info, start
+        self.last_saved = start if start else None
+        self.metrics = out / "metrics.jsonl"
+        if info.main:
+            out.mkdir(parents=True, exist_ok=True)
+            self._truncate_metrics(start)
+
+    def _truncate_metrics(self, start: int) -> None:
+        """On resume keep the log up to the checkpoint, so the curve has no duplicated iterations."""
+        if not self.metrics.exists():
+            return
+        keep = [ln for ln in self.metrics.read_text().splitlines() if ln.strip() and json.loads(ln)["iter"] <= start]
+        self.metrics.write_text("".join(ln + "\n" for ln in keep))
+
+    def loop(self, loader, device: str, progress: bool) -> None:
+        from tqdm import tqdm
+
+        s1 = self.cfg.stage1
+        bar = tqdm(total=s1.iters, initial=self.it, disable=not (progress and self.info.main), desc="stage1", unit="it")
+        t_log, n_log = time.perf_counter(), 0
+        for batch in loader:
+            terms = train_step(self.policy, _to(batch, device), self.opt, self.sched, s1.grad_clip)
+            self.it += 1
+            if not math.isfinite(terms["loss"]):
+                self._nan_stop(terms)
+            if self.ema is not None:
+                self.ema.update(self.policy)
+            n_log += 1
+            if self.it % s1.log_every == 0 or self.it == s1.iters:
+                dt = time.perf_counter() - t_log
+                self._log(terms, n_log * s1.batch_size * self.info.world / max(dt, 1e-9))
+                t_log, n_log = time.perf_counter(), 0
+            bar.set_postfix({k: f"{v:.3g}" for k, v in terms.items() if k not in ("grad_norm",)}, refresh=False)
+            bar.update(1)
+            if self.it % s1.ckpt_every == 0 or self.it == s1.iters:
+                self.save(finished=self.it == s1.iters)
+        bar.close()
+
+    def _log(self, terms: dict, samples_per_s: float) -> None:
+        if self.info.main:
+            row = {"iter": self.it, "lr": self.sched.get_last_lr()[0], "samples_per_s": samples_per_s, **terms}
+            with self.metrics.open("a") as fh:
+                fh.write(json.dumps(row) + "\n")
+
+    def _nan_stop(self, terms: dict) -> None:
+        shown = ", ".join(f"{k}={v:.4g}" for k, v in terms.items())
+        kept = f"the last good checkpoint in {self.out} is from iteration {self.last_saved}" if self.last_saved \
+            else "no checkpoint was written yet"
+        raise NavcmpoError(f"loss is not finite at iteration {self.it} ({shown}); training stopped, {kept}; "
+                           "lower stage1.lr or check the data")
+
+    def save(self, finished: bool) -> None:
+        from navcmpo.models.checkpoint import save_checkpoint
+
+        if self.info.main:
+            tensors, meta = self._trainer_state()
+            weights = self.ema.shadow if self.ema is not None else None
+            save_checkpoint(self.out, self.policy, self.cfg, self.stats, {"tensors": tensors, "meta": meta},
+                            weights=weights, iteration=self.it, parents=self.parents, finished=finished)
+            self.last_saved = self.it
+        dist_utils.barrier()
+
+    def _trainer_state(self) -> tuple[dict, dict]:
+        tensors, opt_meta = optimizer_state(self.opt)
+        rng_t, rng_meta = rng_state()
+        tensors.update(rng_t)
+        if self.ema is not None:
+            tensors.update({f"model/{k}": v for k, v in self.policy.state_dict().items()})
+        meta = {"iteration": self.it, "optimizer": opt_meta, "scheduler": self.sched.state_dict(),
+                "rng": rng_meta, "world": self.info.world}
+        return tensors, meta

@@ -1,0 +1,64 @@
+"""Checkpoint round trip, an old saved checkpoint still loading, clear errors."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from navcmpo.config import load_config
+from navcmpo.errors import NavcmpoError
+from navcmpo.models.checkpoint import load_policy, save_checkpoint
+from navcmpo.models.policy import build_policy
+
+from .synthetic import STATS, synthetic_batch
+
+FIXTURE = Path(__file__).parent / "fixtures" / "ckpt_tiny_navcmp_v1"
+
+
+def _obs(cfg, seed=0):
+    b = synthetic_batch(cfg, 2, seed=seed)
+    return {k: b[k].numpy() for k in ("rgb", "depth", "goal")}
+
+
+@pytest.mark.parametrize("method", ["navcmp", "navdp", "flownav", "mp1"])
+def test_round_trip_gives_identical_plans(tmp_path, method):
+    torch.manual_seed(0)
+    cfg = load_config("tiny", overrides=[f"generator.method={method}"])
+    policy = build_policy(cfg, STATS)
+    save_checkpoint(tmp_path / "ckpt", policy, cfg, STATS)
+    loaded, cfg2 = load_policy(tmp_path / "ckpt")
+    assert cfg2.to_dict() == cfg.to_dict()
+    a, b = policy.plan(_obs(cfg), seed=3), loaded.plan(_obs(cfg), seed=3)
+    np.testing.assert_array_equal(a.candidates, b.candidates)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    doc = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert doc["schema"] == "navcmpo.checkpoint" and doc["method"] == method and doc["stats"] == STATS
+
+
+def test_a_checkpoint_saved_earlier_still_loads_and_plans_the_same():
+    policy, cfg = load_policy(FIXTURE)
+    expected = json.loads((FIXTURE / "expected_plan.json").read_text())
+    res = policy.plan(_obs(cfg, seed=1), seed=7)
+    np.testing.assert_allclose(res.candidates, np.array(expected["candidates"]), atol=1e-5)
+    np.testing.assert_allclose(res.scores, np.array(expected["scores"]), atol=1e-5)
+
+
+def test_a_directory_without_a_model_is_a_clear_error(tmp_path):
+    with pytest.raises(NavcmpoError, match="holds no model"):
+        load_policy(tmp_path)
+
+
+def make_fixture(out: Path = FIXTURE) -> None:
+    """Write the fixture (run once when the format was v1; never regenerate it for a new format)."""
+    torch.manual_seed(0)
+    cfg = load_config("tiny")
+    policy = build_policy(cfg, STATS)
+    save_checkpoint(out, policy, cfg, STATS, iteration=0)
+    res = policy.plan(_obs(cfg, seed=1), seed=7)
+    (out / "expected_plan.json").write_text(json.dumps({"candidates": res.candidates.tolist(), "scores": res.scores.tolist()}))
+
+
+if __name__ == "__main__":
+    make_fixture()

@@ -1,0 +1,105 @@
+"""Policy: MeanFlow JVP vs finite differences, the total loss, CGTR, planning."""
+
+import pytest
+import torch
+
+from navcmpo.config import load_config
+from navcmpo.models.heads import Condition
+from navcmpo.models.policy import build_policy
+
+from .synthetic import STATS, synthetic_batch
+
+
+def _policy(method="navcmp", *overrides, preset="tiny"):
+    torch.manual_seed(0)
+    cfg = load_config(preset, overrides=[f"generator.method={method}", *overrides])
+    return build_policy(cfg, STATS), cfg
+
+
+def test_meanflow_jvp_matches_central_differences():
+    policy, cfg = _policy()
+    policy = policy.double()
+    gen = policy.generator
+    g = torch.Generator().manual_seed(1)
+    B, d = 3, cfg.model.d_model
+    cond = Condition(torch.randn(B, cfg.model.num_queries, d, generator=g, dtype=torch.float64),
+                     torch.randn(B, 1, d, generator=g, dtype=torch.float64))
+    z = torch.randn(B, 24, 3, generator=g, dtype=torch.float64)
+    v = torch.randn(B, 24, 3, generator=g, dtype=torch.float64)
+    t = torch.tensor([0.9, 0.6, 0.3], dtype=torch.float64)
+    r = torch.tensor([0.2, 0.6, 0.1], dtype=torch.float64)
+    u, u_tgt, _ = gen.target(z, r, t, v, cond)
+    dudt = (v - u_tgt) / (t - r).clamp(0, 1)[:, None, None]
+    h = 1e-7  # the sinusoidal time embedding has high frequencies: a small step, in float64
+    with torch.no_grad():
+        up, _ = gen._u(z + h * v, r, t + h, cond)
+        um, _ = gen._u(z - h * v, r, t - h, cond)
+    fd = (up - um) / (2 * h)
+    keep = (t - r) > 0  # where r = t the target does not use du/dt
+    torch.testing.assert_close(dudt[keep], fd[keep], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(u, gen._u(z, r, t, cond)[0])
+
+
+@pytest.mark.parametrize("method", ["navcmp", "navdp", "flownav", "mp1"])
+def test_total_loss_trains_every_part(method):
+    policy, cfg = _policy(method)
+    loss, terms = policy.compute_loss(synthetic_batch(cfg, 4))
+    loss.backward()
+    assert torch.isfinite(loss) and {"gen", "critic", "aux", "loss"} <= set(terms)
+    assert ("opp" in terms) == (method == "navcmp")  # OPP belongs to NavCMP unless configured
+    # the encoders get gradients although only the decoder runs under the JVP
+    enc = [p.grad for p in policy.obs_encoder.parameters() if p.grad is not None]
+    assert enc and sum(float(g.abs().sum()) for g in enc) > 0
+    assert policy.decoder.critic_out.weight.grad.abs().sum() > 0
+
+
+def test_no_opp_switch():
+    policy, cfg = _policy("navcmp", "stage1.opp=false")
+    _, terms = policy.compute_loss(synthetic_batch(cfg, 2))
+    assert "opp" not in terms
+
+
+def test_cgtr_raises_the_critic_score_on_average():
+    policy, cfg = _policy()
+    policy.eval()
+    b = synthetic_batch(cfg, 8, seed=3)
+    with torch.no_grad():
+        cond = policy.encode(b["rgb"], b["depth"], b["goal"])
+    z = torch.randn(8, 24, 3, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        before = policy.critic(z, cond.memory)
+        z2 = policy.cgtr(z, cond.memory, eta=0.4, delta=1.0)
+        after = policy.critic(z2, cond.memory)
+    step = (z2 - z).flatten(1).norm(dim=1)
+    assert float(step.max()) <= 0.4 + 1e-5  # per-candidate L2 clip at delta, times eta
+    assert float((after - before).mean()) > 0
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_plan_applies_cgtr_once_and_returns_the_best(steps, monkeypatch):
+    policy, cfg = _policy()
+    b = synthetic_batch(cfg, 3, seed=5)
+    obs = {k: b[k].numpy() for k in ("rgb", "depth", "goal")}
+    calls = []
+    real = policy.cgtr
+    monkeypatch.setattr(policy, "cgtr", lambda z, m, e, d: calls.append(z.shape) or real(z, m, e, d))
+    res = policy.plan(obs, candidates=5, steps=steps, profile=True, seed=0)
+    assert calls == [(15, 24, 3)]
+    assert res.trajectory.shape == (3, 24, 3) and res.candidates.shape == (3, 5, 24, 3) and res.scores.shape == (3, 5)
+    best = res.scores.argmax(1)
+    for i in range(3):
+        assert (res.trajectory[i] == res.candidates[i, best[i]]).all()
+    assert len(res.timings_ms["generate_steps"]) == steps
+    assert {"encode", "generate", "cgtr", "rank"} <= set(res.timings_ms)
+    off = policy.plan(obs, candidates=5, steps=steps, cgtr=False, seed=0)
+    assert len(calls) == 1 and off.timings_ms == {}
+
+
+def test_plan_is_reproducible_with_a_seed_and_waypoints_follow_the_stats():
+    policy, cfg = _policy("navdp")
+    b = synthetic_batch(cfg, 2, seed=6)
+    obs = {k: b[k] for k in ("rgb", "depth", "goal")}
+    a, c = policy.plan(obs, seed=1), policy.plan(obs, seed=1)
+    assert (a.candidates == c.candidates).all()
+    x0 = policy.normalize(b["traj"])
+    torch.testing.assert_close(policy.denormalize(x0), b["traj"], atol=1e-5, rtol=0)
