@@ -135,9 +135,8 @@ def summarize_entry(entry: ProfileEntry, timed: dict) -> dict:
     """One `policies` item of the profile document (ratio_to_first filled by the caller)."""
     res = entry.resolved()
     breakdown = {k: float(np.median(v)) for k, v in timed["timings"].items()}
-    steps = [s for s in timed["generate_steps"] if s]
-    per_step = float(np.median([np.mean(s) for s in steps])) if steps else breakdown["generate"] / max(res["steps"], 1)
-    breakdown["generate_per_step"] = per_step
+    # generate excludes CGTR (PlanResult.timings_ms); the raw per-step times are kept in the HDF5 file
+    breakdown["generate_per_step"] = breakdown["generate"] / max(res["steps"], 1)
     return {"name": entry.name, "method": entry.method, **res, **timing_stats(timed["samples_ms"]),
             "breakdown_ms": breakdown, "ratio_to_first": None}
 

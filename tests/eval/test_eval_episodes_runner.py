@@ -95,3 +95,14 @@ def test_worker_rebuilds_its_env_after_an_error(tiny_cfg):
         assert worker.run(good)["termination"] == "success"
     finally:
         worker.close()
+
+
+def test_two_workers_give_the_same_records_as_one(tiny_cfg):
+    specs = benchmark_episodes(tiny_cfg.model_copy(update={"eval": tiny_cfg.eval.model_copy(update={"scenes_per_family": 2})}),
+                               ["cluttered-easy"], 0, 3, "dingo")
+    one = run_specs(tiny_cfg, specs, "expert", {}, "dingo", workers=1)
+    two = run_specs(tiny_cfg, specs, "expert", {}, "dingo", workers=2)
+    assert [r["index"] for r in two] == [0, 1, 2]
+    for a, b in zip(one, two):
+        assert a["termination"] == b["termination"] and a["spl"] == b["spl"]
+        np.testing.assert_array_equal(a["path"], b["path"])
