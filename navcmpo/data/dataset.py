@@ -142,45 +142,64 @@ class NavDataset(torch.utils.data.Dataset):
             self._rng = np.random.default_rng(torch.initial_seed())  # distinct per DataLoader worker and epoch
         return self._handles
 
-    def _goal(self, i: int, f: int) -> np.ndarray:
-        """(2,) goal in the world frame for item i at frame f."""
-        lo, hi = int(self.later_lo[i]), int(self.later_hi[i])
-        if lo < hi and self._rng.random() < self.later_goal_prob:
-            return self.poses[self._rng.integers(lo, hi), :2]
-        return self.goals[self.episode[i]]
+    def _goals(self, items: np.ndarray) -> np.ndarray:
+        """(B,) item indices -> (B,2) goals in the world frame (episode goal or a later frame's position)."""
+        lo, hi = self.later_lo[items], self.later_hi[items]
+        later = (lo < hi) & (self._rng.random(len(items)) < self.later_goal_prob)
+        j = lo + np.floor(self._rng.random(len(items)) * np.maximum(hi - lo, 1)).astype(np.int64)
+        return np.where(later[:, None], self.poses[np.where(later, j, 0), :2], self.goals[self.episode[items]])
 
-    def _depth(self, h, f: int) -> tuple[np.ndarray, int]:
-        depth = np.asarray(h["depth"][f], dtype=np.float32)
+    def _sanitise(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B,H,W) depth -> the same with invalid values 0, and (B,) counts of values made invalid."""
         sim = self.cfg.sim
+        depth = np.asarray(depth, dtype=np.float32)
         with np.errstate(invalid="ignore"):
             bad = ~np.isfinite(depth) | (depth < sim.depth_min) | (depth > sim.depth_max)
-        invalid = int(np.count_nonzero(bad & (depth != 0)))
+        invalid = np.count_nonzero(bad & (depth != 0), axis=(1, 2))
         depth[bad] = 0.0
         return depth, invalid
 
+    @staticmethod
+    def _rows(arr, rows: np.ndarray) -> np.ndarray:
+        """arr[rows] with one Zarr read of the distinct rows (chunks are fetched concurrently)."""
+        uniq, inverse = np.unique(rows, return_inverse=True)
+        return np.asarray(arr.oindex[uniq])[inverse.reshape(-1)]
+
     def __getitem__(self, i: int) -> dict:
+        return self.__getitems__([i])[0]
+
+    def __getitems__(self, indices) -> list[dict]:
+        """Items of a batch, read with one Zarr access per array (DataLoader calls this when present)."""
         h = self._open()
-        f = int(self.index[i])
-        hist = self.history[i]
+        items = np.asarray(indices, dtype=np.int64)
+        frames = self.index[items]
+        hist = self.history[items]
         valid = hist >= 0
-        rgb = np.zeros((len(hist), *h["rgb"].shape[1:]), dtype=np.uint8)
-        rgb[valid] = h["rgb"].oindex[hist[valid]]
-        depth, invalid = self._depth(h, f)
-        goal = world_to_robot(self._goal(i, f), self.poses[f])
-        traj = np.asarray(h["traj"][f], dtype=np.float64)
-        aug = np.asarray(h["traj_aug"][f], dtype=np.float64)
-        crit_e = critic_from_unsafe(self.unsafe_expert[f], traj, goal, self.lambda_c, self.lambda_g)
-        crit_a = critic_from_unsafe(self.unsafe_aug[f], aug, goal[None], self.lambda_c, self.lambda_g)
+        rgb = np.zeros((*hist.shape, *h["rgb"].shape[1:]), dtype=np.uint8)
+        if valid.any():
+            rgb[valid] = self._rows(h["rgb"], hist[valid])
+        depth, invalid = self._sanitise(self._rows(h["depth"], frames))
+        poses = self.poses[frames]
+        goal_world = self._goals(items)
+        goal = np.stack([world_to_robot(g, p) for g, p in zip(goal_world, poses)])
+        traj = self._rows(h["traj"], frames).astype(np.float64)
+        aug = self._rows(h["traj_aug"], frames).astype(np.float64)
+        crit_e = critic_from_unsafe(self.unsafe_expert[frames], traj, goal, self.lambda_c, self.lambda_g)
+        crit_a = critic_from_unsafe(self.unsafe_aug[frames], aug, goal[:, None], self.lambda_c, self.lambda_g)
+        opp = self._rows(h["opp"], frames)
         f32 = torch.float32
-        return {
-            "rgb": torch.from_numpy(rgb),
-            "depth": torch.from_numpy(depth),
-            "goal": torch.as_tensor(goal, dtype=f32),
-            "traj": torch.as_tensor(traj, dtype=f32),
-            "traj_aug": torch.as_tensor(aug, dtype=f32),
-            "critic_expert": torch.as_tensor(crit_e, dtype=f32),
-            "critic_aug": torch.as_tensor(crit_a, dtype=f32),
-            "opp": torch.as_tensor(np.asarray(h["opp"][f]), dtype=f32),
-            "depth_invalid": torch.as_tensor(invalid, dtype=torch.int64),
-            "frame": torch.as_tensor(f, dtype=torch.int64),
-        }
+        return [
+            {
+                "rgb": torch.from_numpy(rgb[b]),
+                "depth": torch.from_numpy(depth[b]),
+                "goal": torch.as_tensor(goal[b], dtype=f32),
+                "traj": torch.as_tensor(traj[b], dtype=f32),
+                "traj_aug": torch.as_tensor(aug[b], dtype=f32),
+                "critic_expert": torch.as_tensor(crit_e[b], dtype=f32),
+                "critic_aug": torch.as_tensor(crit_a[b], dtype=f32),
+                "opp": torch.as_tensor(opp[b], dtype=f32),
+                "depth_invalid": torch.as_tensor(int(invalid[b]), dtype=torch.int64),
+                "frame": torch.as_tensor(int(frames[b]), dtype=torch.int64),
+            }
+            for b in range(len(items))
+        ]

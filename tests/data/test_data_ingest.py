@@ -199,3 +199,18 @@ def test_ingested_store_labels_and_loads(tmp_path, tiny_cfg):
     assert labels.attrs["d_safe"] == pytest.approx(get_robot("dingo").radius + tiny_cfg.labels.safety_margin)
     item = NavDataset(out, tiny_cfg)[T + 2]
     assert item["rgb"].shape == (tiny_cfg.sim.rgb_history, *HW, 3) and item["traj"].shape == (24, 3)
+
+
+def test_pcd_cloud_reads_with_open3d_or_names_the_extra(tmp_path):
+    from navcmpo.data.ingest import read_points
+
+    path = tmp_path / "cloud.pcd"
+    header = "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA ascii\n"
+    path.write_text(header + "\n".join(" ".join(map(str, p)) for p in OBSTACLES) + "\n")
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        with pytest.raises(NavcmpoError, match=r"navcmpo\[open3d\]"):
+            read_points(path, obstacle_colour=False)
+        return
+    np.testing.assert_allclose(read_points(path, obstacle_colour=False), OBSTACLES, atol=1e-6)
