@@ -145,6 +145,11 @@ class NavDataset(torch.utils.data.Dataset):
             self._rng = np.random.default_rng(torch.initial_seed())  # distinct per DataLoader worker and epoch
         return self._handles
 
+    def reseed(self, seed) -> None:
+        """Restart the item randomness (goal sampling) from `seed` (int or sequence of ints), e.g. per batch."""
+        self._open()
+        self._rng = np.random.default_rng(seed)
+
     def _goals(self, items: np.ndarray) -> np.ndarray:
         """(B,) item indices -> (B,2) goals in the world frame (episode goal or a later frame's position)."""
         lo, hi = self.later_lo[items], self.later_hi[items]

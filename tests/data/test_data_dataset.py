@@ -74,6 +74,10 @@ def test_later_goals_come_from_the_same_episode(make_store, tiny_cfg):
             later += 1
             assert 30 <= j < 60 and j > f
     assert later > 0
+    ds.reseed([0, 7])
+    a = [ds[i]["goal"] for i in range(5)]
+    ds.reseed([0, 7])
+    assert all(torch.equal(x, ds[i]["goal"]) for i, x in enumerate(a))
 
 
 def test_dataloader_with_two_workers_and_split(make_store, tiny_cfg):
