@@ -4,15 +4,52 @@ from __future__ import annotations
 
 import typer
 
-from navcmpo_cli.common import not_yet
+from pathlib import Path
+from typing import Optional
+
+from navcmpo_cli.common import (
+    ConfigOpt,
+    DryRunOpt,
+    OverwriteOpt,
+    PresetOpt,
+    SetOpt,
+    dry_run_exit,
+    handle_errors,
+    resolve_config,
+)
 
 app = typer.Typer(help="Train policies: stage 1 (supervised) and stage 2 (PPO fine-tuning).", no_args_is_help=True)
 
 
 @app.command("stage1")
-def stage1_command() -> None:
-    """Supervised pre-training of a method (navcmp, navdp, flownav, mp1) on a labelled episodes store."""
-    not_yet("train stage1", 5)
+@handle_errors
+def stage1_command(
+    data: Path = typer.Option(..., "--data", help="A labelled episodes store (PATH.zarr)."),
+    method: str = typer.Option(..., "--method", help="navcmp, navdp, flownav or mp1."),
+    out: Path = typer.Option(..., "--out", help="Checkpoint directory to write (model, config, trainer state, metrics.jsonl)."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    iters: Optional[int] = typer.Option(None, "--iters", help="Training iterations (stage1.iters)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size per process (stage1.batch_size)."),
+    no_opp: bool = typer.Option(False, "--no-opp", help="Train without the OPP loss (ablation)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint in --out."),
+    overwrite: bool = OverwriteOpt,
+    dry_run: bool = DryRunOpt,
+    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+) -> None:
+    """Supervised pre-training of a method (navcmp, navdp, flownav, mp1) on a labelled episodes store.
+
+    Under `torchrun --nproc_per_node N` the same command trains data-parallel (gloo on CPU, NCCL on GPU).
+    """
+    values = {"generator": {"method": method},
+              "stage1": {"iters": iters, "batch_size": batch_size, "opp": False if no_opp else None}}
+    cfg = resolve_config(preset, config, sets, values)
+    dry_run_exit(cfg, dry_run)
+    from navcmpo.train.stage1 import train_stage1
+
+    path = train_stage1(cfg, data, out, resume=resume, overwrite=overwrite, progress=True, device=device)
+    typer.echo(f"wrote {path} ({cfg.generator.method}, {cfg.stage1.iters} iterations; metrics in {path / 'metrics.jsonl'})")
 
 
 @app.command("stage2")

@@ -7,9 +7,9 @@
 then linear decay to lr_end_factor, gradient clipping, optional EMA (its
 weights are the saved model). Checkpoints every ckpt_every iterations and at
 the end. `resume` continues from `out` and reproduces the uninterrupted loss
-curve: the data order is a pure function of (seed, iteration) and all RNG
-states, optimizer and scheduler are restored (exact with num_workers = 0;
-with workers the loader's worker seeds restart at the resume point).
+curve: the data order and the items' own randomness are pure functions of
+(seed, iteration) (`BatchOrder`, `_SeededBatches`, with any num_workers), and
+the RNG states, optimizer and scheduler are restored.
 Under torchrun each rank takes its slice of every global batch and gradients
 are averaged by hand (navcmpo.train.distributed explains why no DDP wrapper).
 """
@@ -58,14 +58,46 @@ class BatchOrder:
 
 
 class _Batches(torch.utils.data.Sampler):
+    """Batches of (iteration, item) keys for iterations [start, stop)."""
+
     def __init__(self, order: BatchOrder, start: int, stop: int):
         self.order, self.start, self.stop = order, start, stop
 
     def __iter__(self):
-        return (self.order.indices(i) for i in range(self.start, self.stop))
+        return ([(i, j) for j in self.order.indices(i)] for i in range(self.start, self.stop))
 
     def __len__(self) -> int:
         return self.stop - self.start
+
+
+class _SeededBatches(torch.utils.data.Dataset):
+    """Reseeds the dataset's item randomness (goal sampling) from (seed, iteration, rank) before each batch.
+
+    So a batch's content depends only on its iteration, in the main process or
+    in any DataLoader worker, and a resumed run sees the same batches.
+    """
+
+    def __init__(self, inner, seed: int, rank: int):
+        self.inner, self.seed, self.rank = inner, seed, rank
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def _reseed(self, it: int) -> None:
+        key = [self.seed, it, self.rank]
+        if hasattr(self.inner, "reseed"):
+            self.inner.reseed(key)
+        else:  # NavDataset before `reseed` existed: its generator lives in `_rng` once opened
+            self.inner._open()
+            self.inner._rng = np.random.default_rng(key)
+
+    def __getitems__(self, keys) -> list[dict]:
+        self._reseed(keys[0][0])
+        idx = [j for _, j in keys]
+        return self.inner.__getitems__(idx) if hasattr(self.inner, "__getitems__") else [self.inner[j] for j in idx]
+
+    def __getitem__(self, key) -> dict:
+        return self.__getitems__([key])[0]
 
 
 def check_store(cfg, data: Path) -> list[dict]:
@@ -185,7 +217,7 @@ def train_stage1(cfg, data, out, *, resume: bool = False, overwrite: bool = Fals
     run = _Run(cfg, policy, opt, sched, ema, stats, parents, out, info, start)
     order = BatchOrder(len(dataset), cfg.stage1.batch_size, cfg.seed, info.rank, info.world)
     loader = torch.utils.data.DataLoader(
-        dataset, batch_sampler=_Batches(order, start, cfg.stage1.iters), num_workers=cfg.stage1.num_workers,
+        _SeededBatches(dataset, cfg.seed, info.rank), batch_sampler=_Batches(order, start, cfg.stage1.iters), num_workers=cfg.stage1.num_workers,
         generator=torch.Generator().manual_seed(cfg.seed + start), pin_memory=device.startswith("cuda"))
     run.loop(loader, device, progress)
     return out
