@@ -122,10 +122,13 @@ def _eval_sweep(cfg, policy: str, text: str, plan: dict, out: Path, json_path, p
     echo_table(rows, header)
     plot_dir = plot or out.parent
     xs, series = sweep_series(param, points, summaries)
+    latency = None
     if param == "eta":
         series = {"SR": series["CGTR"], "SPL": sweep_series(param, points, summaries, "spl")[1]["CGTR"]}
+    else:
+        latency = sweep_series(param, points, summaries, "latency_ms")[1]
     png = plot_sweep(plot_dir / f"sweep_{param}.png", xs, series, xlabel=param, ylabel="%" if param == "eta" else "SR (%)",
-                     title=f"{policy}: average over {', '.join(summaries[0]['families'])}")
+                     title=f"{policy}: average over {', '.join(summaries[0]['families'])}", latency=latency)
     typer.echo(f"wrote {png}", err=True)
 
 

@@ -60,19 +60,28 @@ def plot_episode_map(out: str | Path, occupancy: np.ndarray, origin, resolution:
 
 
 def plot_sweep(out: str | Path, xs: list[float], series: dict[str, list[float]], *, xlabel: str,
-               ylabel: str = "SR (%)", title: str = "") -> Path:
-    """Curves of a metric (rates in [0,1], drawn in %) versus a setting, one per label."""
+               ylabel: str = "SR (%)", title: str = "", latency: dict[str, list[float]] | None = None) -> Path:
+    """Curves of a rate (in [0,1], drawn in %) versus a setting, one per label; with `latency`
+    ({label: ms per planning step}) a second panel of inference time, as the paper's steps figure."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=110)
+    panels = 2 if latency else 1
+    fig, axes = plt.subplots(1, panels, figsize=(5 * panels, 3.6), dpi=110, squeeze=False)
+    _curves(axes[0, 0], xs, {k: 100 * np.asarray(v, dtype=float) for k, v in series.items()}, xlabel, ylabel)
+    axes[0, 0].set_ylim(-2, 102)
+    if latency:
+        _curves(axes[0, 1], xs, {k: np.asarray(v, dtype=float) for k, v in latency.items()}, xlabel, "inference (ms)")
+    fig.suptitle(title, fontsize=9)
+    return _save(fig, plt, out)
+
+
+def _curves(ax, xs, series: dict, xlabel: str, ylabel: str) -> None:
     for (label, ys), colour in zip(series.items(), COLOURS * 4):
-        ax.plot(xs, 100 * np.asarray(ys, dtype=float), "o-", color=colour, label=label)
+        ax.plot(xs, ys, "o-", color=colour, label=label)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_xticks(xs)
     ax.grid(alpha=0.3)
-    ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
-    return _save(fig, plt, out)
 
 
 def _save(fig, plt, out: str | Path) -> Path:

@@ -36,7 +36,8 @@ def test_plots_write_pngs(tmp_path):
     png = plot_episode_map(tmp_path / "m.png", occ, (0.0, 0.0), 0.05, paths, (0.5, 0.5), (2.5, 1.0),
                            reference=np.array([[0.5, 0.5], [2.5, 1.0]]), title="t", success={"navcmp": True})
     assert png.read_bytes()[:4] == b"\x89PNG"
-    png = plot_sweep(tmp_path / "s" / "sweep.png", [1, 2, 5], {"a": [0.1, 0.2, 0.3], "b": [0.0, 0.1, 0.2]}, xlabel="steps")
+    png = plot_sweep(tmp_path / "s" / "sweep.png", [1, 2, 5], {"a": [0.1, 0.2, 0.3], "b": [0.0, 0.1, 0.2]}, xlabel="steps",
+                     latency={"a": [10, 20, 50], "b": [8, 15, 40]})
     assert png.stat().st_size > 1000
     # cell (0,0) centred at the origin, rows along y
     assert grid_extent((40, 60), (0.0, 0.0), 0.05) == pytest.approx((-0.025, 2.975, -0.025, 1.975))
