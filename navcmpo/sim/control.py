@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from navcmpo.frames import poses_to_world, world_to_robot, wrap_angle
+from navcmpo.frames import poses_to_world, world_to_robot
 from navcmpo.sim.geometry import SceneGeometry
 from navcmpo.sim.robots import Embodiment
 
@@ -25,13 +25,13 @@ STOP_GAIN = 1.0  # v <= STOP_GAIN * remaining distance, so the robot stops at a 
 
 def step_unicycle(geometry: SceneGeometry, robot: Embodiment, pose: np.ndarray, v: float, w: float, dt: float):
     """One kinematic step; returns (new pose (3,), collided bool)."""
-    v = float(np.clip(v, 0.0, robot.v_max))
-    w = float(np.clip(w, -robot.w_max, robot.w_max))
+    v = min(max(float(v), 0.0), robot.v_max)
+    w = min(max(float(w), -robot.w_max), robot.w_max)
     yaw_mid = pose[2] + 0.5 * w * dt
     new = np.array([pose[0] + v * dt * math.cos(yaw_mid), pose[1] + v * dt * math.sin(yaw_mid),
-                    float(wrap_angle(pose[2] + w * dt))])
+                    (pose[2] + w * dt + math.pi) % (2 * math.pi) - math.pi])
     if v > 0:
-        e_new, e_old = geometry.esdf_at(new[:2]), geometry.esdf_at(pose[:2])
+        e_new, e_old = geometry.esdf_point(new[0], new[1]), geometry.esdf_point(pose[0], pose[1])
         if e_new < robot.radius and e_new < e_old:
             return np.array([pose[0], pose[1], new[2]]), True
     return new, False

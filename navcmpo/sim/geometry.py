@@ -82,20 +82,32 @@ _MOVES = [((0, 1), []), ((1, 0), []), ((1, 1), [(1, 0), (0, 1)]), ((1, -1), [(1,
 
 @dataclass
 class GeodesicField:
-    """Shortest-path distances (metres) to one goal on a grid; inf where unreachable."""
+    """Shortest-path distances (metres) to one goal on a grid; inf where unreachable.
+
+    Holds the grid's origin and resolution, not the geometry, so no reference cycle keeps
+    a finished scene's arrays alive (the geometry caches its fields).
+    """
 
     distance: np.ndarray  # (H, W) float64
     predecessor: np.ndarray  # (H*W,) int, -9999 at the goal and unreachable cells
-    geometry: "SceneGeometry"
+    origin: tuple[float, float]
+    resolution: float
     goal_cell: tuple[int, int]
 
     def distance_at(self, xy) -> np.ndarray:
         """(..., 2) world points -> (...) distance of the nearest cell (inf if unreachable or outside)."""
-        rc = self.geometry.world_to_cell(xy)
-        inside = self.geometry.inside(rc)
-        r = np.clip(rc[..., 0], 0, self.distance.shape[0] - 1)
-        c = np.clip(rc[..., 1], 0, self.distance.shape[1] - 1)
+        rc = _world_to_cell(xy, self.origin, self.resolution)
+        h, w = self.distance.shape
+        inside = (rc[..., 0] >= 0) & (rc[..., 0] < h) & (rc[..., 1] >= 0) & (rc[..., 1] < w)
+        r, c = np.clip(rc[..., 0], 0, h - 1), np.clip(rc[..., 1], 0, w - 1)
         return np.where(inside, self.distance[r, c], np.inf)
+
+
+def _world_to_cell(xy, origin, resolution) -> np.ndarray:
+    xy = np.asarray(xy, dtype=np.float64)
+    col = np.rint((xy[..., 0] - origin[0]) / resolution).astype(np.int64)
+    row = np.rint((xy[..., 1] - origin[1]) / resolution).astype(np.int64)
+    return np.stack([row, col], -1)
 
 
 class SceneGeometry:
@@ -138,10 +150,7 @@ class SceneGeometry:
     # ------------------------------------------------------------ lookups
     def world_to_cell(self, xy) -> np.ndarray:
         """(..., 2) world xy -> (..., 2) int (row, col) of the nearest cell centre."""
-        xy = np.asarray(xy, dtype=np.float64)
-        col = np.rint((xy[..., 0] - self.origin[0]) / self.resolution).astype(np.int64)
-        row = np.rint((xy[..., 1] - self.origin[1]) / self.resolution).astype(np.int64)
-        return np.stack([row, col], -1)
+        return _world_to_cell(xy, self.origin, self.resolution)
 
     def cell_to_world(self, rc) -> np.ndarray:
         """(..., 2) (row, col) -> (..., 2) world xy of the cell centres."""
@@ -167,6 +176,18 @@ class SceneGeometry:
         out = (fx < 0) | (fx > w - 1) | (fy < 0) | (fy > h - 1)
         return np.where(out, -self.resolution, v)
 
+    def esdf_point(self, x: float, y: float) -> float:
+        """`esdf_at` for one point with plain floats (the kinematics call it every control step)."""
+        fx, fy = (x - self.origin[0]) / self.resolution, (y - self.origin[1]) / self.resolution
+        h, w = self.esdf.shape
+        if fx < 0 or fy < 0 or fx > w - 1 or fy > h - 1:
+            return -self.resolution
+        x0, y0 = min(int(fx), w - 2), min(int(fy), h - 2)
+        tx, ty = fx - x0, fy - y0
+        e = self.esdf
+        return float(e[y0, x0] * (1 - tx) * (1 - ty) + e[y0, x0 + 1] * tx * (1 - ty)
+                     + e[y0 + 1, x0] * (1 - tx) * ty + e[y0 + 1, x0 + 1] * tx * ty)
+
     # ------------------------------------------------------------ graphs
     def _graph(self, radius: float, clearance_cost: bool) -> csr_matrix:
         """16-connected grid graph over cells with ESDF >= radius; edge weight = metres (x clearance cost)."""
@@ -179,7 +200,7 @@ class SceneGeometry:
         if clearance_cost:
             short = np.clip(1.0 - (self.esdf - radius) / CLEAR_RANGE, 0.0, 1.0)
             cost += CLEAR_WEIGHT * short ** CLEAR_POWER
-        idx = np.arange(h * w).reshape(h, w)
+        idx = np.arange(h * w, dtype=np.int32).reshape(h, w)
         rows, cols, wts = [], [], []
         for (dr, dc), via in _MOVES:
             a = (slice(0, h - dr), slice(max(0, -dc), w - max(0, dc)))
@@ -192,7 +213,10 @@ class SceneGeometry:
             cols.append(idx[b][ok])
             wts.append(length * 0.5 * (cost[a][ok] + cost[b][ok]))
         n = h * w
-        graph = csr_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+        src, dst, wts = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
+        # Both directions stored once here, so each Dijkstra runs directed without re-symmetrising.
+        graph = csr_matrix((np.concatenate([wts, wts]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
+                           shape=(n, n))
         self._graphs[key] = graph
         return graph
 
@@ -221,8 +245,8 @@ class SceneGeometry:
             return self._fields[key]
         graph = self._graph(radius, clearance_cost)
         h, w = self.occupancy.shape
-        dist, pred = dijkstra(graph, directed=False, indices=goal[0] * w + goal[1], return_predecessors=True)
-        gf = GeodesicField(dist.reshape(h, w), pred, self, goal)
+        dist, pred = dijkstra(graph, directed=True, indices=goal[0] * w + goal[1], return_predecessors=True)
+        gf = GeodesicField(dist.reshape(h, w), pred, self.origin, self.resolution, goal)
         self._fields[key] = gf
         while len(self._fields) > 6:
             self._fields.popitem(last=False)
@@ -233,7 +257,7 @@ class SceneGeometry:
         gf = self.field(goal_xy, radius)
         if gf is None:
             h, w = self.occupancy.shape
-            return GeodesicField(np.full((h, w), np.inf), np.full(h * w, -9999), self, (-1, -1))
+            return GeodesicField(np.full((h, w), np.inf), np.full(h * w, -9999), self.origin, self.resolution, (-1, -1))
         return gf
 
     def to_trimesh(self):
