@@ -28,7 +28,7 @@ import numpy as np
 from navcmpo.sim.scenes import FAMILY_CODES
 
 TERMINATIONS = {None: 0, "success": 1, "stuck": 2, "timeout": 3}  # 0 = max_frames_per_episode reached
-FRAME_CHUNK = 64
+FRAME_CHUNK = 8  # small: training reads random frames, and a read decompresses a whole chunk
 
 
 @dataclass(frozen=True)
