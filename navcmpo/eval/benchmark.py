@@ -55,25 +55,41 @@ def _record(spec: EpisodeSpec, info: dict, steps: int, step_ms: list[float], pat
     }
 
 
+class EpisodeError(Exception):
+    """An episode raised inside the simulator or the agent; `record` is its partial record (termination error)."""
+
+    def __init__(self, record: dict) -> None:
+        super().__init__(record["reason"])
+        self.record = record
+
+
 def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None) -> dict:
     """Drive one episode to its end; returns its record (see navcmpo.eval.results).
 
     scene_spec: a hand-made SceneSpec to run in instead of the generated scene (spec.family, spec.scene).
+    Raises EpisodeError with the steps, path and counts so far when anything inside raises.
     """
     options = {"scene": (spec.family, spec.scene), "start": np.asarray(spec.start), "goal": np.asarray(spec.goal)}
     if scene_spec is not None:
         options["spec"] = scene_spec
-    obs, info = env.reset(seed=spec.seed, options=options)
-    agent.reset(spec.seed)
+    info: dict = {}
     step_ms: list[float] = []
-    termination = None
-    for _ in range(max_steps):
-        action = agent.act(obs, env)
-        step_ms.append(agent.last_ms)
-        obs, _reward, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
-            termination = info.get("termination") or ("timeout" if truncated else "stuck")
-            break
+    started = False
+    try:
+        obs, info = env.reset(seed=spec.seed, options=options)
+        started = True
+        agent.reset(spec.seed)
+        termination = None
+        for _ in range(max_steps):
+            action = agent.act(obs, env)
+            step_ms.append(agent.last_ms)
+            obs, _reward, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                termination = info.get("termination") or ("timeout" if truncated else "stuck")
+                break
+    except Exception as exc:  # an episode that raises is a result, not the end of the run
+        path = env.path if started else None
+        raise EpisodeError(_record(spec, info, len(step_ms), step_ms, path, "error", _reason(exc))) from exc
     return _record(spec, info, len(step_ms), step_ms, env.path, termination or "timeout", "")
 
 
@@ -90,32 +106,27 @@ class _Worker:
         self.env = None
         self.max_steps = _max_steps(cfg)
 
-    def _env(self, spec: EpisodeSpec):
-        if self.env is None:
-            from navcmpo.sim.env import NavEnv
-
-            self.env = NavEnv(self.cfg, robot=self.robot, family=spec.family, scene_seed=spec.scene)
-        return self.env
-
     def run(self, spec: EpisodeSpec) -> dict:
-        env = None
         try:
-            env = self._env(spec)
-            return run_episode(env, self.agent, spec, self.max_steps)
-        except Exception as exc:  # an episode that raises is a result, not the end of the run
-            path = getattr(env, "path", None) if env is not None else None
+            if self.env is None:
+                from navcmpo.sim.env import NavEnv
+
+                self.env = NavEnv(self.cfg, robot=self.robot, family=spec.family, scene_seed=spec.scene)
+            return run_episode(self.env, self.agent, spec, self.max_steps)
+        except EpisodeError as exc:
+            self.close()  # the env may be half-way through a step: start the next episode in a fresh one
+            return exc.record
+        except Exception as exc:  # the env could not even be built
             self.close()
-            try:
-                return _record(spec, {}, 0, [], path, "error", _reason(exc))
-            except Exception:
-                return _record(spec, {}, 0, [], None, "error", _reason(exc))
+            return _record(spec, {}, 0, [], None, "error", _reason(exc))
 
     def close(self) -> None:
         if self.env is not None:
+            env, self.env = self.env, None
             try:
-                self.env.close()
-            finally:
-                self.env = None
+                env.close()
+            except Exception:
+                pass  # a broken env may fail to disconnect; the next episode gets a fresh one anyway
 
 
 _WORKER: _Worker | None = None

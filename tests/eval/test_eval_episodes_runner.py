@@ -84,6 +84,7 @@ def test_an_episode_that_raises_is_recorded_and_the_run_goes_on(tiny_cfg, monkey
     assert [r["termination"] for r in records] == ["error", "success"]
     assert records[0]["reason"] == "RuntimeError: physics exploded" and not records[0]["success"]
     assert records[0]["path"].shape[1] == 3 and len(records[0]["path"]) > 1  # the path driven until the error
+    assert records[0]["steps"] >= 2  # the steps before the error are kept
 
 
 def test_worker_rebuilds_its_env_after_an_error(tiny_cfg):
