@@ -310,8 +310,11 @@ def _run_chunks(ctx: dict, n: int, lc, progress: bool):
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            with ProcessPoolExecutor(lc.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                     initargs=(ctx,)) as pool:
+            # forkserver: workers fork from a clean server with this module preloaded (fast start-up,
+            # no inherited Zarr event-loop thread as plain fork would have).
+            mpc = mp.get_context("forkserver")
+            mpc.set_forkserver_preload(["navcmpo.data.labels", "navcmpo.data.augment", "zarr"])
+            with ProcessPoolExecutor(lc.workers, mp_context=mpc, initializer=_init_worker, initargs=(ctx,)) as pool:
                 yield from _progress(bounds, pool.map(_label_chunk, bounds), bar)
     finally:
         if bar is not None:
