@@ -126,3 +126,16 @@ def test_workers_give_identical_labels(make_store, tiny_cfg):
     for name in ("opp", "traj_expert", "traj_aug", "critic_expert", "critic_aug", "unsafe_aug"):
         np.testing.assert_array_equal(a[name][:], b[name][:])
     assert np.all(a["opp"][60:] == 5.0)  # the last episode's scene has no obstacle points
+
+
+def test_no_augmentation_and_missing_scene(make_store, tiny_cfg):
+    from navcmpo.data.dataset import NavDataset
+
+    path = make_store("a0.zarr")
+    L.label_store(path, _cfg(tiny_cfg, num_aug=0))
+    item = NavDataset(path, _cfg(tiny_cfg, num_aug=0))[3]
+    assert item["traj_aug"].shape == (0, 24, 3) and item["critic_aug"].shape == (0,)
+    bad = make_store("bad.zarr")
+    del zarr.open_group(str(bad), mode="a")["scenes/0"]
+    with pytest.raises(ArtifactError, match=r"scenes \[0\] have no scenes/<k>/points"):
+        L.label_store(bad, _cfg(tiny_cfg))
