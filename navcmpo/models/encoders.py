@@ -186,8 +186,8 @@ def build_image_encoders(mcfg, depth_max: float) -> tuple[nn.Module, nn.Module, 
         rgb = Dinov2Encoder(mcfg.d_model, mcfg.rgb_weights, frozen=mcfg.freeze_rgb)
         depth = Dinov2Encoder(mcfg.d_model, mcfg.depth_weights, frozen=False)
         return rgb, depth, ImagePrep(imagenet=True, depth_channels=3, depth_scale=1.0)
-    rgb = CompactEncoder(3, mcfg.encoder_width, mcfg.d_model)
-    depth = CompactEncoder(1, mcfg.encoder_width, mcfg.d_model)
+    rgb = CompactEncoder(3, mcfg.encoder_width, mcfg.d_model, mcfg.compact_variant)
+    depth = CompactEncoder(1, mcfg.encoder_width, mcfg.d_model, mcfg.compact_variant)
     # freeze_rgb only applies to DINOv2: a compact encoder starts random, freezing it would freeze noise
     return rgb, depth, ImagePrep(imagenet=False, depth_channels=1, depth_scale=1.0 / depth_max)
 

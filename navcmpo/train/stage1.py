@@ -83,18 +83,9 @@ class _SeededBatches(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.inner)
 
-    def _reseed(self, it: int) -> None:
-        key = [self.seed, it, self.rank]
-        if hasattr(self.inner, "reseed"):
-            self.inner.reseed(key)
-        else:  # NavDataset before `reseed` existed: its generator lives in `_rng` once opened
-            self.inner._open()
-            self.inner._rng = np.random.default_rng(key)
-
     def __getitems__(self, keys) -> list[dict]:
-        self._reseed(keys[0][0])
-        idx = [j for _, j in keys]
-        return self.inner.__getitems__(idx) if hasattr(self.inner, "__getitems__") else [self.inner[j] for j in idx]
+        self.inner.reseed([self.seed, keys[0][0], self.rank])
+        return self.inner.__getitems__([j for _, j in keys])
 
     def __getitem__(self, key) -> dict:
         return self.__getitems__([key])[0]

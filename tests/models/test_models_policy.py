@@ -7,7 +7,7 @@ from navcmpo.config import load_config
 from navcmpo.models.heads import Condition
 from navcmpo.models.policy import build_policy
 
-from .synthetic import STATS, synthetic_batch
+from navcmpo.models.synthetic import STATS, synthetic_batch
 
 
 def _policy(method="navcmp", *overrides, preset="tiny"):

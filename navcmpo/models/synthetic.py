@@ -1,4 +1,4 @@
-"""Random batches in the NavDataset item format (contract), for unit tests without a store."""
+"""Random batches in the NavDataset item format (contract): for tests and benchmarks without a store."""
 
 import math
 
