@@ -79,6 +79,9 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=20)
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args()
+    import os
+
+    print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.1f} (other work on the machine slows all figures)")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         store = args.store or _build(tmp, args.preset)
