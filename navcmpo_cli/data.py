@@ -57,8 +57,9 @@ def build_command(
     path = build_dataset(cfg, out, resume=resume, overwrite=overwrite, progress=not no_progress)
     counts = describe(path)["counts"]
     secs = time.perf_counter() - t0
+    rate = "resumed" if resume else f"{counts['frames'] / max(secs, 1e-9):.1f} frames/s"
     typer.echo(f"wrote {path}: {counts['scenes']} scenes, {counts['episodes']} episodes, {counts['frames']} frames "
-               f"in {secs:.1f} s ({counts['frames'] / max(secs, 1e-9):.1f} frames/s)")
+               f"in {secs:.1f} s ({rate})")
 
 
 @app.command("ingest")
