@@ -144,7 +144,7 @@ def _scene_tree(k: int):
 
 
 def _expert_at(f: int) -> np.ndarray:
-    """(W,3) robot-frame expert trajectory of frame f from its episode's future poses."""
+    """(W,3) robot-frame expert trajectory of frame f along its episode's future driven route."""
     from navcmpo.frames import poses_to_robot, resample_arclength
 
     c = _CTX
@@ -319,6 +319,8 @@ def _run_chunks(ctx: dict, n: int, lc, progress: bool):
     finally:
         if bar is not None:
             bar.close()
+        _CTX.clear()  # the inline run's arrays and KD-trees are not needed after labelling
+        _TREES.clear()
 
 
 def _progress(bounds, results, bar):
