@@ -1,8 +1,8 @@
 """`NavEnv`: point-goal navigation in a procedural PyBullet scene (gymnasium API).
 
 Observation (dict): `rgb` (N, H, W, 3) uint8, oldest -> newest, N = cfg.sim.rgb_history,
-one frame per planning step with stride cfg.sim.history_stride, padded at the start by
-repeating the first frame; `depth` (H, W) float32 metres (0 invalid); `goal` (2,)
+one frame per planning step with stride cfg.sim.history_stride; slots before the episode
+start are zeros (as NavDP's loader and NavDataset); `depth` (H, W) float32 metres (0 invalid); `goal` (2,)
 float32 in the robot frame. Action: (24, 3) float32 robot-frame trajectory, followed
 by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
 Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal with progress =
@@ -100,6 +100,7 @@ class NavEnv(gym.Env):
         self.expert_path = None
         keep = self.cfg.sim.history_stride * (self.cfg.sim.rgb_history - 1) + 1
         self._frames: deque = deque(maxlen=keep)
+        self._frame_count = 0
         obs = self._observe()
         return obs, self._info(False, {"progress": 0.0, "safety": 0.0, "goal": 0.0}, None)
 
@@ -122,11 +123,15 @@ class NavEnv(gym.Env):
     def _observe(self) -> dict:
         rgb, depth = self.renderer.render(self.pose, self.robot, self.t)
         self._frames.append(rgb)
+        self._frame_count += 1
         n, stride = self.cfg.sim.rgb_history, self.cfg.sim.history_stride
-        last = len(self._frames) - 1
-        idx = [max(0, last - stride * (n - 1 - k)) for k in range(n)]
-        self._depth = depth
-        return {"rgb": np.stack([self._frames[i] for i in idx]), "depth": depth,
+        first = self._frame_count - len(self._frames)  # frame number of self._frames[0]
+        blank = np.zeros_like(rgb)
+        history = []
+        for k in range(n):
+            g = self._frame_count - 1 - stride * (n - 1 - k)  # slots before the episode start are zeros
+            history.append(self._frames[g - first] if g >= 0 else blank)
+        return {"rgb": np.stack(history), "depth": depth,
                 "goal": world_to_robot(self.goal, self.pose).astype(np.float32)}
 
     def render(self):

@@ -43,7 +43,7 @@ def test_observation_and_info(env, tiny_cfg):
     obs, info = env.reset(seed=3)
     sim = tiny_cfg.sim
     assert obs["rgb"].shape == (sim.rgb_history, sim.image_height, sim.image_width, 3)
-    assert np.array_equal(obs["rgb"][0], obs["rgb"][-1])  # padded by repeating the first frame
+    assert not obs["rgb"][:-1].any() and obs["rgb"][-1].any()  # slots before the episode start are zeros
     assert INFO_KEYS <= set(info) and info["scene"] == ("cluttered-easy", 0)
     obs2, info2 = env.reset(seed=3)
     assert np.array_equal(info["pose"], info2["pose"]) and np.array_equal(obs["depth"], obs2["depth"])
@@ -51,7 +51,7 @@ def test_observation_and_info(env, tiny_cfg):
     for _ in range(14):  # the expert may turn in place first (up to ~6 s), then drives to the goal
         obs, _, _, _, info = env.step(env.expert_action())
         progress += info["reward_terms"]["progress"]
-    assert not np.array_equal(obs["rgb"][-1], obs["rgb"][0])
+    assert obs["rgb"][0].any() and not np.array_equal(obs["rgb"][0], obs["rgb"][-1])  # the previous frame by now
     assert info["path_length"] > 0 and set(info["reward_terms"]) == {"progress", "safety", "goal"}
     assert progress > 0.3 and info["geodesic_to_goal"] < info["geodesic_length"]
     assert len(env.path) == 1 + 14 * env.ctrl_steps
@@ -79,3 +79,18 @@ def test_vector_env(tiny_cfg):
     obs, reward, term, trunc, info = venv.step(venv.action_space.sample())
     assert reward.shape == (2,) and "collisions" in info
     venv.close()
+
+
+def test_history_stride_and_zero_padding():
+    from navcmpo.config import load_config
+
+    cfg = load_config("tiny", overrides=["sim.rgb_history=3", "sim.history_stride=2"])
+    env = NavEnv(cfg, family="home", scene_seed=1)
+    obs, _ = env.reset(seed=0)
+    newest = [obs["rgb"][-1]]
+    for step in range(5):
+        obs, *_ = env.step(env.expert_action())
+        newest.append(obs["rgb"][-1])
+        want = [newest[i] if i >= 0 else np.zeros_like(newest[0]) for i in (step + 1 - 4, step + 1 - 2, step + 1)]
+        np.testing.assert_array_equal(obs["rgb"], np.stack(want))
+    env.close()
