@@ -80,8 +80,9 @@ def _eval_one(cfg, policy: str, plan: dict, out: Path, json_path: Optional[Path]
     json_path = json_path or out.with_suffix(".json")
     ensure_new([out, json_path], overwrite)
     result = run_benchmark(cfg, policy, plan=plan, progress=_progress)
-    write_results(out, result.records, result.meta, result.env_config.to_dict(), result.parents, overwrite=overwrite)
-    summary = build_summary(result.records, result.meta)
+    config = result.env_config.to_dict()
+    write_results(out, result.records, result.meta, config, result.parents, overwrite=overwrite)
+    summary = build_summary(result.records, result.meta, config, result.parents)
     write_summary(json_path, summary, overwrite=overwrite)
     typer.echo(f"wrote {out} and {json_path}", err=True)
     return summary, result

@@ -12,11 +12,13 @@ Shapes: B observations per call (ProfileConfig.batch), N RGB frames, H x W image
 from __future__ import annotations
 
 import time
+from datetime import datetime, timezone
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+import navcmpo
 from navcmpo.artifacts import write_h5, write_json
 from navcmpo.errors import NavcmpoError
 
@@ -158,7 +160,8 @@ def profile_policies(entries: list[ProfileEntry], *, repeats: int, warmup: int, 
     for item in items:
         item["ratio_to_first"] = float(item["median_ms"] / first) if first > 0 else None
     device_name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
-    doc = {"schema": PROFILE_KIND, "schema_version": 1, "device": device, "device_name": device_name,
+    doc = {"schema": PROFILE_KIND, "schema_version": 1, "producer": f"navcmpo {navcmpo.__version__}",
+           "created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "device": device, "device_name": device_name,
            "threads": int(torch.get_num_threads()), "repeats": int(repeats), "warmup": int(warmup),
            "batch": int(batch), "policies": items}
     return doc, raws

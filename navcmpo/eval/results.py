@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from navcmpo.artifacts import open_h5, read_attrs, write_h5, write_json
+import navcmpo
+from navcmpo.artifacts import open_h5, read_attrs, recipe_id, write_h5, write_json
 from navcmpo.errors import ArtifactError
 from navcmpo.eval.metrics import summarize_families
 
@@ -79,12 +80,22 @@ def read_results(path: str | Path) -> tuple[list[dict], dict]:
     return records, attrs
 
 
-def build_summary(records: list[dict], meta: dict) -> dict:
-    """The summary document (schema navcmpo.eval_summary v1); meta as for write_results, plus `settings`."""
+def build_summary(records: list[dict], meta: dict, config: dict | None = None, parents: list[dict] | None = None) -> dict:
+    """The summary document (schema navcmpo.eval_summary v1); meta as for write_results, plus `settings`.
+
+    With `config`, the lineage keys id (that of the results file), producer and parents are added;
+    no creation time, so two runs of the same evaluation give the same document (latency aside).
+    """
     per, avg = summarize_families(records, meta["families"])
+    lineage = {}
+    if config is not None:
+        parents = list(parents or [])
+        lineage = {"id": recipe_id(EVAL_KIND, config, parents), "producer": f"navcmpo {navcmpo.__version__}",
+                   "state": "complete", "parents": parents}
     return {
         "schema": SUMMARY_KIND,
         "schema_version": 1,
+        **lineage,
         "policy": meta["policy"],
         "method": meta.get("method"),
         "robot": meta["robot"],

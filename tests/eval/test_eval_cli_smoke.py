@@ -44,6 +44,7 @@ def test_eval_expert_writes_both_files_and_prints_the_table(tmp_path):
     assert summary["families"]["cluttered-easy"]["sr"] == 1.0 and summary["method"] is None
     records, attrs = read_results(out)
     assert len(records) == 2 and attrs["policy"] == "expert"
+    assert summary["id"] == attrs["id"] and summary["producer"] == attrs["producer"]  # the summary names its results file
     assert len(list((tmp_path / "maps").glob("episode_*.png"))) == 2
 
 
