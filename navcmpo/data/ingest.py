@@ -284,8 +284,8 @@ def _v01_episode(traj: Path):
 
         def frames():
             for t in range(len(poses)):
-                rgb = _try(read_image, traj / "rgb" / f"{t}.jpg")
-                depth = _try(read_image, traj / "depth" / f"{t}.png", depth=True)
+                rgb = try_read(read_image, traj / "rgb" / f"{t}.jpg")
+                depth = try_read(read_image, traj / "depth" / f"{t}.png", depth=True)
                 yield t, rgb, depth
 
         return SourceEpisode(str(traj), poses, K, ext, frames)
@@ -293,14 +293,14 @@ def _v01_episode(traj: Path):
     return load
 
 
-def _try(fn, *args, **kwargs):
+def try_read(fn, *args, **kwargs):
     try:
         return fn(*args, **kwargs)
     except Damaged as err:
         return err
 
 
-def _cloud_file(folder: Path, stem: str) -> Path:
+def cloud_file(folder: Path, stem: str) -> Path:
     for suffix in (".ply", ".pcd"):
         if (folder / f"{stem}{suffix}").is_file():
             return folder / f"{stem}{suffix}"
@@ -311,7 +311,7 @@ def read_navdp_v01(src: Path) -> list[SourceScene]:
     """One scene per trajectory directory (a directory with data.json)."""
     scenes = []
     for traj in sorted(p.parent for p in src.rglob("data.json")):
-        cloud = _cloud_file(traj, "path")
+        cloud = cloud_file(traj, "path")
         scenes.append(SourceScene(str(traj), lambda c=cloud: read_points(c, obstacle_colour=True), [_v01_episode(traj)]))
     return scenes
 

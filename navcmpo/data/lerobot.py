@@ -31,12 +31,12 @@ from navcmpo.data.ingest import (
     Damaged,
     SourceEpisode,
     SourceScene,
-    _cloud_file,
-    _try,
     as_matrices,
+    cloud_file,
     intrinsics_matrix,
     read_image,
     read_points,
+    try_read,
 )
 from navcmpo.errors import NavcmpoError
 
@@ -105,7 +105,7 @@ def _image_source(scene: Path, key: str, episode: int, table: dict, depth: bool)
     folder = scene / "images" / key / f"episode_{episode:06d}"
     if folder.is_dir():
         files = sorted((p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")), key=lambda p: _number(p.stem))
-        return (_try(read_image, p, depth=depth) for p in files)
+        return (try_read(read_image, p, depth=depth) for p in files)
     if key in table:
         return (_struct_image(cell, scene, depth) for cell in table[key])
     return Damaged(scene, f"no video, image folder or column for {key} of episode {episode}")
@@ -122,7 +122,7 @@ def _struct_image(cell, scene: Path, depth: bool):
             return Damaged(scene / str(cell.get("path", "?")), f"unreadable embedded image ({exc})")
         return arr.astype(np.uint16) if depth else arr
     if isinstance(cell, dict) and cell.get("path"):
-        return _try(read_image, scene / cell["path"], depth=depth)
+        return try_read(read_image, scene / cell["path"], depth=depth)
     return Damaged(scene, "an image cell has neither bytes nor path")
 
 
@@ -169,7 +169,7 @@ def read_navdp_lerobot(src: Path) -> list[SourceScene]:
     for scene in roots:
         keys = camera_keys(scene)
         parquets = sorted(scene.glob("data/chunk-*/*.parquet"))
-        cloud = _cloud_file(scene / "meta", "pointcloud")
+        cloud = cloud_file(scene / "meta", "pointcloud")
         episodes = [_episode_loader(scene, p, keys) for p in parquets]
         scenes.append(SourceScene(str(scene), lambda c=cloud: read_points(c, obstacle_colour=False), episodes))
     return scenes
