@@ -95,7 +95,8 @@ def _plot_maps(plot: Path, result, others: list[Path], cfg) -> None:
     runs = {result.meta["method"] or result.meta["policy"]: result.records}
     for path in others:
         records, attrs = read_results(path)
-        runs[attrs.get("method") or attrs["policy"]] = records
+        label = attrs.get("method") or attrs["policy"]
+        runs[label if label not in runs else f"{label} ({path.stem})"] = records
     written = plot_results_maps(plot, runs, result.env_config, result.meta["robot"])
     typer.echo(f"wrote {len(written)} episode maps to {plot}", err=True)
 
