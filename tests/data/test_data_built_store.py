@@ -16,6 +16,7 @@ from navcmpo.sim.robots import get_robot
 def built_copy(tiny_store, tmp_path):
     path = tmp_path / "built.zarr"
     shutil.copytree(tiny_store, path)  # the session fixture is shared: label a copy
+    shutil.rmtree(path / "labels", ignore_errors=True)  # in case another test labelled the shared store
     return path
 
 
