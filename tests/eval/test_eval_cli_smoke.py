@@ -36,8 +36,11 @@ def test_eval_expert_writes_both_files_and_prints_the_table(tmp_path):
     from navcmpo.eval.results import read_results
 
     out = tmp_path / "r.h5"
+    result = runner.invoke(app, ["eval", "--policy", "straight", "--preset", "tiny", "--episodes", "2",
+                                 "--out", str(tmp_path / "straight.h5")])
+    assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["eval", "--policy", "expert", "--preset", "tiny", "--episodes", "2", "--out", str(out),
-                                 "--plot", str(tmp_path / "maps")])
+                                 "--plot", str(tmp_path / "maps"), "--plot-with", str(tmp_path / "straight.h5")])
     assert result.exit_code == 0, result.output
     assert "Average SR / SPL" in result.output and "expert" in result.output
     summary = read_json(tmp_path / "r.json", "navcmpo.eval_summary")

@@ -41,3 +41,12 @@ def test_plots_write_pngs(tmp_path):
     assert png.stat().st_size > 1000
     # cell (0,0) centred at the origin, rows along y
     assert grid_extent((40, 60), (0.0, 0.0), 0.05) == pytest.approx((-0.025, 2.975, -0.025, 1.975))
+
+
+def test_maps_overlay_runs_of_the_same_episodes(tmp_path, tiny_cfg):
+    from navcmpo.eval.plots import _matching
+
+    a = {"family": "home", "start": np.array([1.0, 2.0, 0.0]), "goal": np.array([3.0, 4.0]), "index": 0}
+    b = {**a, "index": 7}
+    other = {**a, "goal": np.array([3.0, 4.5])}
+    assert _matching([other, b], a) is b and _matching([other], a) is None
