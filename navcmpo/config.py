@@ -85,9 +85,6 @@ class LabelConfig(Section):
     )
     robot_radius: float | None = Field(None, gt=0, description="None = the radius of the store's robot")
     later_goal_prob: float = Field(0.5, ge=0, le=1, description="loader: chance of a goal at a later frame")
-    history_pad: Literal["zeros", "repeat"] = Field(
-        "zeros", description="loader: history slots before an episode's start are zeros (NavDP) or its first frame (as NavEnv)"
-    )
     chunk_frames: int = Field(256, ge=1, description="frames labelled per task (and per zarr chunk)")
     workers: int = Field(1, ge=1)
 
