@@ -3,8 +3,7 @@
 An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmentations):
 - `rgb` (N,H,W,3) uint8, oldest -> newest, frames f - stride*(N-1) ... f with
   stride = cfg.sim.history_stride recorded frames; history slots before the
-  episode's first frame are zeros (NavDP's padding), or with
-  cfg.labels.history_pad = "repeat" copies of that first frame (as NavEnv pads).
+  episode's first frame are zeros (NavDP's padding; NavEnv pads the same way).
 - `depth` (H,W) float32 metres of frame f; NaN/inf and values outside
   [sim.depth_min, sim.depth_max] become 0 (invalid), their count is `depth_invalid`.
 - `goal` (2,) float32 in the robot frame of f: the episode goal, or with
@@ -110,9 +109,7 @@ class NavDataset(torch.utils.data.Dataset):
         starts, ends = episode_bounds(episode)
         n_hist, stride = self.cfg.sim.rgb_history, self.cfg.sim.history_stride
         hist = self.index[:, None] + stride * np.arange(-(n_hist - 1), 1)[None, :]
-        first = starts[self.index, None]
-        pad = first if self.cfg.labels.history_pad == "repeat" else -1
-        self.history = np.where(hist >= first, hist, pad)
+        self.history = np.where(hist >= starts[self.index, None], hist, -1)
         # Distance along the whole frame sequence, monotone, so one searchsorted serves all episodes.
         step = np.linalg.norm(np.diff(self.poses[:, :2], axis=0), axis=1)
         step[np.diff(episode) != 0] = 0.0

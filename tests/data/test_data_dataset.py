@@ -53,9 +53,6 @@ def test_history_is_zero_padded_and_depth_sanitised(make_store, tiny_cfg):
     assert int(ds[1]["depth_invalid"]) == 1 and float(ds[1]["depth"][0, 1]) == 0.0  # inf
     first = ds.history[np.flatnonzero(ds.index == 30)[0]]  # first frame of episode 1 never reads episode 0
     assert np.all(first[:-1] == -1) and first[-1] == 30
-    cfg = cfg.model_copy(update={"labels": cfg.labels.model_copy(update={"history_pad": "repeat"})})
-    item = NavDataset(path, cfg)[2]
-    np.testing.assert_array_equal(item["rgb"][0].numpy(), rgb[0])  # NavEnv's padding: the first frame again
 
 
 def test_later_goals_come_from_the_same_episode(make_store, tiny_cfg):
