@@ -90,8 +90,10 @@ def ingest_command(
         f"in {time.perf_counter() - t0:.1f} s; skipped {summary['skipped_frames']} frames and "
         f"{summary['skipped_episodes']} episodes; {summary['depth_out_of_range']} depth pixels out of range set to 0"
     )
-    for line in summary["damaged"]:
+    for line in summary["damaged"][:20]:
         typer.echo(f"  damaged: {line}")
+    if len(summary["damaged"]) > 20:
+        typer.echo(f"  ... and {len(summary['damaged']) - 20} more damaged inputs")
 
 
 @app.command("label")
