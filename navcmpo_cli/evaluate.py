@@ -62,6 +62,11 @@ def eval_command(
     if out is None:
         raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")
     plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta}
+    from navcmpo.eval.agents import is_checkpoint_spec
+
+    given = [f"--{k}" for k, v in plan.items() if v is not None]
+    if given and not is_checkpoint_spec(policy):
+        typer.echo(f"note: {', '.join(given)} ignored: `{policy}` is not a learned policy", err=True)
     if sweep:
         return _eval_sweep(cfg, policy, sweep, plan, out, json_path, plot, overwrite)
     from navcmpo.eval.results import table_rows
