@@ -214,3 +214,29 @@ def test_pcd_cloud_reads_with_open3d_or_names_the_extra(tmp_path):
             read_points(path, obstacle_colour=False)
         return
     np.testing.assert_allclose(read_points(path, obstacle_colour=False), OBSTACLES, atol=1e-6)
+
+
+def test_lerobot_images_embedded_in_parquet(tmp_path, tiny_cfg):
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    def png(img):
+        buf = io.BytesIO()
+        Image.fromarray(img).save(buf, format="PNG")
+        return {"bytes": buf.getvalue(), "path": None}
+
+    scene = tmp_path / "src/scene_b"
+    write_parquet(scene / "data/chunk-000/episode_000000.parquet", 0, base_poses())
+    table = pq.read_table(scene / "data/chunk-000/episode_000000.parquet")
+    order = table.column("frame_index").to_pylist()
+    table = table.append_column("observation.images.rgb", pa.array([png(np.full((*HW, 3), 10 * t, np.uint8)) for t in order]))
+    table = table.append_column("observation.images.depth", pa.array([png(raw_depth(t)) for t in order]))
+    pq.write_table(table, scene / "data/chunk-000/episode_000000.parquet")
+    (scene / "meta").mkdir()
+    write_cloud(scene / "meta/pointcloud.ply", colour_path_points=False)
+    summary = ingest_dataset(tmp_path / "src", tmp_path / "e.zarr", "navdp-lerobot", tiny_cfg)
+    root = check_store(tmp_path / "e.zarr", base_poses(), summary)
+    np.testing.assert_allclose(root["frames/depth"][:, 5, 5], 1.0 + 0.1 * np.arange(T), atol=1e-6)
+    np.testing.assert_array_equal(root["frames/rgb"][:, 0, 0, 0], 10 * np.arange(T))
