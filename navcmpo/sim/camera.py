@@ -23,14 +23,22 @@ FLOOR_TILE = 4.0  # metres; each floor tile carries the whole texture
 TEXTURE_PX = 64
 
 
+TEXTURE_KINDS = ("floor", "wall", "grain", "checker")
+
+
 def _texture(seed: int, kind: str) -> np.ndarray:
-    """(T, T, 3) uint8 texture: blotchy noise for the floor, stripes with noise for walls."""
-    rng = np.random.default_rng([seed, 0 if kind == "floor" else 1])
+    """(T, T, 3) uint8 grey texture (tinted by each body's colour): blotches, stripes, grain or checker."""
+    rng = np.random.default_rng([seed, TEXTURE_KINDS.index(kind)])
     coarse = rng.uniform(0.55, 1.0, (8, 8, 1))
     img = np.kron(coarse, np.ones((TEXTURE_PX // 8, TEXTURE_PX // 8, 1)))
     img = img * rng.uniform(0.85, 1.0, (TEXTURE_PX, TEXTURE_PX, 1))
+    cells = np.arange(TEXTURE_PX) // 8 % 2
     if kind == "wall":
-        img *= 0.8 + 0.2 * (np.arange(TEXTURE_PX) // 8 % 2)[None, :, None]
+        img *= 0.8 + 0.2 * cells[None, :, None]
+    elif kind == "grain":
+        img = 0.75 + 0.25 * np.sin(np.arange(TEXTURE_PX) * rng.uniform(0.3, 0.9))[:, None, None] * img
+    elif kind == "checker":
+        img *= 0.7 + 0.3 * (cells[:, None] ^ cells[None, :])[:, :, None]
     return np.clip(np.repeat(img, 3, axis=2) * 255, 0, 255).astype(np.uint8)
 
 
@@ -67,8 +75,8 @@ class Renderer:
     def set_scene(self, spec: SceneSpec) -> None:
         p, cid = self.p, self.client
         p.resetSimulation(physicsClientId=cid)
-        floor_tex = self._load_texture(spec.texture_seed, "floor")
-        wall_tex = self._load_texture(spec.texture_seed, "wall")
+        tex = {kind: self._load_texture(spec.texture_seed, kind) for kind in TEXTURE_KINDS}
+        choice = np.random.default_rng([spec.texture_seed, 99]).integers(0, 3, len(spec.obstacles))
         xmin, ymin, xmax, ymax = spec.bounds
         half = FLOOR_TILE / 2
         tile = p.createVisualShape(p.GEOM_BOX, halfExtents=[half, half, 0.01], rgbaColor=[*spec.floor_color, 1],
@@ -76,8 +84,8 @@ class Renderer:
         for x in np.arange(xmin, xmax, FLOOR_TILE):
             for y in np.arange(ymin, ymax, FLOOR_TILE):
                 body = self._add_body(tile, x + half, y + half, -0.01)
-                p.changeVisualShape(body, -1, textureUniqueId=floor_tex, physicsClientId=cid)
-        for ob in spec.obstacles:
+                p.changeVisualShape(body, -1, textureUniqueId=tex["floor"], physicsClientId=cid)
+        for ob, pick in zip(spec.obstacles, choice):
             rgba = [*ob["color"], 1.0]
             if ob["kind"] == "cylinder":
                 vis = p.createVisualShape(p.GEOM_CYLINDER, radius=ob["radius"], length=ob["height"], rgbaColor=rgba,
@@ -88,8 +96,10 @@ class Renderer:
                 vis = p.createVisualShape(p.GEOM_BOX, halfExtents=ext, rgbaColor=rgba, physicsClientId=cid)
                 yaw = ob["yaw"]
             body = self._add_body(vis, ob["center"][0], ob["center"][1], ob["height"] / 2, yaw)
-            if ob["role"] == "wall":
-                p.changeVisualShape(body, -1, textureUniqueId=wall_tex, physicsClientId=cid)
+            # Walls get the striped texture; other obstacles one of three, or plain colour (pick 0).
+            kind = "wall" if ob["role"] == "wall" else (None, "grain", "checker")[pick]
+            if kind is not None:
+                p.changeVisualShape(body, -1, textureUniqueId=tex[kind], physicsClientId=cid)
         self.spec = spec
 
     def render(self, pose, robot: Embodiment, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
