@@ -23,7 +23,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from navcmpo.data.augment import augment_trajectories
 from navcmpo.frames import wrap_angle
+
+__all__ = ["augment_trajectories", "critic_from_unsafe", "critic_scores", "label_store", "obstacle_tree", "opp_labels",
+           "unsafe_fraction"]
 
 _PAIR_BUDGET = 2_000_000  # (pose, point) pairs held at once by opp_labels
 
@@ -159,7 +163,6 @@ def _expert_at(f: int) -> np.ndarray:
 
 def _augment_scene(expert, poses, tree, rng) -> np.ndarray:
     """(n,W,3) expert trajectories of frames of one scene -> (n,A,W,3)."""
-    from navcmpo.data.augment import augment_trajectories
     from navcmpo.frames import world_to_robot
 
     c = _CTX
