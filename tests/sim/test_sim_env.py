@@ -94,3 +94,15 @@ def test_history_stride_and_zero_padding():
         want = [newest[i] if i >= 0 else np.zeros_like(newest[0]) for i in (step + 1 - 4, step + 1 - 2, step + 1)]
         np.testing.assert_array_equal(obs["rgb"], np.stack(want))
     env.close()
+
+
+def test_async_vector_env(tiny_cfg):
+    venv = gym.vector.AsyncVectorEnv([lambda s=s: NavEnv(tiny_cfg, family="home", scene_seed=s) for s in range(2)])
+    try:
+        obs, _ = venv.reset(seed=0)
+        for _ in range(3):
+            obs, reward, term, trunc, info = venv.step(venv.action_space.sample())
+        assert obs["depth"].shape == (2, tiny_cfg.sim.image_height, tiny_cfg.sim.image_width)
+        assert np.isfinite(reward).all() and info["collisions"].shape == (2,)
+    finally:
+        venv.close()
