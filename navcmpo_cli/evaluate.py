@@ -43,6 +43,7 @@ def eval_command(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Directory for PNG figures (episode maps, sweep curves)."),
     plot_with: Optional[list[Path]] = typer.Option(None, "--plot-with", help="Other results files of the same episodes to overlay on the maps (repeatable)."),
     sweep: Optional[str] = typer.Option(None, "--sweep", help="steps=1,2,5,10 (with and without CGTR) or eta=0,0.2,0.4."),
+    table_with: Optional[list[Path]] = typer.Option(None, "--table-with", help="Other summary JSONs to add as rows of the printed table (repeatable)."),
     preset: Optional[str] = PresetOpt,
     config: Optional[Path] = ConfigOpt,
     sets: Optional[list[str]] = SetOpt,
@@ -69,10 +70,12 @@ def eval_command(
         typer.echo(f"note: {', '.join(given)} ignored: `{policy}` is not a learned policy", err=True)
     if sweep:
         return _eval_sweep(cfg, policy, sweep, plan, out, json_path, plot, overwrite)
+    from navcmpo.artifacts import read_json
     from navcmpo.eval.results import table_rows
 
+    others = [read_json(path, "navcmpo.eval_summary") for path in table_with or []]
     summary, result = _eval_one(cfg, policy, plan, out, json_path, overwrite)
-    header, rows = table_rows([summary])
+    header, rows = table_rows([*others, summary])
     echo_table(rows, header)
     if plot is not None:
         _plot_maps(plot, result, plot_with or [], cfg)

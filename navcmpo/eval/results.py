@@ -115,15 +115,18 @@ def _pct(x: float) -> str:
 
 
 def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
-    """Header and rows like the paper's main table: SR / SPL (%) per family, average, latency (ms)."""
-    families = list(summaries[0]["families"]) if summaries else []
+    """Header and rows like the paper's main table: SR / SPL (%) per family, average, latency (ms).
+
+    Columns are the union of the summaries' families ("-" where a summary has none).
+    """
+    families = list(dict.fromkeys(f for s in summaries for f in s["families"]))
     header = ["Method", *[f"{f} SR / SPL" for f in families], "Average SR / SPL", "Inference (ms)"]
     rows = []
     for s in summaries:
         cells = [s.get("label") or s["method"] or s["policy"]]
         for f in families:
-            fam = s["families"][f]
-            cells.append(f"{_pct(fam['sr'])} / {_pct(fam['spl'])}" if fam["episodes"] else "-")
+            fam = s["families"].get(f)
+            cells.append(f"{_pct(fam['sr'])} / {_pct(fam['spl'])}" if fam and fam["episodes"] else "-")
         avg = s["average"]
         cells.append(f"{_pct(avg['sr'])} / {_pct(avg['spl'])}")
         cells.append("-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}")

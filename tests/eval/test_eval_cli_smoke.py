@@ -40,8 +40,11 @@ def test_eval_expert_writes_both_files_and_prints_the_table(tmp_path):
                                  "--out", str(tmp_path / "straight.h5")])
     assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["eval", "--policy", "expert", "--preset", "tiny", "--episodes", "2", "--out", str(out),
-                                 "--plot", str(tmp_path / "maps"), "--plot-with", str(tmp_path / "straight.h5")])
+                                 "--plot", str(tmp_path / "maps"), "--plot-with", str(tmp_path / "straight.h5"),
+                                 "--table-with", str(tmp_path / "straight.json")])
     assert result.exit_code == 0, result.output
+    rows = [line.split()[0] for line in result.output.splitlines() if line.startswith(("straight ", "expert "))]
+    assert rows == ["straight", "expert"]  # the other run's row first, as in the paper's table
     assert "Average SR / SPL" in result.output and "expert" in result.output
     summary = read_json(tmp_path / "r.json", "navcmpo.eval_summary")
     assert summary["families"]["cluttered-easy"]["sr"] == 1.0 and summary["method"] is None
