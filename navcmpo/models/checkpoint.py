@@ -88,13 +88,40 @@ def _migrate(state: dict, fmt: int, where: Path) -> dict:
     return state
 
 
+# sections that define the network: a key this version does not know there is an error, not dropped
+_MODEL_SECTIONS = ("model", "generator")
+
+
+def _known_config(stored: dict, where: Path) -> dict:
+    """The stored config without keys this version dropped from sections that do not shape the network.
+
+    A checkpoint stores the whole config; a later version removing, say, a
+    loader option must not make every old checkpoint unreadable.
+    """
+    from navcmpo.config import NavcmpoConfig
+
+    current = NavcmpoConfig().to_dict()
+    out = {}
+    for section, value in stored.items():
+        if section not in current:
+            continue
+        if isinstance(value, dict) and isinstance(current[section], dict):
+            unknown = sorted(set(value) - set(current[section]))
+            if unknown and section in _MODEL_SECTIONS:
+                raise ArtifactError(f"{where}: its {section} config has keys this navcmpo does not know "
+                                    f"({', '.join(unknown)}); load it with the navcmpo version that trained it")
+            value = {k: v for k, v in value.items() if k in current[section]}
+        out[section] = value
+    return out
+
+
 def load_policy(directory, device: str | torch.device = "cpu"):
     """(policy in eval mode on `device`, its config) from a checkpoint directory."""
     from navcmpo.models.policy import build_policy
 
     directory = Path(directory)
     doc = read_checkpoint_meta(directory)
-    cfg = config_from_dict(doc["config"])
+    cfg = config_from_dict(_known_config(doc["config"], directory))
     # weights come from the checkpoint: do not read the original pretrained files again
     build_cfg = cfg.model_copy(deep=True)
     build_cfg.model.rgb_weights = None

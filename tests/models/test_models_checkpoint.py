@@ -45,6 +45,20 @@ def test_a_checkpoint_saved_earlier_still_loads_and_plans_the_same():
     np.testing.assert_allclose(res.scores, np.array(expected["scores"]), atol=1e-5)
 
 
+def test_config_keys_removed_later_do_not_break_loading(tmp_path):
+    torch.manual_seed(0)
+    cfg = load_config("tiny")
+    save_checkpoint(tmp_path / "c", build_policy(cfg, STATS), cfg, STATS)
+    doc = json.loads((tmp_path / "c" / "config.json").read_text())
+    doc["config"]["labels"]["an_old_loader_option"] = 1
+    (tmp_path / "c" / "config.json").write_text(json.dumps(doc))
+    assert load_policy(tmp_path / "c")[1].labels.num_aug == cfg.labels.num_aug
+    doc["config"]["model"]["an_unknown_layer_option"] = 1
+    (tmp_path / "c" / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(NavcmpoError, match="model config has keys this navcmpo does not know"):
+        load_policy(tmp_path / "c")
+
+
 def test_a_directory_without_a_model_is_a_clear_error(tmp_path):
     with pytest.raises(NavcmpoError, match="holds no model"):
         load_policy(tmp_path)
