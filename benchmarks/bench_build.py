@@ -3,9 +3,8 @@
     python benchmarks/bench_build.py [--preset default] [--memory-episodes 2]
 
 1. frames/s of the default preset with 1 worker and with 2 workers, run one
-   after the other in this process (same machine state), the speed-up, and the
-   CPU seconds each used (on a shared machine the wall-clock speed-up is capped
-   by what other processes leave; the CPU seconds show the parallel overhead).
+   after the other in this process (same machine state), and the speed-up; the
+   load average is printed too, since on a shared machine other processes cap it.
 2. peak resident memory of a build of 4 and of 16 scenes (1 worker), each in
    a fresh subprocess that reports its own ru_maxrss and tracemalloc peak:
    arrays are appended scene by scene, so the peak must not grow with scenes.
@@ -16,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -39,23 +37,16 @@ MEMORY_CHILD = textwrap.dedent("""
 """)
 
 
-def cpu_seconds() -> float:
-    """User + system CPU of this process and its reaped children."""
-    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
-
-
-def timed_build(preset: str, out: Path, workers: int) -> tuple[int, float, float]:
-    """Returns (frames, wall seconds, CPU seconds) of one build."""
+def timed_build(preset: str, out: Path, workers: int) -> tuple[int, float]:
+    """Returns (frames, wall seconds) of one build."""
     from navcmpo.artifacts import describe
     from navcmpo.config import load_config
     from navcmpo.data.build import build_dataset
 
     cfg = load_config(preset, overrides=[f"data.workers={workers}"])
-    t0, c0 = time.perf_counter(), cpu_seconds()
+    t0 = time.perf_counter()
     path = build_dataset(cfg, out, progress=False)
-    secs, cpu = time.perf_counter() - t0, cpu_seconds() - c0
-    return describe(path)["counts"]["frames"], secs, cpu
+    return describe(path)["counts"]["frames"], time.perf_counter() - t0
 
 
 def memory_run(preset: str, out: Path, scenes_per_family: int, episodes: int) -> dict:
@@ -74,11 +65,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-build-") as tmp:
         tmp = Path(tmp)
         print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-        n1, s1, c1 = timed_build(args.preset, tmp / "w1.zarr", 1)
-        print(f"build  workers=1: {n1} frames in {s1:.1f} s = {n1 / s1:.1f} frames/s, {c1:.1f} CPU s ({args.preset} preset)")
-        n2, s2, c2 = timed_build(args.preset, tmp / "w2.zarr", 2)
-        print(f"build  workers=2: {n2} frames in {s2:.1f} s = {n2 / s2:.1f} frames/s, {c2:.1f} CPU s; "
-              f"speed-up {s1 / s2:.2f}x (load average now {os.getloadavg()[0]:.2f})")
+        n1, s1 = timed_build(args.preset, tmp / "w1.zarr", 1)
+        print(f"build  workers=1: {n1} frames in {s1:.1f} s = {n1 / s1:.1f} frames/s ({args.preset} preset)")
+        n2, s2 = timed_build(args.preset, tmp / "w2.zarr", 2)
+        print(f"build  workers=2: {n2} frames in {s2:.1f} s = {n2 / s2:.1f} frames/s; speed-up {s1 / s2:.2f}x "
+              f"(load average now {os.getloadavg()[0]:.2f})")
         for per_family in (1, 4):
             m = memory_run(args.preset, tmp / f"mem{per_family}.zarr", per_family, args.memory_episodes)
             print(f"memory {4 * per_family:2d} scenes: {m['frames']} frames, peak RSS {m['rss_mib']:.0f} MiB, "

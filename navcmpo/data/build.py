@@ -144,7 +144,10 @@ def _ordered_results(cfg, tasks: list[SceneTask]):
         finally:
             builder.close()
         return
-    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited PyBullet or thread state
+    # A forkserver is a fresh interpreter (no inherited PyBullet client or zarr threads) that imports the
+    # simulator once; workers fork from it instead of each importing numpy/scipy/pybullet again.
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["navcmpo.data.build", "navcmpo.sim.env"])
     with ctx.Pool(min(cfg.data.workers, len(tasks)), _init_worker, (cfg.to_dict(),)) as pool:
         todo, pending = deque(tasks), deque()
         while todo or pending:
