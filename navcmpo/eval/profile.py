@@ -12,8 +12,8 @@ Shapes: B observations per call (ProfileConfig.batch), N RGB frames, H x W image
 from __future__ import annotations
 
 import time
-from datetime import datetime, timezone
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -54,18 +54,18 @@ RANDOM_STATS = {"delta_mean": [0.1, 0.0, 0.0], "delta_std": [0.02, 0.02, 0.05]}
 def build_entries(cfg, checkpoints: list[str], methods: list[str], plan: dict) -> list[ProfileEntry]:
     """Checkpoints (loaded) then random-weight models of `methods` built on cfg's preset."""
     from navcmpo.config import METHODS
+    from navcmpo.eval.agents import load_agent
 
-    entries = []
-    for path in checkpoints:
-        from navcmpo.eval.agents import load_agent
-
-        agent, ckpt_cfg = load_agent(path, cfg, plan)
-        entries.append(ProfileEntry(path, agent.policy, ckpt_cfg, dict(plan)))
-    for method in methods:
+    for method in methods:  # check all names before building anything
         if method not in METHODS:
             raise NavcmpoError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+    entries = []
+    for path in checkpoints:
+        agent, ckpt_cfg = load_agent(path, cfg, plan)
+        entries.append(ProfileEntry(path, agent.policy, ckpt_cfg, dict(plan)))
+    if methods:
         from navcmpo.models.policy import build_policy
-
+    for method in methods:
         mcfg = cfg.model_copy(update={"generator": cfg.generator.model_copy(update={"method": method})})
         entries.append(ProfileEntry(method, build_policy(mcfg, RANDOM_STATS), mcfg, dict(plan)))
     return entries
