@@ -47,8 +47,11 @@ def _label(store: Path, tmp: Path, preset: str, workers: int) -> Path:
     return copy
 
 
-def _loader(store: Path, preset: str, workers: int, batches: int, batch_size: int) -> None:
+def _loader(store: Path, preset: str, workers: int, batches: int, batch_size: int, threads: int | None = None) -> None:
     import torch
+
+    if threads is not None:  # collate's torch.stack contends with Zarr's threads on a busy machine
+        torch.set_num_threads(threads)
 
     from navcmpo.config import load_config
     from navcmpo.data.dataset import NavDataset
@@ -68,7 +71,8 @@ def _loader(store: Path, preset: str, workers: int, batches: int, batch_size: in
             batch = next(it)
         seen += len(batch["frame"])
     dt = time.perf_counter() - t0
-    print(f"loader workers={workers}: {seen} samples in {dt:.2f} s = {seen / dt:.0f} samples/s "
+    print(f"loader workers={workers} torch threads={torch.get_num_threads()}: {seen} samples in {dt:.2f} s = "
+          f"{seen / dt:.0f} samples/s "
           f"(batch {batch_size}, rgb {tuple(batch['rgb'].shape[1:])})")
 
 
@@ -87,8 +91,8 @@ def main() -> None:
         store = args.store or _build(tmp, args.preset)
         labelled = _label(store, tmp, args.preset, 1)
         _label(store, tmp, args.preset, 2)
-        for workers in (0, 2):
-            _loader(labelled, args.preset, workers, args.batches, args.batch_size)
+        for workers, threads in ((0, None), (2, None), (0, 1)):
+            _loader(labelled, args.preset, workers, args.batches, args.batch_size, threads)
 
 
 if __name__ == "__main__":
