@@ -97,7 +97,7 @@ class _Worker:
     """One process's env + agent; rebuilds the env after an episode raised."""
 
     def __init__(self, cfg, robot: str, policy: str, plan: dict, threads: int | None) -> None:
-        if threads:
+        if threads and is_checkpoint_spec(policy):  # expert/straight never import torch
             import torch
 
             torch.set_num_threads(threads)
