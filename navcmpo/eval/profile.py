@@ -2,7 +2,7 @@
 
 Each policy plans on the same synthetic observation (latency does not depend
 on the pixel values or the weights): `warmup` untimed calls, then `repeats`
-timed ones. The wall time of a call is measured around `policy.plan(...,
+timed rounds in which the policies take turns. The wall time of a call is measured around `policy.plan(...,
 profile=True)` (with a CUDA synchronise on a GPU); the breakdown is the median
 over repeats of `PlanResult.timings_ms`.
 
@@ -110,27 +110,38 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def time_policy(entry: ProfileEntry, obs: dict, repeats: int, warmup: int, device: str) -> dict:
-    """Run warm-up then timed plans: {"samples_ms" (R,), "timings" {key: (R,)}, "generate_steps" (R,T)}."""
+def _timed_plan(entry: ProfileEntry, obs: dict, device: str) -> tuple[float, dict]:
+    """(wall ms, timings_ms) of one planning step."""
+    kwargs = {k: v for k, v in entry.plan.items() if v is not None}
+    _sync(device)
+    t0 = time.perf_counter()
+    result = entry.policy.plan(obs, profile=True, **kwargs)
+    _sync(device)
+    return 1e3 * (time.perf_counter() - t0), result.timings_ms or {}
+
+
+def time_policies(entries: list[ProfileEntry], obs: list[dict], repeats: int, warmup: int, device: str) -> list[dict]:
+    """Warm-up, then `repeats` rounds that time every entry once, in turn.
+
+    Interleaving the policies spreads any change of machine load over all of
+    them, so the ratios hold even on a shared machine. Returns per entry
+    {"samples_ms" (R,), "timings" {key: (R,)}, "generate_steps" (R,T)}.
+    """
     import torch
 
-    kwargs = {k: v for k, v in entry.plan.items() if v is not None}
-    samples, parts, gen_steps = [], {k: [] for k in BREAKDOWN_KEYS}, []
+    raws = [{"samples_ms": [], "timings": {k: [] for k in BREAKDOWN_KEYS}, "generate_steps": []} for _ in entries]
     with torch.no_grad():
-        for i in range(warmup + repeats):
-            _sync(device)
-            t0 = time.perf_counter()
-            result = entry.policy.plan(obs, profile=True, **kwargs)
-            _sync(device)
-            wall = 1e3 * (time.perf_counter() - t0)
-            if i < warmup:
-                continue
-            samples.append(wall)
-            timings = result.timings_ms or {}
-            for key in BREAKDOWN_KEYS:
-                parts[key].append(float(timings.get(key, 0.0)))
-            gen_steps.append([float(t) for t in timings.get("generate_steps", [])])
-    return {"samples_ms": samples, "timings": parts, "generate_steps": gen_steps}
+        for entry, o in zip(entries, obs):
+            for _ in range(warmup):
+                _timed_plan(entry, o, device)
+        for _ in range(repeats):
+            for entry, o, raw in zip(entries, obs, raws):
+                wall, timings = _timed_plan(entry, o, device)
+                raw["samples_ms"].append(wall)
+                for key in BREAKDOWN_KEYS:
+                    raw["timings"][key].append(float(timings.get(key, 0.0)))
+                raw["generate_steps"].append([float(t) for t in timings.get("generate_steps", [])])
+    return raws
 
 
 def summarize_entry(entry: ProfileEntry, timed: dict) -> dict:
@@ -150,12 +161,10 @@ def profile_policies(entries: list[ProfileEntry], *, repeats: int, warmup: int, 
 
     if not entries:
         raise NavcmpoError("nothing to profile; pass --policy CKPT_DIR or --method M")
-    raws, items = [], []
     for entry in entries:
         entry.policy.to(device).eval()
-        timed = time_policy(entry, synthetic_observation(entry.cfg, batch), repeats, warmup, device)
-        raws.append(timed)
-        items.append(summarize_entry(entry, timed))
+    raws = time_policies(entries, [synthetic_observation(e.cfg, batch) for e in entries], repeats, warmup, device)
+    items = [summarize_entry(entry, raw) for entry, raw in zip(entries, raws)]
     first = items[0]["median_ms"]
     for item in items:
         item["ratio_to_first"] = float(item["median_ms"] / first) if first > 0 else None
