@@ -2,9 +2,9 @@
 
 Each policy plans on the same synthetic observation (latency does not depend
 on the pixel values or the weights): `warmup` untimed calls, then `repeats`
-timed rounds in which the policies take turns. The wall time of a call is measured around `policy.plan(...,
-profile=True)` (with a CUDA synchronise on a GPU); the breakdown is the median
-over repeats of `PlanResult.timings_ms`.
+timed rounds in which the policies take turns. The wall time of a call is
+measured around `policy.plan(..., profile=True)` (with a CUDA synchronise on a
+GPU); the breakdown is the median over repeats of `PlanResult.timings_ms`.
 
 Shapes: B observations per call (ProfileConfig.batch), N RGB frames, H x W images.
 """
