@@ -2,15 +2,17 @@
 
 One task per scene, in the order of cfg.data.families x cfg.data.num_scenes
 (scene index k). Each scene is built by one process (a PyBullet client per
-process); results are appended in scene order, so any worker count gives the
-same arrays. Seeds derive from (cfg.seed, family, scene number) only.
+process); episodes are appended in scene order as they finish (workers spool
+them to a temporary folder next to the store), so any worker count gives the
+same arrays and memory holds about one episode per process. Seeds derive from
+(cfg.seed, family, scene number) only.
 
 A recorded frame is one planning interval: the observation the policy would
 see (newest RGB, depth), the pose at that instant and the expert's planned
 trajectory from it. A fraction of episodes (cfg.data.recovery_fraction) starts
 off the expert path with a perturbed heading, so the expert must recover.
 
-Resume: after each scene its arrays are appended and the root attribute
+Resume: after each scene's last episode the root attribute
 `build_progress` records scenes/frames/episodes/trace counts; `--resume`
 truncates every array to those counts and continues with the next scene.
 Shapes: N frames, E episodes, M trace poses, W = 24 waypoints.
@@ -19,6 +21,8 @@ Shapes: N frames, E episodes, M trace poses, W = 24 waypoints.
 from __future__ import annotations
 
 import multiprocessing as mp
+import shutil
+import tempfile
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,25 +64,22 @@ class SceneBuilder:
             self.env.close()
             self.env = None
 
-    def build(self, task: SceneTask) -> dict:
+    def open(self, task: SceneTask) -> dict:
+        """Load the task's scene; returns what the store keeps of it (index, family, seed, spec JSON, points)."""
         from navcmpo.sim.env import NavEnv
 
-        cfg = self.cfg
         if self.env is None:
-            self.env = NavEnv(cfg, robot=cfg.data.robot, family=task.family, scene_seed=task.seed)
+            self.env = NavEnv(self.cfg, robot=self.cfg.data.robot, family=task.family, scene_seed=task.seed)
         self.env.load_scene(task.family, task.seed)
-        rng = np.random.default_rng([cfg.seed, FAMILY_CODES[task.family], task.number, 1])
-        episodes = [self._episode(task, rng) for _ in range(cfg.data.episodes_per_scene)]
-        out = {key: np.concatenate([e[key] for e in episodes]) for key in episodes[0] if key in _FRAME_KEYS + _TRACE_KEYS}
-        out["frame_episode"] = np.concatenate([np.full(len(e["rgb"]), j, np.int64) for j, e in enumerate(episodes)])
-        trace_start = np.cumsum([0] + [len(e["trace_pose"]) for e in episodes[:-1]])
-        out["trace_index"] = out["trace_index"] + trace_start[out["frame_episode"]]  # row within the scene's trace
-        out["trace_episode"] = np.concatenate([np.full(len(e["trace_pose"]), j, np.int64) for j, e in enumerate(episodes)])
-        for key in _EPISODE_KEYS:
-            out[key] = np.stack([e[key] for e in episodes])
         geom = self.env.geometry
-        out.update(points=geom.points, spec=geom.spec.to_json(), family=task.family, seed=task.seed, index=task.index)
-        return out
+        return {"index": task.index, "family": task.family, "seed": task.seed, "spec": geom.spec.to_json(),
+                "points": geom.points}
+
+    def episodes(self, task: SceneTask):
+        """Yield the scene's episodes one by one (call `open` first), so only one is held in memory."""
+        rng = np.random.default_rng([self.cfg.seed, FAMILY_CODES[task.family], task.number, 1])
+        for _ in range(self.cfg.data.episodes_per_scene):
+            yield self._episode(task, rng)
 
     def _episode(self, task: SceneTask, rng) -> dict:
         from navcmpo.sim.episodes import distance_range, perturb_start, sample_start_goal
@@ -96,7 +97,7 @@ class SceneBuilder:
             if moved is not None:
                 start, recovery = moved, True
         obs, info = env.reset(options={"start": start, "goal": goal})
-        rec = {k: [] for k in _FRAME_KEYS}
+        rec = {k: [] for k in _DTYPES}
         for _ in range(cfg.data.max_frames_per_episode):
             action = env.expert_action()
             for key, value in (("rgb", obs["rgb"][-1]), ("depth", obs["depth"]), ("pose", env.pose),
@@ -108,14 +109,11 @@ class SceneBuilder:
         out = {k: np.asarray(v, dtype=_DTYPES[k]) for k, v in rec.items()}
         out.update(trace_pose=env.path.astype(np.float32), start=start.astype(np.float32),
                    goal=goal.astype(np.float32), recovery=recovery, success=info["termination"] == "success",
-                   termination=TERMINATIONS[info["termination"]], geodesic=np.float32(info["geodesic_length"]),
-                   num_frames=len(out["rgb"]))
+                   termination=TERMINATIONS[info["termination"]], geodesic=np.float32(info["geodesic_length"]))
         return out
 
 
-_FRAME_KEYS = ["rgb", "depth", "pose", "expert", "time", "trace_index"]
-_TRACE_KEYS = ["trace_pose"]
-_EPISODE_KEYS = ["start", "goal", "recovery", "success", "termination", "geodesic", "num_frames"]
+# Per-frame arrays of an episode (trace_index: row of the episode's trace/pose at each frame).
 _DTYPES = {"rgb": np.uint8, "depth": np.float32, "pose": np.float32, "expert": np.float32, "time": np.float32,
            "trace_index": np.int64}
 
@@ -130,17 +128,36 @@ def _init_worker(cfg_dict: dict) -> None:
     _WORKER = SceneBuilder(config_from_dict(cfg_dict))
 
 
-def _build_in_worker(task: SceneTask) -> dict:
-    return _WORKER.build(task)
+def _spool_scene(task: SceneTask, spool: str) -> tuple[dict, list[str]]:
+    """Build a scene in a worker, saving each episode to `spool` as it finishes; returns (scene, episode files)."""
+    info = _WORKER.open(task)
+    files = []
+    for j, ep in enumerate(_WORKER.episodes(task)):
+        path = Path(spool) / f"scene{task.index}-ep{j}.npz"
+        np.savez(path, **ep)
+        files.append(str(path))
+    return info, files
 
 
-def _ordered_results(cfg, tasks: list[SceneTask]):
-    """Yield scene results in task order; at most 2 x workers scenes are in flight or waiting."""
+def _read_spooled(files: list[str]):
+    for name in files:
+        with np.load(name) as data:
+            ep = {key: data[key] for key in data.files}
+        Path(name).unlink()
+        yield ep
+
+
+def _scene_streams(cfg, tasks: list[SceneTask], spool: Path):
+    """Yield (scene, episode iterator) in task order.
+
+    With workers, each scene's episodes are spooled to disk by the worker and read back one at a time;
+    at most 2 x workers scenes are in flight, so memory holds one episode per process at most.
+    """
     if cfg.data.workers == 1 or len(tasks) <= 1:
         builder = SceneBuilder(cfg)
         try:
             for task in tasks:
-                yield builder.build(task)
+                yield builder.open(task), builder.episodes(task)
         finally:
             builder.close()
         return
@@ -152,8 +169,9 @@ def _ordered_results(cfg, tasks: list[SceneTask]):
         todo, pending = deque(tasks), deque()
         while todo or pending:
             while todo and len(pending) < 2 * cfg.data.workers:
-                pending.append(pool.apply_async(_build_in_worker, (todo.popleft(),)))
-            yield pending.popleft().get()
+                pending.append(pool.apply_async(_spool_scene, (todo.popleft(), str(spool))))
+            info, files = pending.popleft().get()
+            yield info, _read_spooled(files)
 
 
 # ---------------------------------------------------------------- the store
@@ -194,6 +212,8 @@ class EpisodeWriter:
 
     def _set_progress(self, scenes: int, frames: int, episodes: int, trace: int) -> None:
         self.scenes_done, self.frames, self.episodes, self.trace = scenes, frames, episodes, trace
+        self._written = {"frames": frames, "trace": trace}  # rows appended, including an unfinished scene
+        self._rows: list[dict] = []  # episode rows of the scene being written
         self.group.attrs["build_progress"] = {"scenes": scenes, "frames": frames, "episodes": episodes, "trace": trace}
 
     def _truncate(self, progress: dict) -> None:
@@ -209,27 +229,36 @@ class EpisodeWriter:
                 del scenes[key]
         self._set_progress(done, counts["frames"], counts["episodes"], counts["trace"])
 
-    def append_scene(self, r: dict) -> None:
-        g, n_ep = self.group, len(r["num_frames"])
-        starts = self.frames + np.concatenate([[0], np.cumsum(r["num_frames"])[:-1]])
+    def append_episode(self, ep: dict, scene_index: int) -> None:
+        """Append one episode's frames and trace now; its episode row waits for `finish_scene`."""
+        g, n = self.group, len(ep["rgb"])
+        episode = self.episodes + len(self._rows)
         values = {
-            "frames/rgb": r["rgb"], "frames/depth": r["depth"], "frames/pose": r["pose"],
-            "frames/episode": self.episodes + r["frame_episode"], "frames/expert": r["expert"], "frames/time": r["time"],
-            "frames/trace_index": self.trace + r["trace_index"],
-            "episodes/scene": np.full(n_ep, r["index"]), "episodes/goal": r["goal"], "episodes/start": r["start"],
-            "episodes/frame_start": starts, "episodes/num_frames": r["num_frames"], "episodes/success": r["success"],
-            "episodes/recovery": r["recovery"], "episodes/termination": r["termination"],
-            "episodes/geodesic": r["geodesic"],
-            "trace/pose": r["trace_pose"], "trace/episode": self.episodes + r["trace_episode"],
+            "frames/rgb": ep["rgb"], "frames/depth": ep["depth"], "frames/pose": ep["pose"],
+            "frames/episode": np.full(n, episode), "frames/expert": ep["expert"], "frames/time": ep["time"],
+            "frames/trace_index": self._written["trace"] + ep["trace_index"],
+            "trace/pose": ep["trace_pose"], "trace/episode": np.full(len(ep["trace_pose"]), episode),
         }
         for name, value in values.items():
             g[name].append(np.asarray(value, dtype=self.layout[name][1]), axis=0)
-        scene = g["scenes"].create_group(str(r["index"]))
-        scene.create_array("points", data=r["points"], chunks=(65536, 3))
-        scene.attrs.update(spec=r["spec"], family=r["family"], seed=int(r["seed"]))
-        # Progress is written last: a build killed before this line redoes the whole scene.
-        self._set_progress(self.scenes_done + 1, self.frames + len(r["rgb"]), self.episodes + n_ep,
-                           self.trace + len(r["trace_pose"]))
+        self._rows.append({"scene": scene_index, "goal": ep["goal"], "start": ep["start"],
+                           "frame_start": self._written["frames"], "num_frames": n, "success": ep["success"],
+                           "recovery": ep["recovery"], "termination": ep["termination"], "geodesic": ep["geodesic"]})
+        self._written["frames"] += n
+        self._written["trace"] += len(ep["trace_pose"])
+
+    def finish_scene(self, scene: dict) -> None:
+        """Append the scene's episode rows and its group, then record the progress (last, for --resume)."""
+        g = self.group
+        for key in self._rows[0]:
+            name = f"episodes/{key}"
+            g[name].append(np.asarray([r[key] for r in self._rows], dtype=self.layout[name][1]), axis=0)
+        group = g["scenes"].create_group(str(scene["index"]))
+        group.create_array("points", data=scene["points"], chunks=(65536, 3))
+        group.attrs.update(spec=str(scene["spec"]), family=str(scene["family"]), seed=int(scene["seed"]))
+        # A build killed before this line redoes the whole scene.
+        self._set_progress(self.scenes_done + 1, self._written["frames"], self.episodes + len(self._rows),
+                           self._written["trace"])
 
     def finish(self) -> None:
         self.group.attrs["counts"] = {"scenes": self.scenes_done, "frames": self.frames, "episodes": self.episodes}
@@ -246,13 +275,17 @@ def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, pr
     writer = EpisodeWriter(group, cfg, robot, resumed)
     tasks = scene_tasks(cfg)[writer.scenes_done:]
     bar = _progress_bar(len(tasks) + writer.scenes_done, writer.scenes_done, progress)
+    spool = Path(tempfile.mkdtemp(prefix=".navcmpo-build-", dir=Path(out).parent))
     try:
-        for result in _ordered_results(cfg, tasks):
-            writer.append_scene(result)
+        for scene, episodes in _scene_streams(cfg, tasks, spool):
+            for ep in episodes:
+                writer.append_episode(ep, scene["index"])
+            writer.finish_scene(scene)
             bar.set_postfix(frames=writer.frames, episodes=writer.episodes, refresh=False)
             bar.update(1)
     finally:
         bar.close()
+        shutil.rmtree(spool, ignore_errors=True)
     writer.finish()
     return commit_zarr(group, out)
 
