@@ -3,7 +3,7 @@
 One task per scene, in the order of cfg.data.families x cfg.data.num_scenes
 (scene index k). Each scene is built by one process (a PyBullet client per
 process); episodes are appended in scene order as they finish (workers spool
-them to a temporary folder next to the store), so any worker count gives the
+them to PATH.spool next to the store), so any worker count gives the
 same arrays and memory holds about one episode per process. Seeds derive from
 (cfg.seed, family, scene number) only.
 
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import shutil
-import tempfile
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -275,7 +274,9 @@ def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, pr
     writer = EpisodeWriter(group, cfg, robot, resumed)
     tasks = scene_tasks(cfg)[writer.scenes_done:]
     bar = _progress_bar(len(tasks) + writer.scenes_done, writer.scenes_done, progress)
-    spool = Path(tempfile.mkdtemp(prefix=".navcmpo-build-", dir=Path(out).parent))
+    spool = Path(out).with_name(Path(out).name + ".spool")  # a killed build's leftovers go on the next run
+    shutil.rmtree(spool, ignore_errors=True)
+    spool.mkdir()
     try:
         for scene, episodes in _scene_streams(cfg, tasks, spool):
             for ep in episodes:
