@@ -104,7 +104,7 @@ class ModelConfig(Section):
     depth_weights: str | None = Field(None, description="local DINOv2/Depth-Anything .pth for depth")
     freeze_rgb: bool = True
     encoder_width: int = Field(32, ge=4, description="channels of the compact CNN encoder")
-    compact_variant: Literal["cnn", "cnn_pool", "patch"] = Field("cnn", description="compact encoder stem (chosen by benchmarks/bench_train.py --encoders)")
+    compact_variant: Literal["cnn", "cnn_pool", "patch"] = Field("patch", description="compact encoder stem (chosen by benchmarks/bench_train.py --encoders)")
     d_model: int = Field(64, ge=8)
     n_heads: int = Field(4, ge=1)
     fusion_layers: int = Field(1, ge=1)

@@ -90,13 +90,16 @@ def _migrate(state: dict, fmt: int, where: Path) -> dict:
 
 # sections that define the network: a key this version does not know there is an error, not dropped
 _MODEL_SECTIONS = ("model", "generator")
+# network keys added after v1 checkpoints were written: the value that reproduces the older network
+_LEGACY_VALUES = {"model": {"compact_variant": "cnn"}}
 
 
 def _known_config(stored: dict, where: Path) -> dict:
-    """The stored config without keys this version dropped from sections that do not shape the network.
+    """The stored config read by this version: keys dropped since (outside the network sections)
+    are removed, network keys added since take the value that gives the old network.
 
     A checkpoint stores the whole config; a later version removing, say, a
-    loader option must not make every old checkpoint unreadable.
+    loader option, or changing a default, must not break old checkpoints.
     """
     from navcmpo.config import NavcmpoConfig
 
@@ -110,7 +113,7 @@ def _known_config(stored: dict, where: Path) -> dict:
             if unknown and section in _MODEL_SECTIONS:
                 raise ArtifactError(f"{where}: its {section} config has keys this navcmpo does not know "
                                     f"({', '.join(unknown)}); load it with the navcmpo version that trained it")
-            value = {k: v for k, v in value.items() if k in current[section]}
+            value = {**_LEGACY_VALUES.get(section, {}), **{k: v for k, v in value.items() if k in current[section]}}
         out[section] = value
     return out
 

@@ -1,13 +1,21 @@
 """Image encoders: images -> tokens.
 
-`compact` (CPU presets) is a small strided CNN whose H/8 x W/8 feature map
-becomes tokens. It was chosen by measurement (benchmarks/bench_train.py
---encoders, default preset: 64x64 images, history 4, batch 32, d_model 64,
-2 shared cores, forward + backward of the whole stage-1 loss, navcmp):
+`compact` (CPU presets) turns each image into an (H/8)(W/8) grid of tokens.
+Three stems were measured (benchmarks/bench_train.py --encoders --threads 1
+--data, default preset: 64x64, history 4, batch 32, d_model 64; one whole
+navcmp training step = forward, loss, backward, AdamW; shared 2-core machine;
+held-out losses after 150 iterations on a default-preset store of 32
+episodes, 3/4 of them for training):
 
-| variant  | tokens/frame | ms / step | final loss after 150 iters on the toy task |
-|----------|--------------|-----------|---------------------------------------------|
-| see ENCODER_BENCH below (filled from the benchmark run)                      |
+| variant  | tokens | CPU ms/step | held-out OPP | held-out critic |
+|----------|--------|-------------|--------------|-----------------|
+| cnn      | 320    | 302         | 0.80         | 2.02            |
+| cnn_pool | 80     | 284         | 0.82         | 2.00            |
+| patch    | 320    | 174         | 0.81         | 1.91            |
+
+The losses do not separate the stems at this budget, so the default is the
+cheapest: `patch`, one 8x8 strided projection (a ViT stem), 1.7x faster
+than the 3-conv CNN. `model.compact_variant` selects another.
 
 `dinov2` (the `paper` preset) is a DINOv2 ViT-S/14 built from a
 `transformers.Dinov2Config` (no hub access). Weights load from a local
@@ -31,7 +39,7 @@ from navcmpo.errors import NavcmpoError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 COMPACT_VARIANTS = ("cnn", "cnn_pool", "patch")
-COMPACT_DEFAULT = "cnn"
+COMPACT_DEFAULT = "patch"
 
 
 class CompactEncoder(nn.Module):

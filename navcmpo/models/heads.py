@@ -77,13 +77,15 @@ class ObservationEncoder(nn.Module):
 class GoalEmbedding(nn.Module):
     """Point goal (B, 2) robot frame -> token (B, 1, D) from (x, y, 1), coordinates clipped to +-10 m."""
 
+    LIMIT = 10.0
+
     def __init__(self, d: int):
         super().__init__()
         self.lin = nn.Linear(3, d)
 
-    @staticmethod
-    def clip(goal: torch.Tensor) -> torch.Tensor:
-        return goal.float().clamp(-10.0, 10.0)
+    @classmethod
+    def clip(cls, goal: torch.Tensor) -> torch.Tensor:
+        return goal.float().clamp(-cls.LIMIT, cls.LIMIT)
 
     def forward(self, goal: torch.Tensor) -> torch.Tensor:
         g = self.clip(goal)
@@ -133,7 +135,7 @@ class OPPHead(nn.Module):
 
 
 class AuxGoalHead(nn.Module):
-    """Goal token (B, 1, D) -> the clipped goal (B, 2): NavDP's auxiliary loss keeps position in the goal embedding."""
+    """Goal token (B, 1, D) -> the clipped goal / 10 m (B, 2): NavDP's auxiliary loss keeps position in the goal embedding."""
 
     def __init__(self, d: int):
         super().__init__()

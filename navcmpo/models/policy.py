@@ -110,7 +110,8 @@ class NavPolicy(nn.Module):
             total = total + s1.w_opp * opp
             terms["opp"] = opp.item()
         critic = self._critic_loss(x0, batch, cond)
-        aux = F.mse_loss(self.aux_head(cond.goal), GoalEmbedding.clip(batch["goal"]))
+        # the goal in units of the 10 m clip: metres squared would dominate the total loss and the grad clip
+        aux = F.mse_loss(self.aux_head(cond.goal), GoalEmbedding.clip(batch["goal"]) / GoalEmbedding.LIMIT)
         total = total + s1.w_critic * critic + s1.w_aux * aux
         terms.update(critic=critic.item(), aux=aux.item(), loss=total.item())
         return total, terms
