@@ -96,8 +96,10 @@ def test_partial_store_is_refused_and_resumable(tmp_path, tiny_cfg):
     other = dict(cfg, seed=123)
     with pytest.raises(ArtifactError, match="another config"):
         A.create_zarr(path, "navcmpo.episodes", other, resume=True)
-    g, resumed = A.create_zarr(path, "navcmpo.episodes", cfg, resume=True)
+    faster = {**cfg, "data": {**cfg["data"], "workers": 2}}  # execution settings may change on resume
+    g, resumed = A.create_zarr(path, "navcmpo.episodes", faster, resume=True)
     assert resumed and g["frames/rgb"].shape[0] == 5
+    assert A.recipe_id("navcmpo.episodes", faster, []) == A.recipe_id("navcmpo.episodes", cfg, [])
     A.commit_zarr(g, path)
     A.open_zarr(path, "navcmpo.episodes")
 

@@ -13,9 +13,19 @@ from navcmpo.artifacts.schemas import CURRENT_VERSIONS
 PARTIAL, COMPLETE = "partial", "complete"
 
 
+# Settings that change how fast an artifact is made, never what it holds.
+EXECUTION_KEYS = frozenset({"workers", "num_workers", "threads", "device"})
+
+
+def recipe_config(config: dict) -> dict:
+    """`config` without execution-only settings: what decides an artifact's content."""
+    return {k: recipe_config(v) if isinstance(v, dict) else v for k, v in config.items() if k not in EXECUTION_KEYS}
+
+
 def recipe_id(kind: str, config: dict, parents: list[dict]) -> str:
-    """A deterministic id: the same kind, config and inputs give the same id."""
-    blob = json.dumps({"kind": kind, "config": config, "parents": [p.get("id") for p in parents]}, sort_keys=True)
+    """A deterministic id: the same kind, recipe config and inputs give the same id."""
+    blob = json.dumps({"kind": kind, "config": recipe_config(config), "parents": [p.get("id") for p in parents]},
+                      sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -13,7 +13,7 @@ import os
 import shutil
 from pathlib import Path
 
-from navcmpo.artifacts.lineage import COMPLETE, PARTIAL, root_attrs
+from navcmpo.artifacts.lineage import COMPLETE, PARTIAL, recipe_config, root_attrs
 from navcmpo.artifacts.schemas import check_kind_version, validate_description
 from navcmpo.errors import ArtifactError
 
@@ -73,7 +73,7 @@ def create_zarr(
             group = zarr.open_group(str(tmp), mode="a")
             found = group.attrs.get("schema")
             check_kind_version(tmp, found, group.attrs.get("schema_version"), kind)
-            if group.attrs.get("config") != config:
+            if recipe_config(group.attrs.get("config") or {}) != recipe_config(config):
                 raise ArtifactError(
                     f"{tmp}: the partial store was made with another config; rerun with the same options "
                     "or pass --overwrite to start over"
