@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import typer
 
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -49,6 +50,8 @@ def stage1_command(
     from navcmpo.train.stage1 import train_stage1
 
     path = train_stage1(cfg, data, out, resume=resume, overwrite=overwrite, progress=True, device=device)
+    if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 reports
+        return
     typer.echo(f"wrote {path} ({cfg.generator.method}, {cfg.stage1.iters} iterations; metrics in {path / 'metrics.jsonl'})")
 
 

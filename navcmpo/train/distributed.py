@@ -88,6 +88,12 @@ def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
     return values
 
 
+def shutdown() -> None:
+    """Leave the process group this process joined in `init_distributed`."""
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
 def barrier() -> None:
     if current().world > 1:
         dist.barrier()

@@ -180,13 +180,22 @@ def _to(batch: dict, device: str) -> dict:
 def train_stage1(cfg, data, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True,
                  device: str | None = None) -> Path:
     """Train `cfg.generator.method` on a labelled episodes store; returns the checkpoint directory `out`."""
-    from navcmpo.data.dataset import NavDataset
-    from navcmpo.models.policy import build_policy
-
     data, out, device = Path(data), Path(out), _device(device)
+    started_group = dist_utils.current().world == 1
     info = dist_utils.init_distributed(device)
     if device == "cuda":
         device = f"cuda:{info.local_rank}"
+    try:
+        return _train(cfg, data, out, info, device, resume, overwrite, progress)
+    finally:
+        if started_group:
+            dist_utils.shutdown()
+
+
+def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrite: bool, progress: bool) -> Path:
+    from navcmpo.data.dataset import NavDataset
+    from navcmpo.models.policy import build_policy
+
     if not data.exists():
         raise NavcmpoError(f"{data} does not exist; give an episodes store built by `navcmpo data build`")
     if info.main:
@@ -208,8 +217,9 @@ def train_stage1(cfg, data, out, *, resume: bool = False, overwrite: bool = Fals
     run = _Run(cfg, policy, opt, sched, ema, stats, parents, out, info, start)
     order = BatchOrder(len(dataset), cfg.stage1.batch_size, cfg.seed, info.rank, info.world)
     loader = torch.utils.data.DataLoader(
-        _SeededBatches(dataset, cfg.seed, info.rank), batch_sampler=_Batches(order, start, cfg.stage1.iters), num_workers=cfg.stage1.num_workers,
-        generator=torch.Generator().manual_seed(cfg.seed + start), pin_memory=device.startswith("cuda"))
+        _SeededBatches(dataset, cfg.seed, info.rank), batch_sampler=_Batches(order, start, cfg.stage1.iters),
+        num_workers=cfg.stage1.num_workers, generator=torch.Generator().manual_seed(cfg.seed + start),
+        pin_memory=device.startswith("cuda"))
     run.loop(loader, device, progress)
     return out
 
