@@ -2,9 +2,55 @@
 
 from __future__ import annotations
 
-from navcmpo_cli.common import not_yet
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from navcmpo_cli.common import (
+    ConfigOpt,
+    DryRunOpt,
+    PresetOpt,
+    SetOpt,
+    dry_run_exit,
+    echo_table,
+    handle_errors,
+    resolve_config,
+)
 
 
-def quickstart_command() -> None:
-    """Build data, label it, train navcmp, evaluate it against expert and straight, all on the default preset."""
-    not_yet("quickstart", 2)
+@handle_errors
+def quickstart_command(
+    out: Path = typer.Option(Path("runs/quickstart"), "--out", help="Directory for every artifact of the chain."),
+    methods: str = typer.Option("navcmp", "--methods", help="Comma list of methods to train: navcmp, navdp, flownav, mp1."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    dry_run: bool = DryRunOpt,
+) -> None:
+    """Build data, label it, train navcmp, evaluate it against expert and straight, profile it; default preset.
+
+    Rerunning the same command resumes: finished steps are kept, an interrupted one continues.
+    """
+    from navcmpo.config import METHODS
+    from navcmpo.errors import NavcmpoError
+
+    names = tuple(m.strip() for m in methods.split(",") if m.strip())
+    bad = [m for m in names if m not in METHODS]
+    if bad or not names:
+        raise NavcmpoError(f"--methods {methods!r}: unknown {', '.join(bad) or 'empty list'}; valid: {', '.join(METHODS)}")
+    cfg = resolve_config(preset, config, sets)
+    dry_run_exit(cfg, dry_run)
+
+    from navcmpo.eval.results import table_rows
+    from navcmpo.quickstart import run_quickstart
+
+    report = run_quickstart(cfg, out, methods=names, log=lambda s: typer.echo(s, err=True))
+    header, rows = table_rows(report.summaries)
+    echo_table(rows, header)
+    if report.profile:
+        typer.echo("")
+        echo_table([[p["name"], p["steps"], p["candidates"], "on" if p["cgtr"] else "off", f"{p['median_ms']:.1f}",
+                     f"{p['ratio_to_first']:.2f}"] for p in report.profile["policies"]],
+                   ["policy", "steps", "K", "CGTR", "median ms", "ratio"])
+    typer.echo(f"artifacts in {out}", err=True)

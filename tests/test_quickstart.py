@@ -1,0 +1,24 @@
+"""The quickstart chain on the tiny preset, shrunk further: every step runs, a rerun keeps them all."""
+
+from typer.testing import CliRunner
+
+from navcmpo_cli.main import app
+
+FAST = ["--preset", "tiny", "--set", "stage1.iters=3", "--set", "stage1.ckpt_every=3", "--set", "eval.episodes=1",
+        "--set", "profile.repeats=1", "--set", "profile.warmup=0"]
+
+
+def test_quickstart_runs_and_resumes(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "qs"
+    result = runner.invoke(app, ["quickstart", "--out", str(out), *FAST])
+    assert result.exit_code == 0, result.output
+    for name in ["episodes.zarr/labels", "ckpt_navcmp/model.safetensors", "eval_navcmp.h5", "eval_expert.json",
+                 "eval_straight.json", "profile.json"]:
+        assert (out / name).exists(), name
+    assert "expert" in result.output and "straight" in result.output
+    again = runner.invoke(app, ["quickstart", "--out", str(out), *FAST])
+    assert again.exit_code == 0, again.output
+    assert again.output.count("kept") == 7
+    changed = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "seed=5"])
+    assert changed.exit_code == 2 and "another preset or data config" in changed.output
