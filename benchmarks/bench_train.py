@@ -1,7 +1,7 @@
 """Stage-1 training speed (issue 5). Prints, writes nothing.
 
-    nice python benchmarks/bench_train.py [--preset default] [--iters 10] [--threads 2]
-                                          [--encoders [--data LABELLED.zarr --train-iters 150]]
+    nice python benchmarks/bench_train.py [--preset default] [--iters 10] [--threads 2] [--breakdown]
+                                          [--encoders] [--data LABELLED.zarr --train-iters 150]
 
 Times `train_step` (forward, loss, backward, clip, AdamW) on random batches of
 the preset's shapes (navcmpo.models.synthetic), so the figure is the model's
@@ -94,6 +94,47 @@ def _short_training(data: str, preset: str, variant: str, iters: int) -> dict:
     return {"s_per_iter": elapsed / iters, **{k: statistics.mean(v) for k, v in terms.items()}}
 
 
+def _median_ms(fn, n: int) -> float:
+    fn()
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1000 * statistics.median(ts)
+
+
+def _breakdown(preset: str, method: str, iters: int, data: str | None) -> dict:
+    """ms of the parts of a training step (forward + backward each), and of loading one batch."""
+    import torch
+
+    cfg, policy, opt, sched, b = _setup(preset, method, [])
+    with torch.no_grad():
+        cond = policy.encode(b["rgb"], b["depth"], b["goal"])
+    x0 = policy.normalize(b["traj"])
+
+    def encode():
+        c = policy.encode(b["rgb"], b["depth"], b["goal"])
+        (c.memory.sum() + c.goal.sum()).backward()
+
+    def generator():
+        policy.generator.loss(x0, cond)[0].backward()
+
+    def critic():
+        policy._critic_loss(x0, b, cond).backward()
+
+    out = {"encoders+fusion": _median_ms(encode, iters), "generator loss": _median_ms(generator, iters),
+           "critic loss": _median_ms(critic, iters), "whole step": 1000 * _interleaved({0: (cfg, policy, opt, sched, b)}, iters)[0][0]}
+    if data:
+        from navcmpo.data.dataset import NavDataset
+
+        ds = NavDataset(data, cfg)
+        g = torch.Generator().manual_seed(0)
+        out["load a batch"] = _median_ms(
+            lambda: torch.utils.data.default_collate(ds.__getitems__(torch.randint(0, len(ds), (cfg.stage1.batch_size,), generator=g).tolist())), iters)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="default")
@@ -102,6 +143,7 @@ def main() -> None:
     ap.add_argument("--encoders", action="store_true", help="also time the compact encoder variants")
     ap.add_argument("--data", help="with --encoders: a labelled store; train each variant briefly, report held-out losses")
     ap.add_argument("--train-iters", type=int, default=150)
+    ap.add_argument("--breakdown", action="store_true", help="time the parts of a step for navcmp and flownav (+ loading with --data)")
     args = ap.parse_args()
     import torch
 
@@ -116,6 +158,10 @@ def main() -> None:
               f"({1000 * cpu[m]:7.1f} ms CPU/step)")
     print(f"  MeanFlow (navcmp) / flow matching (flownav) step time: {med['navcmp'] / med['flownav']:.2f} wall, "
           f"{cpu['navcmp'] / cpu['flownav']:.2f} CPU")
+    if args.breakdown:
+        for m in ("navcmp", "flownav"):
+            parts = _breakdown(args.preset, m, args.iters, args.data)
+            print(f"{m} step parts (ms, forward + backward): " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))
     if args.encoders:
         from navcmpo.models.encoders import COMPACT_VARIANTS
 

@@ -171,6 +171,7 @@ class Stage1Config(Section):
     ckpt_every: int = Field(500, ge=1)
     log_every: int = Field(10, ge=1)
     num_workers: int = Field(0, ge=0)
+    threads: int | None = Field(None, ge=1, description="torch intra-op threads; None = torch's default (on a busy machine 1 is often faster)")
     w_gen: float = 1.0
     w_opp: float = 0.5
     w_critic: float = 0.2

@@ -33,6 +33,8 @@ def stage1_command(
     sets: Optional[list[str]] = SetOpt,
     iters: Optional[int] = typer.Option(None, "--iters", help="Training iterations (stage1.iters)."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Batch size per process (stage1.batch_size)."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch intra-op threads (stage1.threads)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader worker processes (stage1.num_workers)."),
     no_opp: bool = typer.Option(False, "--no-opp", help="Train without the OPP loss (ablation)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint in --out."),
     overwrite: bool = OverwriteOpt,
@@ -44,7 +46,8 @@ def stage1_command(
     Under `torchrun --nproc_per_node N` the same command trains data-parallel (gloo on CPU, NCCL on GPU).
     """
     values = {"generator": {"method": method},
-              "stage1": {"iters": iters, "batch_size": batch_size, "opp": False if no_opp else None}}
+              "stage1": {"iters": iters, "batch_size": batch_size, "threads": threads, "num_workers": workers,
+                         "opp": False if no_opp else None}}
     cfg = resolve_config(preset, config, sets, values)
     dry_run_exit(cfg, dry_run)
     from navcmpo.train.stage1 import train_stage1

@@ -17,8 +17,11 @@ model:
   decoder_layers: 2
   ffn_mult: 4
 stage1:
-  iters: 2000
+  # measured 3.3 it/s with 1 thread + 1 loader worker on 2 shared cores: ~5 min
+  iters: 1000
   batch_size: 32
+  threads: 1
+  num_workers: 1
 plan:
   candidates: 16
 eval:

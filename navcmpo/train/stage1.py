@@ -205,6 +205,8 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
     dataset = NavDataset(data, cfg)
     stats = dict(dataset.stats)
 
+    if cfg.stage1.threads:
+        torch.set_num_threads(cfg.stage1.threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     policy = build_policy(cfg, stats).to(device)
