@@ -7,7 +7,8 @@
    process, and the speed-up; the two runs must give the same records.
 2. latency of one planning step of navcmp (5 MeanFlow steps + CGTR) against
    navdp (10 DDPM steps), random weights on the preset, all candidates in one
-   batch: median / p10 / p90, the breakdown and the ratio (the paper: 60 / 85 ms = 0.71).
+   batch, the two taking turns: median / p10 / p90, the breakdown and the ratio
+   (the paper: 60 / 85 ms = 0.71).
 """
 
 from __future__ import annotations
@@ -33,10 +34,13 @@ def same_records(a: list[dict], b: list[dict]) -> bool:
     return all(x["termination"] == y["termination"] and np.array_equal(x["path"], y["path"]) for x, y in zip(a, b))
 
 
-def latency(preset: str, repeats: int) -> dict:
+def latency(preset: str, repeats: int, threads: int) -> dict:
+    import torch
+
     from navcmpo.config import load_config
     from navcmpo.eval.profile import build_entries, profile_policies
 
+    torch.set_num_threads(threads)
     cfg = load_config(preset)
     entries = build_entries(cfg, [], ["navcmp", "navdp"], {})
     doc, _ = profile_policies(entries, repeats=repeats, warmup=cfg.profile.warmup, device="cpu")
@@ -49,6 +53,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4, help="episodes per family")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--policy", default="expert")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads for the latency part (1 is steadier on a shared machine)")
     args = ap.parse_args()
     r1, s1 = episodes_per_minute(args.preset, args.policy, args.episodes, 1)
     print(f"eval   workers=1: {len(r1)} episodes in {s1:.1f} s = {60 * len(r1) / s1:.0f} episodes/min "
@@ -56,7 +62,7 @@ def main() -> None:
     r2, s2 = episodes_per_minute(args.preset, args.policy, args.episodes, 2)
     print(f"eval   workers=2: {len(r2)} episodes in {s2:.1f} s = {60 * len(r2) / s2:.0f} episodes/min; "
           f"speed-up {s1 / s2:.2f}x; same records as 1 worker: {same_records(r1, r2)}")
-    doc = latency(args.preset, args.repeats)
+    doc = latency(args.preset, args.repeats, args.threads)
     print(f"profile on {doc['device']} ({doc['threads']} threads), {doc['repeats']} repeats after {doc['warmup']} warm-up:")
     for p in doc["policies"]:
         b = p["breakdown_ms"]
