@@ -29,7 +29,7 @@ def _progress(record: dict, done: int, total: int) -> None:
 @handle_errors
 def eval_command(
     policy: str = typer.Option(..., "--policy", help="A checkpoint directory, `expert` (privileged planner) or `straight`."),
-    scene: Optional[str] = typer.Option(None, "--scene", help="cluttered-easy, cluttered-hard, home, commercial or all (default: the config's eval.families)."),
+    scene: Optional[str] = typer.Option(None, "--scene", help="cluttered-easy, cluttered-hard, home, commercial, a comma list of them, or all (default: the config's eval.families)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per family."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the episode sets and the policy noise."),
     robot: Optional[str] = typer.Option(None, "--robot", help="dingo or go2."),
@@ -56,7 +56,7 @@ def eval_command(
 
     if episodes is not None and episodes < 1:
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")
-    families = check_families([scene]) if scene else None
+    families = check_families(scene.split(",")) if scene else None
     cfg = resolve_config(preset, config, sets, {"eval": {"families": families, "episodes": episodes, "seed": seed,
                                                          "robot": robot, "workers": workers}})
     dry_run_exit(cfg, dry_run)

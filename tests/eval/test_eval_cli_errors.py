@@ -16,6 +16,7 @@ def _one_line_error(result, *fragments):
 
 @pytest.mark.parametrize("args, fragments", [
     (["--scene", "mars"], ["unknown scene family 'mars'", "home"]),
+    (["--scene", "home,mars"], ["unknown scene family 'mars'"]),
     (["--episodes", "0"], ["--episodes 0"]),
     (["--sweep", "gamma=1"], ["--sweep"]),
 ])
@@ -52,3 +53,5 @@ def test_dry_run_prints_the_eval_config():
     result = runner.invoke(app, ["eval", "--policy", "expert", "--preset", "tiny", "--episodes", "3", "--seed", "7", "--dry-run"])
     assert result.exit_code == 0, result.output
     assert "episodes: 3" in result.output and "seed: 7" in result.output
+    result = runner.invoke(app, ["eval", "--policy", "expert", "--scene", "home,commercial", "--dry-run"])
+    assert result.exit_code == 0 and "families:\n  - home\n  - commercial\n" in result.output, result.output
