@@ -105,10 +105,16 @@ class MeanFlow(Generator):
         t, r = self.sample_times(B, x0.device)
         z = (1 - t)[:, None, None] * x0 + t[:, None, None] * eps
         u, u_tgt, feats = self.target(z, r, t, eps - x0, cond)
-        err = (u - u_tgt).pow(2).flatten(1).sum(1)  # (B,) sum of squares per sample, as MeanFlow
+        # (B,) mean of squares per sample. MeanFlow's code sums over dimensions; the adaptive weight
+        # makes the loss scale-free either way, but the sum would shrink this term's gradient 72-fold
+        # next to the OPP / critic / aux losses that share the network.
+        err = (u - u_tgt).pow(2).flatten(1).mean(1)
         weight = 1.0 / (err.detach() + self.cfg.adaptive_c).pow(self.cfg.adaptive_p)
         loss = (weight * err).mean()
-        terms = {"gen_mse": err.detach().mean().item() / x0[0].numel()}
+        terms = {"gen_mse": err.detach().mean().item()}
+        same = r == t  # there u_tgt = v, a fixed target: the steadier learning curve of the two
+        if bool(same.any()):
+            terms["v_mse"] = err.detach()[same].mean().item()
         if self.dispersive:
             disp = dispersive_loss(feats, self.cfg.dispersive_tau)
             loss = loss + self.cfg.dispersive_weight * disp

@@ -53,7 +53,8 @@ class NavPolicy(nn.Module):
     def __init__(self, cfg, stats: dict):
         super().__init__()
         self.cfg = cfg
-        self.stats = {"delta_mean": _check_stats(stats)[0], "delta_std": _check_stats(stats)[1]}
+        mean, std = _check_stats(stats)
+        self.stats = {"delta_mean": mean, "delta_std": std}
         d, W = cfg.model.d_model, cfg.model.waypoints
         self.generator = make_generator(cfg.generator, self._velocity, W)
         self.obs_encoder = ObservationEncoder(cfg)
@@ -61,9 +62,9 @@ class NavPolicy(nn.Module):
         self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times)
         self.opp_head = OPPHead(d, cfg.labels.opp_sectors)
         self.aux_head = AuxGoalHead(d)
-        self.register_buffer("delta_mean", torch.tensor(self.stats["delta_mean"], dtype=torch.float32))
+        self.register_buffer("delta_mean", torch.tensor(mean, dtype=torch.float32))
         # a constant dimension (e.g. no turning in a tiny store) must not divide by zero
-        self.register_buffer("delta_std", torch.tensor(self.stats["delta_std"], dtype=torch.float32).clamp_min(1e-4))
+        self.register_buffer("delta_std", torch.tensor(std, dtype=torch.float32).clamp_min(1e-4))
         s1 = cfg.stage1
         self.use_opp = s1.opp if s1.opp is not None else cfg.generator.default_opp
 
@@ -159,8 +160,7 @@ class NavPolicy(nn.Module):
         timings: dict = {"generate_steps": []}
         clock = _Clock(dev, profile)
 
-        rgb, depth, goal = (torch.as_tensor(np.asarray(obs[k]) if not torch.is_tensor(obs[k]) else obs[k]).to(dev)
-                            for k in ("rgb", "depth", "goal"))
+        rgb, depth, goal = (torch.as_tensor(obs[k]).to(dev) for k in ("rgb", "depth", "goal"))
         cond = self.encode(rgb, depth, goal)
         timings["encode"] = clock.lap()
         B = rgb.shape[0]
