@@ -168,13 +168,31 @@ def run_specs(cfg, specs: list[EpisodeSpec], policy: str, plan: dict, robot: str
         finally:
             worker.close()
     else:
-        # spawn: a fresh interpreter per worker (no inherited torch threads or PyBullet clients).
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=((cfg, robot, policy, plan, 1),)) as pool:
-            for chunk in pool.imap_unordered(_run_chunk, _chunks(specs, workers)):
-                for r in chunk:
-                    done(r)
+        map_chunks(_run_chunk, _chunks(specs, workers), workers, (cfg, robot, policy, plan, 1), done)
     return sorted(records, key=lambda r: r["index"])
+
+
+def map_chunks(fn, chunks: list[list[EpisodeSpec]], workers: int, init_args: tuple, done) -> None:
+    """Run fn(chunk) -> records in `workers` spawned processes, calling done(record) as chunks finish.
+
+    A worker process that dies (a crash inside the simulator's C code, not an
+    exception) breaks the pool: its episodes and those still pending are
+    recorded as errors instead of hanging the run.
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn: a fresh interpreter per worker (no inherited torch threads or PyBullet clients).
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(init_args,)) as pool:
+        futures = {pool.submit(fn, chunk): chunk for chunk in chunks}
+        for future in as_completed(futures):
+            try:
+                records = future.result()
+            except Exception as exc:  # BrokenProcessPool: the process running this chunk, or another one, died
+                why = f"worker process died ({_reason(exc)}); a crash in this or a concurrent episode"
+                records = [_record(spec, {}, 0, [], None, "error", why) for spec in futures[future]]
+            for record in records:
+                done(record)
 
 
 def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,

@@ -107,3 +107,24 @@ def test_two_workers_give_the_same_records_as_one(tiny_cfg):
     for a, b in zip(one, two):
         assert a["termination"] == b["termination"] and a["spl"] == b["spl"]
         np.testing.assert_array_equal(a["path"], b["path"])
+
+
+def _crash_on_scene_7(chunk):
+    import os
+
+    from navcmpo.eval import benchmark
+
+    if chunk[0].scene == 7:
+        os._exit(3)  # what a segfault in the simulator looks like to the pool
+    return [benchmark._record(s, {}, 1, [1.0], None, "timeout", "") for s in chunk]
+
+
+def test_a_dead_worker_process_is_recorded_not_hung(tiny_cfg):
+    from navcmpo.eval.benchmark import map_chunks
+
+    specs = [EpisodeSpec(i, "cluttered-easy", 7 if i == 0 else 8, i, (1.0, 1.0, 0.0), (3.0, 1.0), 2.0, i) for i in range(3)]
+    records = []
+    map_chunks(_crash_on_scene_7, [[s] for s in specs], 2, (tiny_cfg, "dingo", "expert", {}, None), records.append)
+    by_index = {r["index"]: r for r in records}
+    assert sorted(by_index) == [0, 1, 2]  # every episode has a record, the run returned
+    assert by_index[0]["termination"] == "error" and "worker process died" in by_index[0]["reason"]
