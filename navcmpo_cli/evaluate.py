@@ -63,83 +63,34 @@ def eval_command(
     if out is None:
         raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")
     plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta}
+    from navcmpo.artifacts import read_json
     from navcmpo.eval.agents import is_checkpoint_spec
+    from navcmpo.eval.results import table_rows
 
     given = [f"--{k}" for k, v in plan.items() if v is not None]
     if given and not is_checkpoint_spec(policy):
         typer.echo(f"note: {', '.join(given)} ignored: `{policy}` is not a learned policy", err=True)
-    if sweep:
-        return _eval_sweep(cfg, policy, sweep, plan, out, json_path, plot, overwrite)
-    from navcmpo.artifacts import read_json
-    from navcmpo.eval.results import table_rows
-
     others = [read_json(path, "navcmpo.eval_summary") for path in table_with or []]
-    summary, result = _eval_one(cfg, policy, plan, out, json_path, overwrite)
+    if sweep:
+        from navcmpo.eval.sweep import run_sweep
+
+        res = run_sweep(cfg, policy, sweep, plan, out, json_path, plot, overwrite=overwrite, progress=_progress,
+                        on_point=lambda point, tag: typer.echo(f"sweep: {tag}", err=True))
+        header, rows = table_rows([*others, *res.summaries])
+        echo_table(rows, header)
+        typer.echo(f"wrote {len(res.outputs)} results files next to {out} and {res.plot}", err=True)
+        return
+    from navcmpo.eval.benchmark import evaluate
+
+    summary, result = evaluate(cfg, policy, plan, out, json_path, overwrite=overwrite, progress=_progress)
+    typer.echo(f"wrote {out} and {json_path or out.with_suffix('.json')}", err=True)
     header, rows = table_rows([*others, summary])
     echo_table(rows, header)
     if plot is not None:
-        _plot_maps(plot, result, plot_with or [], cfg)
+        from navcmpo.eval.plots import plot_run_maps
 
-
-def _eval_one(cfg, policy: str, plan: dict, out: Path, json_path: Optional[Path], overwrite: bool):
-    from navcmpo.eval.benchmark import run_benchmark
-    from navcmpo.eval.results import build_summary, ensure_new, write_results, write_summary
-
-    json_path = json_path or out.with_suffix(".json")
-    ensure_new([out, json_path], overwrite)
-    result = run_benchmark(cfg, policy, plan=plan, progress=_progress)
-    config = result.env_config.to_dict()
-    write_results(out, result.records, result.meta, config, result.parents, overwrite=overwrite)
-    summary = build_summary(result.records, result.meta, config, result.parents)
-    write_summary(json_path, summary, overwrite=overwrite)
-    typer.echo(f"wrote {out} and {json_path}", err=True)
-    return summary, result
-
-
-def _plot_maps(plot: Path, result, others: list[Path], cfg) -> None:
-    from navcmpo.eval.plots import plot_results_maps
-    from navcmpo.eval.results import read_results
-
-    runs = {result.meta["method"] or result.meta["policy"]: result.records}
-    for path in others:
-        records, attrs = read_results(path)
-        label = attrs.get("method") or attrs["policy"]
-        runs[label if label not in runs else f"{label} ({path.stem})"] = records
-    written = plot_results_maps(plot, runs, result.env_config, result.meta["robot"])
-    typer.echo(f"wrote {len(written)} episode maps to {plot}", err=True)
-
-
-def _eval_sweep(cfg, policy: str, text: str, plan: dict, out: Path, json_path, plot, overwrite: bool) -> None:
-    from navcmpo.errors import NavcmpoError
-    from navcmpo.eval.agents import is_checkpoint_spec
-    from navcmpo.eval.plots import plot_sweep
-    from navcmpo.eval.results import table_rows
-    from navcmpo.eval.sweep import parse_sweep, sweep_points, sweep_series, tagged_path
-
-    param, values = parse_sweep(text)
-    if not is_checkpoint_spec(policy):
-        raise NavcmpoError(f"--sweep {param} needs a checkpoint policy; {policy!r} has no {param}")
-    points = sweep_points(param, values, {k: v for k, v in plan.items() if k not in ("steps", "cgtr", "eta")})
-    summaries = []
-    for point in points:
-        tag = point.tag(param)
-        typer.echo(f"sweep {param}: {tag}", err=True)
-        summary, _ = _eval_one(cfg, policy, point.plan, tagged_path(out, tag),
-                               tagged_path(json_path, tag) if json_path else None, overwrite)
-        summary["label"] = f"{point.label} {param}={point.value:g}"
-        summaries.append(summary)
-    header, rows = table_rows(summaries)
-    echo_table(rows, header)
-    plot_dir = plot or out.parent
-    xs, series = sweep_series(param, points, summaries)
-    latency = None
-    if param == "eta":
-        series = {"SR": series["CGTR"], "SPL": sweep_series(param, points, summaries, "spl")[1]["CGTR"]}
-    else:
-        latency = sweep_series(param, points, summaries, "latency_ms")[1]
-    png = plot_sweep(plot_dir / f"sweep_{param}.png", xs, series, xlabel=param, ylabel="%" if param == "eta" else "SR (%)",
-                     title=f"{policy}: average over {', '.join(summaries[0]['families'])}", latency=latency)
-    typer.echo(f"wrote {png}", err=True)
+        written = plot_run_maps(plot, result, plot_with or [])
+        typer.echo(f"wrote {len(written)} episode maps to {plot}", err=True)
 
 
 @handle_errors
@@ -169,22 +120,10 @@ def profile_command(
     dry_run_exit(cfg, dry_run)
     if out is None:
         raise NavcmpoError("--out PROFILE.h5 is required")
-    if not policy and not method:
-        raise NavcmpoError("nothing to profile; pass --policy CKPT_DIR or --method M (repeatable)")
-    from navcmpo.eval.profile import build_entries, check_device, profile_policies, write_profile
-    from navcmpo.eval.results import ensure_new
+    from navcmpo.eval.profile import run_profile
 
-    json_path = json_path or out.with_suffix(".json")
-    ensure_new([out, json_path], overwrite)
-    dev = check_device(cfg.profile.device)
-    if cfg.profile.threads:
-        import torch
-
-        torch.set_num_threads(cfg.profile.threads)
-    entries = build_entries(cfg, policy or [], method or [], {"steps": steps, "candidates": candidates, "cgtr": cgtr})
-    doc, raws = profile_policies(entries, repeats=cfg.profile.repeats, warmup=cfg.profile.warmup, device=dev,
-                                 batch=cfg.profile.batch)
-    write_profile(out, doc, raws, cfg.to_dict(), json_path=json_path, overwrite=overwrite)
+    doc = run_profile(cfg, policy or [], method or [], {"steps": steps, "candidates": candidates, "cgtr": cgtr},
+                      out, json_path, overwrite=overwrite)
     typer.echo(f"device {doc['device']} ({doc['device_name']}), {doc['threads']} threads, {doc['repeats']} repeats", err=True)
     rows = [[p["name"], p["method"], p["steps"], p["candidates"], "on" if p["cgtr"] else "off", f"{p['median_ms']:.1f}",
              f"{p['p10_ms']:.1f}-{p['p90_ms']:.1f}", f"{p['breakdown_ms']['encode']:.1f}",
@@ -193,4 +132,4 @@ def profile_command(
             for p in doc["policies"]]
     echo_table(rows, ["policy", "method", "steps", "K", "CGTR", "median ms", "p10-p90", "encode", "generate",
                       "cgtr", "rank", "ratio"])
-    typer.echo(f"wrote {out} and {json_path}", err=True)
+    typer.echo(f"wrote {out} and {json_path or out.with_suffix('.json')}", err=True)

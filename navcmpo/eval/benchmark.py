@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,15 +162,22 @@ def run_specs(cfg, specs: list[EpisodeSpec], policy: str, plan: dict, robot: str
             progress(record, len(records), len(specs))
 
     if workers <= 1 or len(specs) <= 1:
-        worker = _Worker(cfg, robot, policy, plan, None)
+        worker = _Worker(cfg, robot, policy, plan, None)  # in-process: the caller's torch threads
         try:
             for spec in specs:
                 done(worker.run(spec))
         finally:
             worker.close()
     else:
-        map_chunks(_run_chunk, _chunks(specs, workers), workers, (cfg, robot, policy, plan, 1), done)
+        init = (cfg, robot, policy, plan, worker_threads(workers))
+        map_chunks(_run_chunk, _chunks(specs, workers), workers, init, done)
     return sorted(records, key=lambda r: r["index"])
+
+
+def worker_threads(workers: int) -> int:
+    """torch intra-op threads per worker process: the cores shared out (oversubscribed OpenMP threads
+    slow a planning step 10x or more on a busy machine)."""
+    return max(1, (os.cpu_count() or 1) // max(1, workers))
 
 
 def map_chunks(fn, chunks: list[list[EpisodeSpec]], workers: int, init_args: tuple, done) -> None:
@@ -210,13 +218,32 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     seed = ev.seed if seed is None else seed
     robot = robot or ev.robot
     plan = {k: v for k, v in (plan or {}).items() if v is not None}
+    workers = workers or ev.workers
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
     env_cfg = env_config(cfg, ckpt_cfg)
     specs = benchmark_episodes(env_cfg, families, seed, episodes, robot)
-    records = run_specs(env_cfg, specs, policy, plan, robot, workers or ev.workers, progress)
+    records = run_specs(env_cfg, specs, policy, plan, robot, workers, progress)
     meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed), "families": families,
-            "settings": settings(agent, ckpt_cfg, plan, episodes, ev.scenes_per_family)}
+            "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers)}
     return BenchmarkResult(records, meta, env_cfg, checkpoint_parents(policy))
+
+
+def evaluate(cfg, policy: str, plan: dict | None = None, out: str | Path = "eval.h5", json_path: str | Path | None = None,
+             *, overwrite: bool = False, progress=None) -> tuple[dict, BenchmarkResult]:
+    """run_benchmark with cfg.eval's families/episodes/seed/robot/workers, then write the results HDF5 and the
+    summary JSON (default: `out` with .json). Refuses existing outputs before running unless overwrite.
+    Returns (summary document, result)."""
+    from navcmpo.eval.results import build_summary, ensure_new, write_results, write_summary
+
+    out = Path(out)
+    json_path = Path(json_path) if json_path is not None else out.with_suffix(".json")
+    ensure_new([out, json_path], overwrite)
+    result = run_benchmark(cfg, policy, plan=plan, progress=progress)
+    config = result.env_config.to_dict()
+    write_results(out, result.records, result.meta, config, result.parents, overwrite=overwrite)
+    summary = build_summary(result.records, result.meta, config, result.parents)
+    write_summary(json_path, summary, overwrite=overwrite)
+    return summary, result
 
 
 def checkpoint_parents(policy: str) -> list[dict]:
@@ -237,10 +264,16 @@ def env_config(cfg, ckpt_cfg):
     return cfg.model_copy(update={"sim": sim})
 
 
-def settings(agent, ckpt_cfg, plan: dict, episodes: int, scenes: int) -> dict:
-    """The planner settings the run used (None where the agent has none)."""
-    out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes),
-           "steps": None, "candidates": None, "cgtr": None, "eta": None}
+def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int) -> dict:
+    """The planner settings the run used (None where the agent has none) and the torch threads per worker."""
+    out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
+           "steps": None, "candidates": None, "cgtr": None, "eta": None, "threads": None}
     if ckpt_cfg is not None:
         out.update(resolve_plan(ckpt_cfg, plan))
+        if workers > 1:
+            out["threads"] = worker_threads(workers)
+        else:
+            import torch
+
+            out["threads"] = int(torch.get_num_threads())
     return out

@@ -134,3 +134,15 @@ def _matching(records: list[dict], rec: dict) -> dict | None:
                 and np.allclose(r["goal"], rec["goal"], atol=1e-6)):
             return r
     return None
+
+
+def plot_run_maps(out_dir: str | Path, result, others: list[str | Path] = (), *, limit: int | None = None) -> list[Path]:
+    """Episode maps of a BenchmarkResult, overlaying the paths of other results files of the same episodes."""
+    from navcmpo.eval.results import read_results
+
+    runs = {result.meta["method"] or result.meta["policy"]: result.records}
+    for path in others:
+        records, attrs = read_results(path)
+        label = attrs.get("method") or attrs["policy"]
+        runs[label if label not in runs else f"{label} ({Path(path).stem})"] = records
+    return plot_results_maps(out_dir, runs, result.env_config, result.meta["robot"], limit=limit)

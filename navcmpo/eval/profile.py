@@ -195,3 +195,27 @@ def write_profile(out: str | Path, doc: dict, raws: list[dict], config: dict, *,
     if json_path is not None:
         write_json(json_path, doc, overwrite=overwrite)
     return Path(out)
+
+
+def run_profile(cfg, policies: list[str], methods: list[str], plan: dict | None = None, out: str | Path = "profile.h5",
+                json_path: str | Path | None = None, *, overwrite: bool = False) -> dict:
+    """Time checkpoints `policies` then random-weight models of `methods` (on cfg's preset) with cfg.profile's
+    repeats, warm-up, device, threads and batch; write the HDF5 and the JSON (default: `out` with .json).
+    Returns the profile document."""
+    from navcmpo.eval.results import ensure_new
+
+    if not policies and not methods:
+        raise NavcmpoError("nothing to profile; pass --policy CKPT_DIR or --method M (repeatable)")
+    out = Path(out)
+    json_path = Path(json_path) if json_path is not None else out.with_suffix(".json")
+    ensure_new([out, json_path], overwrite)
+    pc = cfg.profile
+    device = check_device(pc.device)
+    if pc.threads:
+        import torch
+
+        torch.set_num_threads(pc.threads)
+    entries = build_entries(cfg, policies, methods, {k: v for k, v in (plan or {}).items() if v is not None})
+    doc, raws = profile_policies(entries, repeats=pc.repeats, warmup=pc.warmup, device=device, batch=pc.batch)
+    write_profile(out, doc, raws, cfg.to_dict(), json_path=json_path, overwrite=overwrite)
+    return doc

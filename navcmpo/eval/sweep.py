@@ -7,7 +7,7 @@ Every setting is a full benchmark run on the same episode set.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from navcmpo.errors import NavcmpoError
@@ -65,3 +65,54 @@ def tagged_path(path: Path, tag: str) -> Path:
     """results.h5 + steps5_cgtr -> results_steps5_cgtr.h5"""
     path = Path(path)
     return path.with_name(f"{path.stem}_{tag}{path.suffix}")
+
+
+@dataclass
+class SweepResult:
+    param: str
+    points: list[SweepPoint]
+    summaries: list[dict]  # one per point, each with a "label" for the table
+    outputs: list[Path] = field(default_factory=list)  # results HDF5 per point
+    plot: Path | None = None
+
+
+def run_sweep(cfg, policy: str, sweep: str, plan: dict | None = None, out: str | Path = "sweep.h5",
+              json_path: str | Path | None = None, plot_dir: str | Path | None = None, *, overwrite: bool = False,
+              progress=None, on_point=None) -> SweepResult:
+    """Evaluate every point of `sweep` ('steps=1,2,5,10' or 'eta=0,0.2,...') and draw its figure.
+
+    Each point writes `out` and `json_path` tagged with the point (results_steps5_cgtr.h5, ...);
+    the figure goes to plot_dir (default: out's folder) as sweep_<param>.png.
+    `on_point(point, tag)` is called before each run (for progress lines).
+    """
+    from navcmpo.eval.agents import is_checkpoint_spec
+    from navcmpo.eval.benchmark import evaluate
+    from navcmpo.eval.plots import plot_sweep
+
+    param, values = parse_sweep(sweep)
+    if not is_checkpoint_spec(policy):
+        raise NavcmpoError(f"--sweep {param} needs a checkpoint policy; {policy!r} has no {param}")
+    base = {k: v for k, v in (plan or {}).items() if k not in ("steps", "cgtr", "eta")}
+    result = SweepResult(param, sweep_points(param, values, base), [])
+    out = Path(out)
+    for point in result.points:
+        tag = point.tag(param)
+        if on_point is not None:
+            on_point(point, tag)
+        target = tagged_path(out, tag)
+        summary, _ = evaluate(cfg, policy, point.plan, target, tagged_path(json_path, tag) if json_path else None,
+                              overwrite=overwrite, progress=progress)
+        summary["label"] = f"{point.label} {param}={point.value:g}"
+        result.summaries.append(summary)
+        result.outputs.append(target)
+    xs, series = sweep_series(param, result.points, result.summaries)
+    latency = None
+    if param == "eta":
+        series = {"SR": series["CGTR"], "SPL": sweep_series(param, result.points, result.summaries, "spl")[1]["CGTR"]}
+    else:
+        latency = sweep_series(param, result.points, result.summaries, "latency_ms")[1]
+    families = ", ".join(result.summaries[0]["families"])
+    result.plot = plot_sweep(Path(plot_dir or out.parent) / f"sweep_{param}.png", xs, series, xlabel=param,
+                             ylabel="%" if param == "eta" else "SR (%)", title=f"{policy}: average over {families}",
+                             latency=latency)
+    return result

@@ -65,6 +65,7 @@ def test_eval_checkpoint_twice_gives_the_same_summary(tmp_path, tiny_checkpoint)
         assert result.exit_code == 0, result.output
         docs.append(json.loads((tmp_path / f"{name}.json").read_text()))
     assert docs[0]["method"] == "navcmp" and docs[0]["settings"]["steps"] == 5 and docs[0]["settings"]["cgtr"] is True
+    assert docs[0]["settings"]["threads"] >= 1 and docs[0]["settings"]["workers"] == 1
     assert _non_timing(docs[0]) == _non_timing(docs[1])
     assert docs[0]["average"]["latency_ms"] > 0
     (ra,), _ = read_results(tmp_path / "a.h5")

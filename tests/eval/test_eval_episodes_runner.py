@@ -128,3 +128,12 @@ def test_a_dead_worker_process_is_recorded_not_hung(tiny_cfg):
     by_index = {r["index"]: r for r in records}
     assert sorted(by_index) == [0, 1, 2]  # every episode has a record, the run returned
     assert by_index[0]["termination"] == "error" and "worker process died" in by_index[0]["reason"]
+
+
+def test_worker_threads_share_the_cores():
+    import os
+
+    from navcmpo.eval.benchmark import worker_threads
+
+    cores = os.cpu_count() or 1
+    assert worker_threads(1) == cores and worker_threads(2) == max(1, cores // 2) and worker_threads(10 * cores) == 1
