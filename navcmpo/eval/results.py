@@ -40,6 +40,8 @@ def write_results(path: str | Path, records: list[dict], meta: dict, config: dic
 
     attrs = {"policy": meta["policy"], "method": meta.get("method") or "", "robot": meta["robot"],
              "seed": int(meta["seed"]), "families": ",".join(meta["families"])}
+    # run settings that are set (HDF5 attributes hold no None): steps, candidates, cgtr, eta, workers, threads
+    attrs.update({f"settings_{k}": v for k, v in (meta.get("settings") or {}).items() if v is not None})
     with write_h5(path, EVAL_KIND, config, parents, overwrite=overwrite, attrs=attrs) as f:
         ep = f.create_group("episodes")
         text = h5py.string_dtype()

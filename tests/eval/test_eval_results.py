@@ -37,7 +37,7 @@ def test_hdf5_and_summary_round_trip(tmp_path, tiny_cfg):
     h5 = write_results(tmp_path / "r.h5", recs, META, tiny_cfg.to_dict())
     back, attrs = read_results(h5)
     assert attrs["schema"] == "navcmpo.eval" and attrs["method"] is None and attrs["families"] == FAMS
-    assert attrs["seed"] == 3 and attrs["config"]["preset"] == "tiny"
+    assert attrs["seed"] == 3 and attrs["config"]["preset"] == "tiny" and attrs["settings_episodes_per_family"] == 3
     assert len(back) == len(recs)
     for a, b in zip(recs, back):
         assert a["family"] == b["family"] and a["termination"] == b["termination"] and a["reason"] == b["reason"]
