@@ -80,35 +80,27 @@ def _train(cfg, episodes: Path, ckpt: Path, log) -> None:
 
 def _evaluate(cfg, policy: str, name: str, out: Path, log, progress) -> dict:
     from navcmpo.artifacts import read_json
-    from navcmpo.eval.benchmark import run_benchmark
-    from navcmpo.eval.results import build_summary, write_results, write_summary
+    from navcmpo.eval.benchmark import evaluate
 
     h5, js = out / f"eval_{name}.h5", out / f"eval_{name}.json"
     if h5.exists() and js.exists():
         _say(log, f"[4/5] eval {name}: {js} exists, kept")
         return read_json(js, "navcmpo.eval_summary")
     _say(log, f"[4/5] eval {name} -> {h5}")
-    result = run_benchmark(cfg, policy, progress=progress)
-    write_results(h5, result.records, result.meta, result.env_config.to_dict(), result.parents, overwrite=True)
-    summary = build_summary(result.records, result.meta)
-    write_summary(js, summary, overwrite=True)
+    summary, _ = evaluate(cfg, policy, out=h5, json_path=js, overwrite=True, progress=progress)
     return summary
 
 
 def _profile(cfg, checkpoints: list[str], out: Path, log) -> dict:
     from navcmpo.artifacts import read_json
-    from navcmpo.eval.profile import build_entries, check_device, profile_policies, write_profile
+    from navcmpo.eval.profile import run_profile
 
     h5, js = out / "profile.h5", out / "profile.json"
     if h5.exists() and js.exists():
         _say(log, f"[5/5] profile: {js} exists, kept")
         return read_json(js, "navcmpo.profile")
     _say(log, f"[5/5] profile -> {h5}")
-    entries = build_entries(cfg, checkpoints, ["navdp"], {})
-    doc, raws = profile_policies(entries, repeats=cfg.profile.repeats, warmup=cfg.profile.warmup,
-                                 device=check_device(cfg.profile.device), batch=cfg.profile.batch)
-    write_profile(h5, doc, raws, cfg.to_dict(), json_path=js, overwrite=True)
-    return doc
+    return run_profile(cfg, checkpoints, ["navdp"], out=h5, json_path=js, overwrite=True)
 
 
 def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp",),
