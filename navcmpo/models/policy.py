@@ -160,7 +160,7 @@ class NavPolicy(nn.Module):
         timings: dict = {"generate_steps": []}
         clock = _Clock(dev, profile)
 
-        rgb, depth, goal = (torch.as_tensor(obs[k]).to(dev) for k in ("rgb", "depth", "goal"))
+        rgb, depth, goal = (_tensor(obs[k], dev) for k in ("rgb", "depth", "goal"))
         cond = self.encode(rgb, depth, goal)
         timings["encode"] = clock.lap()
         B = rgb.shape[0]
@@ -184,6 +184,14 @@ class NavPolicy(nn.Module):
         timings["rank"] = clock.lap()
         self.train(was_training)
         return PlanResult(best.cpu().numpy(), cands.cpu().numpy(), scores.cpu().numpy(), timings if profile else {})
+
+
+def _tensor(x, device) -> torch.Tensor:
+    """numpy (possibly read-only, e.g. from a simulator buffer) or torch -> a tensor on `device`."""
+    if torch.is_tensor(x):
+        return x.to(device)
+    x = np.asarray(x)
+    return torch.from_numpy(x if x.flags.writeable else x.copy()).to(device)
 
 
 class _Clock:
