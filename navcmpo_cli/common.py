@@ -7,7 +7,6 @@ module level, so `navcmpo --help` stays fast.
 from __future__ import annotations
 
 import functools
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -79,9 +78,3 @@ def echo_table(rows: list[list[str]], header: list[str]) -> None:
     typer.echo("  ".join("-" * w for w in widths))
     for r in rows:
         typer.echo("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
-
-
-def not_yet(command: str, issue: int) -> None:
-    """For commands whose implementation has not landed: say so, exit non-zero."""
-    typer.echo(f"error: `navcmpo {command}` is not implemented in this version yet (tracked in issue {issue})", err=True)
-    sys.exit(2)

@@ -8,8 +8,16 @@ from typing import Optional
 
 import typer
 
-from navcmpo_cli.common import handle_errors, not_yet
-from navcmpo_cli.common import ConfigOpt, DryRunOpt, OverwriteOpt, PresetOpt, SetOpt, dry_run_exit, resolve_config
+from navcmpo_cli.common import (
+    ConfigOpt,
+    DryRunOpt,
+    OverwriteOpt,
+    PresetOpt,
+    SetOpt,
+    dry_run_exit,
+    handle_errors,
+    resolve_config,
+)
 
 app = typer.Typer(help="Build, ingest, label and inspect navigation datasets.", no_args_is_help=True)
 

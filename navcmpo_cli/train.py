@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import typer
-
 import os
 from pathlib import Path
 from typing import Optional
+
+import typer
 
 from navcmpo_cli.common import (
     ConfigOpt,
