@@ -9,6 +9,8 @@ with the episode, so a policy agent plans on `obs` as it comes.
 
 from __future__ import annotations
 
+import abc
+
 import time
 from pathlib import Path
 
@@ -19,7 +21,7 @@ from navcmpo.errors import NavcmpoError
 REFERENCE_AGENTS = ("expert", "straight")
 
 
-class Agent:
+class Agent(abc.ABC):
     name = "agent"
     method: str | None = None
 
@@ -35,8 +37,9 @@ class Agent:
         self.last_ms = 1e3 * (time.perf_counter() - t0)
         return traj
 
+    @abc.abstractmethod
     def _plan(self, obs: dict, env) -> np.ndarray:
-        raise NotImplementedError
+        """The (24, 3) robot-frame trajectory for `obs`, defined by each agent."""
 
 
 class ExpertAgent(Agent):

@@ -19,6 +19,8 @@ they hold. x0 and z are normalised per-step deltas (B, W, 3).
 
 from __future__ import annotations
 
+import abc
+
 import math
 import time
 from typing import Callable
@@ -34,14 +36,15 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-class Generator:
+class Generator(abc.ABC):
     n_times = 1
 
     def __init__(self, net: Callable, gcfg, waypoints: int = 24):
         self.net, self.cfg, self.waypoints = net, gcfg, waypoints
 
+    @abc.abstractmethod
     def step(self, z: torch.Tensor, k: int, steps: int, cond, generator=None) -> torch.Tensor:
-        raise NotImplementedError
+        """One update of the chain, defined by each subclass."""
 
     def sample(self, cond, steps: int, return_chain: bool = False, noise: torch.Tensor | None = None,
                guide: Callable | None = None, generator: torch.Generator | None = None,

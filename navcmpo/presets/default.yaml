@@ -1,13 +1,16 @@
-# CPU quickstart: minutes on 2 cores.
+# CPU quickstart: about 11 minutes on 2 cores (README). With 32 episodes and 1000 iterations navcmp
+# reached 10% average SR (below `straight`, 15%); with 256 episodes and 2000 iterations 22.5%.
 sim:
   image_height: 64
   image_width: 64
   rgb_history: 4
 data:
-  num_scenes: 2
-  episodes_per_scene: 4
+  num_scenes: 8
+  episodes_per_scene: 8
+  workers: 2
 labels:
   num_aug: 4
+  workers: 2
 model:
   encoder: compact
   encoder_width: 32
@@ -17,8 +20,8 @@ model:
   decoder_layers: 2
   ffn_mult: 4
 stage1:
-  # measured 3.3 it/s with 1 thread + 1 loader worker on 2 shared cores: ~5 min
-  iters: 1000
+  # measured 3.3-4.7 it/s with 1 thread + 1 loader worker on 2 shared cores: ~8 min
+  iters: 2000
   batch_size: 32
   threads: 1
   num_workers: 1
@@ -27,3 +30,4 @@ plan:
 eval:
   episodes: 10
   scenes_per_family: 3
+  workers: 2
