@@ -159,11 +159,29 @@ def _print_description(desc: dict, indent: str = "") -> None:
         typer.echo(f"{indent}  parent {p.get('schema')} {p.get('id')} {p.get('path', '')}")
     for key, value in (desc.get("counts") or {}).items():
         typer.echo(f"{indent}  {key}: {value}")
-    arrays = desc.get("arrays") or {}
-    if arrays:
-        width = max(len(n) for n in arrays)
-        for name, a in arrays.items():
-            shape = "x".join(str(s) for s in a["shape"]) or "scalar"
-            typer.echo(f"{indent}  {name.ljust(width)}  {a['dtype']:>8}  {shape}")
+    rows = _array_rows(desc.get("arrays") or {})
+    if rows:
+        width = max(len(r[0]) for r in rows)
+        for name, dtype, shape in rows:
+            typer.echo(f"{indent}  {name.ljust(width)}  {dtype:>8}  {shape}")
     for sub in (desc.get("groups") or {}).values():
         _print_description(sub, indent + "  ")
+
+
+def _array_rows(arrays: dict) -> list[tuple[str, str, str]]:
+    """Sorted (name, dtype, shape) rows; numbered siblings (scenes/0/points, scenes/1/points, ...) as one row."""
+    import re
+
+    groups: dict[str, list[dict]] = {}
+    for name, a in sorted(arrays.items()):
+        groups.setdefault(re.sub(r"/\d+(/|$)", r"/*\1", name), []).append(a)
+    rows = []
+    for name, items in groups.items():
+        dtype = ",".join(sorted({a["dtype"] for a in items}))
+        if len(items) == 1:
+            rows.append((name, dtype, "x".join(str(s) for s in items[0]["shape"]) or "scalar"))
+            continue
+        dims = list(zip(*[a["shape"] for a in items])) if len({a["ndim"] for a in items}) == 1 else []
+        shape = "x".join(str(d[0]) if len(set(d)) == 1 else f"{min(d)}..{max(d)}" for d in dims) or "mixed"
+        rows.append((name, dtype, f"{len(items)} arrays, {shape}"))
+    return rows

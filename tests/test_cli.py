@@ -58,3 +58,12 @@ def test_info_refuses_bad_input(tmp_path, tiny_cfg, make):
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and str(path) in lines[0]
     assert "Traceback" not in result.output
+
+
+def test_info_folds_numbered_arrays():
+    from navcmpo_cli.data import _array_rows
+
+    arrays = {f"scenes/{k}/points": {"dtype": "float32", "ndim": 2, "shape": [10 * (k + 1), 3]} for k in range(3)}
+    arrays["frames/rgb"] = {"dtype": "uint8", "ndim": 4, "shape": [5, 8, 8, 3]}
+    assert _array_rows(arrays) == [("frames/rgb", "uint8", "5x8x8x3"),
+                                   ("scenes/*/points", "float32", "3 arrays, 10..30x3")]
