@@ -105,6 +105,7 @@ class ModelConfig(Section):
     freeze_rgb: bool = True
     encoder_width: int = Field(32, ge=4, description="channels of the compact CNN encoder")
     compact_variant: Literal["cnn", "cnn_pool", "patch"] = Field("patch", description="compact encoder stem (chosen by benchmarks/bench_train.py --encoders)")
+    critic_goal: bool = Field(True, description="the critic reads the goal token with h (its score has a goal term)")
     d_model: int = Field(64, ge=8)
     n_heads: int = Field(4, ge=1)
     fusion_layers: int = Field(1, ge=1)

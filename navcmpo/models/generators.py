@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from navcmpo.errors import NavcmpoError
 from navcmpo.models.layers import jvp_safe
 
 
@@ -179,6 +180,12 @@ class DDPM(Generator):
         eps_pred, _ = self.net(ab.sqrt() * x0 + (1 - ab).sqrt() * eps, self._time(k), cond)
         mse = (eps_pred - eps).pow(2).mean()
         return mse, {"gen_mse": mse.item()}
+
+    def sample(self, cond, steps: int, **kwargs):
+        if steps > self.n_train:
+            raise NavcmpoError(f"DDPM samples at most generator.ddpm_train_steps = {self.n_train} steps, "
+                               f"asked for {steps}; pass --steps {self.n_train} or fewer")
+        return super().sample(cond, steps, **kwargs)
 
     def timesteps(self, steps: int) -> list[int]:
         """Descending train timesteps used by `steps` sampling steps (all of them when steps = n_train)."""

@@ -93,8 +93,16 @@ class NavPolicy(nn.Module):
         """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2) -> Condition."""
         return Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal))
 
+    def critic_memory(self, cond: Condition) -> torch.Tensor:
+        """What the critic attends to: h and, unless an old checkpoint says otherwise, the goal token.
+
+        NavDP's critic sees h only, but NavCMPO's score has a goal-progress term, which a
+        goal-blind critic could only learn as an average over goals.
+        """
+        return torch.cat([cond.goal, cond.memory], 1) if self.cfg.model.critic_goal else cond.memory
+
     def critic(self, z: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """Normalised trajectories z (B, W, 3) with memory (B, Q, D) -> scores (B,)."""
+        """Normalised trajectories z (B, W, 3) with critic memory (B, M, D) -> scores (B,)."""
         return self.decoder.critic(z, memory)
 
     # ---- training --------------------------------------------------------
@@ -123,7 +131,7 @@ class NavPolicy(nn.Module):
         B = x0.shape[0]
         z = x0[:, None] if aug is None or aug.shape[1] == 0 else torch.cat([x0[:, None], self.normalize(aug.float())], 1)
         n = z.shape[1]
-        scores = self.critic(z.flatten(0, 1), cond.memory.repeat_interleave(n, 0)).view(B, n)
+        scores = self.critic(z.flatten(0, 1), self.critic_memory(cond).repeat_interleave(n, 0)).view(B, n)
         loss = F.mse_loss(scores[:, 0], batch["critic_expert"].float())
         if n > 1:
             loss = loss + F.mse_loss(scores[:, 1:], batch["critic_aug"].float())
@@ -165,11 +173,12 @@ class NavPolicy(nn.Module):
         timings["encode"] = clock.lap()
         B = rgb.shape[0]
         cond_k = cond.repeat(K)
+        critic_mem = self.critic_memory(cond_k)
         cgtr_ms = [0.0]
 
         def guide(z):
             t0 = clock.now()
-            out = self.cgtr(z, cond_k.memory, eta, delta)
+            out = self.cgtr(z, critic_mem, eta, delta)
             cgtr_ms[0] = clock.since(t0)
             return out
 
@@ -178,7 +187,7 @@ class NavPolicy(nn.Module):
         total = clock.lap()
         timings["cgtr"] = cgtr_ms[0]
         timings["generate"] = total - cgtr_ms[0]
-        scores = self.critic(z, cond_k.memory).view(B, K)
+        scores = self.critic(z, critic_mem).view(B, K)
         cands = self.denormalize(z).view(B, K, *z.shape[1:])
         best = cands[torch.arange(B, device=dev), scores.argmax(1)]
         timings["rank"] = clock.lap()

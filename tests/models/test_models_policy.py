@@ -67,9 +67,10 @@ def test_cgtr_raises_the_critic_score_on_average():
         cond = policy.encode(b["rgb"], b["depth"], b["goal"])
     z = torch.randn(8, 24, 3, generator=torch.Generator().manual_seed(4))
     with torch.no_grad():
-        before = policy.critic(z, cond.memory)
-        z2 = policy.cgtr(z, cond.memory, eta=0.4, delta=1.0)
-        after = policy.critic(z2, cond.memory)
+        mem = policy.critic_memory(cond)
+        before = policy.critic(z, mem)
+        z2 = policy.cgtr(z, mem, eta=0.4, delta=1.0)
+        after = policy.critic(z2, mem)
     step = (z2 - z).flatten(1).norm(dim=1)
     assert float(step.max()) <= 0.4 + 1e-5  # per-candidate L2 clip at delta, times eta
     assert float((after - before).mean()) > 0
@@ -103,3 +104,26 @@ def test_plan_is_reproducible_with_a_seed_and_waypoints_follow_the_stats():
     assert (a.candidates == c.candidates).all()
     x0 = policy.normalize(b["traj"])
     torch.testing.assert_close(policy.denormalize(x0), b["traj"], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("critic_goal", [True, False])
+def test_critic_sees_the_goal_unless_an_old_checkpoint_says_not(critic_goal):
+    policy, cfg = _policy("navcmp", f"model.critic_goal={str(critic_goal).lower()}")
+    policy.eval()
+    b = synthetic_batch(cfg, 1, seed=5)
+    z = torch.randn(1, 24, 3, generator=torch.Generator().manual_seed(6))
+    scores = []
+    with torch.no_grad():
+        for goal in ([3.0, 0.0], [0.0, -3.0]):
+            cond = policy.encode(b["rgb"], b["depth"], torch.tensor([goal]))
+            scores.append(float(policy.critic(z, policy.critic_memory(cond))))
+    assert (scores[0] != scores[1]) == critic_goal
+
+
+def test_ddpm_refuses_more_steps_than_it_was_trained_with():
+    from navcmpo.errors import NavcmpoError
+
+    policy, cfg = _policy("navdp")
+    b = synthetic_batch(cfg, 1)
+    with pytest.raises(NavcmpoError, match="at most generator.ddpm_train_steps = 10"):
+        policy.plan({k: b[k] for k in ("rgb", "depth", "goal")}, steps=20)
