@@ -10,7 +10,6 @@ with the episode, so a policy agent plans on `obs` as it comes.
 from __future__ import annotations
 
 import abc
-
 import time
 from pathlib import Path
 

@@ -20,7 +20,6 @@ they hold. x0 and z are normalised per-step deltas (B, W, 3).
 from __future__ import annotations
 
 import abc
-
 import math
 import time
 from typing import Callable

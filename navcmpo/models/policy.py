@@ -24,7 +24,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from navcmpo.models.generators import _sync, make_generator
-from navcmpo.models.heads import AuxGoalHead, Condition, GoalEmbedding, ObservationEncoder, OPPHead, TrajectoryDecoder
+from navcmpo.models.heads import (
+    AuxGoalHead,
+    Condition,
+    GoalEmbedding,
+    ObservationEncoder,
+    OPPHead,
+    TrajectoryDecoder,
+)
 
 
 @dataclass
