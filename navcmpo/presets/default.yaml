@@ -1,5 +1,5 @@
 # CPU quickstart: about 8 minutes on 2 cores (README). With 32 episodes and 1000 iterations navcmp
-# reached 10% average SR (below `straight`, 15%); with 256 episodes and 2000 iterations 22.5%.
+# reached 10% average SR (straight: 15%); with 256 episodes and 2000 iterations 17-22% (README).
 sim:
   image_height: 64
   image_width: 64
