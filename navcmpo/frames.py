@@ -5,7 +5,9 @@ forward, +y left, yaw counter-clockwise. A pose is (x, y, yaw) in the world.
 A trajectory is W waypoints (x, y, yaw) in the robot frame at the current
 pose, spaced `spacing` metres in arc length along the path (W=24, 0.1 m).
 
-Shapes: P points, W waypoints. Everything here is numpy and vectorised.
+Shapes: P points, W waypoints. Everything here is numpy and vectorised; a
+`pose` is (3,) or, for one pose per batch row, (N, 1, ..., 1, 3) broadcastable
+against the points' leading dimensions (see `per_row`).
 """
 
 from __future__ import annotations
@@ -18,31 +20,39 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+def per_row(poses: np.ndarray, ndim: int) -> np.ndarray:
+    """(N,3) poses -> (N, 1, ..., 1, 3), one pose per row of points with `ndim` dims (..., 2 or 3)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    return poses.reshape((len(poses),) + (1,) * (ndim - 2) + (3,))
+
+
 def world_to_robot(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(..., 2) world points -> robot frame of `pose` (x, y, yaw)."""
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    d = np.asarray(xy, dtype=np.float64)[..., :2] - np.asarray(pose[:2], dtype=np.float64)
+    pose = np.asarray(pose, dtype=np.float64)
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    d = np.asarray(xy, dtype=np.float64)[..., :2] - pose[..., :2]
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
 
 def robot_to_world(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(..., 2) robot-frame points of `pose` -> world frame."""
-    c, s = np.cos(pose[2]), np.sin(pose[2])
+    pose = np.asarray(pose, dtype=np.float64)
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
     p = np.asarray(xy, dtype=np.float64)[..., :2]
-    return np.stack([c * p[..., 0] - s * p[..., 1] + pose[0], s * p[..., 0] + c * p[..., 1] + pose[1]], axis=-1)
+    return np.stack([c * p[..., 0] - s * p[..., 1] + pose[..., 0], s * p[..., 0] + c * p[..., 1] + pose[..., 1]], axis=-1)
 
 
 def poses_to_robot(poses: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(..., 3) world poses -> (..., 3) poses in the robot frame of `pose`."""
     xy = world_to_robot(poses[..., :2], pose)
-    yaw = wrap_angle(poses[..., 2] - pose[2])
+    yaw = wrap_angle(poses[..., 2] - np.asarray(pose, dtype=np.float64)[..., 2])
     return np.concatenate([xy, yaw[..., None]], axis=-1)
 
 
 def poses_to_world(poses: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(..., 3) robot-frame poses of `pose` -> world poses."""
     xy = robot_to_world(poses[..., :2], pose)
-    yaw = wrap_angle(poses[..., 2] + pose[2])
+    yaw = wrap_angle(poses[..., 2] + np.asarray(pose, dtype=np.float64)[..., 2])
     return np.concatenate([xy, yaw[..., None]], axis=-1)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from navcmpo.data.augment import augment_trajectories
-from navcmpo.frames import wrap_angle
+from navcmpo.frames import per_row, poses_to_world
 
 __all__ = ["augment_trajectories", "critic_from_unsafe", "critic_scores", "label_store", "obstacle_tree", "opp_labels",
            "unsafe_fraction"]
@@ -98,13 +98,7 @@ def critic_scores(traj_world, tree, goal_xy, d_safe: float, lambda_c: float = 5.
 def to_world(traj: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """(N, ..., W, 3) robot-frame poses, one frame pose (N,3) each -> world (N, ..., W, 3)."""
     traj = np.asarray(traj, dtype=np.float64)
-    shape = (len(poses),) + (1,) * (traj.ndim - 2)
-    x, y, yaw = (np.asarray(poses, np.float64)[:, k].reshape(shape) for k in range(3))
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack(
-        [c * traj[..., 0] - s * traj[..., 1] + x, s * traj[..., 0] + c * traj[..., 1] + y, wrap_angle(traj[..., 2] + yaw)],
-        axis=-1,
-    )
+    return poses_to_world(traj, per_row(poses, traj.ndim))
 
 
 def episode_bounds(episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
