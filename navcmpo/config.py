@@ -70,6 +70,8 @@ class LabelConfig(Section):
     """`navcmpo data label`: OPP, trajectories, augmentation, critic scores."""
 
     num_aug: int = Field(4, ge=0, description="augmented trajectories per frame")
+    trajectory: Literal["plan", "trace"] = Field(
+        "plan", description="expert label: the planner's answer at the frame (frames/expert) or the driven trace")
     waypoints: int = 24
     spacing: float = 0.1
     opp_sectors: int = 12
@@ -114,6 +116,8 @@ class ModelConfig(Section):
     ffn_mult: int = Field(4, ge=1)
     dropout: float = Field(0.0, ge=0, lt=1)
     waypoints: int = 24
+    trajectory: Literal["scaled_xy", "pooled_deltas"] = Field(
+        "scaled_xy", description="what the generator models (navcmpo.models.trajectory); pooled_deltas = before v0.2")
 
 
 class GeneratorConfig(Section):
@@ -185,8 +189,20 @@ class PlanConfig(Section):
 
     candidates: int = Field(16, ge=1)
     cgtr: bool | None = Field(None, description="critic-guided refinement; None = the method's default (on for navcmp only)")
-    eta: float = Field(0.4, ge=0)
+    eta: float = Field(0.4, ge=0, description="CGTR step; with model.trajectory=scaled_xy eta*delta bounds the move in metres")
     delta: float = Field(1.0, gt=0)
+    fallback: float | None = Field(None, description="NavDP's rule: turn in place when the best critic score is below this (None = off)")
+
+
+class AggregateConfig(Section):
+    """`navcmpo data aggregate`: DAgger rounds (navcmpo.train.aggregate)."""
+
+    episodes: int = Field(64, ge=1, description="new episodes, spread over the store's scenes")
+    beta: float = Field(0.5, description="chance that a step executes the expert's plan instead of the policy's")
+    candidates: int | None = Field(None, ge=1, description="policy candidates per plan; None = the checkpoint's")
+    cgtr: bool | None = Field(None, description="CGTR while rolling out; None = the checkpoint's")
+    max_frames_per_episode: int = Field(240, ge=2)
+    workers: int = Field(1, ge=1)
 
 
 class EvalConfig(Section):
@@ -226,6 +242,7 @@ class NavcmpoConfig(Section):
     generator: GeneratorConfig = Field(default_factory=GeneratorConfig)
     stage1: Stage1Config = Field(default_factory=Stage1Config)
     plan: PlanConfig = Field(default_factory=PlanConfig)
+    aggregate: AggregateConfig = Field(default_factory=AggregateConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
     profile: ProfileConfig = Field(default_factory=ProfileConfig)
 

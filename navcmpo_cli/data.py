@@ -70,6 +70,42 @@ def build_command(
                f"in {secs:.1f} s ({rate})")
 
 
+@app.command("aggregate")
+@handle_errors
+def aggregate_command(
+    data: Path = typer.Option(..., "--data", "-d", help="The labelled episodes store the checkpoint was trained on."),
+    policy: Path = typer.Option(..., "--policy", help="The checkpoint directory that drives."),
+    out: Path = typer.Option(..., "--out", "-o", help="The new episodes store (a copy of --data plus the new episodes)."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", help="New episodes, spread over the store's scenes."),
+    beta: Optional[float] = typer.Option(None, "--beta", help="Chance per step of executing the expert's plan (0 = pure policy)."),
+    candidates: Optional[int] = typer.Option(None, "--candidates", help="Policy candidates per plan (default: the checkpoint's)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the new episodes and the policy noise."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes, one simulator and policy each."),
+    resume: bool = typer.Option(False, "--resume", help="Finish a partial store left by an interrupted run."),
+    no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    dry_run: bool = DryRunOpt,
+    overwrite: bool = OverwriteOpt,
+) -> None:
+    """DAgger: roll out a checkpoint in the store's scenes, label every visited state with the expert's plan."""
+    import time
+
+    values = {"seed": seed, "aggregate": {"episodes": episodes, "beta": beta, "candidates": candidates,
+                                          "workers": workers}}
+    cfg = resolve_config(preset, config, sets, values)
+    dry_run_exit(cfg, dry_run)
+    from navcmpo.artifacts import describe
+    from navcmpo.train.aggregate import aggregate_store
+
+    t0 = time.perf_counter()
+    path = aggregate_store(cfg, data, policy, out, resume=resume, overwrite=overwrite, progress=not no_progress)
+    counts = describe(path)["counts"]
+    typer.echo(f"wrote {path}: {counts['episodes']} episodes, {counts['frames']} frames in "
+               f"{time.perf_counter() - t0:.1f} s; label it with `navcmpo data label {path}`")
+
+
 @app.command("ingest")
 @handle_errors
 def ingest_command(

@@ -37,6 +37,7 @@ def eval_command(
     candidates: Optional[int] = typer.Option(None, "--candidates", help="Candidates per planning step."),
     cgtr: Optional[bool] = typer.Option(None, "--cgtr/--no-cgtr", help="Critic-guided refinement on or off."),
     eta: Optional[float] = typer.Option(None, "--eta", help="CGTR step size."),
+    fallback: Optional[float] = typer.Option(None, "--fallback", help="NavDP's rule: turn in place when the best critic score is below this (e.g. -3)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (one simulator each)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Results HDF5 (navcmpo.eval v1)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Summary JSON (default: next to --out)."),
@@ -62,7 +63,7 @@ def eval_command(
     dry_run_exit(cfg, dry_run)
     if out is None:
         raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")
-    plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta}
+    plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta, "fallback": fallback}
     from navcmpo.artifacts import read_json
     from navcmpo.eval.agents import is_checkpoint_spec
     from navcmpo.eval.results import table_rows

@@ -37,6 +37,7 @@ def stage1_command(
     workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader worker processes (stage1.num_workers)."),
     no_opp: bool = typer.Option(False, "--no-opp", help="Train without the OPP loss (ablation)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint in --out."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights (same method and model), e.g. after `data aggregate`."),
     overwrite: bool = OverwriteOpt,
     dry_run: bool = DryRunOpt,
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
@@ -52,7 +53,7 @@ def stage1_command(
     dry_run_exit(cfg, dry_run)
     from navcmpo.train.stage1 import train_stage1
 
-    path = train_stage1(cfg, data, out, resume=resume, overwrite=overwrite, progress=True, device=device)
+    path = train_stage1(cfg, data, out, resume=resume, overwrite=overwrite, progress=True, device=device, init=init)
     if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 reports
         return
     typer.echo(f"wrote {path} ({cfg.generator.method}, {cfg.stage1.iters} iterations; metrics in {path / 'metrics.jsonl'})")

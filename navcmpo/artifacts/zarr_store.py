@@ -90,6 +90,31 @@ def create_zarr(
     return group, False
 
 
+def extend_zarr(source: str | Path, path: str | Path, kind: str, config: dict, parents: list[dict], *,
+                overwrite: bool = False, resume: bool = False, exclude: tuple[str, ...] = (), attrs: dict | None = None):
+    """Open `PATH.partial` as a copy of the committed store `source` (without its `exclude` groups), with
+    new root attributes, for a writer that appends to it (a new version of the store); returns (group, resumed).
+
+    The copy is a file copy of the store's directory; `resume` continues a partial copy left by an
+    interrupted writer. Refusals are those of `create_zarr`.
+    """
+    import zarr
+
+    source, tmp = Path(source), partial_path(path)
+    src = open_zarr(source, kind)
+    src_attrs = dict(src.attrs)
+    if resume and tmp.exists():
+        return create_zarr(path, kind, config, parents, resume=True)
+    group, _ = create_zarr(path, kind, config, parents, overwrite=overwrite)  # the checks, then an empty group
+    fresh = dict(group.attrs)
+    shutil.rmtree(tmp)
+    shutil.copytree(source, tmp, ignore=lambda d, names: [n for n in names if Path(d) == source and n in exclude])
+    group = zarr.open_group(str(tmp), mode="a")
+    keep = {k: v for k, v in src_attrs.items() if k not in fresh}
+    group.attrs.put({**keep, **fresh, **(attrs or {})})
+    return group, False
+
+
 def commit_zarr(group, path: str | Path) -> Path:
     """Validate the partial store, mark it complete and rename it to `path`."""
     final, tmp = Path(path), partial_path(path)

@@ -186,8 +186,13 @@ def _layout(cfg) -> dict:
         "episodes/frame_start": ((), i64, 1024), "episodes/num_frames": ((), i64, 1024),
         "episodes/success": ((), np.bool_, 1024), "episodes/recovery": ((), np.bool_, 1024),
         "episodes/termination": ((), np.int8, 1024), "episodes/geodesic": ((), f32, 1024),
+        "episodes/beta": ((), f32, 1024),
         "trace/pose": ((3,), f32, 8192), "trace/episode": ((), i64, 8192),
     }
+
+
+# Columns added after v1 stores were written, and the value their older rows have.
+_DEFAULTS = {"episodes/beta": 1.0}
 
 
 class EpisodeWriter:
@@ -219,8 +224,8 @@ class EpisodeWriter:
         """Drop whatever a killed build appended after its last completed scene."""
         counts = {k: int(progress.get(k, 0)) for k in ("frames", "episodes", "trace")}
         for name, (shape, _, _) in self.layout.items():
-            arr = self.group[name]
-            arr.resize((counts[name.split("/")[0]], *shape))
+            if name in self.group:  # a column older stores lack is added by _append_rows
+                self.group[name].resize((counts[name.split("/")[0]], *shape))
         done = int(progress.get("scenes", 0))
         scenes = self.group["scenes"]
         for key in list(scenes.group_keys()):
@@ -242,22 +247,36 @@ class EpisodeWriter:
             g[name].append(np.asarray(value, dtype=self.layout[name][1]), axis=0)
         self._rows.append({"scene": scene_index, "goal": ep["goal"], "start": ep["start"],
                            "frame_start": self._written["frames"], "num_frames": n, "success": ep["success"],
-                           "recovery": ep["recovery"], "termination": ep["termination"], "geodesic": ep["geodesic"]})
+                           "recovery": ep["recovery"], "termination": ep["termination"], "geodesic": ep["geodesic"],
+                           "beta": ep.get("beta", 1.0)})
         self._written["frames"] += n
         self._written["trace"] += len(ep["trace_pose"])
 
     def finish_scene(self, scene: dict) -> None:
         """Append the scene's episode rows and its group, then record the progress (last, for --resume)."""
-        g = self.group
-        for key in self._rows[0]:
-            name = f"episodes/{key}"
-            g[name].append(np.asarray([r[key] for r in self._rows], dtype=self.layout[name][1]), axis=0)
-        group = g["scenes"].create_group(str(scene["index"]))
+        self._append_rows()
+        group = self.group["scenes"].create_group(str(scene["index"]))
         group.create_array("points", data=scene["points"], chunks=(65536, 3))
         group.attrs.update(spec=str(scene["spec"]), family=str(scene["family"]), seed=int(scene["seed"]))
         # A build killed before this line redoes the whole scene.
         self._set_progress(self.scenes_done + 1, self._written["frames"], self.episodes + len(self._rows),
                            self._written["trace"])
+
+    def finish_episodes(self) -> None:
+        """Append the rows of episodes in scenes the store already has (aggregation), then record the progress."""
+        self._append_rows()
+        self._set_progress(self.scenes_done, self._written["frames"], self.episodes + len(self._rows),
+                           self._written["trace"])
+
+    def _append_rows(self) -> None:
+        g = self.group
+        for key in self._rows[0] if self._rows else ():
+            name = f"episodes/{key}"
+            if name not in g:  # a store written before this column: earlier episodes get its default
+                shape, dtype, chunk = self.layout[name]
+                g["episodes"].create_array(key, shape=(self.episodes, *shape), chunks=(chunk, *shape), dtype=dtype,
+                                           fill_value=_DEFAULTS.get(name, 0))
+            g[name].append(np.asarray([r[key] for r in self._rows], dtype=self.layout[name][1]), axis=0)
 
     def finish(self) -> None:
         self.group.attrs["counts"] = {"scenes": self.scenes_done, "frames": self.frames, "episodes": self.episodes}

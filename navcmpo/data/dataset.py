@@ -10,7 +10,9 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   probability cfg.labels.later_goal_prob the position of a later frame of the
   same episode (as NavDP samples goals). A later goal is drawn only among
   frames at least one trajectory horizon (W * spacing) further along the
-  path, so the expert trajectory label still leads towards it.
+  path, so the expert trajectory label still leads towards it. Episodes
+  driven (partly) by a policy (`episodes/beta` < 1, from `data aggregate`)
+  always take their episode goal: their path is not the expert's.
 - `traj` (24,3), `traj_aug` (A,24,3), `opp` (12,) from the labels group, and
   `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
   stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
@@ -73,6 +75,9 @@ class NavDataset(torch.utils.data.Dataset):
                 f"run `navcmpo data label {path} --overwrite`"
             )
         self.goals = _episode_goals(root)
+        expert_driven = np.ones(len(self.goals), dtype=bool)
+        if "beta" in dict(root["episodes"].arrays()):
+            expert_driven = np.asarray(root["episodes/beta"][:]) >= 1.0
         attrs = dict(labels.attrs)
         missing = [k for k in ("lambda_c", "lambda_g", "delta_mean", "delta_std") if k not in attrs]
         missing += [k for k in ("unsafe_expert", "unsafe_aug") if k not in dict(labels.arrays())]
@@ -86,7 +91,7 @@ class NavDataset(torch.utils.data.Dataset):
         self.later_goal_prob = cfg.labels.later_goal_prob if later_goal_prob is None else float(later_goal_prob)
         self.index = self._select(episode, episodes)
         self.episode = episode[self.index]
-        self._windows(episode, float(attrs.get("waypoints", 24)) * float(attrs.get("spacing", 0.1)))
+        self._windows(episode, float(attrs.get("waypoints", 24)) * float(attrs.get("spacing", 0.1)), expert_driven)
         self._handles = None
         self._pid = None
         self._rng = None
@@ -104,7 +109,7 @@ class NavDataset(torch.utils.data.Dataset):
             raise NavcmpoError(f"{self.path}: no frames selected; the store or the episode list is empty")
         return index
 
-    def _windows(self, episode: np.ndarray, horizon: float) -> None:
+    def _windows(self, episode: np.ndarray, horizon: float, expert_driven: np.ndarray) -> None:
         """History indices (M,N) with -1 for padding, and later-goal frame ranges [lo, hi) per item."""
         starts, ends = episode_bounds(episode)
         n_hist, stride = self.cfg.sim.rgb_history, self.cfg.sim.history_stride
@@ -115,7 +120,7 @@ class NavDataset(torch.utils.data.Dataset):
         step[np.diff(episode) != 0] = 0.0
         cum = np.concatenate([[0.0], np.cumsum(step)])
         self.later_lo = np.searchsorted(cum, cum[self.index] + horizon, side="left")
-        self.later_hi = ends[self.index]
+        self.later_hi = np.where(expert_driven[self.episode], ends[self.index], self.later_lo)
 
     @property
     def stats(self) -> dict:

@@ -3,10 +3,13 @@
 - OPP: per 30-degree sector around the robot (sector 0 centred on the heading,
   counter-clockwise), the XY distance to the nearest obstacle point, clipped
   at `opp_max`. A scene without obstacle points gives `opp_max` everywhere.
-- Expert trajectory: the episode's own future poses (`frames/pose`) resampled
-  at 0.1 m arc length (`frames.resample_arclength`) in the robot frame. Where
-  the episode ends within the horizon, the remaining waypoints stay at the
-  episode's last position with the last path heading.
+- Expert trajectory (cfg.labels.trajectory): `plan` (default) takes the
+  privileged planner's answer at the frame's pose (`frames/expert`, recorded by
+  `data build` and `data aggregate`): it leads to the goal from wherever the
+  robot is, on or off the expert's own path. `trace`, and stores without
+  `frames/expert` (ingested data), use the episode's own future poses
+  resampled at 0.1 m arc length in the robot frame; where the episode ends
+  within the horizon the remaining waypoints stay at its last position.
 - Augmented trajectories: `navcmpo.data.augment`.
 - Critic: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|),
   unsafe = fraction of waypoints whose XY distance D to the nearest obstacle
@@ -184,7 +187,12 @@ def _label_chunk(bounds: tuple[int, int]) -> dict:
     poses = c["poses"][idx]
     episode = c["episode"][idx]
     rng = np.random.default_rng([c["seed"], start])  # fixed chunking: same labels for any worker count
-    expert = np.stack([_expert_at(int(f)) for f in idx])
+    if c["plan"]:
+        import zarr
+
+        expert = np.asarray(zarr.open_group(c["path"], mode="r")["frames/expert"][start:stop], dtype=np.float64)
+    else:
+        expert = np.stack([_expert_at(int(f)) for f in idx])
     aug = np.empty((len(idx), c["A"], c["W"], 3))
     opp = np.empty((len(idx), c["S"]))
     unsafe_e, unsafe_a = np.empty(len(idx)), np.empty((len(idx), c["A"]))
@@ -256,11 +264,25 @@ def _context(path, root, cfg, d_safe: float) -> dict:
         raise ArtifactError(f"{path}: scenes {missing} have no scenes/<k>/points; rebuild or re-ingest the store")
     return {
         "path": str(path), "poses": poses, "episode": episode, **_route(root, poses, episode),
+        "plan": _plans(path, root, lc),
         "goal": goal, "scene": scene, "seed": int(cfg.seed),
         "W": lc.waypoints, "spacing": lc.spacing, "A": lc.num_aug, "kinds": tuple(lc.aug_kinds),
         "rotate_max": lc.rotate_max, "lateral_max": lc.lateral_max, "S": lc.opp_sectors,
         "opp_max": lc.opp_max, "d_safe": d_safe, "lambda_c": lc.lambda_c, "lambda_g": lc.lambda_g,
     }
+
+
+def _plans(path, root, lc) -> bool:
+    """Whether the labels take frames/expert (the planner's answer; else the driven trace)."""
+    from navcmpo.errors import ArtifactError
+
+    if lc.trajectory != "plan" or "expert" not in dict(root["frames"].arrays()):
+        return False
+    plans = root["frames/expert"]
+    if plans.shape[1] != lc.waypoints:
+        raise ArtifactError(f"{path}: frames/expert has {plans.shape[1]} waypoints, the labels want {lc.waypoints}; "
+                            f"set labels.waypoints={plans.shape[1]} or labels.trajectory=trace")
+    return True
 
 
 def _route(root, poses: np.ndarray, episode: np.ndarray) -> dict:
@@ -358,6 +380,7 @@ def label_store(path, cfg, *, overwrite: bool = False, progress: bool = False) -
         opp_max=float(lc.opp_max), d_safe=float(d_safe), lambda_c=float(lc.lambda_c), lambda_g=float(lc.lambda_g),
         delta_mean=mean.tolist(), delta_std=np.maximum(std, 1e-6).tolist(), robot=robots, robot_radius=radius,
         num_aug=lc.num_aug, aug_kinds=list(lc.aug_kinds), waypoints=lc.waypoints, spacing=lc.spacing,
+        trajectory="plan" if ctx["plan"] else "trace",
         opp_sectors=lc.opp_sectors, frames=n,
         unsafe_expert_mean=float(unsafe_sum[0] / max(n, 1)), unsafe_aug_mean=float(unsafe_sum[1] / max(n, 1)),
     )

@@ -89,13 +89,16 @@ class PolicyAgent(Agent):
 
 
 def resolve_plan(cfg, plan: dict) -> dict:
-    """steps, candidates, cgtr, eta as a policy of config `cfg` runs them with the overrides `plan` (None = config)."""
+    """steps, candidates, cgtr, eta, fallback as a policy of config `cfg` runs them with the overrides `plan`
+    (None = config)."""
     cgtr = plan.get("cgtr")
     if cgtr is None:
         cgtr = cfg.plan.cgtr if cfg.plan.cgtr is not None else cfg.generator.method == "navcmp"
+    fallback = cfg.plan.fallback if plan.get("fallback") is None else plan["fallback"]
     return {"steps": int(plan.get("steps") or cfg.generator.sample_steps),
             "candidates": int(plan.get("candidates") or cfg.plan.candidates),
-            "cgtr": bool(cgtr), "eta": float(cfg.plan.eta if plan.get("eta") is None else plan["eta"])}
+            "cgtr": bool(cgtr), "eta": float(cfg.plan.eta if plan.get("eta") is None else plan["eta"]),
+            "fallback": None if fallback is None else float(fallback)}
 
 
 def is_checkpoint_spec(spec: str) -> bool:

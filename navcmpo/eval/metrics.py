@@ -37,18 +37,34 @@ def _median(values: Sequence[float]) -> float | None:
     return float(np.median(values)) if len(values) else None
 
 
+TERMINATIONS = ("success", "stuck", "timeout", "error")
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (sound at 0% and 100%, unlike the normal one)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
 def summarize(records: Iterable[dict]) -> dict:
-    """Rates over a set of episodes -> {sr, spl, spl_straight, collisions_per_episode, episodes, latency_ms, errors}.
+    """Rates over a set of episodes -> {sr, sr_ci95, spl, spl_straight, collisions_per_episode, episodes,
+    latency_ms, errors, terminations}.
 
     Errored episodes count as failures (the policy did not reach the goal) and are
     counted separately under `errors`. latency_ms = median over all planning steps.
+    sr_ci95 = the Wilson 95% interval of the SR; terminations = episodes per way of ending.
     """
     records = list(records)
     n = len(records)
     steps = [t for r in records for t in r.get("step_ms", [])]
+    ends = {t: sum(r["termination"] == t for r in records) for t in TERMINATIONS}
     if n == 0:
-        return {"sr": 0.0, "spl": 0.0, "spl_straight": 0.0, "collisions_per_episode": 0.0, "episodes": 0,
-                "latency_ms": None, "errors": 0}
+        return {"sr": 0.0, "sr_ci95": [0.0, 1.0], "spl": 0.0, "spl_straight": 0.0, "collisions_per_episode": 0.0,
+                "episodes": 0, "latency_ms": None, "errors": 0, "terminations": ends}
     return {
         "sr": float(np.mean([bool(r["success"]) for r in records])),
         "spl": float(np.mean([r["spl"] for r in records])),
@@ -56,7 +72,9 @@ def summarize(records: Iterable[dict]) -> dict:
         "collisions_per_episode": float(np.mean([r["collisions"] for r in records])),
         "episodes": n,
         "latency_ms": _median(steps),
-        "errors": sum(r["termination"] == "error" for r in records),
+        "errors": ends["error"],
+        "terminations": ends,
+        "sr_ci95": list(wilson_interval(ends["success"], n)),
     }
 
 
@@ -64,8 +82,10 @@ def summarize_families(records: Sequence[dict], families: Sequence[str]) -> tupl
     """Per-family summaries and their average.
 
     The average of the rates is the mean over families (as the paper's "Average"
-    column), so a family with more episodes does not dominate; `episodes` and
-    `errors` are totals and `latency_ms` the median over all steps.
+    column), so a family with more episodes does not dominate; `episodes`,
+    `errors` and `terminations` are totals, `latency_ms` the median over all
+    steps and `sr_ci95` the interval of the pooled rate (the average's own
+    when every family has the same number of episodes).
     """
     per = {f: summarize(r for r in records if r["family"] == f) for f in families}
     present = [s for s in per.values() if s["episodes"] > 0]

@@ -122,7 +122,8 @@ def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
     Columns are the union of the summaries' families ("-" where a summary has none).
     """
     families = list(dict.fromkeys(f for s in summaries for f in s["families"]))
-    header = ["Method", *[f"{f} SR / SPL" for f in families], "Average SR / SPL", "Inference (ms)"]
+    header = ["Method", *[f"{f} SR / SPL" for f in families], "Average SR / SPL", "SR 95% CI", "Stuck",
+              "Inference (ms)"]
     rows = []
     for s in summaries:
         cells = [s.get("label") or s["method"] or s["policy"]]
@@ -131,6 +132,9 @@ def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
             cells.append(f"{_pct(fam['sr'])} / {_pct(fam['spl'])}" if fam and fam["episodes"] else "-")
         avg = s["average"]
         cells.append(f"{_pct(avg['sr'])} / {_pct(avg['spl'])}")
+        ci, ends = avg.get("sr_ci95"), avg.get("terminations")
+        cells.append(f"{_pct(ci[0])}-{_pct(ci[1])}" if ci else "-")
+        cells.append(f"{ends['stuck']}/{avg['episodes']}" if ends else "-")
         cells.append("-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}")
         rows.append(cells)
     return header, rows

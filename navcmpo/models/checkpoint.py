@@ -91,7 +91,7 @@ def _migrate(state: dict, fmt: int, where: Path) -> dict:
 # sections that define the network: a key this version does not know there is an error, not dropped
 _MODEL_SECTIONS = ("model", "generator")
 # network keys added after v1 checkpoints were written: the value that reproduces the older network
-_LEGACY_VALUES = {"model": {"compact_variant": "cnn", "critic_goal": False}}
+_LEGACY_VALUES = {"model": {"compact_variant": "cnn", "critic_goal": False, "trajectory": "pooled_deltas"}}
 
 
 def _known_config(stored: dict, where: Path) -> dict:

@@ -1,12 +1,13 @@
 """Trajectory generators behind one interface (STYLE.md).
 
     gen.loss(x0, cond) -> (loss, {term: float})
-    gen.sample(cond, steps, return_chain=False, ...) -> z0 (B, W, 3) [, chain (steps+1, B, W, 3)]
+    gen.sample(cond, steps, return_chain=False, ...) -> z0 (B, W, C) [, chain (steps+1, B, W, C)]
 
 A generator holds no parameters: it calls the policy's velocity network
 `net(z, times, cond) -> (out, features)` and differs only in what `out` means
 and how the chain is integrated. The policy and trainers never ask which one
-they hold. x0 and z are normalised per-step deltas (B, W, 3).
+they hold. x0 and z are trajectories in the policy's representation (B, W, C),
+navcmpo.models.trajectory.
 
 - MeanFlow (navcmp; MP1 adds the dispersive loss and samples in 1 step):
   z_t = (1-t) x + t eps, v = eps - x, net predicts the average velocity
@@ -39,8 +40,8 @@ def _sync(device: torch.device) -> None:
 class Generator(abc.ABC):
     n_times = 1
 
-    def __init__(self, net: Callable, gcfg, waypoints: int = 24):
-        self.net, self.cfg, self.waypoints = net, gcfg, waypoints
+    def __init__(self, net: Callable, gcfg, waypoints: int = 24, channels: int = 3):
+        self.net, self.cfg, self.waypoints, self.channels = net, gcfg, waypoints, channels
 
     @abc.abstractmethod
     def step(self, z: torch.Tensor, k: int, steps: int, cond, generator=None) -> torch.Tensor:
@@ -56,7 +57,7 @@ class Generator(abc.ABC):
         `step_times` (a list) receives the wall time of each step in ms.
         """
         B = cond.memory.shape[0]
-        z = noise if noise is not None else torch.randn(B, self.waypoints, 3, device=cond.memory.device, generator=generator)
+        z = noise if noise is not None else torch.randn(B, self.waypoints, self.channels, device=cond.memory.device, generator=generator)
         chain = [z]
         for k in range(steps):
             if guide is not None and k == steps - 1:
@@ -77,8 +78,8 @@ def _logit_normal(n: int, mu: float, sigma: float, device) -> torch.Tensor:
 class MeanFlow(Generator):
     n_times = 2  # embeddings of t and t - r
 
-    def __init__(self, net, gcfg, waypoints: int = 24, dispersive: bool = False):
-        super().__init__(net, gcfg, waypoints)
+    def __init__(self, net, gcfg, waypoints: int = 24, channels: int = 3, dispersive: bool = False):
+        super().__init__(net, gcfg, waypoints, channels)
         self.dispersive = dispersive
 
     def _u(self, z, r, t, cond):
@@ -93,7 +94,7 @@ class MeanFlow(Generator):
         return t, torch.where(same, t, r)
 
     def target(self, z, r, t, v, cond):
-        """u (B, W, 3), sg(u_tgt), features: one JVP through the decoder only."""
+        """u (B, W, C), sg(u_tgt), features: one JVP through the decoder only."""
         def fn(z_, r_, t_):
             return self._u(z_, r_, t_, cond)
 
@@ -164,8 +165,8 @@ def squaredcos_cap_v2(n: int, max_beta: float = 0.999) -> np.ndarray:
 class DDPM(Generator):
     """NavDP's DDPM: epsilon prediction over ddpm_train_steps, ancestral sampling with clip_sample."""
 
-    def __init__(self, net, gcfg, waypoints: int = 24):
-        super().__init__(net, gcfg, waypoints)
+    def __init__(self, net, gcfg, waypoints: int = 24, channels: int = 3):
+        super().__init__(net, gcfg, waypoints, channels)
         self.n_train = gcfg.ddpm_train_steps
         self.alpha_bar = torch.tensor(np.cumprod(1 - squaredcos_cap_v2(self.n_train)), dtype=torch.float32)
 
@@ -207,12 +208,12 @@ class DDPM(Generator):
         return mean + math.sqrt(max(var, 1e-20)) * noise
 
 
-def make_generator(gcfg, net: Callable, waypoints: int = 24) -> Generator:
+def make_generator(gcfg, net: Callable, waypoints: int = 24, channels: int = 3) -> Generator:
     """The generator of a method (DESIGN methods table); the only place that maps names to classes."""
     table = {
-        "navcmp": lambda: MeanFlow(net, gcfg, waypoints),
-        "mp1": lambda: MeanFlow(net, gcfg, waypoints, dispersive=True),
-        "flownav": lambda: FlowMatching(net, gcfg, waypoints),
-        "navdp": lambda: DDPM(net, gcfg, waypoints),
+        "navcmp": lambda: MeanFlow(net, gcfg, waypoints, channels),
+        "mp1": lambda: MeanFlow(net, gcfg, waypoints, channels, dispersive=True),
+        "flownav": lambda: FlowMatching(net, gcfg, waypoints, channels),
+        "navdp": lambda: DDPM(net, gcfg, waypoints, channels),
     }
     return table[gcfg.method]()

@@ -95,15 +95,15 @@ class GoalEmbedding(nn.Module):
 class TrajectoryDecoder(nn.Module):
     """Shared decoder: `velocity(z, times, cond)` for the generator, `critic(z, memory)` for scoring."""
 
-    def __init__(self, mcfg, n_times: int):
+    def __init__(self, mcfg, n_times: int, channels: int = 3):
         super().__init__()
         d, W = mcfg.d_model, mcfg.waypoints
-        self.embed = nn.Linear(3, d)
+        self.embed = nn.Linear(channels, d)
         self.pe = nn.Parameter(torch.randn(W, d) * 0.02)
         self.time = TimeEmbedding(d, n_times)
         self.blocks = nn.ModuleList(DecoderBlock(d, mcfg.n_heads, mcfg.ffn_mult, mcfg.dropout) for _ in range(mcfg.decoder_layers))
         self.norm = nn.LayerNorm(d)
-        self.vel_out = nn.Linear(d, 3)
+        self.vel_out = nn.Linear(d, channels)
         self.critic_out = nn.Linear(d, 1)
 
     def _run(self, z: torch.Tensor, mem: torch.Tensor, causal: bool) -> torch.Tensor:
@@ -113,13 +113,13 @@ class TrajectoryDecoder(nn.Module):
         return self.norm(x)
 
     def velocity(self, z: torch.Tensor, times: torch.Tensor, cond: Condition) -> tuple[torch.Tensor, torch.Tensor]:
-        """z (B, W, 3), times (B, n) -> (u (B, W, 3), features (B, D) for the dispersive loss)."""
+        """z (B, W, C), times (B, n) -> (u (B, W, C), features (B, D) for the dispersive loss)."""
         mem = torch.cat([self.time(times), cond.goal, cond.memory], dim=1)
         x = self._run(z, mem, causal=True)
         return self.vel_out(x), x.mean(1)
 
     def critic(self, z: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """z (B, W, 3) normalised deltas, memory (B, Q, D) -> score (B,)."""
+        """z (B, W, C) (navcmpo.models.trajectory), memory (B, Q, D) -> score (B,)."""
         return self.critic_out(self._run(z, memory, causal=False).mean(1)).squeeze(-1)
 
 

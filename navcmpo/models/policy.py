@@ -3,13 +3,13 @@
     policy.compute_loss(batch) -> (loss, terms)      paper eq. Stage1
     policy.plan(obs, ...) -> PlanResult               K candidates, T steps, CGTR, critic ranking
 
-The network works on normalised per-step deltas x = (delta - mean) / std
-(statistics of the training store, saved with the checkpoint); waypoints
-are recovered with a cumulative sum. Nothing here branches on the method:
+The network works on a trajectory representation z (navcmpo.models.trajectory:
+scaled XY deltas by default, pooled-statistics deltas for older checkpoints);
+waypoints are recovered with a cumulative sum. Nothing here branches on the method:
 the generator object (and the config's defaults) is what differs.
 
 Shapes: B environments / batch, K candidates, A augmentations, W = 24
-waypoints, N history frames, H x W pixels, Q queries, D width.
+waypoints, C channels of z, N history frames, H x W pixels, Q queries, D width.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from navcmpo.models import trajectory
 from navcmpo.models.generators import _sync, make_generator
 from navcmpo.models.heads import (
     AuxGoalHead,
@@ -40,10 +41,16 @@ class PlanResult:
     candidates: np.ndarray  # (B, K, W, 3)
     scores: np.ndarray  # (B, K) critic scores
     timings_ms: dict = field(default_factory=dict)  # encode, generate, cgtr, rank, generate_steps
+    fallback: np.ndarray | None = None  # (B,) bool: the robot turns in place (best score below plan.fallback)
 
 
-def _wrap(a: torch.Tensor) -> torch.Tensor:
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+def turn_in_place(goal: torch.Tensor, waypoints: int, spacing: float = 0.1) -> torch.Tensor:
+    """(B, 2) goals -> (B, W, 3) waypoints straight out to the goal's side: the tracker turns on the spot
+    (the target is beyond its turn-in-place angle) for the planning interval."""
+    side = torch.where(goal[:, 1] >= 0, 1.0, -1.0)[:, None]
+    s = spacing * torch.arange(1, waypoints + 1, device=goal.device, dtype=goal.dtype)[None]
+    yaw = (side * math.pi / 2).expand_as(s)
+    return torch.stack([torch.zeros_like(s), side * s, yaw], dim=-1)
 
 
 def _check_stats(stats: dict) -> tuple[list, list]:
@@ -63,12 +70,16 @@ class NavPolicy(nn.Module):
         mean, std = _check_stats(stats)
         self.stats = {"delta_mean": mean, "delta_std": std}
         d, W = cfg.model.d_model, cfg.model.waypoints
-        self.generator = make_generator(cfg.generator, self._velocity, W)
+        self.representation = cfg.model.trajectory
+        self.scale = 1.0 / cfg.labels.spacing
+        channels = trajectory.channels(self.representation)
+        self.generator = make_generator(cfg.generator, self._velocity, W, channels)
         self.obs_encoder = ObservationEncoder(cfg)
         self.goal_embed = GoalEmbedding(d)
-        self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times)
+        self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, channels)
         self.opp_head = OPPHead(d, cfg.labels.opp_sectors)
         self.aux_head = AuxGoalHead(d)
+        # the store's statistics (used by pooled_deltas only; kept in every checkpoint's state dict)
         self.register_buffer("delta_mean", torch.tensor(mean, dtype=torch.float32))
         # a constant dimension (e.g. no turning in a tiny store) must not divide by zero
         self.register_buffer("delta_std", torch.tensor(std, dtype=torch.float32).clamp_min(1e-4))
@@ -84,16 +95,12 @@ class NavPolicy(nn.Module):
 
     # ---- normalisation -------------------------------------------------
     def normalize(self, traj: torch.Tensor) -> torch.Tensor:
-        """(..., W, 3) robot-frame waypoints -> normalised per-step deltas (..., W, 3)."""
-        prev = torch.cat([torch.zeros_like(traj[..., :1, :]), traj[..., :-1, :]], dim=-2)
-        d = traj - prev
-        d = torch.cat([d[..., :2], _wrap(d[..., 2:])], dim=-1)
-        return (d - self.delta_mean) / self.delta_std
+        """(..., W, 3) robot-frame waypoints -> z (..., W, C)."""
+        return trajectory.encode(traj, self.representation, self.scale, self.delta_mean, self.delta_std)
 
     def denormalize(self, z: torch.Tensor) -> torch.Tensor:
-        """Normalised deltas (..., W, 3) -> waypoints (..., W, 3), yaw wrapped to [-pi, pi)."""
-        traj = (z * self.delta_std + self.delta_mean).cumsum(-2)
-        return torch.cat([traj[..., :2], _wrap(traj[..., 2:])], dim=-1)
+        """z (..., W, C) -> waypoints (..., W, 3), yaw wrapped to [-pi, pi)."""
+        return trajectory.decode(z, self.representation, self.scale, self.delta_mean, self.delta_std)
 
     # ---- networks --------------------------------------------------------
     def encode(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor) -> Condition:
@@ -109,7 +116,7 @@ class NavPolicy(nn.Module):
         return torch.cat([cond.goal, cond.memory], 1) if self.cfg.model.critic_goal else cond.memory
 
     def critic(self, z: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """Normalised trajectories z (B, W, 3) with critic memory (B, M, D) -> scores (B,)."""
+        """Trajectories z (B, W, C) with critic memory (B, M, D) -> scores (B,)."""
         return self.decoder.critic(z, memory)
 
     # ---- training --------------------------------------------------------
@@ -146,22 +153,36 @@ class NavPolicy(nn.Module):
 
     # ---- inference -------------------------------------------------------
     def cgtr(self, z: torch.Tensor, memory: torch.Tensor, eta: float, delta: float) -> torch.Tensor:
-        """z <- z + eta * clip(grad_z C(z, h), delta), the clip on each candidate's L2 norm. z (B, W, 3)."""
+        """One critic-guided step on z (B, W, C): x <- x + eta * clip(grad_x C, delta), the clip on each
+        candidate's L2 norm.
+
+        With `scaled_xy`, x is the candidate's XY waypoints in metres (z is a linear map of them), so
+        eta * delta bounds the waypoints' displacement in metres: 0.4 m at the paper's 0.4 and 1.0.
+        With `pooled_deltas` (older checkpoints) x is z itself, as those checkpoints were run.
+        """
+        metric = self.representation == "scaled_xy"
         with torch.enable_grad():
-            zz = z.detach().requires_grad_(True)
-            (grad,) = torch.autograd.grad(self.critic(zz, memory).sum(), zz)
+            x = (self.denormalize(z)[..., :2] if metric else z).detach().requires_grad_(True)
+            score = self.critic(self._waypoints_to_z(x) if metric else x, memory)
+            (grad,) = torch.autograd.grad(score.sum(), x)
         norm = grad.flatten(1).norm(dim=1).clamp_min(1e-12)
         scale = (delta / norm).clamp(max=1.0)[:, None, None]
-        return z + eta * grad * scale
+        x = x.detach() + eta * grad * scale
+        return self._waypoints_to_z(x) if metric else x
+
+    def _waypoints_to_z(self, xy: torch.Tensor) -> torch.Tensor:
+        return self.normalize(torch.cat([xy, torch.zeros_like(xy[..., :1])], dim=-1))
 
     @torch.no_grad()
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None,
-             profile: bool = False, seed: int | None = None) -> PlanResult:
+             profile: bool = False, seed: int | None = None, fallback: float | None = None) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
 
         CGTR is applied once, to the state entering the last step (the output of
         the penultimate step); with T = 1 that is the noise before the single step.
         `seed` makes the noise reproducible (else the global torch RNG).
+        `fallback` (else cfg.plan.fallback; None = off): NavDP's rule, where the best
+        critic score is below it the robot turns in place towards the goal's side.
         """
         pc, dev = self.cfg.plan, self.device
         K = candidates or pc.candidates
@@ -195,11 +216,17 @@ class NavPolicy(nn.Module):
         timings["cgtr"] = cgtr_ms[0]
         timings["generate"] = total - cgtr_ms[0]
         scores = self.critic(z, critic_mem).view(B, K)
-        cands = self.denormalize(z).view(B, K, *z.shape[1:])
+        cands = self.denormalize(z).view(B, K, z.shape[1], 3)
         best = cands[torch.arange(B, device=dev), scores.argmax(1)]
+        fallback = pc.fallback if fallback is None else fallback
+        turn = torch.zeros(B, dtype=torch.bool, device=dev)
+        if fallback is not None:
+            turn = scores.max(1).values < fallback
+            best = torch.where(turn[:, None, None], turn_in_place(goal.float(), best.shape[1]), best)
         timings["rank"] = clock.lap()
         self.train(was_training)
-        return PlanResult(best.cpu().numpy(), cands.cpu().numpy(), scores.cpu().numpy(), timings if profile else {})
+        return PlanResult(best.cpu().numpy(), cands.cpu().numpy(), scores.cpu().numpy(), timings if profile else {},
+                          turn.cpu().numpy())
 
 
 def _tensor(x, device) -> torch.Tensor:

@@ -178,21 +178,26 @@ def _to(batch: dict, device: str) -> dict:
 
 
 def train_stage1(cfg, data, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True,
-                 device: str | None = None) -> Path:
-    """Train `cfg.generator.method` on a labelled episodes store; returns the checkpoint directory `out`."""
+                 device: str | None = None, init: str | Path | None = None) -> Path:
+    """Train `cfg.generator.method` on a labelled episodes store; returns the checkpoint directory `out`.
+
+    `init`: a checkpoint of the same method and model whose weights the run starts from (a fresh
+    optimizer and schedule), e.g. the previous round's on an aggregated store.
+    """
     data, out, device = Path(data), Path(out), _device(device)
     started_group = dist_utils.current().world == 1
     info = dist_utils.init_distributed(device)
     if device == "cuda":
         device = f"cuda:{info.local_rank}"
     try:
-        return _train(cfg, data, out, info, device, resume, overwrite, progress)
+        return _train(cfg, data, out, info, device, resume, overwrite, progress, init)
     finally:
         if started_group:
             dist_utils.shutdown()
 
 
-def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrite: bool, progress: bool) -> Path:
+def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrite: bool, progress: bool,
+           init: str | Path | None) -> Path:
     from navcmpo.data.dataset import NavDataset
     from navcmpo.models.policy import build_policy
 
@@ -210,6 +215,9 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     policy = build_policy(cfg, stats).to(device)
+    if init is not None and state is None:
+        ref, stats = _init_from(policy, cfg, Path(init))
+        parents.append(ref)
     dist_utils.broadcast_module(policy)
     opt, sched = make_optimizer(policy, cfg)
     ema = EMA(policy, cfg.stage1.ema_decay) if cfg.stage1.ema_decay > 0 else None
@@ -224,6 +232,23 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
         pin_memory=device.startswith("cuda"))
     run.loop(loader, device, progress)
     return out
+
+
+def _init_from(policy, cfg, init: Path) -> dict:
+    """Load the weights of checkpoint `init` into `policy` after checking it is the same network.
+
+    Returns (its parent ref, its normalisation stats: the weights were trained in those units).
+    """
+    from navcmpo.artifacts import parent_ref
+    from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
+
+    doc = read_checkpoint_meta(init)
+    source, ck_cfg = load_policy(init)
+    if ck_cfg.generator.method != cfg.generator.method or ck_cfg.model != cfg.model:
+        raise NavcmpoError(f"--init {init}: a {ck_cfg.generator.method} checkpoint of another model config cannot start "
+                           f"this {cfg.generator.method} run; use the same --method and --preset")
+    policy.load_state_dict(source.state_dict())
+    return parent_ref(str(init), doc), dict(doc["stats"])
 
 
 def _restore(state: dict, policy, opt, sched, ema, out: Path) -> int:

@@ -20,7 +20,15 @@ def built_copy(tiny_store, tmp_path):
     return path
 
 
-def test_built_store_labels_follow_the_dense_trace_and_load(built_copy, tiny_cfg):
+def test_built_store_labels_are_the_planner_answer_at_each_frame(built_copy, tiny_cfg):
+    label_store(built_copy, tiny_cfg)
+    root = zarr.open_group(str(built_copy), mode="r")
+    np.testing.assert_array_equal(root["labels/traj_expert"][:], root["frames/expert"][:])
+    assert root["labels"].attrs["trajectory"] == "plan"
+
+
+def test_built_store_trace_labels_follow_the_dense_trace_and_load(built_copy, tiny_cfg):
+    tiny_cfg.labels.trajectory = "trace"
     label_store(built_copy, tiny_cfg)
     root = zarr.open_group(str(built_copy), mode="r")
     lab = root["labels"]

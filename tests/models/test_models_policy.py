@@ -24,8 +24,9 @@ def test_meanflow_jvp_matches_central_differences():
     B, d = 3, cfg.model.d_model
     cond = Condition(torch.randn(B, cfg.model.num_queries, d, generator=g, dtype=torch.float64),
                      torch.randn(B, 1, d, generator=g, dtype=torch.float64))
-    z = torch.randn(B, 24, 3, generator=g, dtype=torch.float64)
-    v = torch.randn(B, 24, 3, generator=g, dtype=torch.float64)
+    C = gen.channels
+    z = torch.randn(B, 24, C, generator=g, dtype=torch.float64)
+    v = torch.randn(B, 24, C, generator=g, dtype=torch.float64)
     t = torch.tensor([0.9, 0.6, 0.3], dtype=torch.float64)
     r = torch.tensor([0.2, 0.6, 0.1], dtype=torch.float64)
     u, u_tgt, _ = gen.target(z, r, t, v, cond)
@@ -65,14 +66,16 @@ def test_cgtr_raises_the_critic_score_on_average():
     b = synthetic_batch(cfg, 8, seed=3)
     with torch.no_grad():
         cond = policy.encode(b["rgb"], b["depth"], b["goal"])
-    z = torch.randn(8, 24, 3, generator=torch.Generator().manual_seed(4))
+    z = torch.randn(8, 24, policy.generator.channels, generator=torch.Generator().manual_seed(4))
     with torch.no_grad():
         mem = policy.critic_memory(cond)
         before = policy.critic(z, mem)
         z2 = policy.cgtr(z, mem, eta=0.4, delta=1.0)
         after = policy.critic(z2, mem)
-    step = (z2 - z).flatten(1).norm(dim=1)
-    assert float(step.max()) <= 0.4 + 1e-5  # per-candidate L2 clip at delta, times eta
+    # scaled_xy: the step is taken on the waypoints in metres, each candidate's L2 norm clipped at delta
+    step = (policy.denormalize(z2) - policy.denormalize(z))[..., :2].flatten(1).norm(dim=1)
+    assert float(step.max()) <= 0.4 + 1e-5
+    assert float(step.min()) > 0
     assert float((after - before).mean()) > 0
 
 
@@ -85,7 +88,7 @@ def test_plan_applies_cgtr_once_and_returns_the_best(steps, monkeypatch):
     real = policy.cgtr
     monkeypatch.setattr(policy, "cgtr", lambda z, m, e, d: calls.append(z.shape) or real(z, m, e, d))
     res = policy.plan(obs, candidates=5, steps=steps, profile=True, seed=0)
-    assert calls == [(15, 24, 3)]
+    assert calls == [(15, 24, policy.generator.channels)]
     assert res.trajectory.shape == (3, 24, 3) and res.candidates.shape == (3, 5, 24, 3) and res.scores.shape == (3, 5)
     best = res.scores.argmax(1)
     for i in range(3):
@@ -103,7 +106,7 @@ def test_plan_is_reproducible_with_a_seed_and_waypoints_follow_the_stats():
     a, c = policy.plan(obs, seed=1), policy.plan(obs, seed=1)
     assert (a.candidates == c.candidates).all()
     x0 = policy.normalize(b["traj"])
-    torch.testing.assert_close(policy.denormalize(x0), b["traj"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(policy.denormalize(x0)[..., :2], b["traj"][..., :2], atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("critic_goal", [True, False])
@@ -111,7 +114,7 @@ def test_critic_sees_the_goal_unless_an_old_checkpoint_says_not(critic_goal):
     policy, cfg = _policy("navcmp", f"model.critic_goal={str(critic_goal).lower()}")
     policy.eval()
     b = synthetic_batch(cfg, 1, seed=5)
-    z = torch.randn(1, 24, 3, generator=torch.Generator().manual_seed(6))
+    z = torch.randn(1, 24, policy.generator.channels, generator=torch.Generator().manual_seed(6))
     scores = []
     with torch.no_grad():
         for goal in ([3.0, 0.0], [0.0, -3.0]):

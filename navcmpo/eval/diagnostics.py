@@ -1,0 +1,128 @@
+"""Open-loop diagnostics of a policy on the frames of a labelled (held-out) episodes store.
+
+    open_loop(policy, store, frames=256, candidates=16, seed=0) -> dict
+
+For each sampled frame (its episode goal, no later-frame goals) the policy
+plans K candidates as it does in closed loop, and each is compared with what
+the simulator's geometry says:
+- waypoint error: mean XY distance to the expert label over the first
+  `near` waypoints (what the tracker executes before the next plan), for the
+  chosen candidate and for the best of the K (what a perfect ranker could pick);
+  split by the frame's obstacle distance (min OPP label) and by the expert's
+  turn (heading of waypoint 4);
+- ranking: the true critic score of every candidate (labels.critic_scores on the
+  scene's point cloud), the Spearman correlation of the critic's scores with the
+  true ones per frame, and the true unsafe fraction of the chosen candidate
+  against the candidates' mean;
+- CGTR: how far the refinement moves the waypoints (metres, max over waypoints).
+Shapes: F frames, K candidates, W waypoints.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+OBSTACLE_BINS = ((0.0, 0.5), (0.5, 1.0), (1.0, np.inf))  # metres to the nearest obstacle
+TURN_BINS = ((0.0, 15.0), (15.0, 45.0), (45.0, 180.0))  # degrees, heading of expert waypoint 4
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _binned(values: np.ndarray, key: np.ndarray, bins) -> dict:
+    out = {}
+    for lo, hi in bins:
+        m = (key >= lo) & (key < hi)
+        out[f"{lo:g}-{hi:g}"] = {"frames": int(m.sum()),
+                                 "median": float(np.median(values[m])) if m.any() else None}
+    return out
+
+
+def _frames(dataset, n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(len(dataset), size=min(n, len(dataset)), replace=False))
+
+
+def _cgtr_moves(policy, obs: dict, K: int, seed: int) -> np.ndarray:
+    """(F*K,) metres the CGTR step moves each candidate's farthest waypoint."""
+    moves = []
+    pc = policy.cfg.plan
+
+    def record(z):
+        out = policy.cgtr(z, mem, pc.eta, pc.delta)
+        moves.append((policy.denormalize(out) - policy.denormalize(z))[..., :2].norm(dim=-1).amax(-1))
+        return out
+
+    with torch.no_grad():
+        cond = policy.encode(*(torch.as_tensor(obs[k]) for k in ("rgb", "depth", "goal"))).repeat(K)
+        mem = policy.critic_memory(cond)
+        gen = torch.Generator().manual_seed(seed)
+        policy.generator.sample(cond, policy.cfg.generator.sample_steps, guide=record, generator=gen)
+    return moves[0].numpy()
+
+
+def open_loop(policy, store, frames: int = 256, candidates: int = 16, near: int = 6, seed: int = 0,
+              batch: int = 16, cgtr: bool | None = None) -> dict:
+    """The diagnostics above for `policy` (a NavPolicy) on `frames` frames of the labelled `store`;
+    `cgtr` None = the policy's default."""
+    import zarr
+
+    from navcmpo.data.dataset import NavDataset
+    from navcmpo.data.labels import critic_scores, obstacle_tree, to_world, unsafe_fraction
+
+    policy.eval()
+    ds = NavDataset(store, policy.cfg, later_goal_prob=0.0)
+    root = zarr.open_group(str(store), mode="r")
+    labels = dict(root["labels"].attrs)
+    d_safe, lc, lg = float(labels["d_safe"]), float(labels["lambda_c"]), float(labels["lambda_g"])
+    scene_of = np.asarray(root["episodes/scene"][:])
+    trees: dict[int, object] = {}
+    picked = _frames(ds, frames, seed)
+    rows = {k: [] for k in ("err_chosen", "err_best", "opp_min", "turn", "rho", "unsafe_chosen", "unsafe_mean",
+                            "true_chosen", "true_best", "cgtr_move")}
+    for lo in range(0, len(picked), batch):
+        items = ds.__getitems__(picked[lo:lo + batch].tolist())
+        obs = {k: torch.stack([it[k] for it in items]).numpy() for k in ("rgb", "depth", "goal")}
+        res = policy.plan(obs, candidates=candidates, seed=seed + lo, cgtr=cgtr)
+        frame_ids = np.array([int(it["frame"]) for it in items])
+        label = np.stack([it["traj"].numpy() for it in items])
+        err = np.linalg.norm(res.candidates[..., :near, :2] - label[:, None, :near, :2], axis=-1).mean(-1)  # (F,K)
+        chosen = res.scores.argmax(1)
+        rows["err_chosen"] += err[np.arange(len(items)), chosen].tolist()
+        rows["err_best"] += err.min(1).tolist()
+        rows["opp_min"] += [float(it["opp"].min()) for it in items]
+        rows["turn"] += np.degrees(np.abs(np.arctan2(label[:, 3, 1], label[:, 3, 0]))).tolist()
+        poses = ds.poses[frame_ids]
+        goals = ds.goals[ds.episode[picked[lo:lo + batch]]]
+        for b, f in enumerate(frame_ids):
+            k = int(scene_of[ds.episode[picked[lo + b]]])
+            if k not in trees:
+                trees[k] = obstacle_tree(root[f"scenes/{k}/points"][:])
+            world = to_world(res.candidates[b:b + 1], poses[b:b + 1])[0]  # (K, W, 3)
+            true = critic_scores(world, trees[k], np.broadcast_to(goals[b], (candidates, 2)), d_safe, lc, lg)
+            unsafe = unsafe_fraction(world, trees[k], d_safe)
+            rows["rho"].append(_spearman(res.scores[b], true))
+            rows["unsafe_chosen"].append(float(unsafe[chosen[b]]))
+            rows["unsafe_mean"].append(float(unsafe.mean()))
+            rows["true_chosen"].append(float(true[chosen[b]]))
+            rows["true_best"].append(float(true.max()))
+        rows["cgtr_move"] += _cgtr_moves(policy, obs, candidates, seed + lo).tolist()
+    r = {k: np.asarray(v, dtype=float) for k, v in rows.items()}
+    return {
+        "frames": int(len(picked)), "candidates": int(candidates), "near_waypoints": int(near), "cgtr": cgtr,
+        "waypoint_error_m": {"chosen_median": float(np.median(r["err_chosen"])),
+                             "best_of_k_median": float(np.median(r["err_best"])),
+                             "chosen_by_obstacle_m": _binned(r["err_chosen"], r["opp_min"], OBSTACLE_BINS),
+                             "chosen_by_turn_deg": _binned(r["err_chosen"], r["turn"], TURN_BINS)},
+        "ranking": {"spearman_mean": float(np.nanmean(r["rho"])) if np.isfinite(r["rho"]).any() else None,
+                    "unsafe_chosen_mean": float(r["unsafe_chosen"].mean()),
+                    "unsafe_candidates_mean": float(r["unsafe_mean"].mean()),
+                    "true_score_chosen_mean": float(r["true_chosen"].mean()),
+                    "true_score_best_mean": float(r["true_best"].mean())},
+        "cgtr_move_m": {"median": float(np.median(r["cgtr_move"])), "p90": float(np.percentile(r["cgtr_move"], 90))},
+    }

@@ -1,0 +1,232 @@
+"""On-policy data (DAgger): roll out a checkpoint, label every visited state with the expert.
+
+    aggregate_store(cfg, data, policy, out, ...) -> out
+
+`out` is a new version of the episodes store `data`: a copy of its frames,
+episodes and scenes (without its labels, which no longer cover all frames)
+plus `cfg.aggregate.episodes` new episodes driven in the store's own scenes
+(training scenes; the benchmark's are disjoint). At every planning step the
+expert's plan from the current pose is recorded as the frame's `expert`
+trajectory (the label `data label` takes), and the executed trajectory is
+the expert's with probability beta, else the policy's (DAgger's mixture;
+beta = 0 is the pure policy). New episodes record their beta in
+`episodes/beta` (1.0 for expert episodes), so the loader knows the driven
+path is not the expert's and draws no goal from it.
+
+Episode e (numbered after the source's episodes) runs in scene e mod S with a
+start/goal pair and policy noise from (cfg.seed, e): the same arrays for any
+worker count, and a resumed run (after a kill) continues with the scene
+group it stopped in. Parents: the source store and the checkpoint.
+Shapes: N frames, W = 24 waypoints.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from navcmpo.errors import NavcmpoError
+
+_TAG = 0x6461_6767  # "dagg": keeps aggregation seeds apart from build and benchmark seeds
+
+
+@dataclass(frozen=True)
+class _Task:
+    scene: int  # scene index in the store
+    episodes: tuple[int, ...]  # store episode numbers to drive there, in order
+
+
+def _tasks(n_scenes: int, first: int, count: int) -> list[_Task]:
+    by_scene: dict[int, list[int]] = {}
+    for e in range(first, first + count):
+        by_scene.setdefault(e % n_scenes, []).append(e)
+    return [_Task(k, tuple(v)) for k, v in sorted(by_scene.items())]
+
+
+class _Roller:
+    """One process's env and policy; drives the episodes of one scene after another."""
+
+    def __init__(self, cfg_dict: dict, store: str, policy_dir: str, robot: str, plan: dict, threads: int):
+        import torch
+        import zarr
+
+        from navcmpo.config import config_from_dict
+        from navcmpo.models.checkpoint import load_policy
+        from navcmpo.sim.env import NavEnv
+
+        torch.set_num_threads(max(1, threads))
+        self.cfg = config_from_dict(cfg_dict)
+        self.policy, _ = load_policy(policy_dir, device="cpu")
+        self.plan = {k: v for k, v in plan.items() if v is not None}
+        self.root = zarr.open_group(store, mode="r")
+        self.env = NavEnv(self.cfg, robot=robot)
+
+    def run(self, task: _Task) -> list[dict]:
+        from navcmpo.sim.scenes import SceneSpec
+
+        from navcmpo.sim.scenes import generate_scene
+
+        text = str(dict(self.root[f"scenes/{task.scene}"].attrs)["spec"])
+        spec = SceneSpec.from_json(text)
+        if generate_scene(spec.family, spec.seed).to_json() == text:  # a procedural scene: the env caches its geometry
+            self.scene_option = {"scene": (spec.family, spec.seed)}
+            self.env.load_scene(spec.family, spec.seed)
+        else:
+            self.scene_option = {"spec": spec}
+            self.env.load_spec(spec)
+        return [self._episode(spec, e) for e in task.episodes]
+
+    def _episode(self, spec, e: int) -> dict:
+        from navcmpo.data.build import TERMINATIONS
+        from navcmpo.sim.episodes import distance_range, sample_start_goal
+
+        env, cfg, agg = self.env, self.cfg, self.cfg.aggregate
+        rng = np.random.default_rng([cfg.seed, _TAG, e])
+        max_frames = agg.max_frames_per_episode
+        horizon = min(cfg.sim.max_episode_s, max_frames * cfg.sim.plan_interval_s)
+        start, goal, _ = sample_start_goal(env.geometry, spec.family, rng, env.robot.radius,
+                                           distance_range(spec.family, 0.5 * env.robot.v_max * horizon))
+        obs, info = env.reset(options={**self.scene_option, "start": start, "goal": goal})
+        rec: dict[str, list] = {k: [] for k in ("rgb", "depth", "pose", "expert", "time", "trace_index")}
+        noise_seed = int(rng.integers(2**31))
+        for step in range(max_frames):
+            expert = env.expert_action()
+            for key, value in (("rgb", obs["rgb"][-1]), ("depth", obs["depth"]), ("pose", env.pose),
+                               ("expert", expert), ("time", env.t), ("trace_index", len(env.path) - 1)):
+                rec[key].append(value)
+            if rng.random() < agg.beta:
+                action = expert
+            else:
+                batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None],
+                         "goal": np.asarray(obs["goal"], np.float32)[None]}
+                seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
+                action = self.policy.plan(batch, seed=seed, **self.plan).trajectory[0]
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        dtypes = {"rgb": np.uint8, "depth": np.float32, "pose": np.float32, "expert": np.float32,
+                  "time": np.float32, "trace_index": np.int64}
+        out = {k: np.asarray(v, dtype=dtypes[k]) for k, v in rec.items()}
+        out.update(trace_pose=env.path.astype(np.float32), start=start.astype(np.float32),
+                   goal=goal.astype(np.float32), recovery=False, success=info["termination"] == "success",
+                   termination=TERMINATIONS[info["termination"]], geodesic=np.float32(info["geodesic_length"]),
+                   beta=np.float32(agg.beta))
+        return out
+
+    def close(self) -> None:
+        self.env.close()
+
+
+_ROLLER: _Roller | None = None
+
+
+def _init_worker(*args) -> None:
+    global _ROLLER
+    _ROLLER = _Roller(*args)
+
+
+def _run_task(task: _Task) -> list[dict]:
+    return _ROLLER.run(task)
+
+
+def _stream(args: tuple, tasks: list[_Task], workers: int):
+    """Yield each task's episodes in task order, from `workers` processes (inline for one)."""
+    if workers <= 1 or len(tasks) <= 1:
+        roller = _Roller(*args)
+        try:
+            for task in tasks:
+                yield roller.run(task)
+        finally:
+            roller.close()
+        return
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["navcmpo.train.aggregate", "navcmpo.sim.env", "torch"])
+    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=args) as pool:
+        yield from pool.map(_run_task, tasks)
+
+
+def check_inputs(cfg, data: Path, policy: Path) -> tuple[dict, dict]:
+    """One-line errors for what cannot be aggregated; returns (store attrs, checkpoint doc)."""
+    from navcmpo.artifacts import open_zarr
+    from navcmpo.models.checkpoint import read_checkpoint_meta
+
+    if not 0.0 <= cfg.aggregate.beta <= 1.0:
+        raise NavcmpoError(f"--beta {cfg.aggregate.beta}: the expert's share must be in [0, 1]")
+    root = open_zarr(data, "navcmpo.episodes")
+    scenes = root["scenes"] if "scenes" in dict(root.groups()) else None
+    if scenes is None or "build_progress" not in root.attrs or \
+            any("spec" not in dict(g.attrs) for _, g in scenes.groups()):
+        raise NavcmpoError(f"{data} has no simulator scenes (scene specs of `navcmpo data build`); aggregation "
+                           "drives the simulator in the store's scenes, so give a built store")
+    if "labels" not in dict(root.groups()):
+        raise NavcmpoError(f"{data} has no labels; run `navcmpo data label {data}` first (aggregation continues "
+                           "a labelled store that a checkpoint was trained on)")
+    doc = read_checkpoint_meta(policy)
+    ck_sim = doc["config"].get("sim", {})
+    h, w = root["frames/rgb"].shape[1:3]
+    if (ck_sim.get("image_height"), ck_sim.get("image_width")) != (h, w):
+        raise NavcmpoError(f"{policy} plans on {ck_sim.get('image_height')}x{ck_sim.get('image_width')} images but "
+                           f"{data} holds {h}x{w}; aggregate with a checkpoint trained on this store's preset")
+    robot = dict(root.attrs).get("robot")
+    ck_robot = doc["config"].get("data", {}).get("robot")
+    if robot and ck_robot and robot != ck_robot:
+        raise NavcmpoError(f"{policy} was trained for robot {ck_robot} but {data} holds {robot} episodes; "
+                           "aggregate with a checkpoint of the same robot")
+    return dict(root.attrs), doc
+
+
+def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: bool = False,
+                    progress: bool = True) -> Path:
+    """Write `out`: the store `data` plus cfg.aggregate.episodes episodes driven by `policy` (see module doc).
+
+    `cfg` gives the aggregation settings and seed; the simulator settings are the checkpoint's.
+    """
+    import zarr
+    from tqdm import tqdm
+
+    from navcmpo.artifacts import commit_zarr, extend_zarr, parent_ref
+    from navcmpo.config import config_from_dict
+    from navcmpo.data.build import EpisodeWriter
+    from navcmpo.models.checkpoint import _known_config
+    from navcmpo.sim.robots import get_robot
+
+    data, policy, out = Path(data), Path(policy), Path(out)
+    attrs, doc = check_inputs(cfg, data, policy)
+    ck_cfg = config_from_dict(_known_config(doc["config"], policy))
+    robot = attrs.get("robot") or ck_cfg.data.robot
+    # the env runs the checkpoint's simulator settings; aggregation settings and seed are this run's
+    run_cfg = ck_cfg.model_copy(update={"aggregate": cfg.aggregate, "seed": cfg.seed})
+    parents = [parent_ref(str(data), attrs), parent_ref(str(policy), doc)]
+    record = {"aggregate": cfg.aggregate.model_dump(mode="json"), "seed": cfg.seed}
+    group, resumed = extend_zarr(data, out, "navcmpo.episodes", {**attrs["config"], **record}, parents,
+                                 overwrite=overwrite, resume=resume, exclude=("labels",))
+    writer = EpisodeWriter(group, run_cfg, get_robot(robot), resumed=True)  # continues the copied arrays
+    source = zarr.open_group(str(data), mode="r")
+    n_scenes = len(list(source["scenes"].group_keys()))
+    source_episodes = int(source.attrs["build_progress"]["episodes"])
+    done = writer.episodes - source_episodes
+    todo = cfg.aggregate.episodes - done
+    tasks = [t for t in _tasks(n_scenes, source_episodes, cfg.aggregate.episodes) if t.episodes[0] >= writer.episodes]
+    if todo and sum(len(t.episodes) for t in tasks) != todo:
+        raise NavcmpoError(f"{out}: partial store does not end at a scene boundary; pass --overwrite to start over")
+    workers = max(1, cfg.aggregate.workers)
+    plan = {"candidates": cfg.aggregate.candidates, "cgtr": cfg.aggregate.cgtr}
+    args = (run_cfg.to_dict(), str(data), str(policy), robot, plan, max(1, (os.cpu_count() or 1) // workers))
+    bar = tqdm(total=cfg.aggregate.episodes, initial=done, unit="episode", desc="data aggregate", disable=not progress)
+    try:
+        for episodes, task in zip(_stream(args, tasks, workers), tasks):
+            for ep in episodes:
+                writer.append_episode(ep, task.scene)
+            writer.finish_episodes()
+            bar.update(len(episodes))
+            bar.set_postfix(frames=writer.frames, refresh=False)
+    finally:
+        bar.close()
+    writer.finish()
+    return commit_zarr(group, out)

@@ -1,0 +1,111 @@
+"""`data aggregate` (DAgger): new episodes driven by a checkpoint, labelled by the expert, resumable."""
+
+import shutil
+
+import numpy as np
+import pytest
+import zarr
+
+from navcmpo.errors import NavcmpoError
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(labelled_tiny, tmp_path_factory):
+    from navcmpo.config import load_config
+    from navcmpo.train.stage1 import train_stage1
+
+    cfg = load_config("tiny", overrides=["stage1.iters=4"])
+    return train_stage1(cfg, labelled_tiny, tmp_path_factory.mktemp("agg_ckpt") / "ck", progress=False)
+
+
+def _cfg(**agg):
+    from navcmpo.config import load_config
+
+    return load_config("tiny", overrides=[f"aggregate.{k}={v}" for k, v in agg.items()])
+
+
+def _arrays(path):
+    root = zarr.open_group(str(path), mode="r")
+    return {name: np.asarray(root[name][:]) for name in ("frames/pose", "frames/expert", "frames/episode",
+                                                         "episodes/beta", "episodes/scene", "episodes/goal")}
+
+
+def test_aggregate_appends_policy_episodes_labelled_by_the_expert(labelled_tiny, tiny_ckpt, tmp_path):
+    from navcmpo.artifacts import open_zarr
+    from navcmpo.train.aggregate import aggregate_store
+
+    out = aggregate_store(_cfg(episodes=2, beta=0.0, max_frames_per_episode=6), labelled_tiny, tiny_ckpt,
+                          tmp_path / "agg.zarr", progress=False)
+    src, new = _arrays(labelled_tiny), _arrays(out)
+    n = len(src["frames/pose"])
+    for name in ("frames/pose", "frames/expert", "frames/episode"):  # the source's frames are kept as they were
+        np.testing.assert_array_equal(new[name][:n], src[name])
+    e0 = len(src["episodes/goal"])
+    assert len(new["episodes/goal"]) == e0 + 2
+    np.testing.assert_array_equal(new["episodes/beta"], [1.0] * e0 + [0.0, 0.0])
+    assert set(np.unique(new["frames/episode"][n:])) == {e0, e0 + 1}
+    # every new frame carries the expert's plan from its own pose: 24 waypoints starting near the robot
+    assert len(new["frames/pose"]) > n and np.abs(new["frames/expert"][n:, 0, :2]).max() <= 0.15
+    root = open_zarr(out, "navcmpo.episodes")
+    assert "labels" not in dict(root.groups())  # stale labels are not copied; `data label` redoes them
+    kinds = {p["schema"] for p in dict(root.attrs)["parents"]}
+    assert kinds == {"navcmpo.episodes", "navcmpo.checkpoint"}
+
+
+def test_aggregate_is_deterministic_and_resumes_to_the_same_arrays(labelled_tiny, tiny_ckpt, tmp_path):
+    from navcmpo.artifacts import partial_path
+    from navcmpo.data.build import EpisodeWriter
+    from navcmpo.train.aggregate import aggregate_store
+
+    cfg = _cfg(episodes=3, beta=0.5, max_frames_per_episode=5)
+    whole = aggregate_store(cfg, labelled_tiny, tiny_ckpt, tmp_path / "a.zarr", progress=False)
+    # a run killed after its first scene group: simulate by stopping the writer there
+    calls = {"n": 0}
+    real = EpisodeWriter.finish_episodes
+
+    def die_after_first(self):
+        real(self)
+        calls["n"] += 1
+        raise KeyboardInterrupt
+
+    EpisodeWriter.finish_episodes = die_after_first
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            aggregate_store(cfg, labelled_tiny, tiny_ckpt, tmp_path / "b.zarr", progress=False)
+    finally:
+        EpisodeWriter.finish_episodes = real
+    assert partial_path(tmp_path / "b.zarr").exists() and calls["n"] == 1
+    resumed = aggregate_store(cfg, labelled_tiny, tiny_ckpt, tmp_path / "b.zarr", resume=True, progress=False)
+    a, b = _arrays(whole), _arrays(resumed)
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name])
+
+
+def test_aggregate_refuses_bad_inputs(labelled_tiny, tiny_store, tiny_ckpt, tmp_path):
+    from navcmpo.train.aggregate import aggregate_store
+
+    with pytest.raises(NavcmpoError, match=r"--beta 1.5: .*\[0, 1\]"):
+        aggregate_store(_cfg(beta=1.5), labelled_tiny, tiny_ckpt, tmp_path / "x.zarr", progress=False)
+    with pytest.raises(NavcmpoError, match="has no labels"):
+        aggregate_store(_cfg(), tiny_store, tiny_ckpt, tmp_path / "x.zarr", progress=False)
+    other = tmp_path / "other_robot"
+    shutil.copytree(tiny_ckpt, other)
+    doc = (other / "config.json").read_text().replace('"robot": "dingo"', '"robot": "go2"')
+    (other / "config.json").write_text(doc)
+    with pytest.raises(NavcmpoError, match="trained for robot go2"):
+        aggregate_store(_cfg(), labelled_tiny, other, tmp_path / "x.zarr", progress=False)
+    assert not (tmp_path / "x.zarr").exists()
+
+
+def test_aggregated_store_opens_when_its_parents_are_gone(labelled_tiny, tiny_ckpt, tmp_path):
+    from navcmpo.artifacts import open_zarr
+    from navcmpo.train.aggregate import aggregate_store
+
+    src = tmp_path / "src.zarr"
+    shutil.copytree(labelled_tiny, src)
+    ck = tmp_path / "ck"
+    shutil.copytree(tiny_ckpt, ck)
+    out = aggregate_store(_cfg(episodes=1, max_frames_per_episode=3), src, ck, tmp_path / "agg.zarr", progress=False)
+    shutil.rmtree(src)
+    shutil.rmtree(ck)
+    assert len(dict(open_zarr(out, "navcmpo.episodes").attrs)["parents"]) == 2
