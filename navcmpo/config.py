@@ -182,6 +182,8 @@ class Stage1Config(Section):
     w_critic: float = 0.2
     w_aux: float = 0.5
     opp: bool | None = Field(None, description="OPP loss; None = the method's default (on for navcmp only)")
+    near_distance: float = Field(0.7, ge=0, description="frames whose nearest obstacle is closer (m) count as near")
+    near_repeat: int = Field(1, ge=1, description="times a near frame appears per epoch (1 = uniform sampling)")
 
 
 class PlanConfig(Section):
@@ -195,7 +197,7 @@ class PlanConfig(Section):
 
 
 class AggregateConfig(Section):
-    """`navcmpo data aggregate`: DAgger rounds (navcmpo.train.aggregate)."""
+    """`navcmpo data aggregate`: DAgger (navcmpo.train.aggregate); `rounds` and after are the quickstart's."""
 
     episodes: int = Field(64, ge=1, description="new episodes, spread over the store's scenes")
     beta: float = Field(0.5, description="chance that a step executes the expert's plan instead of the policy's")
@@ -203,6 +205,9 @@ class AggregateConfig(Section):
     cgtr: bool | None = Field(None, description="CGTR while rolling out; None = the checkpoint's")
     max_frames_per_episode: int = Field(240, ge=2)
     workers: int = Field(1, ge=1)
+    rounds: int = Field(0, ge=0, description="quickstart: aggregate-label-train rounds after the first training")
+    beta_decay: float = Field(0.5, gt=0, le=1, description="quickstart: round r uses beta * beta_decay^(r-1)")
+    round_iters: int | None = Field(None, ge=1, description="quickstart: iterations of each round's fine-tune (None = stage1.iters)")
 
 
 class EvalConfig(Section):

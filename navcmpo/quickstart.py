@@ -1,18 +1,25 @@
-"""The whole chain on one preset: build -> label -> train -> eval -> profile.
+"""The whole chain on one preset: build -> label -> train -> [aggregate -> label -> train]* -> eval -> profile.
 
 Every step writes its artifact under one output directory and is skipped when
 that artifact is already complete, so an interrupted quickstart resumes where
 it stopped (a partial episodes store or checkpoint is continued, not redone).
+The rounds (cfg.aggregate.rounds) are DAgger: the last checkpoint drives in
+the training scenes, the expert labels what it visited, and the next
+checkpoint starts from the last one's weights on the grown store.
 
 Layout of `out`:
   episodes.zarr            data build (+ labels group from data label)
-  ckpt_<method>/           train stage1, one per method
-  eval_<policy>.h5/.json   eval of each checkpoint, expert and straight
+  ckpt_<method>_r0/        train stage1 on episodes.zarr, one per method
+  agg_<method>_r<k>.zarr   round k's store: round k-1's plus its aggregated episodes (+ labels)
+  ckpt_<method>_r<k>/      round k's checkpoint (train stage1 --init the previous one)
+  eval_<policy>.h5/.json   eval of each method's last checkpoint, expert and straight
   profile.h5/.json         latency of the trained checkpoints and of navdp's 10 steps
+  results.json             navcmpo.quickstart: preset, minutes, every summary, the profile
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -20,11 +27,15 @@ from typing import Callable
 from navcmpo.artifacts import partial_path
 
 
+RESULTS_KIND = "navcmpo.quickstart"
+
+
 @dataclass
 class QuickstartReport:
     out: Path
     summaries: list[dict] = field(default_factory=list)
     profile: dict | None = None
+    names: list[str] = field(default_factory=list)  # the summaries' keys in results.json
 
 
 def _say(log: Callable[[str], None] | None, text: str) -> None:
@@ -48,34 +59,67 @@ def _check_same_recipe(cfg, episodes: Path) -> None:
 
 def _build_and_label(cfg, episodes: Path, log) -> None:
     from navcmpo.data.build import build_dataset
-    from navcmpo.data.labels import label_store
 
     if episodes.exists():
         _check_same_recipe(cfg, episodes)
-        _say(log, f"[1/5] data build: {episodes} exists, kept")
+        _say(log, f"[data build] {episodes} exists, kept")
     else:
         resume = partial_path(episodes).exists()
-        _say(log, f"[1/5] data build -> {episodes}{' (resuming)' if resume else ''}")
+        _say(log, f"[data build] -> {episodes}{' (resuming)' if resume else ''}")
         build_dataset(cfg, episodes, resume=resume)
-    if (episodes / "labels").exists():
-        _say(log, "[2/5] data label: labels exist, kept")
+    _label(cfg, episodes, log)
+
+
+def _label(cfg, store: Path, log) -> None:
+    from navcmpo.data.labels import label_store
+
+    if (store / "labels").exists():
+        _say(log, f"[data label] {store}/labels exist, kept")
     else:
-        _say(log, f"[2/5] data label -> {episodes}/labels")
-        label_store(episodes, cfg, progress=True)
+        _say(log, f"[data label] -> {store}/labels")
+        label_store(store, cfg, progress=True)
 
 
-def _train(cfg, episodes: Path, ckpt: Path, log) -> None:
-    import json
+def _aggregate(cfg, store: Path, ckpt: Path, out: Path, beta: float, log) -> None:
+    from navcmpo.train.aggregate import aggregate_store
 
+    if out.exists():
+        _say(log, f"[data aggregate] {out} exists, kept")
+    else:
+        resume = partial_path(out).exists()
+        _say(log, f"[data aggregate] {ckpt} drives, beta {beta:g} -> {out}{' (resuming)' if resume else ''}")
+        agg = cfg.aggregate.model_copy(update={"beta": beta})
+        aggregate_store(cfg.model_copy(update={"aggregate": agg}), store, ckpt, out, resume=resume)
+    _label(cfg, out, log)
+
+
+def _train(cfg, episodes: Path, ckpt: Path, log, init: Path | None = None) -> None:
+    from navcmpo.models.checkpoint import trained_iterations
     from navcmpo.train.stage1 import train_stage1
 
-    state = ckpt / "trainer_state.json"
-    resume = state.exists()
-    if resume and json.loads(state.read_text()).get("iteration", 0) >= cfg.stage1.iters:
-        _say(log, f"[3/5] train stage1 {cfg.generator.method}: {ckpt} has {cfg.stage1.iters} iterations, kept")
+    done = trained_iterations(ckpt)
+    if done is not None and done >= cfg.stage1.iters:
+        _say(log, f"[train stage1] {cfg.generator.method}: {ckpt} has {cfg.stage1.iters} iterations, kept")
         return
-    _say(log, f"[3/5] train stage1 {cfg.generator.method} -> {ckpt}{' (resuming)' if resume else ''}")
-    train_stage1(cfg, episodes, ckpt, resume=resume)
+    resume = done is not None
+    _say(log, f"[train stage1] {cfg.generator.method} on {episodes.name} -> {ckpt}{' (resuming)' if resume else ''}")
+    train_stage1(cfg, episodes, ckpt, resume=resume, init=init)
+
+
+def _rounds(cfg, episodes: Path, out: Path, log) -> Path:
+    """Train round 0 and the aggregation rounds of cfg.generator.method; returns the last checkpoint."""
+    agg, method = cfg.aggregate, cfg.generator.method
+    ckpt = out / f"ckpt_{method}_r0"
+    _train(cfg, episodes, ckpt, log)
+    store = episodes
+    for k in range(1, agg.rounds + 1):
+        nxt = out / f"agg_{method}_r{k}.zarr"
+        _aggregate(cfg, store, ckpt, nxt, agg.beta * agg.beta_decay ** (k - 1), log)
+        iters = agg.round_iters or cfg.stage1.iters
+        rcfg = cfg.model_copy(update={"stage1": cfg.stage1.model_copy(update={"iters": iters})})
+        store, prev, ckpt = nxt, ckpt, out / f"ckpt_{method}_r{k}"
+        _train(rcfg, store, ckpt, log, init=prev)
+    return ckpt
 
 
 def _evaluate(cfg, policy: str, name: str, out: Path, log, progress) -> dict:
@@ -84,9 +128,9 @@ def _evaluate(cfg, policy: str, name: str, out: Path, log, progress) -> dict:
 
     h5, js = out / f"eval_{name}.h5", out / f"eval_{name}.json"
     if h5.exists() and js.exists():
-        _say(log, f"[4/5] eval {name}: {js} exists, kept")
+        _say(log, f"[eval] {name}: {js} exists, kept")
         return read_json(js, "navcmpo.eval_summary")
-    _say(log, f"[4/5] eval {name} -> {h5}")
+    _say(log, f"[eval] {name} -> {h5}")
     summary, _ = evaluate(cfg, policy, out=h5, json_path=js, overwrite=True, progress=progress)
     return summary
 
@@ -97,15 +141,18 @@ def _profile(cfg, checkpoints: list[str], out: Path, log) -> dict:
 
     h5, js = out / "profile.h5", out / "profile.json"
     if h5.exists() and js.exists():
-        _say(log, f"[5/5] profile: {js} exists, kept")
+        _say(log, f"[profile] {js} exists, kept")
         return read_json(js, "navcmpo.profile")
-    _say(log, f"[5/5] profile -> {h5}")
+    _say(log, f"[profile] -> {h5}")
     return run_profile(cfg, checkpoints, ["navdp"], out=h5, json_path=js, overwrite=True)
 
 
 def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp",),
                    log: Callable[[str], None] | None = None, progress=None) -> QuickstartReport:
-    """Run (or resume) the chain on `cfg`; returns the eval summaries and the profile."""
+    """Run (or resume) the chain on `cfg`; returns the eval summaries and the profile, written to results.json."""
+    from navcmpo.artifacts import write_json
+
+    t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     episodes = out / "episodes.zarr"
@@ -113,11 +160,15 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
     checkpoints = []
     for method in methods:
         mcfg = cfg.model_copy(update={"generator": cfg.generator.model_copy(update={"method": method})})
-        ckpt = out / f"ckpt_{method}"
-        _train(mcfg, episodes, ckpt, log)
-        checkpoints.append(str(ckpt))
+        checkpoints.append(str(_rounds(mcfg, episodes, out, log)))
     report = QuickstartReport(out)
     for policy, name in [*zip(checkpoints, methods), ("expert", "expert"), ("straight", "straight")]:
         report.summaries.append(_evaluate(cfg, policy, name, out, log, progress))
+        report.names.append(name)
     report.profile = _profile(cfg, checkpoints, out, log)
+    write_json(out / "results.json", {
+        "schema": RESULTS_KIND, "schema_version": 1, "preset": cfg.preset,
+        "minutes": (time.perf_counter() - t0) / 60.0,  # this run's wall time (a resumed run counts its part)
+        "summaries": dict(zip(report.names, report.summaries)), "profile": report.profile,
+    }, overwrite=True)
     return report

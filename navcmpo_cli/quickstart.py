@@ -28,7 +28,7 @@ def quickstart_command(
     sets: Optional[list[str]] = SetOpt,
     dry_run: bool = DryRunOpt,
 ) -> None:
-    """Build data, label it, train navcmp, evaluate it against expert and straight, profile it; default preset.
+    """Build data, label it, train navcmp and its DAgger rounds, evaluate it against expert and straight, profile it.
 
     Rerunning the same command resumes: finished steps are kept, an interrupted one continues.
     """
@@ -46,11 +46,11 @@ def quickstart_command(
     from navcmpo.quickstart import run_quickstart
 
     report = run_quickstart(cfg, out, methods=names, log=lambda s: typer.echo(s, err=True))
-    header, rows = table_rows(report.summaries)
+    header, rows = table_rows([{**s, "label": name} for s, name in zip(report.summaries, report.names)])
     echo_table(rows, header)
     if report.profile:
         typer.echo("")
         echo_table([[p["name"], p["steps"], p["candidates"], "on" if p["cgtr"] else "off", f"{p['median_ms']:.1f}",
                      f"{p['ratio_to_first']:.2f}"] for p in report.profile["policies"]],
                    ["policy", "steps", "K", "CGTR", "median ms", "ratio"])
-    typer.echo(f"artifacts in {out}", err=True)
+    typer.echo(f"artifacts in {out}; results in {out / 'results.json'}", err=True)

@@ -2,6 +2,8 @@
 
 from typer.testing import CliRunner
 
+from navcmpo.artifacts import read_json
+
 from navcmpo_cli.main import app
 
 FAST = ["--preset", "tiny", "--set", "stage1.iters=3", "--set", "stage1.ckpt_every=3", "--set", "eval.episodes=1",
@@ -13,12 +15,16 @@ def test_quickstart_runs_and_resumes(tmp_path):
     out = tmp_path / "qs"
     result = runner.invoke(app, ["quickstart", "--out", str(out), *FAST])
     assert result.exit_code == 0, result.output
-    for name in ["episodes.zarr/labels", "ckpt_navcmp/model.safetensors", "eval_navcmp.h5", "eval_expert.json",
-                 "eval_straight.json", "profile.json"]:
+    for name in ["episodes.zarr/labels", "ckpt_navcmp_r0/model.safetensors", "agg_navcmp_r1.zarr/labels",
+                 "ckpt_navcmp_r1/model.safetensors", "eval_navcmp.h5", "eval_expert.json", "eval_straight.json",
+                 "profile.json"]:
         assert (out / name).exists(), name
     assert "expert" in result.output and "straight" in result.output
+    results = read_json(out / "results.json", "navcmpo.quickstart")
+    assert set(results["summaries"]) == {"navcmp", "expert", "straight"} and results["preset"] == "tiny"
+    assert results["summaries"]["navcmp"]["policy"] == str(out / "ckpt_navcmp_r1")  # the last round is evaluated
     again = runner.invoke(app, ["quickstart", "--out", str(out), *FAST])
     assert again.exit_code == 0, again.output
-    assert again.output.count("kept") == 7
+    assert again.output.count("kept") == 10
     changed = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "seed=5"])
     assert changed.exit_code == 2 and "another preset or data config" in changed.output

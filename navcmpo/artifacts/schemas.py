@@ -24,6 +24,7 @@ CURRENT_VERSIONS = {
     "navcmpo.eval": 1,
     "navcmpo.eval_summary": 1,
     "navcmpo.profile": 1,
+    "navcmpo.quickstart": 1,
 }
 
 

@@ -91,6 +91,8 @@ class NavDataset(torch.utils.data.Dataset):
         self.later_goal_prob = cfg.labels.later_goal_prob if later_goal_prob is None else float(later_goal_prob)
         self.index = self._select(episode, episodes)
         self.episode = episode[self.index]
+        # (M,) metres from each item's pose to the nearest obstacle (its closest OPP sector)
+        self.obstacle_distance = np.asarray(labels["opp"][:], dtype=np.float32)[self.index].min(axis=1)
         self._windows(episode, float(attrs.get("waypoints", 24)) * float(attrs.get("spacing", 0.1)), expert_driven)
         self._handles = None
         self._pid = None

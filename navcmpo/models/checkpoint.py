@@ -139,6 +139,12 @@ def load_policy(directory, device: str | torch.device = "cpu"):
     return policy.to(device).eval(), cfg
 
 
+def trained_iterations(directory) -> int | None:
+    """Iterations a (possibly unfinished) training run in `directory` has saved; None when it holds none."""
+    state = Path(directory) / "trainer_state.json"
+    return int(json.loads(state.read_text()).get("iteration", 0)) if state.is_file() else None
+
+
 def load_trainer_state(directory) -> dict | None:
     """{"tensors", "meta"} written by `save_checkpoint`, or None when the directory has none."""
     directory = Path(directory)

@@ -49,8 +49,8 @@ def turn_in_place(goal: torch.Tensor, waypoints: int, spacing: float = 0.1) -> t
     (the target is beyond its turn-in-place angle) for the planning interval."""
     side = torch.where(goal[:, 1] >= 0, 1.0, -1.0)[:, None]
     s = spacing * torch.arange(1, waypoints + 1, device=goal.device, dtype=goal.dtype)[None]
-    yaw = (side * math.pi / 2).expand_as(s)
-    return torch.stack([torch.zeros_like(s), side * s, yaw], dim=-1)
+    y = side * s
+    return torch.stack([torch.zeros_like(y), y, (side * math.pi / 2).expand_as(y)], dim=-1)
 
 
 def _check_stats(stats: dict) -> tuple[list, list]:

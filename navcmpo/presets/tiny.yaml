@@ -34,3 +34,8 @@ eval:
 profile:
   repeats: 3
   warmup: 1
+aggregate:
+  episodes: 1
+  max_frames_per_episode: 5
+  rounds: 1
+  round_iters: 2

@@ -48,3 +48,17 @@ def test_summaries_average_over_families():
     assert avg["episodes"] == 5 and avg["errors"] == 1
     assert avg["latency_ms"] == pytest.approx(10.0)  # median over all 6 steps
     assert summarize([])["episodes"] == 0
+
+
+def test_wilson_interval_and_termination_counts():
+    from navcmpo.eval.metrics import wilson_interval
+
+    lo, hi = wilson_interval(0, 25)
+    assert lo == 0.0 and 0.12 < hi < 0.14  # an empty score still has an upper bound
+    lo, hi = wilson_interval(15, 25)
+    assert lo < 0.6 < hi and lo == pytest.approx(0.407, abs=2e-3) and hi == pytest.approx(0.766, abs=2e-3)
+    recs = [{"success": t == "success", "spl": 1.0 if t == "success" else 0.0, "spl_straight": 0.0, "collisions": 0,
+             "termination": t, "family": "home"} for t in ["success", "stuck", "stuck", "timeout"]]
+    s = summarize(recs)
+    assert s["terminations"] == {"success": 1, "stuck": 2, "timeout": 1, "error": 0}
+    assert s["sr_ci95"] == list(wilson_interval(1, 4))

@@ -1,5 +1,6 @@
 """Policy: MeanFlow JVP vs finite differences, the total loss, CGTR, planning."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -130,3 +131,23 @@ def test_ddpm_refuses_more_steps_than_it_was_trained_with():
     b = synthetic_batch(cfg, 1)
     with pytest.raises(NavcmpoError, match="at most generator.ddpm_train_steps = 10"):
         policy.plan({k: b[k] for k in ("rgb", "depth", "goal")}, steps=20)
+
+
+def test_fallback_turns_in_place_towards_the_goal_side_when_every_score_is_low():
+    policy, cfg = _policy()
+    b = synthetic_batch(cfg, 2, seed=7)
+    goal = np.array([[2.0, 1.0], [2.0, -1.0]], np.float32)
+    obs = {"rgb": b["rgb"].numpy(), "depth": b["depth"].numpy(), "goal": goal}
+    off = policy.plan(obs, candidates=3, seed=0)
+    assert not off.fallback.any()
+    on = policy.plan(obs, candidates=3, seed=0, fallback=1e9)  # no score clears it
+    assert on.fallback.all() and (on.candidates == off.candidates).all()
+    assert np.allclose(on.trajectory[..., 0], 0.0)  # no forward motion: the tracker turns on the spot
+    assert (on.trajectory[0, :, 1] > 0).all() and (on.trajectory[1, :, 1] < 0).all()
+
+
+def test_tangent_yaw_holds_the_heading_where_the_path_stops():
+    from navcmpo.models.trajectory import tangent_yaw
+
+    xy = torch.tensor([[[0.1, 0.0], [0.1, 0.1], [0.1, 0.1], [0.0, 0.1]]])
+    np.testing.assert_allclose(tangent_yaw(xy)[0].numpy(), [0.0, np.pi / 2, np.pi / 2, np.pi], atol=1e-6)
