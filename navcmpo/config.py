@@ -184,6 +184,8 @@ class Stage1Config(Section):
     opp: bool | None = Field(None, description="OPP loss; None = the method's default (on for navcmp only)")
     near_distance: float = Field(0.7, ge=0, description="frames whose nearest obstacle is closer (m) count as near")
     near_repeat: int = Field(1, ge=1, description="times a near frame appears per epoch (1 = uniform sampling)")
+    critic_samples: int = Field(0, ge=0, description="generator samples per item the critic also learns to score (0 = off)")
+    critic_sample_steps: int = Field(1, ge=1, description="sampling steps of those samples")
 
 
 class PlanConfig(Section):
@@ -206,7 +208,7 @@ class AggregateConfig(Section):
     max_frames_per_episode: int = Field(240, ge=2)
     workers: int = Field(1, ge=1)
     rounds: int = Field(0, ge=0, description="quickstart: aggregate-label-train rounds after the first training")
-    beta_decay: float = Field(0.5, gt=0, le=1, description="quickstart: round r uses beta * beta_decay^(r-1)")
+    beta_decay: float = Field(0.5, ge=0, le=1, description="quickstart: round r uses beta * beta_decay^(r-1) (0: beta, then the pure policy)")
     round_iters: int | None = Field(None, ge=1, description="quickstart: iterations of each round's fine-tune (None = stage1.iters)")
 
 

@@ -16,7 +16,8 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
 - `traj` (24,3), `traj_aug` (A,24,3), `opp` (12,) from the labels group, and
   `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
   stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
-- `frame` () int64 index of f in the store.
+- `frame` () int64 index of f in the store; `pose` (3,) float64 its world pose,
+  `goal_world` (2,) float64 the goal in the world, `scene` () int64 its scene.
 
 Window indices and goal ranges are computed once in the constructor; images
 and labels are read per item from the Zarr chunks (never the whole store).
@@ -75,10 +76,12 @@ class NavDataset(torch.utils.data.Dataset):
                 f"run `navcmpo data label {path} --overwrite`"
             )
         self.goals = _episode_goals(root)
+        self.scenes = np.asarray(root["episodes/scene"][:], dtype=np.int64)
         expert_driven = np.ones(len(self.goals), dtype=bool)
         if "beta" in dict(root["episodes"].arrays()):
             expert_driven = np.asarray(root["episodes/beta"][:]) >= 1.0
         attrs = dict(labels.attrs)
+        self.labels_attrs = attrs
         missing = [k for k in ("lambda_c", "lambda_g", "delta_mean", "delta_std") if k not in attrs]
         missing += [k for k in ("unsafe_expert", "unsafe_aug") if k not in dict(labels.arrays())]
         if missing:
@@ -193,6 +196,7 @@ class NavDataset(torch.utils.data.Dataset):
         depth, invalid = self._sanitise(self._rows(h["depth"], frames))
         poses = self.poses[frames]
         goal_world = self._goals(items)
+        scene = self.scenes[self.episode[items]]
         goal = np.stack([world_to_robot(g, p) for g, p in zip(goal_world, poses)])
         traj = self._rows(h["traj"], frames).astype(np.float64)
         aug = self._rows(h["traj_aug"], frames).astype(np.float64)
@@ -212,6 +216,9 @@ class NavDataset(torch.utils.data.Dataset):
                 "opp": torch.as_tensor(opp[b], dtype=f32),
                 "depth_invalid": torch.as_tensor(int(invalid[b]), dtype=torch.int64),
                 "frame": torch.as_tensor(int(frames[b]), dtype=torch.int64),
+                "pose": torch.as_tensor(poses[b], dtype=torch.float64),
+                "goal_world": torch.as_tensor(goal_world[b], dtype=torch.float64),
+                "scene": torch.as_tensor(int(scene[b]), dtype=torch.int64),
             }
             for b in range(len(items))
         ]

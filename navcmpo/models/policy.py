@@ -120,8 +120,12 @@ class NavPolicy(nn.Module):
         return self.decoder.critic(z, memory)
 
     # ---- training --------------------------------------------------------
-    def compute_loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        """Paper eq. Stage1 on a batch of NavDataset items (tensors with a leading batch dim)."""
+    def compute_loss(self, batch: dict, scorer=None) -> tuple[torch.Tensor, dict]:
+        """Paper eq. Stage1 on a batch of NavDataset items (tensors with a leading batch dim).
+
+        `scorer` (navcmpo.train.critic_targets.TrueScorer): with stage1.critic_samples > 0 the critic
+        also learns the true scores of the generator's own samples of this batch.
+        """
         s1 = self.cfg.stage1
         cond = self.encode(batch["rgb"], batch["depth"], batch["goal"])
         x0 = self.normalize(batch["traj"].float())
@@ -133,11 +137,32 @@ class NavPolicy(nn.Module):
             total = total + s1.w_opp * opp
             terms["opp"] = opp.item()
         critic = self._critic_loss(x0, batch, cond)
+        if scorer is not None and s1.critic_samples > 0:
+            sampled = self._sampled_critic_loss(batch, cond, scorer)
+            critic = critic + sampled
+            terms["critic_samples"] = sampled.item()
         # the goal in units of the 10 m clip: metres squared would dominate the total loss and the grad clip
         aux = F.mse_loss(self.aux_head(cond.goal), GoalEmbedding.clip(batch["goal"]) / GoalEmbedding.LIMIT)
         total = total + s1.w_critic * critic + s1.w_aux * aux
         terms.update(critic=critic.item(), aux=aux.item(), loss=total.item())
         return total, terms
+
+    def _sampled_critic_loss(self, batch: dict, cond: Condition, scorer) -> torch.Tensor:
+        """MSE of the critic on S generated samples per item, half of them after one CGTR step (what it
+        ranks at inference), against their true scores."""
+        s1, pc = self.cfg.stage1, self.cfg.plan
+        B, S = batch["traj"].shape[0], s1.critic_samples
+        frozen = Condition(cond.memory.detach(), cond.goal.detach()).repeat(S)
+        with torch.no_grad():
+            z = self.generator.sample(frozen, s1.critic_sample_steps)
+        refine = torch.arange(B * S, device=z.device) % 2 == 1
+        if bool(refine.any()):
+            z = z.clone()
+            z[refine] = self.cgtr(z[refine], self.critic_memory(frozen)[refine], pc.eta, pc.delta).detach()
+        traj = self.denormalize(z).view(B, S, z.shape[1], 3).cpu().numpy()
+        true = scorer(traj, batch["pose"].cpu().numpy(), batch["scene"].cpu().numpy(), batch["goal_world"].cpu().numpy())
+        pred = self.critic(z, self.critic_memory(cond).repeat_interleave(S, 0)).view(B, S)
+        return F.mse_loss(pred, torch.as_tensor(true, dtype=pred.dtype, device=pred.device))
 
     def _critic_loss(self, x0, batch, cond) -> torch.Tensor:
         """MSE of the critic on the expert and the A augmented trajectories (paper eq. critic loss)."""

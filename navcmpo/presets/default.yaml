@@ -1,5 +1,5 @@
-# CPU quickstart: about 8 minutes on 2 cores (README). With 32 episodes and 1000 iterations navcmp
-# reached 10% average SR (straight: 15%); with 256 episodes and 2000 iterations 17-22% (README).
+# CPU quickstart: about 20 minutes on 2 cores (README). Expert data alone (256 episodes, 2000
+# iterations) reached 17-22% average SR (straight: 15%); each DAgger round added 5-7 points (README).
 sim:
   image_height: 64
   image_width: 64
@@ -20,14 +20,24 @@ model:
   decoder_layers: 2
   ffn_mult: 4
 stage1:
-  # measured 3.3-4.7 it/s with 1 thread + 1 loader worker on 2 shared cores: ~8 min
-  iters: 2000
+  # measured 3.3-5.9 it/s with 1 thread + 1 loader worker on 2 shared cores
+  iters: 1500
   batch_size: 32
   threads: 1
   num_workers: 1
+  near_repeat: 4
 plan:
   candidates: 16
+aggregate:
+  # quickstart: 3 rounds of 128 episodes, the expert driving half the steps in the first, none after
+  episodes: 128
+  beta: 0.5
+  beta_decay: 0.0
+  candidates: 4
+  rounds: 3
+  round_iters: 800
+  workers: 2
 eval:
-  episodes: 10
+  episodes: 25
   scenes_per_family: 3
   workers: 2

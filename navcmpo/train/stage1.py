@@ -152,13 +152,13 @@ def make_optimizer(policy, cfg):
     return opt, sched
 
 
-def train_step(policy, batch: dict, opt, sched, grad_clip: float) -> dict:
+def train_step(policy, batch: dict, opt, sched, grad_clip: float, scorer=None) -> dict:
     """One update; gradients averaged over ranks. Returns the (rank-averaged) loss terms.
 
     A non-finite loss on any rank returns terms with loss = nan before any update.
     """
     opt.zero_grad(set_to_none=True)
-    loss, terms = policy.compute_loss(batch)
+    loss, terms = policy.compute_loss(batch, scorer)
     keys = sorted(terms)
     mean = dist_utils.all_reduce_mean(torch.tensor([terms[k] for k in keys], dtype=torch.float64, device=loss.device))
     terms = dict(zip(keys, mean.tolist()))
@@ -231,6 +231,10 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
     if state is not None:
         start = _restore(state, policy, opt, sched, ema, out)
     run = _Run(cfg, policy, opt, sched, ema, stats, parents, out, info, start)
+    if cfg.stage1.critic_samples:
+        from navcmpo.train.critic_targets import TrueScorer
+
+        run.scorer = TrueScorer(data, dataset.labels_attrs)
     order = BatchOrder(len(dataset), cfg.stage1.batch_size, cfg.seed, info.rank, info.world, _repeats(cfg, dataset))
     loader = torch.utils.data.DataLoader(
         _SeededBatches(dataset, cfg.seed, info.rank), batch_sampler=_Batches(order, start, cfg.stage1.iters),
@@ -288,6 +292,7 @@ class _Run:
         self.cfg, self.policy, self.opt, self.sched, self.ema = cfg, policy, opt, sched, ema
         self.stats, self.parents, self.out, self.info, self.it = stats, parents, out, info, start
         self.last_saved = start if start else None
+        self.scorer = None  # TrueScorer when the critic also learns generated samples
         self.metrics = out / "metrics.jsonl"
         if info.main:
             out.mkdir(parents=True, exist_ok=True)
@@ -307,7 +312,7 @@ class _Run:
         bar = tqdm(total=s1.iters, initial=self.it, disable=not (progress and self.info.main), desc="stage1", unit="it")
         t_log, n_log = time.perf_counter(), 0
         for batch in loader:
-            terms = train_step(self.policy, _to(batch, device), self.opt, self.sched, s1.grad_clip)
+            terms = train_step(self.policy, _to(batch, device), self.opt, self.sched, s1.grad_clip, self.scorer)
             self.it += 1
             if not math.isfinite(terms["loss"]):
                 self._nan_stop(terms)

@@ -109,3 +109,21 @@ def test_aggregated_store_opens_when_its_parents_are_gone(labelled_tiny, tiny_ck
     shutil.rmtree(src)
     shutil.rmtree(ck)
     assert len(dict(open_zarr(out, "navcmpo.episodes").attrs)["parents"]) == 2
+
+
+def test_aggregated_episodes_always_take_their_episode_goal(labelled_tiny, tiny_ckpt, tmp_path):
+    from navcmpo.config import load_config
+    from navcmpo.data.dataset import NavDataset
+    from navcmpo.data.labels import label_store
+    from navcmpo.train.aggregate import aggregate_store
+
+    cfg = load_config("tiny")
+    out = aggregate_store(_cfg(episodes=1, beta=0.0, max_frames_per_episode=8), labelled_tiny, tiny_ckpt,
+                          tmp_path / "agg.zarr", progress=False)
+    label_store(out, cfg)
+    ds = NavDataset(out, cfg, later_goal_prob=1.0)
+    new = np.flatnonzero(ds.episode == ds.episode.max())
+    for seed in range(3):
+        ds.reseed(seed)
+        for it in ds.__getitems__(new.tolist()):
+            np.testing.assert_allclose(it["goal_world"].numpy(), ds.goals[ds.episode.max()])

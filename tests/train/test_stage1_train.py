@@ -66,8 +66,8 @@ def test_nan_loss_stops_with_the_iteration_and_keeps_the_last_checkpoint(labelle
     real = NavPolicy.compute_loss
     calls = []
 
-    def poisoned(self, batch):  # a loss that blows up at the 4th update
-        loss, terms = real(self, batch)
+    def poisoned(self, batch, scorer=None):  # a loss that blows up at the 4th update
+        loss, terms = real(self, batch, scorer)
         calls.append(1)
         return (loss * float("nan"), {**terms, "loss": float("nan")}) if len(calls) == 4 else (loss, terms)
 
@@ -100,3 +100,34 @@ def test_schedule_and_data_order():
     assert epoch == list(range(10))  # every item once per epoch
     r0, r1 = BatchOrder(10, 2, 0, rank=0, world=2), BatchOrder(10, 2, 0, rank=1, world=2)
     assert sorted(r0.indices(0) + r1.indices(0)) == sorted(a.indices(0))  # ranks split the global batch
+
+
+def test_near_frames_are_repeated_in_every_epoch():
+    repeats = np.array([1, 3, 1, 1, 2])
+    order = BatchOrder(5, 4, seed=1, repeats=repeats)
+    epoch = sorted(order.indices(0) + order.indices(1))  # 8 slots = one epoch of the 8 repeated items
+    assert epoch == [0, 1, 1, 1, 2, 3, 4, 4]
+
+
+def test_init_starts_from_a_checkpoint_of_the_same_network_only(labelled_tiny, tmp_path):
+    from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
+
+    first = train_stage1(_cfg("navcmp", "stage1.iters=2"), labelled_tiny, tmp_path / "a", progress=False)
+    zero = _cfg("navcmp", "stage1.iters=1", "stage1.lr=1e-12")  # one update that changes nothing measurable
+    second = train_stage1(zero, labelled_tiny, tmp_path / "b", init=first, progress=False)
+    a, _ = load_policy(first)
+    b, _ = load_policy(second)
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
+        torch.testing.assert_close(pa, pb, atol=1e-6, rtol=0, msg=name)
+    assert str(first) in [p["path"] for p in read_checkpoint_meta(second)["parents"]]
+    with pytest.raises(NavcmpoError, match="cannot start this navdp run"):
+        train_stage1(_cfg("navdp", "stage1.iters=1"), labelled_tiny, tmp_path / "c", init=first, progress=False)
+
+
+def test_critic_learns_scores_of_generated_samples(labelled_tiny, tmp_path):
+    import json
+
+    out = train_stage1(_cfg("navcmp", "stage1.iters=2", "stage1.critic_samples=2", "stage1.log_every=1"),
+                       labelled_tiny, tmp_path / "s", progress=False)
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["critic_samples"]) and r["critic_samples"] >= 0 for r in rows)

@@ -1,0 +1,49 @@
+"""True critic scores of trajectories the generator samples during training.
+
+The labelled trajectories (the expert's and its augmentations) are not what the
+critic ranks at inference: it ranks the generator's candidates, refined by
+CGTR. Measured on a held-out store before this: the critic's rank correlation
+with the true score over generated candidates was -0.2 (CGTR off) and -0.33
+(CGTR on), the refinement exploiting the critic's errors. So Stage 1 also
+scores fresh samples (and CGTR-refined ones) of every batch with the
+simulator's geometry, by the same function as the labels
+(`navcmpo.data.labels.critic_scores`), and trains the critic on them.
+
+Shapes: B batch, S samples per item, W waypoints.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from navcmpo.data.labels import critic_scores, obstacle_tree, to_world
+
+
+class TrueScorer:
+    """Scores robot-frame trajectories of training items on their scene's obstacle points."""
+
+    def __init__(self, store, labels_attrs: dict):
+        self.store = str(store)
+        self.d_safe = float(labels_attrs["d_safe"])
+        self.lambda_c, self.lambda_g = float(labels_attrs["lambda_c"]), float(labels_attrs["lambda_g"])
+        self._trees: dict[int, object] = {}
+        self._root = None
+
+    def _tree(self, scene: int):
+        if scene not in self._trees:
+            import zarr
+
+            if self._root is None:
+                self._root = zarr.open_group(self.store, mode="r")
+            self._trees[scene] = obstacle_tree(self._root[f"scenes/{scene}/points"][:])
+        return self._trees[scene]
+
+    def __call__(self, traj: np.ndarray, pose: np.ndarray, scene: np.ndarray, goal_world: np.ndarray) -> np.ndarray:
+        """traj (B, S, W, 3) robot frame, pose (B, 3) world, scene (B,), goal_world (B, 2) -> scores (B, S)."""
+        world = to_world(traj, pose)
+        out = np.empty(traj.shape[:2])
+        for k in np.unique(scene):
+            m = scene == k
+            goal = np.broadcast_to(goal_world[m][:, None], (int(m.sum()), traj.shape[1], 2))
+            out[m] = critic_scores(world[m], self._tree(int(k)), goal, self.d_safe, self.lambda_c, self.lambda_g)
+        return out
