@@ -12,9 +12,9 @@ see (newest RGB, depth), the pose at that instant and the expert's planned
 trajectory from it. A fraction of episodes (cfg.data.recovery_fraction) starts
 off the expert path with a perturbed heading, so the expert must recover.
 
-Resume: after each scene's last episode the root attribute
-`build_progress` records scenes/frames/episodes/trace counts; `--resume`
-truncates every array to those counts and continues with the next scene.
+The store is written by `navcmpo.data.episode_store.EpisodeWriter`, flushed
+after each scene's last episode, so `--resume` truncates to the last complete
+scene and continues with the next one.
 Shapes: N frames, E episodes, M trace poses, W = 24 waypoints.
 """
 
@@ -28,10 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from navcmpo.data.episode_store import LAYOUT, SIM, TERMINATIONS, EpisodeWriter
 from navcmpo.sim.scenes import FAMILY_CODES
-
-TERMINATIONS = {None: 0, "success": 1, "stuck": 2, "timeout": 3}  # 0 = max_frames_per_episode reached
-FRAME_CHUNK = 8  # small: training reads random frames, and a read decompresses a whole chunk
 
 
 @dataclass(frozen=True)
@@ -113,8 +111,7 @@ class SceneBuilder:
 
 
 # Per-frame arrays of an episode (trace_index: row of the episode's trace/pose at each frame).
-_DTYPES = {"rgb": np.uint8, "depth": np.float32, "pose": np.float32, "expert": np.float32, "time": np.float32,
-           "trace_index": np.int64}
+_DTYPES = {k: LAYOUT[f"frames/{k}"].dtype for k in ("rgb", "depth", "pose", "expert", "time", "trace_index")}
 
 # ---------------------------------------------------------------- worker processes
 _WORKER: SceneBuilder | None = None
@@ -173,122 +170,41 @@ def _scene_streams(cfg, tasks: list[SceneTask], spool: Path):
             yield info, _read_spooled(files)
 
 
-# ---------------------------------------------------------------- the store
-def _layout(cfg) -> dict:
-    """name -> (per-row shape, dtype, chunk rows) of every appendable array."""
-    h, w = cfg.sim.image_height, cfg.sim.image_width
-    f32, i64 = np.float32, np.int64
-    return {
-        "frames/rgb": ((h, w, 3), np.uint8, FRAME_CHUNK), "frames/depth": ((h, w), f32, FRAME_CHUNK),
-        "frames/pose": ((3,), f32, 4096), "frames/episode": ((), i64, 4096), "frames/expert": ((24, 3), f32, 1024),
-        "frames/time": ((), f32, 4096), "frames/trace_index": ((), i64, 4096),
-        "episodes/scene": ((), i64, 1024), "episodes/goal": ((2,), f32, 1024), "episodes/start": ((3,), f32, 1024),
-        "episodes/frame_start": ((), i64, 1024), "episodes/num_frames": ((), i64, 1024),
-        "episodes/success": ((), np.bool_, 1024), "episodes/recovery": ((), np.bool_, 1024),
-        "episodes/termination": ((), np.int8, 1024), "episodes/geodesic": ((), f32, 1024),
-        "trace/pose": ((3,), f32, 8192), "trace/episode": ((), i64, 8192),
-    }
-
-
-class EpisodeWriter:
-    """Appends finished scenes to a (partial) episodes store and records progress for --resume."""
-
-    def __init__(self, group, cfg, robot, resumed: bool):
-        self.group, self.layout = group, _layout(cfg)
-        if resumed:
-            self._truncate(dict(group.attrs.get("build_progress") or {}))
-            return
-        for name, (shape, dtype, chunk) in self.layout.items():
-            group.require_group(name.split("/")[0]).create_array(
-                name.split("/")[1], shape=(0, *shape), chunks=(chunk, *shape), dtype=dtype)
-        group.require_group("scenes")
-        rob = group.require_group(f"robots/{robot.name}")
-        rob.create_array("intrinsics", data=robot.intrinsics(cfg.sim.image_height, cfg.sim.image_width))
-        rob.create_array("base_to_camera", data=robot.base_to_camera())
-        rob.attrs.update(robot.to_dict())
-        group["episodes"].attrs["termination_codes"] = {str(v): str(k) for k, v in TERMINATIONS.items()}
-        self._set_progress(0, 0, 0, 0)
-
-    def _set_progress(self, scenes: int, frames: int, episodes: int, trace: int) -> None:
-        self.scenes_done, self.frames, self.episodes, self.trace = scenes, frames, episodes, trace
-        self._written = {"frames": frames, "trace": trace}  # rows appended, including an unfinished scene
-        self._rows: list[dict] = []  # episode rows of the scene being written
-        self.group.attrs["build_progress"] = {"scenes": scenes, "frames": frames, "episodes": episodes, "trace": trace}
-
-    def _truncate(self, progress: dict) -> None:
-        """Drop whatever a killed build appended after its last completed scene."""
-        counts = {k: int(progress.get(k, 0)) for k in ("frames", "episodes", "trace")}
-        for name, (shape, _, _) in self.layout.items():
-            arr = self.group[name]
-            arr.resize((counts[name.split("/")[0]], *shape))
-        done = int(progress.get("scenes", 0))
-        scenes = self.group["scenes"]
-        for key in list(scenes.group_keys()):
-            if int(key) >= done:
-                del scenes[key]
-        self._set_progress(done, counts["frames"], counts["episodes"], counts["trace"])
-
-    def append_episode(self, ep: dict, scene_index: int) -> None:
-        """Append one episode's frames and trace now; its episode row waits for `finish_scene`."""
-        g, n = self.group, len(ep["rgb"])
-        episode = self.episodes + len(self._rows)
-        values = {
-            "frames/rgb": ep["rgb"], "frames/depth": ep["depth"], "frames/pose": ep["pose"],
-            "frames/episode": np.full(n, episode), "frames/expert": ep["expert"], "frames/time": ep["time"],
-            "frames/trace_index": self._written["trace"] + ep["trace_index"],
-            "trace/pose": ep["trace_pose"], "trace/episode": np.full(len(ep["trace_pose"]), episode),
-        }
-        for name, value in values.items():
-            g[name].append(np.asarray(value, dtype=self.layout[name][1]), axis=0)
-        self._rows.append({"scene": scene_index, "goal": ep["goal"], "start": ep["start"],
-                           "frame_start": self._written["frames"], "num_frames": n, "success": ep["success"],
-                           "recovery": ep["recovery"], "termination": ep["termination"], "geodesic": ep["geodesic"]})
-        self._written["frames"] += n
-        self._written["trace"] += len(ep["trace_pose"])
-
-    def finish_scene(self, scene: dict) -> None:
-        """Append the scene's episode rows and its group, then record the progress (last, for --resume)."""
-        g = self.group
-        for key in self._rows[0]:
-            name = f"episodes/{key}"
-            g[name].append(np.asarray([r[key] for r in self._rows], dtype=self.layout[name][1]), axis=0)
-        group = g["scenes"].create_group(str(scene["index"]))
-        group.create_array("points", data=scene["points"], chunks=(65536, 3))
-        group.attrs.update(spec=str(scene["spec"]), family=str(scene["family"]), seed=int(scene["seed"]))
-        # A build killed before this line redoes the whole scene.
-        self._set_progress(self.scenes_done + 1, self._written["frames"], self.episodes + len(self._rows),
-                           self._written["trace"])
-
-    def finish(self) -> None:
-        self.group.attrs["counts"] = {"scenes": self.scenes_done, "frames": self.frames, "episodes": self.episodes}
-
-
 def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
     """Build the episodes store `out` (navcmpo.episodes v1); returns its path."""
-    from navcmpo.artifacts import commit_zarr, create_zarr
     from navcmpo.sim.robots import get_robot
 
     robot = get_robot(cfg.data.robot)
-    group, resumed = create_zarr(out, "navcmpo.episodes", cfg.to_dict(), overwrite=overwrite, resume=resume,
-                                 attrs={"robot": robot.name})
-    writer = EpisodeWriter(group, cfg, robot, resumed)
-    tasks = scene_tasks(cfg)[writer.scenes_done:]
-    bar = _progress_bar(len(tasks) + writer.scenes_done, writer.scenes_done, progress)
+    writer = EpisodeWriter.create(out, cfg, SIM, overwrite=overwrite, resume=resume, attrs={"robot": robot.name})
+    if not writer.resumed:
+        writer.add_robot(robot.name, robot.intrinsics(cfg.sim.image_height, cfg.sim.image_width),
+                         robot.base_to_camera(), attrs=robot.to_dict())
+    done = writer.progress["scenes"]
+    tasks = scene_tasks(cfg)[done:]
+    bar = _progress_bar(len(tasks) + done, done, progress)
     spool = Path(out).with_name(Path(out).name + ".spool")  # a killed build's leftovers go on the next run
     shutil.rmtree(spool, ignore_errors=True)
     spool.mkdir()
     try:
         for scene, episodes in _scene_streams(cfg, tasks, spool):
+            k = writer.add_scene(scene["points"], {"spec": str(scene["spec"]), "family": str(scene["family"]),
+                                                   "seed": int(scene["seed"])})  # k = scene["index"]
             for ep in episodes:
-                writer.append_episode(ep, scene["index"])
-            writer.finish_scene(scene)
-            bar.set_postfix(frames=writer.frames, episodes=writer.episodes, refresh=False)
+                writer.append_episode(*_episode_columns(ep, k))
+            writer.flush()  # a build killed before this line redoes the whole scene
+            bar.set_postfix(frames=writer.progress["frames"], episodes=writer.progress["episodes"], refresh=False)
             bar.update(1)
     finally:
         bar.close()
         shutil.rmtree(spool, ignore_errors=True)
-    writer.finish()
-    return commit_zarr(group, out)
+    return writer.commit()
+
+
+def _episode_columns(ep: dict, scene: int) -> tuple[dict, dict, np.ndarray]:
+    """A recorded episode (SceneBuilder) -> (frames, episode, trace) for EpisodeWriter.append_episode."""
+    frames = {k: ep[k] for k in _DTYPES}
+    episode = {"scene": scene, **{k: ep[k] for k in ("goal", "start", "success", "recovery", "termination", "geodesic")}}
+    return frames, episode, ep["trace_pose"]
 
 
 def _progress_bar(total: int, initial: int, enabled: bool):

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navcmpo.data.store_writer import EpisodeStoreWriter
+from navcmpo.data.episode_store import EXTERNAL, EpisodeWriter
 from navcmpo.errors import ArtifactError, NavcmpoError
 
 FORMATS = ("navdp-v0.1", "navdp-lerobot")
@@ -380,28 +380,32 @@ def ingest_dataset(src, out, fmt: str, cfg, *, strict: bool = False, overwrite: 
     robot = get_robot(cfg.data.robot)
     files = [p for p in src.rglob("*") if p.is_file()]
     parents = [{"path": str(src), "schema": f"external.{fmt}", "id": source_id(files, src)}]
-    writer = EpisodeStoreWriter(out, cfg, parents, robot.name, overwrite=overwrite,
-                                attrs={"source": str(src), "source_format": fmt})
+    writer = EpisodeWriter.create(out, cfg, EXTERNAL, parents=parents, overwrite=overwrite,
+                                  attrs={"robot": robot.name, "source": str(src), "source_format": fmt})
     problems, counters = Problems(strict), Counters()
     try:
-        _convert_all(scenes, writer, cfg, robot, problems, counters, progress)
-        if writer.num_frames == 0:
+        first = _convert_all(scenes, writer, cfg, robot, problems, counters, progress)
+        if first is None:
             raise NavcmpoError(f"{src}: no readable episode ({len(problems.damaged)} damaged inputs, first: "
                                f"{problems.damaged[0] if problems.damaged else 'none'})")
+        # the store's robot record: the camera of the first episode (ingested episodes each keep their own)
+        writer.add_robot(robot.name, first.intrinsics, first.base_to_camera)
         writer.commit()
     except BaseException:
         writer.abort()
         raise
+    done = writer.progress
     return {
-        "out": str(out), "format": fmt, "scenes": writer.num_scenes, "episodes": len(writer.episodes["scene"]),
-        "frames": writer.num_frames, "skipped_frames": problems.skipped_frames,
+        "out": str(out), "format": fmt, "scenes": done["scenes"], "episodes": done["episodes"],
+        "frames": done["frames"], "skipped_frames": problems.skipped_frames,
         "skipped_episodes": problems.skipped_episodes, "depth_out_of_range": counters.depth_dropped,
         "damaged": problems.damaged,
     }
 
 
-def _convert_all(scenes, writer, cfg, robot, problems, counters, progress) -> None:
-    bar = None
+def _convert_all(scenes, writer, cfg, robot, problems, counters, progress) -> Episode | None:
+    """Convert and append every readable episode, one scene per source scene with one; returns the first episode."""
+    bar, first = None, None
     if progress:
         from tqdm import tqdm
 
@@ -422,13 +426,22 @@ def _convert_all(scenes, writer, cfg, robot, problems, counters, progress) -> No
                     problems.report(err, episodes=1)
                     ep = None
                 if ep is not None:
-                    k = writer.add_scene(points, scene.source) if k is None else k
+                    k = writer.add_scene(points, {"family": "external", "source": scene.source}) if k is None else k
                     ep.scene = k
-                    writer.add_episode(ep)
+                    _append(writer, ep)
+                    first = first or ep
                 _tick(bar, 1)
     finally:
         if bar is not None:
             bar.close()
+    return first
+
+
+def _append(writer, ep: Episode) -> None:
+    frames = {"rgb": ep.rgb, "depth": ep.depth, "pose": ep.pose, "camera_to_world": ep.camera_to_world}
+    episode = {"scene": ep.scene, "goal": ep.pose[-1, :2], "source": ep.source, "intrinsics": ep.intrinsics,
+               "base_to_camera": ep.base_to_camera}
+    writer.append_episode(frames, episode)
 
 
 def _tick(bar, n: int) -> None:

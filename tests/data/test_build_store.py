@@ -87,16 +87,16 @@ def cfg_sets(cfg) -> list[str]:
 KILLER = textwrap.dedent("""
     import os, sys
     from navcmpo.config import load_config
-    from navcmpo.data import build
+    from navcmpo.data import build, episode_store
 
-    original = build.EpisodeWriter._set_progress
+    original = episode_store.EpisodeWriter._set_progress
 
-    def dying(self, scenes, *counts):
-        if scenes == 2:  # the second scene's arrays and group are written, its progress is not: die here
+    def dying(self, progress):
+        if progress["scenes"] == 2:  # the second scene's arrays and group are written, its progress is not: die here
             os._exit(9)
-        original(self, scenes, *counts)
+        original(self, progress)
 
-    build.EpisodeWriter._set_progress = dying
+    episode_store.EpisodeWriter._set_progress = dying
     build.build_dataset(load_config("tiny", overrides=sys.argv[2:]), sys.argv[1], progress=False)
 """)
 
