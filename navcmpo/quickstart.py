@@ -65,13 +65,12 @@ def _build_and_label(cfg, episodes: Path, log) -> None:
 
 
 def _train(cfg, episodes: Path, ckpt: Path, log) -> None:
-    import json
-
+    from navcmpo.models.checkpoint import trained_iterations
     from navcmpo.train.stage1 import train_stage1
 
-    state = ckpt / "trainer_state.json"
-    resume = state.exists()
-    if resume and json.loads(state.read_text()).get("iteration", 0) >= cfg.stage1.iters:
+    done = trained_iterations(ckpt)
+    resume = done is not None
+    if resume and done >= cfg.stage1.iters:
         _say(log, f"[3/5] train stage1 {cfg.generator.method}: {ckpt} has {cfg.stage1.iters} iterations, kept")
         return
     _say(log, f"[3/5] train stage1 {cfg.generator.method} -> {ckpt}{' (resuming)' if resume else ''}")

@@ -50,12 +50,13 @@ def stage1_command(
                          "opp": False if no_opp else None}}
     cfg = resolve_config(preset, config, sets, values)
     dry_run_exit(cfg, dry_run)
+    from navcmpo.models.checkpoint import metrics_path
     from navcmpo.train.stage1 import train_stage1
 
     path = train_stage1(cfg, data, out, resume=resume, overwrite=overwrite, progress=True, device=device)
     if os.environ.get("RANK", "0") != "0":  # under torchrun only rank 0 reports
         return
-    typer.echo(f"wrote {path} ({cfg.generator.method}, {cfg.stage1.iters} iterations; metrics in {path / 'metrics.jsonl'})")
+    typer.echo(f"wrote {path} ({cfg.generator.method}, {cfg.stage1.iters} iterations; metrics in {metrics_path(path)})")
 
 
 @app.command("stage2")

@@ -7,7 +7,7 @@ Every artifact records `schema`, `schema_version`, `id`, `created`, `producer`,
 
 from navcmpo.artifacts.hdf5_store import open_h5, read_attrs, write_h5
 from navcmpo.artifacts.inspect import describe
-from navcmpo.artifacts.json_doc import read_json, write_json
+from navcmpo.artifacts.json_doc import DIRECTORY_DOC, read_json, write_json
 from navcmpo.artifacts.lineage import parent_ref, recipe_id, root_attrs
 from navcmpo.artifacts.schemas import CURRENT_VERSIONS
 from navcmpo.artifacts.zarr_store import (
@@ -22,6 +22,7 @@ from navcmpo.artifacts.zarr_store import (
 
 __all__ = [
     "CURRENT_VERSIONS",
+    "DIRECTORY_DOC",
     "commit_subgroup",
     "commit_zarr",
     "create_subgroup",

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from navcmpo.artifacts.hdf5_store import HDF5_SIGNATURE, describe_h5, open_h5, read_attrs
-from navcmpo.artifacts.json_doc import read_json
+from navcmpo.artifacts.json_doc import DIRECTORY_DOC, read_json
 from navcmpo.artifacts.schemas import CURRENT_VERSIONS
 from navcmpo.artifacts.zarr_store import describe_group, open_zarr, partial_path
 from navcmpo.errors import ArtifactError
@@ -65,21 +65,21 @@ def _describe_zarr(path: Path) -> dict:
     return out
 
 
-def _describe_checkpoint(path: Path) -> dict:
-    doc = read_json(path / "config.json", "navcmpo.checkpoint")
+def _describe_directory(path: Path) -> dict:
+    """A directory artifact (a checkpoint): its root document, its files and the tensors of each safetensors file."""
+    doc = read_json(path / DIRECTORY_DOC, "navcmpo.checkpoint")
     out = _header(doc, "checkpoint", path)
     out["method"] = doc.get("method")
     out["files"] = sorted(p.name for p in path.iterdir() if p.is_file())
     out["arrays"] = {}
-    weights = path / "model.safetensors"
-    if weights.is_file():
+    for tensors in sorted(path.glob("*.safetensors")):
         from safetensors import safe_open
 
-        with safe_open(str(weights), framework="numpy") as f:
+        with safe_open(str(tensors), framework="numpy") as f:
             for key in f.keys():
                 sl = f.get_slice(key)
                 shape = list(sl.get_shape())
-                out["arrays"][key] = {"dtype": str(sl.get_dtype()), "ndim": len(shape), "shape": shape}
+                out["arrays"][f"{tensors.stem}/{key}"] = {"dtype": str(sl.get_dtype()), "ndim": len(shape), "shape": shape}
     return out
 
 
@@ -94,8 +94,8 @@ def describe(path: str | Path) -> dict:
     if path.is_dir():
         if (path / "zarr.json").is_file():
             return _describe_zarr(path)
-        if (path / "config.json").is_file():
-            return _describe_checkpoint(path)
+        if (path / DIRECTORY_DOC).is_file():
+            return _describe_directory(path)
         raise ArtifactError(f"{path}: a directory that is neither a Zarr store nor a checkpoint; expected a navcmpo artifact")
     with open(path, "rb") as fh:
         head = fh.read(8)

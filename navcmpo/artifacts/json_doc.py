@@ -10,6 +10,9 @@ from navcmpo.artifacts.schemas import check_kind_version, validate_description
 from navcmpo.artifacts.zarr_store import partial_path
 from navcmpo.errors import ArtifactError
 
+# A directory artifact (a checkpoint) keeps its root attributes in this JSON document, as a Zarr store in zarr.json.
+DIRECTORY_DOC = "config.json"
+
 
 def write_json(path: str | Path, doc: dict, *, overwrite: bool = False) -> Path:
     """Validate `doc` against its schema and write it atomically."""

@@ -105,7 +105,7 @@ def is_checkpoint_spec(spec: str) -> bool:
 def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, object | None]:
     """`expert`, `straight` or a checkpoint directory -> (agent, checkpoint config or None).
 
-    A path that is not a checkpoint gives one line naming it (from load_policy).
+    A path that is not a checkpoint gives one line naming what is missing (from load_policy).
     """
     if spec == "expert":
         return ExpertAgent(), None
@@ -116,9 +116,6 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
         raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert or straight")
     if not path.is_dir():
         raise NavcmpoError(f"--policy {spec}: not a directory; pass a checkpoint dir, expert or straight")
-    if not (path / "model.safetensors").is_file():
-        raise NavcmpoError(f"--policy {spec}: no model.safetensors in this directory; pass a checkpoint dir "
-                           "written by `navcmpo train stage1`, or expert / straight")
     from navcmpo.models.checkpoint import load_policy
 
     policy, ckpt_cfg = load_policy(path, device="cpu")

@@ -247,12 +247,13 @@ def evaluate(cfg, policy: str, plan: dict | None = None, out: str | Path = "eval
 
 
 def checkpoint_parents(policy: str) -> list[dict]:
-    """[parent_ref] of a checkpoint policy (its config.json), [] for expert/straight."""
+    """[parent_ref] of a checkpoint policy, [] for expert/straight."""
     if not is_checkpoint_spec(policy):
         return []
-    from navcmpo.artifacts import parent_ref, read_json
+    from navcmpo.artifacts import parent_ref
+    from navcmpo.models.checkpoint import read_checkpoint_meta
 
-    return [parent_ref(policy, read_json(Path(policy) / "config.json", "navcmpo.checkpoint"))]
+    return [parent_ref(policy, read_checkpoint_meta(policy))]
 
 
 def env_config(cfg, ckpt_cfg):

@@ -1,16 +1,26 @@
-"""Checkpoint directories (DESIGN section 5): never unpickled.
+"""Checkpoint directories (DESIGN section 5): never unpickled. The only module that knows their files.
 
     DIR/model.safetensors          policy weights (EMA weights when EMA is on)
     DIR/config.json                navcmpo.checkpoint v1: lineage, method, config, stats,
                                    weights_format, iteration
     DIR/trainer_state.safetensors  optimizer moments, raw weights, RNG states (for --resume)
     DIR/trainer_state.json         the JSON part of the trainer state
+    DIR/metrics.jsonl              the trainer's log, one JSON object per logged iteration
 
-Each file is written to a temporary name and renamed; config.json goes last,
-so a directory whose config.json names iteration i holds the weights of i.
+    save_checkpoint(dir, policy, cfg, stats, trainer_state=None, *, weights=None, iteration=None,
+                    parents=None, finished=True) -> dir
+    read_checkpoint_meta(dir) -> config.json document    load_policy(dir, device) -> (policy, cfg)
+    load_weights(dir) -> state dict                      load_trainer_state(dir) -> {"tensors", "meta"} | None
+    trained_iterations(dir) -> int | None                metrics_path(dir) -> Path
+    existing_files(dir) -> [Path]
+
+What the trainer state holds is `navcmpo.train.state`'s business; here it is
+{"tensors": {name: tensor}, "meta": JSON-able dict}. Each file is written to a
+temporary name and renamed; config.json goes last, so a directory whose
+config.json names iteration i holds the weights of i.
 `WEIGHTS_FORMAT` versions the tensor naming; `_MIGRATIONS[v]` turns a state
 dict of format v into format v+1, so old checkpoints keep loading
-(tests/models/test_checkpoint_compat.py loads a saved fixture).
+(tests/models/test_models_checkpoint.py loads a saved fixture).
 """
 
 from __future__ import annotations
@@ -21,12 +31,18 @@ from pathlib import Path
 
 import torch
 
-from navcmpo.artifacts import read_json, root_attrs, write_json
+from navcmpo.artifacts import DIRECTORY_DOC, read_json, root_attrs, write_json
 from navcmpo.artifacts.zarr_store import partial_path
 from navcmpo.config import config_from_dict
 from navcmpo.errors import ArtifactError, NavcmpoError
 
 KIND = "navcmpo.checkpoint"
+CONFIG = DIRECTORY_DOC  # config.json: the root document of a directory artifact
+WEIGHTS = "model.safetensors"
+STATE_TENSORS = "trainer_state.safetensors"
+STATE_META = "trainer_state.json"
+METRICS = "metrics.jsonl"
+FILES = (CONFIG, WEIGHTS, STATE_TENSORS, STATE_META, METRICS)
 WEIGHTS_FORMAT = 1
 _MIGRATIONS: dict[int, callable] = {}  # format v -> fn(state_dict) -> state_dict of format v + 1
 
@@ -58,25 +74,35 @@ def save_checkpoint(directory, policy, cfg, stats: dict, trainer_state: dict | N
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     if trainer_state is not None:
-        _save_tensors(directory / "trainer_state.safetensors", trainer_state.get("tensors", {}))
-        tmp = partial_path(directory / "trainer_state.json")
+        _save_tensors(directory / STATE_TENSORS, trainer_state.get("tensors", {}))
+        tmp = partial_path(directory / STATE_META)
         tmp.write_text(json.dumps(trainer_state.get("meta", {}), indent=1) + "\n")
-        os.replace(tmp, directory / "trainer_state.json")
-    _save_tensors(directory / "model.safetensors", weights if weights is not None else policy.state_dict())
+        os.replace(tmp, directory / STATE_META)
+    _save_tensors(directory / WEIGHTS, weights if weights is not None else policy.state_dict())
     doc = root_attrs(KIND, cfg.to_dict(), parents, method=cfg.generator.method, stats=dict(stats),
                      weights_format=WEIGHTS_FORMAT, iteration=iteration, finished=finished)
     doc["state"] = "complete"
-    write_json(directory / "config.json", doc, overwrite=True)
+    write_json(directory / CONFIG, doc, overwrite=True)
     return directory
 
 
 def read_checkpoint_meta(directory) -> dict:
-    """config.json of a checkpoint directory, checked; NavcmpoError when there is no model."""
+    """config.json of a checkpoint directory, checked; NavcmpoError naming the missing file when there is no model."""
     directory = Path(directory)
-    if not (directory / "config.json").is_file() or not (directory / "model.safetensors").is_file():
-        raise NavcmpoError(f"{directory} holds no model (config.json + model.safetensors); "
+    missing = [name for name in (CONFIG, WEIGHTS) if not (directory / name).is_file()]
+    if missing:
+        raise NavcmpoError(f"{directory} holds no model (no {' or '.join(missing)}); "
                            "give a checkpoint directory written by `navcmpo train stage1`")
-    return read_json(directory / "config.json", KIND)
+    return read_json(directory / CONFIG, KIND)
+
+
+def existing_files(directory) -> list[Path]:
+    """The checkpoint files present in `directory` (to refuse or clear an old checkpoint there)."""
+    return [Path(directory) / name for name in FILES if (Path(directory) / name).exists()]
+
+
+def metrics_path(directory) -> Path:
+    return Path(directory) / METRICS
 
 
 def _migrate(state: dict, fmt: int, where: Path) -> dict:
@@ -131,18 +157,37 @@ def load_policy(directory, device: str | torch.device = "cpu"):
     build_cfg.model.depth_weights = None
     policy = build_policy(build_cfg, doc["stats"])
     policy.cfg = cfg
-    state = _migrate(_load_tensors(directory / "model.safetensors"), int(doc.get("weights_format", 1)), directory)
-    missing, unexpected = policy.load_state_dict(state, strict=False)
+    missing, unexpected = policy.load_state_dict(_weights(directory, doc), strict=False)
     if missing or unexpected:
         raise ArtifactError(f"{directory}: weights do not match the {cfg.generator.method} model of its config "
                             f"(missing {list(missing)[:3]}, unexpected {list(unexpected)[:3]})")
     return policy.to(device).eval(), cfg
 
 
+def _weights(directory: Path, doc: dict) -> dict[str, torch.Tensor]:
+    return _migrate(_load_tensors(directory / WEIGHTS), int(doc.get("weights_format", 1)), directory)
+
+
+def load_weights(directory) -> dict[str, torch.Tensor]:
+    """The saved model weights (the EMA weights when EMA was on), in this version's tensor naming."""
+    directory = Path(directory)
+    return _weights(directory, read_checkpoint_meta(directory))
+
+
 def load_trainer_state(directory) -> dict | None:
     """{"tensors", "meta"} written by `save_checkpoint`, or None when the directory has none."""
-    directory = Path(directory)
-    if not (directory / "trainer_state.safetensors").is_file() or not (directory / "trainer_state.json").is_file():
+    meta = _trainer_meta(directory)
+    if meta is None or not (Path(directory) / STATE_TENSORS).is_file():
         return None
-    meta = json.loads((directory / "trainer_state.json").read_text())
-    return {"tensors": _load_tensors(directory / "trainer_state.safetensors"), "meta": meta}
+    return {"tensors": _load_tensors(Path(directory) / STATE_TENSORS), "meta": meta}
+
+
+def _trainer_meta(directory) -> dict | None:
+    path = Path(directory) / STATE_META
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def trained_iterations(directory) -> int | None:
+    """Iterations done by the trainer whose state is saved in `directory`; None when it holds no trainer state."""
+    meta = _trainer_meta(directory)
+    return None if meta is None else int(meta.get("iteration", 0))

@@ -25,10 +25,9 @@ import numpy as np
 import torch
 
 from navcmpo.errors import NavcmpoError
+from navcmpo.models import checkpoint
 from navcmpo.train import distributed as dist_utils
 from navcmpo.train.state import EMA, load_optimizer_state, optimizer_state, rng_state, set_rng_state
-
-CKPT_FILES = ("config.json", "model.safetensors", "trainer_state.safetensors", "trainer_state.json", "metrics.jsonl")
 
 
 def lr_factor(it: int, warmup: int, total: int, end_factor: float) -> float:
@@ -111,27 +110,25 @@ def check_store(cfg, data: Path) -> list[dict]:
 def prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
     if resume:
         return
-    existing = [f for f in CKPT_FILES if (out / f).exists()]
+    existing = checkpoint.existing_files(out)
     if existing and not overwrite:
         raise NavcmpoError(f"{out} already holds a checkpoint; pass --resume to continue it or --overwrite to replace it")
     for f in existing:
-        (out / f).unlink()
+        f.unlink()
 
 
 def check_resume(cfg, out: Path) -> dict:
     """The stored trainer state of `out`, after checking it was trained with the same method, preset, model."""
-    from navcmpo.models.checkpoint import load_trainer_state, read_checkpoint_meta
-
-    doc = read_checkpoint_meta(out)
+    doc = checkpoint.read_checkpoint_meta(out)
     old = doc["config"]
     if doc["method"] != cfg.generator.method or old.get("preset") != cfg.preset:
         raise NavcmpoError(f"{out} holds a {doc['method']} checkpoint of preset {old.get('preset')}; cannot resume it "
                            f"as {cfg.generator.method}/{cfg.preset}: use the same --method and --preset or a new --out")
     if old.get("model") != cfg.model.model_dump(mode="json"):
         raise NavcmpoError(f"{out} was trained with another model config; resume with the same config or use a new --out")
-    state = load_trainer_state(out)
+    state = checkpoint.load_trainer_state(out)
     if state is None:
-        raise NavcmpoError(f"{out} has no trainer state (trainer_state.*); it cannot be resumed, train into a new --out")
+        raise NavcmpoError(f"{out} has no trainer state; it cannot be resumed, train into a new --out")
     if state["meta"]["iteration"] >= cfg.stage1.iters:
         raise NavcmpoError(f"{out} is already at iteration {state['meta']['iteration']} of {cfg.stage1.iters}; "
                            "raise --iters to train further")
@@ -227,13 +224,11 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
 
 
 def _restore(state: dict, policy, opt, sched, ema, out: Path) -> int:
-    from navcmpo.models.checkpoint import _load_tensors
-
     t, meta = state["tensors"], state["meta"]
     raw = {k[len("model/"):]: v for k, v in t.items() if k.startswith("model/")}
-    policy.load_state_dict(raw or _load_tensors(out / "model.safetensors"))
+    policy.load_state_dict(raw or checkpoint.load_weights(out))
     if ema is not None:
-        ema.shadow = {k: v.to(policy.device) for k, v in _load_tensors(out / "model.safetensors").items()}
+        ema.shadow = {k: v.to(policy.device) for k, v in checkpoint.load_weights(out).items()}
     load_optimizer_state(opt, {k: v for k, v in t.items() if k.startswith("optim/")}, meta["optimizer"])
     sched.load_state_dict(meta["scheduler"])
     set_rng_state(t, meta["rng"])
@@ -247,7 +242,7 @@ class _Run:
         self.cfg, self.policy, self.opt, self.sched, self.ema = cfg, policy, opt, sched, ema
         self.stats, self.parents, self.out, self.info, self.it = stats, parents, out, info, start
         self.last_saved = start if start else None
-        self.metrics = out / "metrics.jsonl"
+        self.metrics = checkpoint.metrics_path(out)
         if info.main:
             out.mkdir(parents=True, exist_ok=True)
             self._truncate_metrics(start)
@@ -297,12 +292,10 @@ class _Run:
                            "lower stage1.lr or check the data")
 
     def save(self, finished: bool) -> None:
-        from navcmpo.models.checkpoint import save_checkpoint
-
         if self.info.main:
             tensors, meta = self._trainer_state()
             weights = self.ema.shadow if self.ema is not None else None
-            save_checkpoint(self.out, self.policy, self.cfg, self.stats, {"tensors": tensors, "meta": meta},
+            checkpoint.save_checkpoint(self.out, self.policy, self.cfg, self.stats, {"tensors": tensors, "meta": meta},
                             weights=weights, iteration=self.it, parents=self.parents, finished=finished)
             self.last_saved = self.it
         dist_utils.barrier()
