@@ -18,12 +18,12 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from navcmpo.errors import ConfigError
+from navcmpo.methods import METHODS, Method
 
 PRESET_DIR = Path(__file__).parent / "presets"
 PRESETS = ("tiny", "default", "paper")
 FAMILIES = ("cluttered-easy", "cluttered-hard", "home", "commercial")
 ROBOTS = ("dingo", "go2")
-METHODS = ("navcmp", "navdp", "flownav", "mp1")
 
 
 class Section(BaseModel):
@@ -121,7 +121,7 @@ class GeneratorConfig(Section):
 
     method: str = "navcmp"
     steps: int | None = Field(None, ge=1, description="sampling steps; None = the method's default")
-    flow_ratio: float | None = Field(None, ge=0, le=1, description="MeanFlow: fraction of the batch with r = t; None = the method's (navcmp 0.75, mp1 0.5)")
+    flow_ratio: float | None = Field(None, ge=0, le=1, description="MeanFlow: fraction of the batch with r = t; None = the method's (navcmpo.methods)")
     t_mu: float = -0.4
     t_sigma: float = 1.0
     adaptive_p: float = 1.0
@@ -133,29 +133,21 @@ class GeneratorConfig(Section):
 
     @model_validator(mode="after")
     def _check(self) -> "GeneratorConfig":
-        _check_names("method", [self.method], METHODS)
+        _check_names("method", [self.method], tuple(METHODS))
         return self
 
     @property
-    def default_steps(self) -> int:
-        return {"navcmp": 5, "navdp": 10, "flownav": 5, "mp1": 1}[self.method]
+    def spec(self) -> Method:
+        """The method's row of the method table (navcmpo.methods)."""
+        return METHODS[self.method]
 
     @property
     def sample_steps(self) -> int:
-        return self.steps if self.steps is not None else self.default_steps
+        return self.steps if self.steps is not None else self.spec.steps
 
     @property
-    def mean_flow_ratio(self) -> float:
-        return self.flow_ratio if self.flow_ratio is not None else (0.5 if self.method == "mp1" else 0.75)
-
-    @property
-    def default_opp(self) -> bool:
-        """OPP and CGTR belong to NavCMP (the paper's table); baselines train and plan without them."""
-        return self.method == "navcmp"
-
-    @property
-    def default_cgtr(self) -> bool:
-        return self.method == "navcmp"
+    def mean_flow_ratio(self) -> float | None:
+        return self.flow_ratio if self.flow_ratio is not None else self.spec.flow_ratio
 
 
 class Stage1Config(Section):
@@ -177,14 +169,14 @@ class Stage1Config(Section):
     w_opp: float = 0.5
     w_critic: float = 0.2
     w_aux: float = 0.5
-    opp: bool | None = Field(None, description="OPP loss; None = the method's default (on for navcmp only)")
+    opp: bool | None = Field(None, description="OPP loss; None = the method's default (navcmpo.methods: on for navcmp only)")
 
 
 class PlanConfig(Section):
     """Inference: candidates, steps, CGTR (DESIGN section 3)."""
 
     candidates: int = Field(16, ge=1)
-    cgtr: bool | None = Field(None, description="critic-guided refinement; None = the method's default (on for navcmp only)")
+    cgtr: bool | None = Field(None, description="critic-guided refinement; None = the method's default (navcmpo.methods: on for navcmp only)")
     eta: float = Field(0.4, ge=0)
     delta: float = Field(1.0, gt=0)
 

@@ -88,16 +88,6 @@ class PolicyAgent(Agent):
         return np.asarray(result.trajectory)[0]
 
 
-def resolve_plan(cfg, plan: dict) -> dict:
-    """steps, candidates, cgtr, eta as a policy of config `cfg` runs them with the overrides `plan` (None = config)."""
-    cgtr = plan.get("cgtr")
-    if cgtr is None:
-        cgtr = cfg.plan.cgtr if cfg.plan.cgtr is not None else cfg.generator.method == "navcmp"
-    return {"steps": int(plan.get("steps") or cfg.generator.sample_steps),
-            "candidates": int(plan.get("candidates") or cfg.plan.candidates),
-            "cgtr": bool(cgtr), "eta": float(cfg.plan.eta if plan.get("eta") is None else plan["eta"])}
-
-
 def is_checkpoint_spec(spec: str) -> bool:
     return spec not in REFERENCE_AGENTS
 

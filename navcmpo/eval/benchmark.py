@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from navcmpo.eval.agents import is_checkpoint_spec, load_agent, resolve_plan
+from navcmpo.eval.agents import is_checkpoint_spec, load_agent
 from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes, check_families
 from navcmpo.eval.metrics import spl
+from navcmpo.methods import resolve_plan
 
 
 @dataclass
@@ -270,7 +271,8 @@ def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int) -> 
     out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
            "steps": None, "candidates": None, "cgtr": None, "eta": None, "threads": None}
     if ckpt_cfg is not None:
-        out.update(resolve_plan(ckpt_cfg, plan))
+        res = resolve_plan(ckpt_cfg, **plan)
+        out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta")})
         if workers > 1:
             out["threads"] = worker_threads(workers)
         else:

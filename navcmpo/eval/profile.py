@@ -41,9 +41,9 @@ class ProfileEntry:
 
     def resolved(self) -> dict:
         """steps, candidates, cgtr as they will run (None in `plan` = the policy's config)."""
-        from navcmpo.eval.agents import resolve_plan
+        from navcmpo.methods import resolve_plan
 
-        res = resolve_plan(self.cfg, self.plan)
+        res = resolve_plan(self.cfg, **self.plan)
         return {"steps": res["steps"], "candidates": res["candidates"], "cgtr": res["cgtr"]}
 
 

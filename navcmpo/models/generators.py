@@ -77,9 +77,9 @@ def _logit_normal(n: int, mu: float, sigma: float, device) -> torch.Tensor:
 class MeanFlow(Generator):
     n_times = 2  # embeddings of t and t - r
 
-    def __init__(self, net, gcfg, waypoints: int = 24, dispersive: bool = False):
+    def __init__(self, net, gcfg, waypoints: int = 24):
         super().__init__(net, gcfg, waypoints)
-        self.dispersive = dispersive
+        self.dispersive = gcfg.spec.dispersive
 
     def _u(self, z, r, t, cond):
         return self.net(z, torch.stack([t, t - r], dim=1), cond)
@@ -207,12 +207,9 @@ class DDPM(Generator):
         return mean + math.sqrt(max(var, 1e-20)) * noise
 
 
+GENERATORS = {"meanflow": MeanFlow, "flow_matching": FlowMatching, "ddpm": DDPM}  # Method.generator -> class
+
+
 def make_generator(gcfg, net: Callable, waypoints: int = 24) -> Generator:
-    """The generator of a method (DESIGN methods table); the only place that maps names to classes."""
-    table = {
-        "navcmp": lambda: MeanFlow(net, gcfg, waypoints),
-        "mp1": lambda: MeanFlow(net, gcfg, waypoints, dispersive=True),
-        "flownav": lambda: FlowMatching(net, gcfg, waypoints),
-        "navdp": lambda: DDPM(net, gcfg, waypoints),
-    }
-    return table[gcfg.method]()
+    """The generator of `gcfg.method`, from its row of the method table (navcmpo.methods)."""
+    return GENERATORS[gcfg.spec.generator](net, gcfg, waypoints)

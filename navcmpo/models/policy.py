@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from navcmpo.methods import resolve_plan
 from navcmpo.models.generators import _sync, make_generator
 from navcmpo.models.heads import (
     AuxGoalHead,
@@ -73,7 +74,7 @@ class NavPolicy(nn.Module):
         # a constant dimension (e.g. no turning in a tiny store) must not divide by zero
         self.register_buffer("delta_std", torch.tensor(std, dtype=torch.float32).clamp_min(1e-4))
         s1 = cfg.stage1
-        self.use_opp = s1.opp if s1.opp is not None else cfg.generator.default_opp
+        self.use_opp = s1.opp if s1.opp is not None else cfg.generator.spec.opp
 
     @property
     def device(self) -> torch.device:
@@ -163,12 +164,9 @@ class NavPolicy(nn.Module):
         the penultimate step); with T = 1 that is the noise before the single step.
         `seed` makes the noise reproducible (else the global torch RNG).
         """
-        pc, dev = self.cfg.plan, self.device
-        K = candidates or pc.candidates
-        T = steps or self.cfg.generator.sample_steps
-        use_cgtr = cgtr if cgtr is not None else (pc.cgtr if pc.cgtr is not None else self.cfg.generator.default_cgtr)
-        eta = pc.eta if eta is None else eta
-        delta = pc.delta if delta is None else delta
+        dev = self.device
+        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta)
+        K, T, use_cgtr, eta, delta = res["candidates"], res["steps"], res["cgtr"], res["eta"], res["delta"]
         was_training = self.training
         self.eval()
         gen = torch.Generator(device=dev).manual_seed(seed) if seed is not None else None

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from navcmpo.config import load_config
+from navcmpo.methods import METHODS
 from navcmpo.models.heads import Condition
 from navcmpo.models.policy import build_policy
 
@@ -40,13 +41,13 @@ def test_meanflow_jvp_matches_central_differences():
     torch.testing.assert_close(u, gen._u(z, r, t, cond)[0])
 
 
-@pytest.mark.parametrize("method", ["navcmp", "navdp", "flownav", "mp1"])
+@pytest.mark.parametrize("method", list(METHODS))
 def test_total_loss_trains_every_part(method):
     policy, cfg = _policy(method)
     loss, terms = policy.compute_loss(synthetic_batch(cfg, 4))
     loss.backward()
     assert torch.isfinite(loss) and {"gen", "critic", "aux", "loss"} <= set(terms)
-    assert ("opp" in terms) == (method == "navcmp")  # OPP belongs to NavCMP unless configured
+    assert ("opp" in terms) == METHODS[method].opp  # OPP belongs to NavCMP unless configured
     # the encoders get gradients although only the decoder runs under the JVP
     enc = [p.grad for p in policy.obs_encoder.parameters() if p.grad is not None]
     assert enc and sum(float(g.abs().sum()) for g in enc) > 0

@@ -1,0 +1,44 @@
+"""The methods of the paper's table as data: what differs between them is one row of `METHODS`.
+
+    METHODS[name] -> Method(generator, steps, flow_ratio, dispersive, opp, cgtr)
+    resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None) -> dict
+
+Config (`generator.method`, its defaults), the policy (OPP, planning), eval and
+profile read these rows; none of them branches on a method's name. A new
+method is a new row (and, for a new kind of generator, a class in
+`navcmpo.models.generators.GENERATORS`). Stage 2 (`navcmpo`, navcmp + PPO) is
+not implemented, so it has no row yet.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Method:
+    generator: str  # navcmpo.models.generators.GENERATORS key
+    steps: int  # default sampling steps
+    flow_ratio: float | None  # MeanFlow: fraction of the batch with r = t; None where there is no MeanFlow
+    dispersive: bool  # MP1's dispersive loss on the decoder features
+    opp: bool  # OPP loss in stage 1 by default
+    cgtr: bool  # critic-guided refinement when planning by default
+
+
+METHODS = {
+    "navcmp": Method("meanflow", steps=5, flow_ratio=0.75, dispersive=False, opp=True, cgtr=True),
+    "navdp": Method("ddpm", steps=10, flow_ratio=None, dispersive=False, opp=False, cgtr=False),
+    "flownav": Method("flow_matching", steps=5, flow_ratio=None, dispersive=False, opp=False, cgtr=False),
+    "mp1": Method("meanflow", steps=1, flow_ratio=0.5, dispersive=True, opp=False, cgtr=False),
+}
+
+
+def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None) -> dict:
+    """steps, candidates, cgtr, eta, delta a policy of config `cfg` plans with: each given value (None, or 0 for
+    steps and candidates, = not given), else cfg.plan's, else the method's default."""
+    pc = cfg.plan
+    if cgtr is None:
+        cgtr = pc.cgtr if pc.cgtr is not None else METHODS[cfg.generator.method].cgtr
+    return {"steps": int(steps or cfg.generator.sample_steps), "candidates": int(candidates or pc.candidates),
+            "cgtr": bool(cgtr), "eta": float(pc.eta if eta is None else eta),
+            "delta": float(pc.delta if delta is None else delta)}
