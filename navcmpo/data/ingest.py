@@ -1,7 +1,8 @@
 """`navcmpo data ingest`: NavDP-style datasets -> a `navcmpo.episodes` store.
 
-Formats (REFERENCES.md):
-- `navdp-v0.1`: every directory below SRC holding a `data.json` is one
+Formats (REFERENCES.md), each a reader in `FORMATS` yielding the
+`navcmpo.data.sources` types:
+- `navdp-v0.1` (`navcmpo.data.navdp_v01`): every directory below SRC holding a `data.json` is one
   trajectory (= one episode with its own scene): `rgb/<t>.jpg`, `depth/<t>.png`
   (uint16, 10000 units per metre, 0 invalid), `data.json` with
   `camera_trajectory` (T camera poses), `camera_intrinsic` (3,3) and
@@ -33,27 +34,31 @@ scene without obstacle points is kept (its OPP labels are all `opp_max`).
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from navcmpo.data.episode_store import EXTERNAL, EpisodeWriter
+from navcmpo.data.lerobot import read_navdp_lerobot
+from navcmpo.data.navdp_v01 import read_navdp_v01
+from navcmpo.data.sources import Damaged, SourceEpisode, SourceScene
 from navcmpo.errors import ArtifactError, NavcmpoError
 
-FORMATS = ("navdp-v0.1", "navdp-lerobot")
 DEPTH_UNITS_PER_M = 10000.0
-OBSTACLE_COLOUR = np.array([0.0, 0.0, 0.5])
-_COLOUR_TOL = 0.02
 
 
-class Damaged(Exception):
-    """A frame or file that cannot be read; `path` names it."""
+@dataclass(frozen=True)
+class Format:
+    read: Callable[[Path], list[SourceScene]]  # dataset root -> scenes
+    marker: str  # what a dataset of the format has, for the error when SRC holds none
 
-    def __init__(self, path, reason: str):
-        super().__init__(f"{path}: {reason}")
-        self.path, self.reason = str(path), reason
+
+FORMATS = {
+    "navdp-v0.1": Format(read_navdp_v01, "data.json"),
+    "navdp-lerobot": Format(read_navdp_lerobot, "meta/ and data/ folders"),
+}
 
 
 @dataclass
@@ -88,46 +93,6 @@ class Episode:
 
 
 # ---------------------------------------------------------------- conversions
-
-
-def quat_pose_to_matrix(v) -> np.ndarray:
-    """(7,) x, y, z, qx, qy, qz, qw -> (4,4)."""
-    from scipy.spatial.transform import Rotation
-
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat(np.asarray(v[3:7], dtype=np.float64)).as_matrix()
-    out[:3, 3] = v[:3]
-    return out
-
-
-def as_matrices(values, what: str, path) -> np.ndarray:
-    """Poses as (T,4,4) from nested lists of 4x4, flat 16-vectors or 7-vectors."""
-    try:
-        arr = np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise Damaged(path, f"{what} is not numeric ({exc})") from exc
-    if arr.ndim >= 2 and arr.shape[-2:] == (4, 4):
-        arr = arr.reshape(-1, 4, 4)
-    elif arr.ndim == 2 and arr.shape[1] == 16:
-        arr = arr.reshape(-1, 4, 4)
-    elif arr.ndim == 2 and arr.shape[1] == 7:
-        arr = np.stack([quat_pose_to_matrix(v) for v in arr])
-    else:
-        raise Damaged(path, f"{what} has shape {arr.shape}; expected (T,4,4), (T,16) or (T,7)")
-    if not np.isfinite(arr).all():
-        raise Damaged(path, f"{what} holds NaN or inf")
-    return arr
-
-
-def intrinsics_matrix(values, path) -> np.ndarray:
-    """(3,3) from a 3x3 matrix or 9 values (the first of several per-frame matrices)."""
-    try:
-        K = np.asarray(values, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise Damaged(path, f"intrinsics are not numeric ({exc})") from exc
-    if K.size == 0 or K.size % 9 or not np.isfinite(K[:9]).all():
-        raise Damaged(path, f"intrinsics have {K.size} values; expected a 3x3 matrix")
-    return K[:9].reshape(3, 3)
 
 
 def base_poses(camera_to_world: np.ndarray, base_to_camera: np.ndarray) -> np.ndarray:
@@ -168,152 +133,12 @@ def scale_intrinsics(K: np.ndarray, src_hw, dst_hw) -> np.ndarray:
     return K
 
 
-# ---------------------------------------------------------------- files
-
-
-def read_image(path: Path, depth: bool = False) -> np.ndarray:
-    """RGB (H,W,3) uint8, or with `depth` a 16-bit depth PNG as (H,W) uint16; Damaged when unreadable."""
-    from PIL import Image, UnidentifiedImageError
-
-    if not path.is_file():
-        raise Damaged(path, "missing file")
-    try:
-        with Image.open(path) as im:
-            im.load()
-            if not depth:
-                return np.asarray(im.convert("RGB"))
-            arr = np.asarray(im)
-    except (OSError, UnidentifiedImageError, ValueError) as exc:
-        raise Damaged(path, f"unreadable image ({exc})") from exc
-    if arr.ndim != 2 or arr.dtype.itemsize < 2:
-        raise Damaged(path, f"depth image is {arr.dtype} with shape {arr.shape}; expected 16-bit single-channel")
-    return arr.astype(np.uint16)
-
-
-def read_points(path: Path, obstacle_colour: bool) -> np.ndarray:
-    """(P,3) float32 obstacle points of a .ply/.pcd cloud; with `obstacle_colour` only points coloured (0,0,0.5)."""
-    if not path.is_file():
-        raise Damaged(path, "missing point cloud")
-    if path.suffix.lower() == ".pcd":
-        xyz, rgb = _read_pcd(path)
-    else:
-        xyz, rgb = _read_ply(path)
-    if obstacle_colour and rgb is not None:
-        xyz = xyz[np.all(np.abs(rgb[:, :3] - OBSTACLE_COLOUR) < _COLOUR_TOL, axis=1)]
-    return xyz[np.isfinite(xyz).all(axis=1)].astype(np.float32)
-
-
-def _read_ply(path: Path):
-    import trimesh
-
-    try:
-        geom = trimesh.load(str(path), process=False)
-    except Exception as exc:  # trimesh raises many types on damaged files
-        raise Damaged(path, f"unreadable PLY ({type(exc).__name__}: {exc})") from exc
-    xyz = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
-    colours = getattr(geom, "colors", None)
-    if colours is None and hasattr(geom, "visual"):
-        colours = getattr(geom.visual, "vertex_colors", None)
-    rgb = None
-    if colours is not None and len(colours) == len(xyz) and len(xyz):
-        rgb = np.asarray(colours, dtype=np.float64)[:, :3] / 255.0
-    return xyz, rgb
-
-
-def _read_pcd(path: Path):
-    try:
-        import open3d as o3d
-    except ImportError:
-        raise NavcmpoError(f"{path}: reading .pcd point clouds needs open3d; pip install 'navcmpo[open3d]'") from None
-    cloud = o3d.io.read_point_cloud(str(path))
-    xyz = np.asarray(cloud.points, dtype=np.float64)
-    if len(xyz) == 0 and path.stat().st_size > 0:
-        raise Damaged(path, "unreadable PCD (no points parsed)")
-    rgb = np.asarray(cloud.colors, dtype=np.float64) if cloud.has_colors() else None
-    return xyz, rgb
-
-
 def source_id(files: list[Path], root: Path) -> str:
     """A content id of the source: names and sizes of its files."""
     h = hashlib.sha256()
     for p in sorted(files):
         h.update(f"{p.relative_to(root)}:{p.stat().st_size}\n".encode())
     return h.hexdigest()[:16]
-
-
-# ---------------------------------------------------------------- readers yield these
-
-
-@dataclass
-class SourceEpisode:
-    """An episode as a reader sees it; `frames()` yields (t, rgb or Damaged, depth uint16 or Damaged) for every t."""
-
-    source: str
-    camera_to_world: np.ndarray  # (T,4,4)
-    intrinsics: np.ndarray  # (3,3) for the source image size
-    base_to_camera: np.ndarray | None  # (4,4); None = the config robot's
-    frames: object  # Callable[[], Iterator[tuple[int, ndarray | Damaged, ndarray | Damaged]]]
-
-
-@dataclass
-class SourceScene:
-    source: str
-    points: object  # Callable[[], (P,3)] raising Damaged
-    episodes: list  # Callables [] -> SourceEpisode, raising Damaged
-
-
-def _json_field(doc: dict, key: str, path: Path):
-    if key not in doc:
-        raise Damaged(path, f"no '{key}' field")
-    return doc[key]
-
-
-def _v01_episode(traj: Path):
-    def load() -> SourceEpisode:
-        path = traj / "data.json"
-        try:
-            doc = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise Damaged(path, f"unreadable JSON ({exc})") from exc
-        if not isinstance(doc, dict):
-            raise Damaged(path, "not a JSON object")
-        poses = as_matrices(_json_field(doc, "camera_trajectory", path), "camera_trajectory", path)
-        K = intrinsics_matrix(_json_field(doc, "camera_intrinsic", path), path)
-        ext = doc.get("camera_extrinsic")
-        ext = None if ext is None else as_matrices(ext, "camera_extrinsic", path)[0]
-
-        def frames():
-            for t in range(len(poses)):
-                rgb = try_read(read_image, traj / "rgb" / f"{t}.jpg")
-                depth = try_read(read_image, traj / "depth" / f"{t}.png", depth=True)
-                yield t, rgb, depth
-
-        return SourceEpisode(str(traj), poses, K, ext, frames)
-
-    return load
-
-
-def try_read(fn, *args, **kwargs):
-    try:
-        return fn(*args, **kwargs)
-    except Damaged as err:
-        return err
-
-
-def cloud_file(folder: Path, stem: str) -> Path:
-    for suffix in (".ply", ".pcd"):
-        if (folder / f"{stem}{suffix}").is_file():
-            return folder / f"{stem}{suffix}"
-    return folder / f"{stem}.ply"
-
-
-def read_navdp_v01(src: Path) -> list[SourceScene]:
-    """One scene per trajectory directory (a directory with data.json)."""
-    scenes = []
-    for traj in sorted(p.parent for p in src.rglob("data.json")):
-        cloud = cloud_file(traj, "path")
-        scenes.append(SourceScene(str(traj), lambda c=cloud: read_points(c, obstacle_colour=True), [_v01_episode(traj)]))
-    return scenes
 
 
 # ---------------------------------------------------------------- conversion and the store
@@ -353,14 +178,6 @@ def convert_episode(se: SourceEpisode, cfg, robot, scene: int, problems: Problem
     )
 
 
-def _scenes(fmt: str, src: Path) -> list[SourceScene]:
-    if fmt == "navdp-v0.1":
-        return read_navdp_v01(src)
-    from navcmpo.data.lerobot import read_navdp_lerobot
-
-    return read_navdp_lerobot(src)
-
-
 def ingest_dataset(src, out, fmt: str, cfg, *, strict: bool = False, overwrite: bool = False,
                    progress: bool = False) -> dict:
     """Convert the dataset at `src` (format `fmt`) into the episodes store `out`; returns a summary dict."""
@@ -373,10 +190,10 @@ def ingest_dataset(src, out, fmt: str, cfg, *, strict: bool = False, overwrite: 
         raise NavcmpoError(f"{src} is not a directory; pass the root folder of a {fmt} dataset")
     if Path(out).exists() and not overwrite:
         raise ArtifactError(f"{out} already exists; pass --overwrite to replace it")
-    scenes = _scenes(fmt, src)
+    scenes = FORMATS[fmt].read(src)
     if not scenes:
-        what = "data.json" if fmt == "navdp-v0.1" else "meta/ and data/ folders"
-        raise NavcmpoError(f"{src}: no {fmt} dataset found (no directory with {what}); check --format and SRC")
+        raise NavcmpoError(f"{src}: no {fmt} dataset found (no directory with {FORMATS[fmt].marker}); "
+                           "check --format and SRC")
     robot = get_robot(cfg.data.robot)
     files = [p for p in src.rglob("*") if p.is_file()]
     parents = [{"path": str(src), "schema": f"external.{fmt}", "id": source_id(files, src)}]

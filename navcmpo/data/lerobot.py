@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navcmpo.data.ingest import (
+from navcmpo.data.sources import (
     Damaged,
     SourceEpisode,
     SourceScene,

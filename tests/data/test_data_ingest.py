@@ -202,7 +202,7 @@ def test_ingested_store_labels_and_loads(tmp_path, tiny_cfg):
 
 
 def test_pcd_cloud_reads_with_open3d_or_names_the_extra(tmp_path):
-    from navcmpo.data.ingest import read_points
+    from navcmpo.data.sources import read_points
 
     path = tmp_path / "cloud.pcd"
     header = "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA ascii\n"
