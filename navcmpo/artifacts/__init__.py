@@ -7,7 +7,7 @@ Every artifact records `schema`, `schema_version`, `id`, `created`, `producer`,
 
 from navcmpo.artifacts.hdf5_store import open_h5, read_attrs, write_h5
 from navcmpo.artifacts.inspect import describe
-from navcmpo.artifacts.json_doc import read_json, write_json
+from navcmpo.artifacts.json_doc import DIRECTORY_DOC, read_json, write_json
 from navcmpo.artifacts.lineage import parent_ref, recipe_id, root_attrs
 from navcmpo.artifacts.schemas import CURRENT_VERSIONS
 from navcmpo.artifacts.zarr_store import (
@@ -15,7 +15,6 @@ from navcmpo.artifacts.zarr_store import (
     commit_zarr,
     create_subgroup,
     create_zarr,
-    extend_zarr,
     open_subgroup,
     open_zarr,
     partial_path,
@@ -23,12 +22,12 @@ from navcmpo.artifacts.zarr_store import (
 
 __all__ = [
     "CURRENT_VERSIONS",
+    "DIRECTORY_DOC",
     "commit_subgroup",
     "commit_zarr",
     "create_subgroup",
     "create_zarr",
     "describe",
-    "extend_zarr",
     "open_h5",
     "open_subgroup",
     "open_zarr",

@@ -88,19 +88,6 @@ class PolicyAgent(Agent):
         return np.asarray(result.trajectory)[0]
 
 
-def resolve_plan(cfg, plan: dict) -> dict:
-    """steps, candidates, cgtr, eta, fallback as a policy of config `cfg` runs them with the overrides `plan`
-    (None = config)."""
-    cgtr = plan.get("cgtr")
-    if cgtr is None:
-        cgtr = cfg.plan.cgtr if cfg.plan.cgtr is not None else cfg.generator.method == "navcmp"
-    fallback = cfg.plan.fallback if plan.get("fallback") is None else plan["fallback"]
-    return {"steps": int(plan.get("steps") or cfg.generator.sample_steps),
-            "candidates": int(plan.get("candidates") or cfg.plan.candidates),
-            "cgtr": bool(cgtr), "eta": float(cfg.plan.eta if plan.get("eta") is None else plan["eta"]),
-            "fallback": None if fallback is None else float(fallback)}
-
-
 def is_checkpoint_spec(spec: str) -> bool:
     return spec not in REFERENCE_AGENTS
 
@@ -108,7 +95,7 @@ def is_checkpoint_spec(spec: str) -> bool:
 def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, object | None]:
     """`expert`, `straight` or a checkpoint directory -> (agent, checkpoint config or None).
 
-    A path that is not a checkpoint gives one line naming it (from load_policy).
+    A path that is not a checkpoint gives one line naming what is missing (from load_policy).
     """
     if spec == "expert":
         return ExpertAgent(), None
@@ -119,9 +106,6 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
         raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert or straight")
     if not path.is_dir():
         raise NavcmpoError(f"--policy {spec}: not a directory; pass a checkpoint dir, expert or straight")
-    if not (path / "model.safetensors").is_file():
-        raise NavcmpoError(f"--policy {spec}: no model.safetensors in this directory; pass a checkpoint dir "
-                           "written by `navcmpo train stage1`, or expert / straight")
     from navcmpo.models.checkpoint import load_policy
 
     policy, ckpt_cfg = load_policy(path, device="cpu")

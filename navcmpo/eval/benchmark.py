@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from navcmpo.eval.agents import is_checkpoint_spec, load_agent, resolve_plan
+from navcmpo.eval.agents import is_checkpoint_spec, load_agent
 from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes, check_families
 from navcmpo.eval.metrics import spl
+from navcmpo.methods import resolve_plan
 
 
 @dataclass
@@ -247,12 +248,13 @@ def evaluate(cfg, policy: str, plan: dict | None = None, out: str | Path = "eval
 
 
 def checkpoint_parents(policy: str) -> list[dict]:
-    """[parent_ref] of a checkpoint policy (its config.json), [] for expert/straight."""
+    """[parent_ref] of a checkpoint policy, [] for expert/straight."""
     if not is_checkpoint_spec(policy):
         return []
-    from navcmpo.artifacts import parent_ref, read_json
+    from navcmpo.artifacts import parent_ref
+    from navcmpo.models.checkpoint import read_checkpoint_meta
 
-    return [parent_ref(policy, read_json(Path(policy) / "config.json", "navcmpo.checkpoint"))]
+    return [parent_ref(policy, read_checkpoint_meta(policy))]
 
 
 def env_config(cfg, ckpt_cfg):
@@ -269,7 +271,8 @@ def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int) -> 
     out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
            "steps": None, "candidates": None, "cgtr": None, "eta": None, "fallback": None, "threads": None}
     if ckpt_cfg is not None:
-        out.update(resolve_plan(ckpt_cfg, plan))
+        res = resolve_plan(ckpt_cfg, **plan)
+        out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "fallback")})
         if workers > 1:
             out["threads"] = worker_threads(workers)
         else:

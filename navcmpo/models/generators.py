@@ -78,9 +78,9 @@ def _logit_normal(n: int, mu: float, sigma: float, device) -> torch.Tensor:
 class MeanFlow(Generator):
     n_times = 2  # embeddings of t and t - r
 
-    def __init__(self, net, gcfg, waypoints: int = 24, channels: int = 3, dispersive: bool = False):
+    def __init__(self, net, gcfg, waypoints: int = 24, channels: int = 3):
         super().__init__(net, gcfg, waypoints, channels)
-        self.dispersive = dispersive
+        self.dispersive = gcfg.spec.dispersive
 
     def _u(self, z, r, t, cond):
         return self.net(z, torch.stack([t, t - r], dim=1), cond)
@@ -208,12 +208,9 @@ class DDPM(Generator):
         return mean + math.sqrt(max(var, 1e-20)) * noise
 
 
+GENERATORS = {"meanflow": MeanFlow, "flow_matching": FlowMatching, "ddpm": DDPM}  # Method.generator -> class
+
+
 def make_generator(gcfg, net: Callable, waypoints: int = 24, channels: int = 3) -> Generator:
-    """The generator of a method (DESIGN methods table); the only place that maps names to classes."""
-    table = {
-        "navcmp": lambda: MeanFlow(net, gcfg, waypoints, channels),
-        "mp1": lambda: MeanFlow(net, gcfg, waypoints, channels, dispersive=True),
-        "flownav": lambda: FlowMatching(net, gcfg, waypoints, channels),
-        "navdp": lambda: DDPM(net, gcfg, waypoints, channels),
-    }
-    return table[gcfg.method]()
+    """The generator of `gcfg.method`, from its row of the method table (navcmpo.methods)."""
+    return GENERATORS[gcfg.spec.generator](net, gcfg, waypoints, channels)

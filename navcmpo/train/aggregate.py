@@ -81,7 +81,7 @@ class _Roller:
         return [self._episode(spec, e) for e in task.episodes]
 
     def _episode(self, spec, e: int) -> dict:
-        from navcmpo.data.build import TERMINATIONS
+        from navcmpo.data.episode_store import TERMINATIONS
         from navcmpo.sim.episodes import distance_range, sample_start_goal
 
         env, cfg, agg = self.env, self.cfg, self.cfg.aggregate
@@ -187,14 +187,13 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
 
     `cfg` gives the aggregation settings and seed; the simulator settings are the checkpoint's.
     """
-    import zarr
     from tqdm import tqdm
 
-    from navcmpo.artifacts import commit_zarr, extend_zarr, parent_ref
+    from navcmpo.artifacts import parent_ref
     from navcmpo.config import config_from_dict
-    from navcmpo.data.build import EpisodeWriter
+    from navcmpo.data.build import episode_columns
+    from navcmpo.data.episode_store import EpisodeWriter
     from navcmpo.models.checkpoint import _known_config
-    from navcmpo.sim.robots import get_robot
 
     data, policy, out = Path(data), Path(policy), Path(out)
     attrs, doc = check_inputs(cfg, data, policy)
@@ -202,19 +201,15 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
     robot = attrs.get("robot") or ck_cfg.data.robot
     # the env runs the checkpoint's simulator settings; aggregation settings and seed are this run's
     run_cfg = ck_cfg.model_copy(update={"aggregate": cfg.aggregate, "seed": cfg.seed})
+    # the new store's config: the source's, plus what this run added
+    store_cfg = config_from_dict({**attrs["config"], "aggregate": cfg.aggregate.model_dump(mode="json"), "seed": cfg.seed})
     parents = [parent_ref(str(data), attrs), parent_ref(str(policy), doc)]
-    record = {"aggregate": cfg.aggregate.model_dump(mode="json"), "seed": cfg.seed}
-    group, resumed = extend_zarr(data, out, "navcmpo.episodes", {**attrs["config"], **record}, parents,
-                                 overwrite=overwrite, resume=resume, exclude=("labels",))
-    writer = EpisodeWriter(group, run_cfg, get_robot(robot), resumed=True)  # continues the copied arrays
-    source = zarr.open_group(str(data), mode="r")
-    n_scenes = len(list(source["scenes"].group_keys()))
-    source_episodes = int(source.attrs["build_progress"]["episodes"])
-    done = writer.episodes - source_episodes
-    todo = cfg.aggregate.episodes - done
-    tasks = [t for t in _tasks(n_scenes, source_episodes, cfg.aggregate.episodes) if t.episodes[0] >= writer.episodes]
-    if todo and sum(len(t.episodes) for t in tasks) != todo:
-        raise NavcmpoError(f"{out}: partial store does not end at a scene boundary; pass --overwrite to start over")
+    source = attrs["build_progress"]
+    writer = EpisodeWriter.extend(data, out, store_cfg, parents=parents, attrs={"robot": robot},
+                                  overwrite=overwrite, resume=resume)
+    done = writer.progress["episodes"] - int(source["episodes"])
+    tasks = [t for t in _tasks(int(source["scenes"]), int(source["episodes"]), cfg.aggregate.episodes)
+             if t.episodes[0] >= writer.progress["episodes"]]
     workers = max(1, cfg.aggregate.workers)
     plan = {"candidates": cfg.aggregate.candidates, "cgtr": cfg.aggregate.cgtr}
     args = (run_cfg.to_dict(), str(data), str(policy), robot, plan, max(1, (os.cpu_count() or 1) // workers))
@@ -222,11 +217,10 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
     try:
         for episodes, task in zip(_stream(args, tasks, workers), tasks):
             for ep in episodes:
-                writer.append_episode(ep, task.scene)
-            writer.finish_episodes()
+                writer.append_episode(*episode_columns(ep, task.scene))
+            writer.flush()  # a run killed after this line resumes with the next scene's episodes
             bar.update(len(episodes))
-            bar.set_postfix(frames=writer.frames, refresh=False)
+            bar.set_postfix(frames=writer.progress["frames"], refresh=False)
     finally:
         bar.close()
-    writer.finish()
-    return commit_zarr(group, out)
+    return writer.commit()

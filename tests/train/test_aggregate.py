@@ -54,26 +54,26 @@ def test_aggregate_appends_policy_episodes_labelled_by_the_expert(labelled_tiny,
 
 def test_aggregate_is_deterministic_and_resumes_to_the_same_arrays(labelled_tiny, tiny_ckpt, tmp_path):
     from navcmpo.artifacts import partial_path
-    from navcmpo.data.build import EpisodeWriter
+    from navcmpo.data.episode_store import EpisodeWriter
     from navcmpo.train.aggregate import aggregate_store
 
     cfg = _cfg(episodes=3, beta=0.5, max_frames_per_episode=5)
     whole = aggregate_store(cfg, labelled_tiny, tiny_ckpt, tmp_path / "a.zarr", progress=False)
     # a run killed after its first scene group: simulate by stopping the writer there
     calls = {"n": 0}
-    real = EpisodeWriter.finish_episodes
+    real = EpisodeWriter.flush
 
     def die_after_first(self):
         real(self)
         calls["n"] += 1
         raise KeyboardInterrupt
 
-    EpisodeWriter.finish_episodes = die_after_first
+    EpisodeWriter.flush = die_after_first
     try:
         with pytest.raises(KeyboardInterrupt):
             aggregate_store(cfg, labelled_tiny, tiny_ckpt, tmp_path / "b.zarr", progress=False)
     finally:
-        EpisodeWriter.finish_episodes = real
+        EpisodeWriter.flush = real
     assert partial_path(tmp_path / "b.zarr").exists() and calls["n"] == 1
     resumed = aggregate_store(cfg, labelled_tiny, tiny_ckpt, tmp_path / "b.zarr", resume=True, progress=False)
     a, b = _arrays(whole), _arrays(resumed)
