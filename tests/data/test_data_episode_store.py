@@ -19,7 +19,7 @@ def episode_of(root, e: int) -> tuple[dict, dict, np.ndarray]:
     rows = np.flatnonzero(root["trace/episode"][:] == e)
     frames["trace_index"] = root["frames/trace_index"][lo : lo + n] - rows[0]
     episode = {k: root[f"episodes/{k}"][e] for k in ("scene", "goal", "start", "success", "recovery", "termination",
-                                                      "geodesic")}
+                                                      "geodesic", "beta")}
     return frames, episode, root["trace/pose"][rows]
 
 
@@ -87,3 +87,16 @@ def test_extension_resumes_at_the_last_flush(tmp_path, tiny_store, tiny_cfg):
     assert again.resumed and again.progress == flushed
     done = zarr.open_group(str(again.commit()), mode="r")
     assert done["frames/pose"].shape[0] == flushed["frames"] and len(list(done["scenes"].groups())) == 1
+
+
+def test_extending_a_store_older_than_the_beta_column_gives_its_rows_the_default(tiny_store, tiny_cfg, tmp_path):
+    old = tmp_path / "old.zarr"
+    shutil.copytree(tiny_store, old)
+    shutil.rmtree(old / "labels", ignore_errors=True)
+    del zarr.open_group(str(old), mode="a")["episodes"]["beta"]  # as a store written before the column
+    n = zarr.open_group(str(old), mode="r")["episodes/goal"].shape[0]
+    writer = EpisodeWriter.extend(old, tmp_path / "new.zarr", tiny_cfg)
+    frames, episode, trace = episode_of(zarr.open_group(str(tiny_store), mode="r"), 0)
+    writer.append_episode(frames, {**episode, "beta": 0.25}, trace)
+    root = zarr.open_group(str(writer.commit()), mode="r")
+    np.testing.assert_array_equal(root["episodes/beta"][:], [1.0] * n + [0.25])
