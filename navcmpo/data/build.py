@@ -93,25 +93,38 @@ class SceneBuilder:
             moved = None if path is None else perturb_start(env.geometry, path, rng, radius)
             if moved is not None:
                 start, recovery = moved, True
-        obs, info = env.reset(options={"start": start, "goal": goal})
-        rec = {k: [] for k in _DTYPES}
-        for _ in range(cfg.data.max_frames_per_episode):
-            action = env.expert_action()
-            for key, value in (("rgb", obs["rgb"][-1]), ("depth", obs["depth"]), ("pose", env.pose),
-                               ("expert", action), ("time", env.t), ("trace_index", len(env.path) - 1)):
-                rec[key].append(value)
-            obs, _, terminated, truncated, info = env.step(action)
-            if terminated or truncated:
-                break
-        out = {k: np.asarray(v, dtype=_DTYPES[k]) for k, v in rec.items()}
-        out.update(trace_pose=env.path.astype(np.float32), start=start.astype(np.float32),
-                   goal=goal.astype(np.float32), recovery=recovery, success=info["termination"] == "success",
-                   termination=TERMINATIONS[info["termination"]], geodesic=np.float32(info["geodesic_length"]))
+        out = drive_episode(env, {"start": start, "goal": goal}, cfg.data.max_frames_per_episode,
+                            lambda obs, expert, step: expert)
+        out["recovery"] = recovery
         return out
 
 
+def drive_episode(env, options: dict, max_frames: int, choose) -> dict:
+    """Reset `env` with `options` (start, goal, scene) and record up to `max_frames` planning steps.
+
+    Each frame holds the observation and the expert's plan from the frame's pose (`expert`, the label);
+    `choose(obs, expert, step) -> trajectory` is what is executed (the expert itself in `data build`,
+    the policy or the expert in `data aggregate`). Returns the episode's arrays and row values.
+    """
+    obs, info = env.reset(options=options)
+    rec = {k: [] for k in FRAME_DTYPES}
+    for step in range(max_frames):
+        expert = env.expert_action()
+        for key, value in (("rgb", obs["rgb"][-1]), ("depth", obs["depth"]), ("pose", env.pose),
+                           ("expert", expert), ("time", env.t), ("trace_index", len(env.path) - 1)):
+            rec[key].append(value)
+        obs, _, terminated, truncated, info = env.step(choose(obs, expert, step))
+        if terminated or truncated:
+            break
+    out = {k: np.asarray(v, dtype=FRAME_DTYPES[k]) for k, v in rec.items()}
+    out.update(trace_pose=env.path.astype(np.float32), start=np.asarray(options["start"], np.float32),
+               goal=np.asarray(options["goal"], np.float32), success=info["termination"] == "success",
+               termination=TERMINATIONS[info["termination"]], geodesic=np.float32(info["geodesic_length"]))
+    return out
+
+
 # Per-frame arrays of an episode (trace_index: row of the episode's trace/pose at each frame).
-_DTYPES = {k: LAYOUT[f"frames/{k}"].dtype for k in ("rgb", "depth", "pose", "expert", "time", "trace_index")}
+FRAME_DTYPES = {k: LAYOUT[f"frames/{k}"].dtype for k in ("rgb", "depth", "pose", "expert", "time", "trace_index")}
 
 # ---------------------------------------------------------------- worker processes
 _WORKER: SceneBuilder | None = None
@@ -202,7 +215,7 @@ def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, pr
 
 def episode_columns(ep: dict, scene: int) -> tuple[dict, dict, np.ndarray]:
     """A recorded episode (SceneBuilder) -> (frames, episode, trace) for EpisodeWriter.append_episode."""
-    frames = {k: ep[k] for k in _DTYPES}
+    frames = {k: ep[k] for k in FRAME_DTYPES}
     episode = {"scene": scene, "beta": ep.get("beta", 1.0),
                **{k: ep[k] for k in ("goal", "start", "success", "recovery", "termination", "geodesic")}}
     return frames, episode, ep["trace_pose"]

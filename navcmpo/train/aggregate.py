@@ -64,11 +64,10 @@ class _Roller:
         self.plan = {k: v for k, v in plan.items() if v is not None}
         self.root = zarr.open_group(store, mode="r")
         self.env = NavEnv(self.cfg, robot=robot)
+        self.scene_option: dict = {}  # how env.reset finds the current task's scene
 
     def run(self, task: _Task) -> list[dict]:
-        from navcmpo.sim.scenes import SceneSpec
-
-        from navcmpo.sim.scenes import generate_scene
+        from navcmpo.sim.scenes import SceneSpec, generate_scene
 
         text = str(dict(self.root[f"scenes/{task.scene}"].attrs)["spec"])
         spec = SceneSpec.from_json(text)
@@ -81,7 +80,7 @@ class _Roller:
         return [self._episode(spec, e) for e in task.episodes]
 
     def _episode(self, spec, e: int) -> dict:
-        from navcmpo.data.episode_store import TERMINATIONS
+        from navcmpo.data.build import drive_episode
         from navcmpo.sim.episodes import distance_range, sample_start_goal
 
         env, cfg, agg = self.env, self.cfg, self.cfg.aggregate
@@ -90,31 +89,18 @@ class _Roller:
         horizon = min(cfg.sim.max_episode_s, max_frames * cfg.sim.plan_interval_s)
         start, goal, _ = sample_start_goal(env.geometry, spec.family, rng, env.robot.radius,
                                            distance_range(spec.family, 0.5 * env.robot.v_max * horizon))
-        obs, info = env.reset(options={**self.scene_option, "start": start, "goal": goal})
-        rec: dict[str, list] = {k: [] for k in ("rgb", "depth", "pose", "expert", "time", "trace_index")}
         noise_seed = int(rng.integers(2**31))
-        for step in range(max_frames):
-            expert = env.expert_action()
-            for key, value in (("rgb", obs["rgb"][-1]), ("depth", obs["depth"]), ("pose", env.pose),
-                               ("expert", expert), ("time", env.t), ("trace_index", len(env.path) - 1)):
-                rec[key].append(value)
+
+        def choose(obs, expert, step):
             if rng.random() < agg.beta:
-                action = expert
-            else:
-                batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None],
-                         "goal": np.asarray(obs["goal"], np.float32)[None]}
-                seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
-                action = self.policy.plan(batch, seed=seed, **self.plan).trajectory[0]
-            obs, _, terminated, truncated, info = env.step(action)
-            if terminated or truncated:
-                break
-        dtypes = {"rgb": np.uint8, "depth": np.float32, "pose": np.float32, "expert": np.float32,
-                  "time": np.float32, "trace_index": np.int64}
-        out = {k: np.asarray(v, dtype=dtypes[k]) for k, v in rec.items()}
-        out.update(trace_pose=env.path.astype(np.float32), start=start.astype(np.float32),
-                   goal=goal.astype(np.float32), recovery=False, success=info["termination"] == "success",
-                   termination=TERMINATIONS[info["termination"]], geodesic=np.float32(info["geodesic_length"]),
-                   beta=np.float32(agg.beta))
+                return expert
+            batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None],
+                     "goal": np.asarray(obs["goal"], np.float32)[None]}
+            seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
+            return self.policy.plan(batch, seed=seed, **self.plan).trajectory[0]
+
+        out = drive_episode(env, {**self.scene_option, "start": start, "goal": goal}, max_frames, choose)
+        out.update(recovery=False, beta=np.float32(agg.beta))
         return out
 
     def close(self) -> None:
