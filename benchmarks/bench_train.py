@@ -121,7 +121,7 @@ def _breakdown(preset: str, method: str, iters: int, data: str | None) -> dict:
         policy.generator.loss(x0, cond)[0].backward()
 
     def critic():
-        policy._critic_loss(x0, b, cond).backward()
+        policy.critic_loss(x0, b, cond).backward()
 
     out = {"encoders+fusion": _median_ms(encode, iters), "generator loss": _median_ms(generator, iters),
            "critic loss": _median_ms(critic, iters), "whole step": 1000 * _interleaved({0: (cfg, policy, opt, sched, b)}, iters)[0][0]}

@@ -180,6 +180,51 @@ class Stage1Config(Section):
     opp: bool | None = Field(None, description="OPP loss; None = the method's default (on for navcmp only)")
 
 
+class Stage2Config(Section):
+    """`navcmpo train stage2`: PPO over the MeanFlow chain in NavEnv (DPPO / DMPO practice, REFERENCES.md)."""
+
+    iters: int = Field(40, ge=1, description="PPO iterations (rollout + update)")
+    robot: str = Field("go2", description="the embodiment to adapt to")
+    families: list[str] = Field(default_factory=lambda: list(FAMILIES))
+    scenes_per_family: int = Field(4, ge=1, description="training scenes per family (seeds the benchmark never uses)")
+    envs: int = Field(4, ge=1, description="environments stepped in parallel")
+    async_envs: bool = Field(True, description="one process per environment (gymnasium AsyncVectorEnv); off = in-process")
+    steps_per_env: int = Field(64, ge=1, description="planning steps per environment per iteration")
+    ft_steps: int | None = Field(None, ge=0, description="K_ft: the last chain steps that are Gaussian and fine-tuned; None = all")
+    sigma: float = Field(0.1, gt=0, description="std of the stochastic steps, normalised-delta units")
+    sigma_min: float = Field(0.01, ge=0, description="floor of sigma")
+    noise_clip: float = Field(3.0, gt=0)
+    logprob_min: float = -5.0
+    logprob_max: float = 2.0
+    gamma: float = Field(0.99, gt=0, le=1)
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    gamma_denoise: float = Field(0.9, gt=0, le=1, description="advantage discount over the chain: gamma_den^(T-1-k)")
+    clip: float = Field(0.05, gt=0, le=0.5, description="PPO ratio clip")
+    epochs: int = Field(5, ge=1)
+    minibatch: int = Field(64, ge=1, description="environment steps per minibatch")
+    target_kl: float | None = Field(0.01, gt=0, description="stop the epochs when approx_kl exceeds it; None = never")
+    lr_actor: float = Field(3e-5, gt=0)
+    lr_value: float = Field(1e-3, gt=0)
+    value_warmup_iters: int = Field(2, ge=0, description="first iterations update the value network only")
+    value_coef: float = Field(0.5, ge=0)
+    value_hidden: int = Field(256, ge=8)
+    grad_clip: float = Field(1.0, gt=0)
+    reward_scale: bool = Field(True, description="divide rewards by a running std of the discounted return")
+    bc: bool = Field(True, description="BC loss to the frozen Stage 1 policy")
+    w_bc: float = Field(0.05, ge=0)
+    critic_update: bool = Field(True, description="keep training the trajectory critic on simulator scores")
+    w_critic: float | None = Field(None, ge=0, description="None = stage1.w_critic")
+    critic_aug: int = Field(2, ge=0, description="augmented trajectories scored per rollout step")
+    ckpt_every: int = Field(5, ge=1)
+    threads: int | None = Field(None, ge=1, description="torch intra-op threads")
+
+    @model_validator(mode="after")
+    def _check(self) -> "Stage2Config":
+        _check_names("family", self.families, FAMILIES)
+        _check_names("robot", [self.robot], ROBOTS)
+        return self
+
+
 class PlanConfig(Section):
     """Inference: candidates, steps, CGTR (DESIGN section 3)."""
 
@@ -225,6 +270,7 @@ class NavcmpoConfig(Section):
     model: ModelConfig = Field(default_factory=ModelConfig)
     generator: GeneratorConfig = Field(default_factory=GeneratorConfig)
     stage1: Stage1Config = Field(default_factory=Stage1Config)
+    stage2: Stage2Config = Field(default_factory=Stage2Config)
     plan: PlanConfig = Field(default_factory=PlanConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
     profile: ProfileConfig = Field(default_factory=ProfileConfig)

@@ -50,8 +50,10 @@ def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
 
 def save_checkpoint(directory, policy, cfg, stats: dict, trainer_state: dict | None = None, *,
                     weights: dict | None = None, iteration: int | None = None, parents: list | None = None,
-                    finished: bool = True) -> Path:
+                    finished: bool = True, method: str | None = None) -> Path:
     """Write a checkpoint directory; `weights` replaces the policy's own (e.g. EMA weights).
+
+    `method` is the row of the paper's table it reports (default the generator's; Stage 2 writes navcmpo).
 
     `trainer_state` = {"tensors": {name: tensor}, "meta": JSON-able dict}.
     """
@@ -63,7 +65,7 @@ def save_checkpoint(directory, policy, cfg, stats: dict, trainer_state: dict | N
         tmp.write_text(json.dumps(trainer_state.get("meta", {}), indent=1) + "\n")
         os.replace(tmp, directory / "trainer_state.json")
     _save_tensors(directory / "model.safetensors", weights if weights is not None else policy.state_dict())
-    doc = root_attrs(KIND, cfg.to_dict(), parents, method=cfg.generator.method, stats=dict(stats),
+    doc = root_attrs(KIND, cfg.to_dict(), parents, method=method or cfg.generator.method, stats=dict(stats),
                      weights_format=WEIGHTS_FORMAT, iteration=iteration, finished=finished)
     doc["state"] = "complete"
     write_json(directory / "config.json", doc, overwrite=True)

@@ -1,7 +1,8 @@
 """Trajectory generators behind one interface (STYLE.md).
 
     gen.loss(x0, cond) -> (loss, {term: float})
-    gen.sample(cond, steps, return_chain=False, ...) -> z0 (B, W, 3) [, chain (steps+1, B, W, 3)]
+    gen.sample(cond, steps, return_chain=False, ...) -> z0 (B, W, 3) [, Chain]
+    gen.log_prob(cond, chain, sigma) -> (B, n) log-density of each stochastic step of a stored chain
 
 A generator holds no parameters: it calls the policy's velocity network
 `net(z, times, cond) -> (out, features)` and differs only in what `out` means
@@ -15,6 +16,12 @@ they hold. x0 and z are normalised per-step deltas (B, W, 3).
   under the JVP (the condition is computed once, outside).
 - DDPM (navdp): epsilon prediction, squaredcos_cap_v2 betas, clip_sample.
 - Rectified flow matching (flownav): net predicts v, Euler steps from t=1 to 0.
+
+Stage 2 (DPPO's `forward(cond, return_chain=True)` / `get_logprobs(cond, chain)`
+split): with `sigma > 0` the last `stochastic` steps of a deterministic chain
+are Gaussian, z_{k+1} = mu_k(z_k) + sigma * clip(xi, +-noise_clip), and
+`log_prob` scores a stored `Chain` under the current weights. Shapes: B batch,
+W waypoints, T steps, n stochastic steps.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from __future__ import annotations
 import abc
 import math
 import time
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -30,17 +38,67 @@ import torch
 from navcmpo.errors import NavcmpoError
 from navcmpo.models.layers import jvp_safe
 
+LOG_2PI = math.log(2 * math.pi)
+
 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
 
+@dataclass
+class Chain:
+    """The states of steps [start, start + n) of a `steps`-step chain, as sampled.
+
+    states (n+1, B, W, 3): states[0] enters step `start`, states[j+1] is the output of step start+j.
+    guided (B, W, 3) or None: the state the last step read after the guide (CGTR), held constant.
+    """
+
+    states: torch.Tensor
+    guided: torch.Tensor | None
+    start: int
+    steps: int
+
+    def step_input(self, j: int) -> torch.Tensor:
+        """The state step start+j read: the guided state for the chain's last step, else states[j]."""
+        last = self.start + j == self.steps - 1
+        return self.guided if last and self.guided is not None else self.states[j]
+
+    def select(self, idx) -> "Chain":
+        """The chains of batch rows `idx`."""
+        return Chain(self.states[:, idx], None if self.guided is None else self.guided[idx], self.start, self.steps)
+
+
+def gaussian_log_prob(x: torch.Tensor, mean: torch.Tensor, sigma: float, clamp=(-5.0, 2.0)) -> torch.Tensor:
+    """Log N(x; mean, sigma^2 I) per dimension, clamped (DPPO), averaged over (W, 3): (B, W, 3) -> (B,)."""
+    lp = -0.5 * ((x - mean) / sigma).pow(2) - math.log(sigma) - 0.5 * LOG_2PI
+    return lp.clamp(*clamp).flatten(1).mean(1)
+
+
 class Generator(abc.ABC):
+    """The interface every generator implements; `IterativeGenerator` is the shared chain sampler."""
+
     n_times = 1
+    fine_tunable = False  # Stage 2 fine-tunes the chain of this generator (a MeanFlow chain)
 
     def __init__(self, net: Callable, gcfg, waypoints: int = 24):
         self.net, self.cfg, self.waypoints = net, gcfg, waypoints
+
+    @abc.abstractmethod
+    def loss(self, x0: torch.Tensor, cond) -> tuple[torch.Tensor, dict]:
+        """The Stage 1 generator loss on normalised trajectories x0 (B, W, 3)."""
+
+    @abc.abstractmethod
+    def sample(self, cond, steps: int, return_chain: bool = False, **kwargs):
+        """z0 (B, W, 3) from noise in `steps` steps; with return_chain also the `Chain`."""
+
+    @abc.abstractmethod
+    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0)) -> torch.Tensor:
+        """(B, n) log-density of each step of `chain` under the current network."""
+
+
+class IterativeGenerator(Generator):
+    """A chain of `step` updates from t=1 to t=0; optionally Gaussian around the update (Stage 2)."""
 
     @abc.abstractmethod
     def step(self, z: torch.Tensor, k: int, steps: int, cond, generator=None) -> torch.Tensor:
@@ -48,34 +106,50 @@ class Generator(abc.ABC):
 
     def sample(self, cond, steps: int, return_chain: bool = False, noise: torch.Tensor | None = None,
                guide: Callable | None = None, generator: torch.Generator | None = None,
-               step_times: list | None = None):
-        """Integrate from noise (t=1) to data in `steps` steps.
+               step_times: list | None = None, sigma: float = 0.0, stochastic: int = 0,
+               noise_clip: float = 3.0, start: int = 0, stop: int | None = None):
+        """Integrate steps [start, stop) of a `steps`-step chain from t=1 (noise) to t=0 (data).
 
+        `noise` is the state entering step `start` (drawn N(0, I) when None).
         `guide(z) -> z` is applied once, to the state entering the last step
         (the output of the penultimate step; for steps=1 the noise itself).
+        With sigma > 0 the last `stochastic` steps add sigma * clip(xi, +-noise_clip), xi ~ N(0, I).
         `step_times` (a list) receives the wall time of each step in ms.
         """
+        stop = steps if stop is None else stop
         B = cond.memory.shape[0]
         z = noise if noise is not None else torch.randn(B, self.waypoints, 3, device=cond.memory.device, generator=generator)
-        chain = [z]
-        for k in range(steps):
+        states, guided = [z], None
+        for k in range(start, stop):
             if guide is not None and k == steps - 1:
-                z = guide(z)
+                z = guided = guide(z)
             t0 = time.perf_counter()
             z = self.step(z, k, steps, cond, generator)
+            if sigma > 0 and k >= steps - stochastic:
+                xi = torch.randn(z.shape, device=z.device, generator=generator).clamp(-noise_clip, noise_clip)
+                z = z + sigma * xi
             if step_times is not None:
                 _sync(z.device)
                 step_times.append(1000.0 * (time.perf_counter() - t0))
-            chain.append(z)
-        return (z, torch.stack(chain)) if return_chain else z
+            states.append(z)
+        return (z, Chain(torch.stack(states), guided, start, steps)) if return_chain else z
+
+    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0)) -> torch.Tensor:
+        """(B, n): log N(states[j+1]; step(input_j), sigma^2), averaged over the W x 3 dimensions."""
+        if len(chain.states) == 1:  # no stochastic step (K_ft = 0)
+            return chain.states.new_zeros(chain.states.shape[1], 0)
+        out = [gaussian_log_prob(chain.states[j + 1], self.step(chain.step_input(j), chain.start + j, chain.steps, cond),
+                                 sigma, clamp) for j in range(len(chain.states) - 1)]
+        return torch.stack(out, dim=1)
 
 
 def _logit_normal(n: int, mu: float, sigma: float, device) -> torch.Tensor:
     return torch.sigmoid(torch.randn(n, device=device) * sigma + mu)
 
 
-class MeanFlow(Generator):
+class MeanFlow(IterativeGenerator):
     n_times = 2  # embeddings of t and t - r
+    fine_tunable = True
 
     def __init__(self, net, gcfg, waypoints: int = 24, dispersive: bool = False):
         super().__init__(net, gcfg, waypoints)
@@ -138,7 +212,7 @@ def dispersive_loss(feats: torch.Tensor, tau: float = 1.0) -> torch.Tensor:
     return torch.logsumexp(-d.flatten() / tau, dim=0) - math.log(d.numel())
 
 
-class FlowMatching(Generator):
+class FlowMatching(IterativeGenerator):
     """Rectified flow: net predicts v = eps - x at time t ~ U(0, 1); Euler from t=1 to 0."""
 
     def loss(self, x0, cond):
@@ -161,7 +235,7 @@ def squaredcos_cap_v2(n: int, max_beta: float = 0.999) -> np.ndarray:
     return np.array([min(1 - ab((i + 1) / n) / ab(i / n), max_beta) for i in range(n)])
 
 
-class DDPM(Generator):
+class DDPM(IterativeGenerator):
     """NavDP's DDPM: epsilon prediction over ddpm_train_steps, ancestral sampling with clip_sample."""
 
     def __init__(self, net, gcfg, waypoints: int = 24):
@@ -185,6 +259,10 @@ class DDPM(Generator):
             raise NavcmpoError(f"DDPM samples at most generator.ddpm_train_steps = {self.n_train} steps, "
                                f"asked for {steps}; pass --steps {self.n_train} or fewer")
         return super().sample(cond, steps, **kwargs)
+
+    def log_prob(self, cond, chain, sigma, clamp=(-5.0, 2.0)):
+        # its steps draw their own noise: a fixed-sigma Gaussian around `step` is not its chain's density
+        raise NavcmpoError("the DDPM chain (navdp) has no likelihood here; Stage 2 fine-tunes MeanFlow chains (navcmp, mp1)")
 
     def timesteps(self, steps: int) -> list[int]:
         """Descending train timesteps used by `steps` sampling steps (all of them when steps = n_train)."""

@@ -125,14 +125,14 @@ class NavPolicy(nn.Module):
             opp = F.smooth_l1_loss(self.opp_head(cond.pooled), batch["opp"].float())
             total = total + s1.w_opp * opp
             terms["opp"] = opp.item()
-        critic = self._critic_loss(x0, batch, cond)
+        critic = self.critic_loss(x0, batch, cond)
         # the goal in units of the 10 m clip: metres squared would dominate the total loss and the grad clip
         aux = F.mse_loss(self.aux_head(cond.goal), GoalEmbedding.clip(batch["goal"]) / GoalEmbedding.LIMIT)
         total = total + s1.w_critic * critic + s1.w_aux * aux
         terms.update(critic=critic.item(), aux=aux.item(), loss=total.item())
         return total, terms
 
-    def _critic_loss(self, x0, batch, cond) -> torch.Tensor:
+    def critic_loss(self, x0, batch, cond) -> torch.Tensor:
         """MSE of the critic on the expert and the A augmented trajectories (paper eq. critic loss)."""
         aug = batch.get("traj_aug")
         B = x0.shape[0]

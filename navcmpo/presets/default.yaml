@@ -25,6 +25,13 @@ stage1:
   batch_size: 32
   threads: 1
   num_workers: 1
+stage2:
+  # 4 envs x 64 steps = 256 planning steps per iteration
+  iters: 40
+  envs: 4
+  steps_per_env: 64
+  minibatch: 64
+  threads: 1
 plan:
   candidates: 16
 eval:

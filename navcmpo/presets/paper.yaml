@@ -29,6 +29,13 @@ stage1:
   ema_decay: 0.999
   ckpt_every: 5000
   num_workers: 8
+stage2:
+  iters: 500
+  envs: 16
+  steps_per_env: 128
+  minibatch: 256
+  scenes_per_family: 20
+  epochs: 5
 plan:
   candidates: 16
 eval:

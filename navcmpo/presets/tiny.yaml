@@ -25,6 +25,19 @@ stage1:
   warmup_iters: 2
   ckpt_every: 10
   log_every: 5
+stage2:
+  iters: 2
+  families: [cluttered-easy]
+  scenes_per_family: 1
+  envs: 2
+  async_envs: false
+  steps_per_env: 6
+  epochs: 2
+  minibatch: 6
+  value_warmup_iters: 0
+  value_hidden: 16
+  critic_aug: 1
+  ckpt_every: 1
 plan:
   candidates: 4
 eval:

@@ -240,6 +240,14 @@ def _restore(state: dict, policy, opt, sched, ema, out: Path) -> int:
     return int(meta["iteration"])
 
 
+def truncate_metrics(metrics: Path, start: int) -> None:
+    """On resume keep the log up to the checkpoint, so the curve has no duplicated iterations."""
+    if not metrics.exists():
+        return
+    keep = [ln for ln in metrics.read_text().splitlines() if ln.strip() and json.loads(ln)["iter"] <= start]
+    metrics.write_text("".join(ln + "\n" for ln in keep))
+
+
 class _Run:
     """The loop's state: logging, checkpointing, the NaN stop."""
 
@@ -250,14 +258,7 @@ class _Run:
         self.metrics = out / "metrics.jsonl"
         if info.main:
             out.mkdir(parents=True, exist_ok=True)
-            self._truncate_metrics(start)
-
-    def _truncate_metrics(self, start: int) -> None:
-        """On resume keep the log up to the checkpoint, so the curve has no duplicated iterations."""
-        if not self.metrics.exists():
-            return
-        keep = [ln for ln in self.metrics.read_text().splitlines() if ln.strip() and json.loads(ln)["iter"] <= start]
-        self.metrics.write_text("".join(ln + "\n" for ln in keep))
+            truncate_metrics(self.metrics, start)
 
     def loop(self, loader, device: str, progress: bool) -> None:
         from tqdm import tqdm

@@ -1,0 +1,39 @@
+"""The Stage 2 value network V(o): not the trajectory critic (which scores trajectories).
+
+Its own copy of the observation encoder and goal embedding (initialised from
+the Stage 1 policy, so it starts from features that already know the scene),
+then an MLP on [pooled h, goal token] -> V. Shapes: B batch, D width.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from navcmpo.models.heads import GoalEmbedding, ObservationEncoder
+
+
+class ValueNet(nn.Module):
+    def __init__(self, cfg, hidden: int = 256):
+        super().__init__()
+        d = cfg.model.d_model
+        self.obs_encoder = ObservationEncoder(cfg)
+        self.goal_embed = GoalEmbedding(d)
+        self.head = nn.Sequential(nn.Linear(2 * d, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+                                  nn.Linear(hidden, 1))
+
+    @classmethod
+    def from_policy(cls, policy, hidden: int = 256) -> "ValueNet":
+        """A value net whose encoder and goal embedding start as copies of `policy`'s."""
+        net = cls(policy.cfg, hidden)
+        net.obs_encoder.load_state_dict(policy.obs_encoder.state_dict())
+        net.goal_embed.load_state_dict(policy.goal_embed.state_dict())
+        for p_net, p_pol in zip(net.obs_encoder.parameters(), policy.obs_encoder.parameters()):
+            p_net.requires_grad_(p_pol.requires_grad)  # a frozen DINOv2 stays frozen here too
+        return net.to(policy.device)
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2) -> V (B,)."""
+        h = self.obs_encoder(rgb, depth).mean(1)
+        g = self.goal_embed(goal).squeeze(1)
+        return self.head(torch.cat([h, g], dim=1)).squeeze(-1)

@@ -1,0 +1,168 @@
+"""PPO over the MeanFlow chain (DPPO / DMPO): the actor, GAE, reward scaling, the losses.
+
+Notation: B environment steps in a minibatch, S steps per env, E envs,
+T chain steps, K = K_ft stochastic (fine-tuned) steps, the last K of T,
+W waypoints. One environment step is one action: the chain's last K steps
+are K Gaussian "denoising actions", each with its own ratio; they share the
+environment step's advantage, discounted over the chain by gamma_den^(T-1-k).
+
+    ChainActor.act(obs, generator) -> (waypoints (E, W, 3), Chain of the K steps)
+    ChainActor.log_prob(cond, chain) -> (B, K)
+    gae(rewards, values, next_values, terminated, truncated, gamma, lam) -> (advantages, returns)
+    policy_loss(logp, logp_old, adv, disc, clip) -> (loss, diagnostics)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from navcmpo.models.policy import _tensor
+
+
+def obs_tensors(obs: dict, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A batch of NavEnv observations -> (rgb uint8, depth, goal) tensors on `device`."""
+    return _tensor(obs["rgb"], device), _tensor(obs["depth"], device).float(), _tensor(obs["goal"], device).float()
+
+
+class ChainActor:
+    """The fine-tuned policy's chain as PPO's action process, and the frozen reference.
+
+    The first T - K steps run deterministically with the frozen reference (so a
+    stored chain keeps its likelihood when the fine-tuned weights move, DPPO);
+    the last K steps are the fine-tuned policy's, Gaussian with std sigma.
+    CGTR, where the policy plans with it, corrects the state entering the last
+    step with the fine-tuned policy's critic; the corrected state is stored in
+    the chain and held constant in the loss (our reading of the paper's z + C).
+    Only the policy's public helpers are used: encode, critic_memory, cgtr,
+    denormalize, critic_loss, and its generator's sample / log_prob.
+    """
+
+    def __init__(self, policy, ref, s2cfg):
+        from navcmpo.eval.agents import resolve_plan
+
+        plan = resolve_plan(policy.cfg, {})
+        self.policy, self.ref = policy, ref
+        self.steps, self.use_cgtr, self.eta = plan["steps"], plan["cgtr"], plan["eta"]
+        self.delta = policy.cfg.plan.delta
+        self.k_ft = self.steps if s2cfg.ft_steps is None else min(s2cfg.ft_steps, self.steps)
+        self.start = self.steps - self.k_ft
+        self.sigma = max(s2cfg.sigma, s2cfg.sigma_min)
+        self.noise_clip = s2cfg.noise_clip
+        self.clamp = (s2cfg.logprob_min, s2cfg.logprob_max)
+
+    def _guide(self, cond):
+        if not self.use_cgtr:
+            return None
+        memory = self.policy.critic_memory(cond)
+        return lambda z: self.policy.cgtr(z, memory, self.eta, self.delta)
+
+    @torch.no_grad()
+    def act(self, obs: dict, generator: torch.Generator | None = None):
+        """One trajectory per environment: (waypoints (E, W, 3) tensor, Chain of the K stochastic steps)."""
+        rgb, depth, goal = obs_tensors(obs, self.policy.device)
+        cond = self.policy.encode(rgb, depth, goal)
+        guide = self._guide(cond)
+        z = None
+        if self.start > 0:
+            z = self.ref.generator.sample(self.ref.encode(rgb, depth, goal), self.steps, guide=guide,
+                                          generator=generator, stop=self.start)
+        z, chain = self.policy.generator.sample(cond, self.steps, return_chain=True, noise=z, guide=guide,
+                                                generator=generator, sigma=self.sigma, stochastic=self.k_ft,
+                                                noise_clip=self.noise_clip, start=self.start)
+        return self.policy.denormalize(z), chain
+
+    def log_prob(self, cond, chain) -> torch.Tensor:
+        """(B, K) log-probability of each stored stochastic step under the current weights."""
+        return self.policy.generator.log_prob(cond, chain, self.sigma, self.clamp)
+
+    def bc_loss(self, cond, obs_t, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Mean squared waypoint difference of deterministic chains of the policy and the reference, same noise."""
+        noise = torch.randn(cond.memory.shape[0], self.policy.cfg.model.waypoints, 3, device=cond.memory.device,
+                            generator=generator)
+        mine = self.policy.denormalize(self.policy.generator.sample(cond, self.steps, noise=noise))
+        with torch.no_grad():
+            ref = self.ref.denormalize(self.ref.generator.sample(self.ref.encode(*obs_t), self.steps, noise=noise))
+        return (mine - ref).pow(2).mean()
+
+    def critic_loss(self, cond, traj: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
+        """The Stage 1 critic loss on rollout trajectories (B, 1+A, W, 3) with simulator scores (B, 1+A)."""
+        batch = {"traj_aug": traj[:, 1:], "critic_expert": score[:, 0], "critic_aug": score[:, 1:]}
+        return self.policy.critic_loss(self.policy.normalize(traj[:, 0]), batch, cond)
+
+    def denoise_discount(self, gamma_denoise: float) -> torch.Tensor:
+        """(K,) gamma_den^(T-1-k) for the stochastic steps k = T-K .. T-1."""
+        k = torch.arange(self.start, self.steps, dtype=torch.float32)
+        return gamma_denoise ** (self.steps - 1 - k)
+
+
+def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float):
+    """Generalised advantage estimation over (S, E) arrays, reversed in time.
+
+    next_values[s] is V of the state after step s: the final observation where
+    the episode was truncated (the time limit: bootstrapped), the next rollout
+    state otherwise; ignored where it terminated. An episode end (terminated or
+    truncated) stops the recursion. Returns (advantages, returns = adv + values).
+    """
+    rewards, values, next_values = (np.asarray(a, np.float64) for a in (rewards, values, next_values))
+    term = np.asarray(terminated, bool)
+    done = term | np.asarray(truncated, bool)
+    adv = np.zeros_like(rewards)
+    last = np.zeros(rewards.shape[1:])
+    for s in reversed(range(len(rewards))):
+        delta = rewards[s] + gamma * np.where(term[s], 0.0, next_values[s]) - values[s]
+        last = delta + gamma * lam * np.where(done[s], 0.0, last)
+        adv[s] = last
+    return adv, adv + values
+
+
+class ReturnScaler:
+    """Divides rewards by a running std of the per-env discounted return (DPPO's reward scaling)."""
+
+    def __init__(self, n_envs: int, gamma: float, state: dict | None = None):
+        self.gamma = gamma
+        self.ret = np.zeros(n_envs)
+        state = state or {"count": 1e-4, "mean": 0.0, "var": 1.0}
+        self.count, self.mean, self.var = float(state["count"]), float(state["mean"]), float(state["var"])
+
+    def state(self) -> dict:
+        return {"count": self.count, "mean": self.mean, "var": self.var}
+
+    def reset(self) -> None:
+        self.ret[:] = 0.0
+
+    def __call__(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        self.ret = self.ret * self.gamma + reward
+        self._update(self.ret)
+        self.ret[np.asarray(done, bool)] = 0.0
+        return reward / math.sqrt(self.var + 1e-8)
+
+    def _update(self, x: np.ndarray) -> None:
+        n, m, v = len(x), float(np.mean(x)), float(np.var(x))
+        total = self.count + n
+        d = m - self.mean
+        self.mean += d * n / total
+        self.var = (self.var * self.count + v * n + d * d * self.count * n / total) / total
+        self.count = total
+
+
+def policy_loss(logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor, disc: torch.Tensor, clip: float):
+    """Clipped surrogate over (B, K) ratios with advantages adv (B,) x disc (K,); (loss, diagnostics)."""
+    log_ratio = logp - logp_old
+    ratio = log_ratio.exp()
+    a = adv[:, None] * disc[None, :]
+    loss = torch.max(-a * ratio, -a * ratio.clamp(1 - clip, 1 + clip)).mean()
+    with torch.no_grad():
+        diag = {"approx_kl": float(((ratio - 1) - log_ratio).mean()),
+                "clipfrac": float(((ratio - 1).abs() > clip).float().mean()),
+                "ratio_min": float(ratio.min()), "ratio_mean": float(ratio.mean()), "ratio_max": float(ratio.max()),
+                "logp_new_min": float(logp.min()), "logp_new_max": float(logp.max())}
+    return loss, diag
+
+
+def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
+    """1 - Var(target - pred) / Var(target); nan when the target is constant."""
+    var = float(np.var(target))
+    return float("nan") if var == 0 else 1.0 - float(np.var(target - pred)) / var

@@ -1,0 +1,369 @@
+"""Stage 2: PPO fine-tuning of a Stage 1 MeanFlow policy in NavEnv (the paper's `navcmpo` row).
+
+    train_stage2(cfg, init, out, resume=False, overwrite=False, progress=True, device=None) -> out
+
+One iteration (cleanrl / DPPO layout, STYLE.md item 8):
+  1. rollout: E envs x S planning steps, one chain sample per env per step
+     (`ChainActor.act`), rewards of DESIGN section 3 scaled by a running
+     return std; episodes restart every iteration from seeds of
+     (seed, iteration, rank, env), so a resumed run replays the same curve;
+  2. recompute: old log-probs of the stored chains and values V(o), batched;
+  3. GAE(gamma, lambda) with bootstrapping at the time limit and at the
+     rollout horizon; advantages normalised;
+  4. update: `epochs` passes of minibatches, the clipped surrogate over the K
+     stochastic chain steps, 0.5 MSE value loss, BC to the frozen Stage 1
+     policy (`--no-bc` drops it), the critic loss on simulator scores
+     (`--no-critic-update` drops it); the first `value_warmup_iters`
+     iterations train V only; early stop on approx_kl.
+The policy stays in eval mode throughout (no dropout), so the rollout's and
+the update's log-probs of a chain agree (ratio 1 before the first step).
+`out` is a checkpoint directory that `eval` and `profile` load (method
+`navcmpo`, config = the Stage 1 checkpoint's with this run's `stage2`
+section, lineage to the Stage 1 checkpoint) plus `metrics.jsonl`.
+Under torchrun each rank collects its own rollouts and gradients are
+averaged as in Stage 1.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from navcmpo.errors import NavcmpoError
+from navcmpo.train import distributed as dist_utils
+from navcmpo.train.ppo import ChainActor, ReturnScaler, explained_variance, gae, obs_tensors, policy_loss
+from navcmpo.train.rollout import TERMS, collect, episode_stats
+
+METHOD = "navcmpo"
+# stage2 keys a resumed run may change: how long and how fast, never what is learnt
+_RESUMABLE = ("iters", "threads", "async_envs", "ckpt_every")
+
+
+def fine_tunable_methods() -> list[str]:
+    from navcmpo.config import METHODS, GeneratorConfig
+    from navcmpo.models.generators import make_generator
+
+    return [m for m in METHODS if make_generator(GeneratorConfig(method=m), None).fine_tunable]
+
+
+def load_init(init, device: str):
+    """(policy, its config, its config.json) of the Stage 1 checkpoint `init`, checked to have a MeanFlow chain."""
+    from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
+
+    init = Path(init)
+    if not init.is_dir():
+        raise NavcmpoError(f"--init {init}: no such checkpoint directory; give one written by `navcmpo train stage1`")
+    doc = read_checkpoint_meta(init)
+    policy, ckpt_cfg = load_policy(init, device)
+    if not policy.generator.fine_tunable:
+        raise NavcmpoError(f"--init {init} is a {ckpt_cfg.generator.method} checkpoint; Stage 2 fine-tunes a MeanFlow "
+                           f"chain: give a checkpoint of {' or '.join(fine_tunable_methods())}")
+    return policy, ckpt_cfg, doc
+
+
+def run_config(cfg, ckpt_cfg):
+    """The Stage 1 checkpoint's config (network, sim, plan) with this run's stage2 section and seed."""
+    return ckpt_cfg.model_copy(update={"stage2": cfg.stage2.model_copy(deep=True), "seed": cfg.seed}, deep=True)
+
+
+def seed_of(*keys: int) -> int:
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0]) & 0x7FFF_FFFF
+
+
+def train_stage2(cfg, init, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True,
+                 device: str | None = None, scenes: list[dict] | None = None) -> Path:
+    """Fine-tune the checkpoint `init` with cfg.stage2 on cfg.stage2.robot; returns the checkpoint dir `out`.
+
+    `scenes`: reset options of the training episodes (default: `envs.training_scenes` of cfg.stage2).
+    """
+    from navcmpo.train.stage1 import _device
+
+    out, device = Path(out), _device(device)
+    started_group = dist_utils.current().world == 1
+    info = dist_utils.init_distributed(device)
+    if device == "cuda":
+        device = f"cuda:{info.local_rank}"
+    run = None
+    try:
+        run = _Stage2Run(cfg, Path(init), out, info, device, resume, overwrite, scenes)
+        run.loop(progress)
+        return out
+    finally:
+        if run is not None:
+            run.close()
+        if started_group:
+            dist_utils.shutdown()
+
+
+class _Stage2Run:
+    def __init__(self, cfg, init: Path, out: Path, info, device: str, resume: bool, overwrite: bool, scenes):
+        from navcmpo.artifacts import parent_ref
+        from navcmpo.models.value import ValueNet
+        from navcmpo.train.envs import make_vector_env, training_scenes
+        from navcmpo.train.stage1 import prepare_out
+
+        s2 = cfg.stage2
+        if s2.threads:
+            torch.set_num_threads(s2.threads)
+        self.out, self.info, self.device = out, info, device
+        self.ref, ckpt_cfg, init_doc = load_init(init, device)
+        self.cfg = run_config(cfg, ckpt_cfg)
+        self.parents = [parent_ref(str(init), init_doc)]
+        if info.main:
+            prepare_out(out, resume, overwrite)
+        state = self._check_resume() if resume else None
+        for p in self.ref.parameters():
+            p.requires_grad_(False)
+        self.policy = _copy_policy(self.ref, self.cfg)
+        torch.manual_seed(self.cfg.seed)
+        self.value = ValueNet.from_policy(self.policy, s2.value_hidden)
+        dist_utils.broadcast_module(self.value)
+        self.actor = ChainActor(self.policy, self.ref, s2)
+        if self.actor.k_ft < 1:
+            raise NavcmpoError("stage2.ft_steps = 0 leaves no chain step to fine-tune; set it to 1 or more (or null = all)")
+        self.opt = torch.optim.Adam([
+            {"params": [p for p in self.policy.parameters() if p.requires_grad], "lr": s2.lr_actor},
+            {"params": [p for p in self.value.parameters() if p.requires_grad], "lr": s2.lr_value}])
+        self.scaler = ReturnScaler(s2.envs, s2.gamma)
+        self.it = self._restore(state) if state is not None else 0
+        self.last_saved = self.it or None
+        self.metrics = out / "metrics.jsonl"
+        if info.main:
+            from navcmpo.train.stage1 import truncate_metrics
+
+            out.mkdir(parents=True, exist_ok=True)
+            truncate_metrics(self.metrics, self.it)
+        choices = scenes or training_scenes(s2.families, self.cfg.seed, s2.scenes_per_family)
+        n_aug = s2.critic_aug if s2.critic_update else 0
+        self.envs = make_vector_env(self.cfg, s2.robot, choices, s2.envs, s2.async_envs, n_aug)
+
+    def close(self) -> None:
+        self.envs.close()
+
+    # ------------------------------------------------------------ resume
+    def _check_resume(self) -> dict:
+        from navcmpo.artifacts.lineage import recipe_config
+        from navcmpo.models.checkpoint import load_trainer_state, read_checkpoint_meta
+
+        doc = read_checkpoint_meta(self.out)
+        if doc["method"] != METHOD:
+            raise NavcmpoError(f"{self.out} holds a {doc['method']} checkpoint, not a Stage 2 run; use a new --out")
+        if [p.get("id") for p in doc.get("parents", [])] != [p["id"] for p in self.parents]:
+            raise NavcmpoError(f"{self.out} was fine-tuned from another --init; resume with the same --init or a new --out")
+        strip = lambda d: {k: v for k, v in recipe_config(d).items() if k not in _RESUMABLE}  # noqa: E731
+        if strip(doc["config"].get("stage2", {})) != strip(self.cfg.stage2.model_dump(mode="json")):
+            raise NavcmpoError(f"{self.out} was trained with other stage2 settings; resume with the same ones "
+                               "(only --iters may change) or use a new --out")
+        state = load_trainer_state(self.out)
+        if state is None:
+            raise NavcmpoError(f"{self.out} has no trainer state (trainer_state.*); it cannot be resumed, use a new --out")
+        if state["meta"]["iteration"] >= self.cfg.stage2.iters:
+            raise NavcmpoError(f"{self.out} is already at iteration {state['meta']['iteration']} of "
+                               f"{self.cfg.stage2.iters}; raise --iters to train further")
+        return state
+
+    def _restore(self, state: dict) -> int:
+        from navcmpo.models.checkpoint import _load_tensors
+        from navcmpo.train.state import load_optimizer_state
+
+        t, meta = state["tensors"], state["meta"]
+        self.policy.load_state_dict(_load_tensors(self.out / "model.safetensors"))
+        self.value.load_state_dict({k[len("value/"):]: v for k, v in t.items() if k.startswith("value/")})
+        load_optimizer_state(self.opt, {k: v for k, v in t.items() if k.startswith("optim/")}, meta["optimizer"])
+        self.scaler = ReturnScaler(self.cfg.stage2.envs, self.cfg.stage2.gamma, meta["scaler"])
+        return int(meta["iteration"])
+
+    def save(self, finished: bool) -> None:
+        from navcmpo.models.checkpoint import save_checkpoint
+        from navcmpo.train.state import optimizer_state
+
+        if self.info.main:
+            tensors, opt_meta = optimizer_state(self.opt)
+            tensors.update({f"value/{k}": v for k, v in self.value.state_dict().items()})
+            meta = {"iteration": self.it, "optimizer": opt_meta, "scaler": self.scaler.state(), "world": self.info.world}
+            save_checkpoint(self.out, self.policy, self.cfg, self.policy.stats, {"tensors": tensors, "meta": meta},
+                            iteration=self.it, parents=self.parents, finished=finished, method=METHOD)
+            self.last_saved = self.it
+        dist_utils.barrier()
+
+    # ------------------------------------------------------------ the loop
+    def loop(self, progress: bool) -> None:
+        from tqdm import tqdm
+
+        s2 = self.cfg.stage2
+        bar = tqdm(total=s2.iters, initial=self.it, disable=not (progress and self.info.main), desc="stage2", unit="it")
+        while self.it < s2.iters:
+            row = self.iteration()
+            self.it += 1
+            if self.info.main:
+                with self.metrics.open("a") as fh:
+                    fh.write(json.dumps(row) + "\n")
+            bar.set_postfix({"return": _fmt(row["episode_return"]), "SR": _fmt(row["success_rate"]),
+                             "kl": _fmt(row.get("approx_kl")), "clip": _fmt(row.get("clipfrac")),
+                             "sps": f"{row['steps_per_s']:.1f}"}, refresh=False)
+            bar.update(1)
+            if self.it % s2.ckpt_every == 0 or self.it == s2.iters:
+                self.save(finished=self.it == s2.iters)
+        bar.close()
+
+    def iteration(self) -> dict:
+        s2, seed, rank = self.cfg.stage2, self.cfg.seed, self.info.rank
+        t0 = time.perf_counter()
+        gen = torch.Generator(device=self.device).manual_seed(seed_of(seed, self.it, rank, 0))
+        self.scaler.reset()
+        ro = collect(self.envs, self.actor, s2.steps_per_env, [seed_of(seed, self.it, rank, 1, e) for e in range(s2.envs)],
+                     self.scaler, gen)
+        t1 = time.perf_counter()
+        if not np.isfinite(ro.reward).all():
+            self._stop("reward", {"reward_min": float(np.nanmin(ro.reward))})
+        logp_old, values, next_values = self._recompute(ro)
+        t2 = time.perf_counter()
+        adv, ret = gae(ro.scaled, values, next_values, ro.terminated, ro.truncated, s2.gamma, s2.gae_lambda)
+        terms = self._update(ro, logp_old, adv, ret)
+        t3 = time.perf_counter()
+        n = ro.reward.size * self.info.world
+        return {"iter": self.it + 1, "env_steps": (self.it + 1) * n, **episode_stats(ro.episodes),
+                "reward": float(ro.reward.mean()), **{k: float(v.mean()) for k, v in ro.terms.items()},
+                **terms, "explained_variance": explained_variance(values.ravel(), ret.ravel()),
+                "logp_old_min": float(logp_old.min()), "logp_old_max": float(logp_old.max()),
+                "sigma": self.actor.sigma, "rollout_s": t1 - t0, "logprob_s": t2 - t1, "update_s": t3 - t2,
+                "steps_per_s": n / max(t1 - t0, 1e-9)}
+
+    # ------------------------------------------------------------ batches of stored steps
+    def _obs(self, ro, flat_idx, which=None) -> tuple:
+        """Observation tensors of flat (step, env) indices (of obs[0..S-1], or of `which` steps)."""
+        S, E = ro.shape
+        src = {k: v[: S] if which is None else v for k, v in ro.obs.items()}
+        return obs_tensors({k: v.reshape(-1, *v.shape[2:])[flat_idx] for k, v in src.items()}, self.device)
+
+    def _chain(self, ro, flat_idx):
+        from navcmpo.models.generators import Chain
+
+        S, E = ro.shape
+        states = torch.from_numpy(ro.states.reshape(S * E, *ro.states.shape[2:])[flat_idx]).to(self.device)
+        guided = None if ro.guided is None else torch.from_numpy(ro.guided.reshape(S * E, -1, 3)[flat_idx]).to(self.device)
+        return Chain(states.transpose(0, 1), guided, ro.chain_start, ro.chain_steps)
+
+    @torch.no_grad()
+    def _recompute(self, ro):
+        """Old log-probs (S, E, K), values (S, E) and next-state values (S, E) of a rollout, batched."""
+        S, E = ro.shape
+        mb = self.cfg.stage2.minibatch
+        logp, values = [], []
+        for idx in np.array_split(np.arange(S * E), max(1, math.ceil(S * E / mb))):
+            obs_t = self._obs(ro, idx)
+            logp.append(self.actor.log_prob(self.policy.encode(*obs_t), self._chain(ro, idx)).cpu().numpy())
+            values.append(self.value(*obs_t).cpu().numpy())
+        values = np.concatenate(values).reshape(S, E)
+        last = self.value(*obs_tensors({k: v[S] for k, v in ro.obs.items()}, self.device)).cpu().numpy()
+        next_values = np.concatenate([values[1:], last[None]])
+        for (s, e), final in ro.final_obs.items():  # the time limit: bootstrap from where the episode ended
+            next_values[s, e] = float(self.value(*obs_tensors({k: v[None] for k, v in final.items()}, self.device))[0])
+        return np.concatenate(logp).reshape(S, E, -1), values, next_values
+
+    def _update(self, ro, logp_old, adv, ret) -> dict:
+        s2 = self.cfg.stage2
+        S, E = ro.shape
+        warm = self.it < s2.value_warmup_iters
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        dev = self.device
+        flat = lambda a: torch.as_tensor(a.reshape(S * E, *a.shape[2:]), dtype=torch.float32, device=dev)  # noqa: E731
+        batch = {"logp_old": flat(logp_old), "adv": flat(adv), "ret": flat(ret),
+                 "traj": flat(ro.critic_traj), "score": flat(ro.critic_score)}
+        disc = self.actor.denoise_discount(s2.gamma_denoise).to(dev)
+        perm_gen = torch.Generator().manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 2))
+        noise_gen = torch.Generator(device=dev).manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 3))
+        sums: dict = {}
+        first_dev = None
+        epochs = 0
+        for _ in range(s2.epochs):
+            epochs += 1
+            stop = False
+            for idx in torch.randperm(S * E, generator=perm_gen).split(s2.minibatch):
+                terms = self._minibatch(ro, idx.numpy(), batch, disc, warm, noise_gen)
+                if first_dev is None and "ratio_max" in terms:
+                    first_dev = max(abs(terms["ratio_max"] - 1), abs(terms["ratio_min"] - 1))
+                for k, v in terms.items():
+                    sums.setdefault(k, []).append(v)
+                kl = terms.get("approx_kl")
+                if kl is not None and s2.target_kl is not None:
+                    kl = float(dist_utils.all_reduce_mean(torch.tensor([kl], dtype=torch.float64))[0])
+                    stop = kl > s2.target_kl
+                if stop:
+                    break
+            if stop:
+                break
+        out = {k: float(np.mean(v)) for k, v in sums.items() if not k.startswith("ratio_") and not k.startswith("logp_")}
+        for k in ("ratio_min", "logp_new_min"):
+            if k in sums:
+                out[k] = float(np.min(sums[k]))
+        for k in ("ratio_max", "logp_new_max"):
+            if k in sums:
+                out[k] = float(np.max(sums[k]))
+        if "ratio_mean" in sums:
+            out["ratio_mean"] = float(np.mean(sums["ratio_mean"]))
+        out.update(epochs=epochs, value_warmup=warm, ratio_first_dev=first_dev)
+        return out
+
+    def _minibatch(self, ro, idx, batch, disc, warm: bool, noise_gen) -> dict:
+        s2 = self.cfg.stage2
+        obs_t = self._obs(ro, idx)
+        b = {k: v[idx] for k, v in batch.items()}
+        value_loss = 0.5 * (self.value(*obs_t) - b["ret"]).pow(2).mean()
+        loss = s2.value_coef * value_loss
+        terms = {"value_loss": value_loss.item()}
+        if not warm:
+            cond = self.policy.encode(*obs_t)
+            pg, diag = policy_loss(self.actor.log_prob(cond, self._chain(ro, idx)), b["logp_old"], b["adv"], disc, s2.clip)
+            loss = loss + pg
+            terms.update(policy_loss=pg.item(), **diag)
+            if s2.bc:
+                bc = self.actor.bc_loss(cond, obs_t, noise_gen)
+                loss = loss + s2.w_bc * bc
+                terms["bc_loss"] = bc.item()
+            if s2.critic_update:
+                critic = self.actor.critic_loss(cond, b["traj"], b["score"])
+                w = s2.w_critic if s2.w_critic is not None else self.cfg.stage1.w_critic
+                loss = loss + w * critic
+                terms["critic_loss"] = critic.item()
+        terms["loss"] = loss.item()
+        bad = {k: v for k, v in terms.items() if not math.isfinite(v)}
+        if bad:
+            self._stop("loss", bad)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        dist_utils.all_reduce_gradients(self.policy)
+        dist_utils.all_reduce_gradients(self.value)
+        if not warm:
+            terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[0]["params"], s2.grad_clip))
+        terms["grad_norm_value"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[1]["params"], s2.grad_clip))
+        self.opt.step()
+        return terms
+
+    def _stop(self, what: str, values: dict) -> None:
+        shown = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
+        kept = (f"the last good checkpoint in {self.out} is from iteration {self.last_saved}" if self.last_saved
+                else "no checkpoint was written yet")
+        raise NavcmpoError(f"{what} is not finite at iteration {self.it + 1} ({shown}); training stopped, {kept}; "
+                           "lower stage2.lr_actor or stage2.sigma, or check the reward")
+
+
+def _copy_policy(ref, cfg):
+    """A trainable copy of the frozen reference policy, with the run's config."""
+    from navcmpo.models.policy import build_policy
+
+    build_cfg = cfg.model_copy(deep=True)
+    build_cfg.model.rgb_weights = build_cfg.model.depth_weights = None  # the weights come from `ref`
+    policy = build_policy(build_cfg, ref.stats).to(ref.device)
+    policy.load_state_dict(ref.state_dict())
+    policy.cfg = cfg
+    return policy.eval()
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3g}"
