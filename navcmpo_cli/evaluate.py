@@ -87,10 +87,14 @@ def eval_command(
     header, rows = table_rows([*others, summary])
     echo_table(rows, header)
     if plot is not None:
-        from navcmpo.eval.plots import plot_run_maps
+        from navcmpo.eval.agents import is_checkpoint_spec
+        from navcmpo.eval.plots import plot_run_maps, plot_stage2_curves
 
         written = plot_run_maps(plot, result, plot_with or [])
         typer.echo(f"wrote {len(written)} episode maps to {plot}", err=True)
+        curves = plot_stage2_curves(plot, policy) if is_checkpoint_spec(policy) else None
+        if curves is not None:
+            typer.echo(f"wrote {curves} (Stage 2 reward and success per iteration)", err=True)
 
 
 @handle_errors

@@ -59,7 +59,38 @@ def stage1_command(
 
 
 @app.command("stage2")
-def stage2_command() -> None:
-    """PPO fine-tuning in PyBullet with BC regularisation and critic update (not implemented yet: no issue covers it)."""
-    typer.echo("error: `navcmpo train stage2` (PPO fine-tuning) is not implemented in this version", err=True)
-    raise typer.Exit(2)
+@handle_errors
+def stage2_command(
+    init: Path = typer.Option(..., "--init", help="The Stage 1 checkpoint to fine-tune (navcmp or mp1)."),
+    robot: Optional[str] = typer.Option(None, "--robot", help="Embodiment to adapt to: dingo or go2 (stage2.robot)."),
+    out: Path = typer.Option(..., "--out", help="Checkpoint directory to write (model, config, trainer state, metrics.jsonl)."),
+    preset: Optional[str] = PresetOpt,
+    config: Optional[Path] = ConfigOpt,
+    sets: Optional[list[str]] = SetOpt,
+    iters: Optional[int] = typer.Option(None, "--iters", help="PPO iterations (stage2.iters)."),
+    envs: Optional[int] = typer.Option(None, "--envs", help="Environments, one process each (stage2.envs)."),
+    steps_per_env: Optional[int] = typer.Option(None, "--steps-per-env", help="Planning steps per env per iteration (stage2.steps_per_env)."),
+    no_bc: bool = typer.Option(False, "--no-bc", help="Fine-tune without the BC loss (ablation)."),
+    no_critic_update: bool = typer.Option(False, "--no-critic-update", help="Keep the trajectory critic frozen (ablation)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
+    overwrite: bool = OverwriteOpt,
+    dry_run: bool = DryRunOpt,
+    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+) -> None:
+    """PPO fine-tuning of a Stage 1 MeanFlow policy in PyBullet, with BC regularisation and critic update.
+
+    The network, simulator and planner settings come from the --init checkpoint; --preset, --config and --set
+    give the stage2 section. Under `torchrun --nproc_per_node N` each process collects its own rollouts and the
+    update is data-parallel.
+    """
+    values = {"stage2": {"robot": robot, "iters": iters, "envs": envs, "steps_per_env": steps_per_env,
+                         "bc": False if no_bc else None, "critic_update": False if no_critic_update else None}}
+    cfg = resolve_config(preset, config, sets, values)
+    dry_run_exit(cfg, dry_run)
+    from navcmpo.train.stage2 import train_stage2
+
+    path = train_stage2(cfg, init, out, resume=resume, overwrite=overwrite, progress=True, device=device)
+    if os.environ.get("RANK", "0") != "0":
+        return
+    typer.echo(f"wrote {path} (navcmpo on {cfg.stage2.robot}, {cfg.stage2.iters} iterations; "
+               f"metrics in {path / 'metrics.jsonl'})")

@@ -119,8 +119,10 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
     if not (path / "model.safetensors").is_file():
         raise NavcmpoError(f"--policy {spec}: no model.safetensors in this directory; pass a checkpoint dir "
                            "written by `navcmpo train stage1`, or expert / straight")
-    from navcmpo.models.checkpoint import load_policy
+    from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
 
     policy, ckpt_cfg = load_policy(path, device="cpu")
     policy.eval()
-    return PolicyAgent(policy, plan, name=str(path), method=ckpt_cfg.generator.method), ckpt_cfg
+    # the checkpoint's row of the table: a Stage 2 fine-tune of navcmp reports navcmpo
+    method = read_checkpoint_meta(path).get("method") or ckpt_cfg.generator.method
+    return PolicyAgent(policy, plan, name=str(path), method=method), ckpt_cfg

@@ -4,7 +4,9 @@
   colour, the geodesic shortest path dashed, start and goal (the paper's
   trajectory figure);
 - sweep: SR (and SPL) versus a planner setting, one curve per variant
-  (the paper's steps-with/without-CGTR and eta figures).
+  (the paper's steps-with/without-CGTR and eta figures);
+- Stage 2 curves: reward and success rate per PPO iteration from a
+  checkpoint's metrics.jsonl (the paper's reward figure).
 """
 
 from __future__ import annotations
@@ -146,3 +148,33 @@ def plot_run_maps(out_dir: str | Path, result, others: list[str | Path] = (), *,
         label = attrs.get("method") or attrs["policy"]
         runs[label if label not in runs else f"{label} ({Path(path).stem})"] = records
     return plot_results_maps(out_dir, runs, result.env_config, result.meta["robot"], limit=limit)
+
+
+def plot_stage2_curves(out_dir: str | Path, checkpoint: str | Path) -> Path | None:
+    """`stage2_curves.png` (reward per step and mean episode return; success rate) of a Stage 2
+    checkpoint's metrics.jsonl; None when `checkpoint` is no Stage 2 run."""
+    import json
+
+    metrics = Path(checkpoint) / "metrics.jsonl"
+    rows = [json.loads(ln) for ln in metrics.read_text().splitlines() if ln.strip()] if metrics.is_file() else []
+    rows = [r for r in rows if "episode_return" in r]
+    if not rows:
+        return None
+    plt = _pyplot()
+    it = [r["iter"] for r in rows]
+    val = lambda key: np.array([np.nan if r.get(key) is None else r[key] for r in rows], dtype=float)  # noqa: E731
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110)
+    a.plot(it, val("episode_return"), "o-", color=COLOURS[0], label="episode return")
+    a.plot(it, val("reward"), "-", color=COLOURS[1],
+           label="reward per step")
+    a.set_xlabel("PPO iteration")
+    a.set_ylabel("reward")
+    a.grid(alpha=0.3)
+    a.legend(fontsize=8)
+    b.plot(it, 100 * val("success_rate"), "o-", color=COLOURS[2])
+    b.set_xlabel("PPO iteration")
+    b.set_ylabel("SR of finished episodes (%)")
+    b.set_ylim(-2, 102)
+    b.grid(alpha=0.3)
+    fig.suptitle(f"Stage 2: {Path(checkpoint).name}", fontsize=9)
+    return _save(fig, plt, Path(out_dir) / "stage2_curves.png")

@@ -34,10 +34,11 @@ class ProfileEntry:
     policy: object
     cfg: object  # NavcmpoConfig the policy was built with
     plan: dict = field(default_factory=dict)
+    label: str | None = None  # the method it reports (a Stage 2 checkpoint: navcmpo); None = the generator's
 
     @property
     def method(self) -> str:
-        return self.cfg.generator.method
+        return self.label or self.cfg.generator.method
 
     def resolved(self) -> dict:
         """steps, candidates, cgtr as they will run (None in `plan` = the policy's config)."""
@@ -62,7 +63,7 @@ def build_entries(cfg, checkpoints: list[str], methods: list[str], plan: dict) -
     entries = []
     for path in checkpoints:
         agent, ckpt_cfg = load_agent(path, cfg, plan)
-        entries.append(ProfileEntry(path, agent.policy, ckpt_cfg, dict(plan)))
+        entries.append(ProfileEntry(path, agent.policy, ckpt_cfg, dict(plan), agent.method))
     if methods:
         from navcmpo.models.policy import build_policy
     for method in methods:

@@ -7,7 +7,9 @@ float32 in the robot frame. Action: (24, 3) float32 robot-frame trajectory, foll
 by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
 Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal with progress =
 decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
-below d_safe = radius + cfg.labels.safety_margin, goal = 1 within 0.5 m.
+below d_safe = radius + cfg.labels.safety_margin, goal = 1 within 0.5 m of the goal or where the
+episode ends in success (the paper's 0.5 m bonus would never be paid while success, at 1 m as in
+NavDP's benchmark, ends the episode first).
 `reset(options={"spec": SceneSpec})` runs in a hand-made scene instead of a generated one.
 Episodes end on success (within cfg.sim.success_radius; terminated), when stuck
 (moved < stuck_distance over stuck_window_s; terminated) or at the time limit (truncated).
@@ -153,7 +155,7 @@ class NavEnv(gym.Env):
         dist = float(np.linalg.norm(self.goal - self.pose[:2]))
         terms = {"progress": self._last_geo - geo,
                  "safety": -1.0 if float(self.geometry.esdf_at(self.pose[:2])) < self.d_safe else 0.0,
-                 "goal": 1.0 if dist < GOAL_BONUS_RADIUS else 0.0}
+                 "goal": 1.0 if dist < max(GOAL_BONUS_RADIUS, self.cfg.sim.success_radius) else 0.0}
         self._last_geo = geo
         reward = float(sum(REWARD_WEIGHTS[k] * v for k, v in terms.items()))
         termination = self._termination(dist)

@@ -1,0 +1,108 @@
+"""Stage 2 parts: the chain's log-probability, the frozen / sigma -> 0 chain, BC at init, GAE by hand."""
+
+import numpy as np
+import pytest
+import torch
+
+from navcmpo.config import load_config
+from navcmpo.train.ppo import ChainActor, ReturnScaler, gae, obs_tensors, policy_loss
+
+
+def _obs(n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    return {"rgb": rng.integers(0, 255, (n, 2, 32, 32, 3), dtype=np.uint8),
+            "depth": rng.uniform(0.2, 4.0, (n, 32, 32)).astype(np.float32),
+            "goal": rng.uniform(-4, 4, (n, 2)).astype(np.float32)}
+
+
+def _actor(policy, *sets):
+    return ChainActor(policy, policy, load_config("tiny", overrides=list(sets)).stage2)
+
+
+def _gen(seed=5):
+    return torch.Generator().manual_seed(seed)
+
+
+def test_log_prob_of_a_stored_step_is_the_closed_form_gaussian(tiny_policy):
+    actor = _actor(tiny_policy, "stage2.sigma=0.1")
+    obs = _obs()
+    traj, chain = actor.act(obs, _gen())
+    assert traj.shape == (3, 24, 3) and chain.states.shape == (actor.k_ft + 1, 3, 24, 3) and actor.k_ft == 5
+    assert chain.guided is not None  # navcmp plans with CGTR: the last step reads the corrected state
+    with torch.no_grad():
+        cond = tiny_policy.encode(*obs_tensors(obs, "cpu"))
+        logp = actor.log_prob(cond, chain)
+        gen = tiny_policy.generator
+        for j in range(actor.k_ft):
+            mu = gen.step(chain.step_input(j), chain.start + j, chain.steps, cond)
+            x = chain.states[j + 1]
+            assert ((x - mu).abs() <= 0.1 * 3.0 + 1e-5).all()  # noise clipped at 3 sigma
+            closed = (-0.5 * ((x - mu) / 0.1) ** 2 - np.log(0.1) - 0.5 * np.log(2 * np.pi)).flatten(1).mean(1)
+            assert torch.allclose(logp[:, j], closed, atol=1e-5)
+        # the CGTR step is scored around the corrected input, not the raw penultimate state
+        raw = gen.step(chain.states[-2], chain.steps - 1, chain.steps, cond)
+        assert not torch.allclose(raw, gen.step(chain.guided, chain.steps - 1, chain.steps, cond))
+
+
+def test_frozen_chain_and_vanishing_sigma_give_the_stage1_sample(tiny_policy):
+    obs = _obs()
+    expected = tiny_policy.plan(obs, candidates=1, seed=7).trajectory
+    frozen, chain = _actor(tiny_policy, "stage2.ft_steps=0").act(obs, torch.Generator().manual_seed(7))
+    assert np.array_equal(frozen.numpy(), expected) and chain.states.shape[0] == 1
+    tiny, _ = _actor(tiny_policy, "stage2.sigma=1e-9", "stage2.sigma_min=0").act(obs, torch.Generator().manual_seed(7))
+    assert np.allclose(tiny.numpy(), expected, atol=1e-5)
+    noisy, _ = _actor(tiny_policy, "stage2.sigma=0.3").act(obs, torch.Generator().manual_seed(7))
+    assert not np.allclose(noisy.numpy(), expected, atol=1e-3)
+
+
+def test_bc_loss_is_zero_at_initialisation(tiny_policy):
+    from navcmpo.train.stage2 import _copy_policy
+
+    fine = _copy_policy(tiny_policy, tiny_policy.cfg)
+    actor = ChainActor(fine, tiny_policy, load_config("tiny").stage2)
+    obs_t = obs_tensors(_obs(), "cpu")
+    bc = actor.bc_loss(fine.encode(*obs_t), obs_t, _gen())
+    assert float(bc.detach()) == 0.0 and bc.requires_grad
+    with torch.no_grad():
+        next(fine.decoder.parameters()).add_(0.05)
+    assert float(actor.bc_loss(fine.encode(*obs_t), obs_t, _gen())) > 0
+
+
+def test_gae_matches_a_hand_computed_case_with_a_termination_and_a_truncation():
+    # one env, 4 steps: the episode terminates at step 1; a new one is truncated (time limit) at step 3
+    r = np.array([[1.0], [2.0], [0.5], [1.0]])
+    v = np.array([[0.5], [1.0], [0.2], [0.4]])
+    nv = np.array([[1.0], [9.0], [0.4], [3.0]])  # V(next): 9 is a reset state (ignored), 3 = V(final obs)
+    term = np.array([[False], [True], [False], [False]])
+    trunc = np.array([[False], [False], [False], [True]])
+    g, lam = 0.9, 0.8
+    d3 = 1.0 + g * 3.0 - 0.4  # bootstrapped at the time limit
+    d2 = 0.5 + g * 0.4 - 0.2
+    d1 = 2.0 - 1.0  # terminal: no bootstrap
+    d0 = 1.0 + g * 1.0 - 0.5
+    a3, a2, a1 = d3, d2 + g * lam * d3, d1
+    a0 = d0 + g * lam * a1
+    adv, ret = gae(r, v, nv, term, trunc, g, lam)
+    assert adv[:, 0] == pytest.approx([a0, a1, a2, a3])
+    assert ret[:, 0] == pytest.approx(np.array([a0, a1, a2, a3]) + v[:, 0])
+
+
+def test_return_scaler_and_clipped_surrogate():
+    s = ReturnScaler(2, 0.99)
+    out = s(np.array([10.0, -10.0]), np.array([False, True]))
+    assert s.ret.tolist() == [10.0, 0.0] and np.all(np.abs(out) < 10.0)  # scaled by the std of the returns
+    logp_old = torch.zeros(2, 3)
+    logp = torch.log(torch.tensor([[1.5, 1.0, 1.0], [0.5, 1.0, 1.0]]))
+    loss, diag = policy_loss(logp, logp_old, torch.tensor([1.0, -1.0]), torch.ones(3), clip=0.2)
+    # ratio 1.5 with A = 1 is clipped to 1.2; ratio 0.5 with A = -1 is clipped to 0.8
+    assert float(loss) == pytest.approx(-(1.2 + 1 + 1 - 0.8 - 1 - 1) / 6)
+    assert diag["clipfrac"] == pytest.approx(2 / 6) and diag["ratio_max"] == pytest.approx(1.5)
+
+
+def test_ddpm_chain_has_no_likelihood(tiny_policy):
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.models.generators import make_generator
+
+    gen = make_generator(load_config("tiny", overrides=["generator.method=navdp"]).generator, tiny_policy._velocity)
+    with pytest.raises(NavcmpoError, match="navcmp, mp1"):
+        gen.log_prob(None, None, 0.1)

@@ -1,0 +1,108 @@
+"""Stage 2 runs on the tiny preset: diagnostics, checkpoints eval loads, resume, the non-finite stop, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from navcmpo.config import load_config
+from navcmpo.errors import NavcmpoError
+from navcmpo.train.stage2 import train_stage2
+
+
+def _cfg(*sets):
+    return load_config("tiny", overrides=list(sets))
+
+
+def _curve(out):
+    return [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_a_run_logs_the_diagnostics_and_writes_a_navcmpo_checkpoint(tiny_init, tmp_path):
+    from navcmpo.eval.agents import load_agent
+
+    out = train_stage2(_cfg(), tiny_init, tmp_path / "s2", progress=False)
+    rows = _curve(out)
+    assert [r["iter"] for r in rows] == [1, 2] and rows[-1]["env_steps"] == 24
+    for key in ("progress", "safety", "goal", "reward", "policy_loss", "value_loss", "bc_loss", "critic_loss", "approx_kl",
+                "clipfrac", "explained_variance", "ratio_min", "ratio_mean", "ratio_max", "logp_old_min", "logp_new_max",
+                "sigma", "grad_norm", "rollout_s", "logprob_s", "update_s", "steps_per_s", "success_rate"):
+        assert key in rows[0], key
+    assert rows[0]["ratio_first_dev"] <= 1e-6  # before the first step the update's log-probs are the rollout's
+    doc = json.loads((out / "config.json").read_text())
+    assert doc["method"] == "navcmpo" and doc["parents"][0]["path"] == str(tiny_init) and doc["iteration"] == 2
+    agent, cfg = load_agent(str(out))
+    assert agent.method == "navcmpo" and cfg.stage2.robot == "go2"
+    start = load_agent(str(tiny_init))[0].policy.state_dict()
+    moved = [k for k, v in agent.policy.state_dict().items() if not torch.equal(v, start[k])]
+    assert any("decoder" in k for k in moved) and any("obs_encoder" in k for k in moved)
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_resume_after_a_kill_reproduces_the_curve(tiny_init, tmp_path, monkeypatch):
+    from navcmpo.models.checkpoint import load_policy
+    from navcmpo.train import stage2
+
+    cfg = _cfg("stage2.iters=3")
+    full = train_stage2(cfg, tiny_init, tmp_path / "full", progress=False)
+    real_save = stage2._Stage2Run.save
+
+    def save_then_die(run, finished):  # killed right after the checkpoint of iteration 2
+        real_save(run, finished)
+        if run.it == 2:
+            raise _Killed
+
+    monkeypatch.setattr(stage2._Stage2Run, "save", save_then_die)
+    with pytest.raises(_Killed):
+        train_stage2(cfg, tiny_init, tmp_path / "part", progress=False)
+    monkeypatch.setattr(stage2._Stage2Run, "save", real_save)
+    part = train_stage2(cfg, tiny_init, tmp_path / "part", resume=True, progress=False)
+    a, b = _curve(full), _curve(part)
+    assert [r["iter"] for r in b] == [1, 2, 3]
+    for key in ("reward", "policy_loss", "value_loss", "bc_loss", "critic_loss", "approx_kl"):
+        assert [r[key] for r in a] == pytest.approx([r[key] for r in b], rel=1e-5, abs=1e-9), key
+    wa, wb = load_policy(full)[0].state_dict(), load_policy(part)[0].state_dict()
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+
+
+def test_a_non_finite_loss_stops_with_the_iteration_and_keeps_the_last_checkpoint(tiny_init, tmp_path, monkeypatch):
+    from navcmpo.train import ppo
+
+    real = ppo.ChainActor.bc_loss
+    calls = []
+
+    def poisoned(self, *args):  # BC blows up in the second iteration
+        calls.append(1)
+        loss = real(self, *args)
+        return loss * float("nan") if len(calls) > 4 else loss
+
+    monkeypatch.setattr(ppo.ChainActor, "bc_loss", poisoned)
+    with pytest.raises(NavcmpoError, match=r"loss is not finite at iteration 2 .*bc_loss=nan.*from iteration 1"):
+        train_stage2(_cfg("stage2.iters=3"), tiny_init, tmp_path / "o", progress=False)
+    assert json.loads((tmp_path / "o" / "config.json").read_text())["iteration"] == 1
+
+
+def test_bad_input_fails_before_training(tiny_init, tmp_path):
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+
+    cfg = _cfg("generator.method=navdp")
+    navdp = save_checkpoint(tmp_path / "navdp", build_policy(cfg, {"delta_mean": [0.1, 0, 0], "delta_std": [1, 1, 1]}),
+                            cfg, {"delta_mean": [0.1, 0, 0], "delta_std": [1, 1, 1]})
+    with pytest.raises(NavcmpoError, match="navdp checkpoint; Stage 2 fine-tunes a MeanFlow chain: .*navcmp or mp1"):
+        train_stage2(_cfg(), navdp, tmp_path / "a", progress=False)
+    with pytest.raises(NavcmpoError, match="unknown robot 'spot'; valid: dingo, go2"):
+        _cfg("stage2.robot=spot")
+    with pytest.raises(NavcmpoError, match="no such checkpoint directory"):
+        train_stage2(_cfg(), tmp_path / "none", tmp_path / "b", progress=False)
+    out = train_stage2(_cfg("stage2.iters=1"), tiny_init, tmp_path / "c", progress=False)
+    with pytest.raises(NavcmpoError, match="already at iteration 1 of 1"):
+        train_stage2(_cfg("stage2.iters=1"), tiny_init, out, resume=True, progress=False)
+    with pytest.raises(NavcmpoError, match="other stage2 settings"):
+        train_stage2(_cfg("stage2.iters=2", "stage2.sigma=0.2"), tiny_init, out, resume=True, progress=False)
+    with pytest.raises(NavcmpoError, match="already holds a checkpoint; pass --resume"):
+        train_stage2(_cfg("stage2.iters=2"), tiny_init, out, progress=False)
