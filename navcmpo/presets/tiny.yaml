@@ -38,6 +38,7 @@ stage2:
   value_hidden: 16
   critic_aug: 1
   ckpt_every: 1
+  threads: 1
 plan:
   candidates: 4
 eval:

@@ -79,7 +79,7 @@ def collect(envs, actor, n_steps: int, seeds: list[int], scaler: ReturnScaler, g
             ep_len[e] += 1
             ep_hit[e] |= info["collided"]
             if trunc[e]:
-                ro.final_obs[(s, e)] = {k: np.asarray(v[e]) for k, v in infos["final_obs"].items()}
+                ro.final_obs[(s, e)] = {k: np.asarray(v) for k, v in infos["final_obs"][e].items()}
             if done[e]:
                 ro.episodes.append({"return": float(ep_return[e]), "length": int(ep_len[e]),
                                     "termination": info["termination"] or "timeout", "collided": bool(ep_hit[e])})

@@ -66,9 +66,16 @@ def load_init(init, device: str):
     return policy, ckpt_cfg, doc
 
 
+# sim keys that shape the observation: they must be the checkpoint's (the network was trained on them)
+_OBS_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "depth_min", "depth_max")
+
+
 def run_config(cfg, ckpt_cfg):
-    """The Stage 1 checkpoint's config (network, sim, plan) with this run's stage2 section and seed."""
-    return ckpt_cfg.model_copy(update={"stage2": cfg.stage2.model_copy(deep=True), "seed": cfg.seed}, deep=True)
+    """The Stage 1 checkpoint's config (network, labels, plan) with this run's stage2 section, seed and
+    episode rules (sim), the observation keys of sim kept from the checkpoint."""
+    sim = cfg.sim.model_copy(update={k: getattr(ckpt_cfg.sim, k) for k in _OBS_KEYS})
+    return ckpt_cfg.model_copy(update={"stage2": cfg.stage2.model_copy(deep=True), "seed": cfg.seed, "sim": sim},
+                               deep=True)
 
 
 def seed_of(*keys: int) -> int:

@@ -106,3 +106,27 @@ def test_bad_input_fails_before_training(tiny_init, tmp_path):
         train_stage2(_cfg("stage2.iters=2", "stage2.sigma=0.2"), tiny_init, out, resume=True, progress=False)
     with pytest.raises(NavcmpoError, match="already holds a checkpoint; pass --resume"):
         train_stage2(_cfg("stage2.iters=2"), tiny_init, out, progress=False)
+
+
+def test_a_short_run_on_an_open_scene_with_a_near_goal_raises_the_return(tmp_path):
+    """Same episodes and noise per iteration (seeded by the iteration): fine-tuned vs an actor lr of ~0."""
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from navcmpo.sim.scenes import SceneSpec
+
+    torch.manual_seed(0)
+    stats = {"delta_mean": [0.1, 0.0, 0.0], "delta_std": [0.05, 0.1, 0.1]}  # wide enough that sigma explores
+    init = save_checkpoint(tmp_path / "init", build_policy(_cfg(), stats).eval(), _cfg(), stats)
+    scenes = [{"spec": SceneSpec("cluttered-easy", 0, (0.0, 0.0, 9.0, 5.0), []), "start": np.array([2.0, 1.2, 0.0]),
+               "goal": np.array([3.5, 4.0])}]  # 3.2 m, off to the left, near the room's edge
+    sets = ["stage2.iters=5", "stage2.envs=4", "stage2.steps_per_env=20", "stage2.minibatch=20", "stage2.epochs=4",
+            "stage2.sigma=0.5", "stage2.target_kl=null", "stage2.bc=false", "stage2.critic_update=false",
+            "sim.max_episode_s=5"]
+    curves = {}
+    for lr in (1e-3, 1e-12):
+        out = train_stage2(_cfg(*sets, f"stage2.lr_actor={lr}"), init, tmp_path / f"lr{lr}", progress=False,
+                           scenes=scenes)
+        curves[lr] = [r["episode_return"] for r in _curve(out)]
+    tuned, frozen = curves[1e-3], curves[1e-12]
+    assert tuned[0] == pytest.approx(frozen[0])  # the same first iteration: nothing has been learnt yet
+    assert np.mean(tuned[1:]) > tuned[0] and np.mean(tuned[1:]) > np.mean(frozen[1:]) + 5.0
