@@ -26,7 +26,9 @@ stage1:
   threads: 1
   num_workers: 1
 stage2:
-  # 4 envs x 64 steps = 256 planning steps per iteration
+  # 4 envs x 64 steps = 256 planning steps per iteration; envs in-process: on 2 shared cores one process
+  # per env measured 0.34x the steps/s (benchmarks/bench_stage2.py, README)
+  async_envs: false
   iters: 40
   envs: 4
   steps_per_env: 64
