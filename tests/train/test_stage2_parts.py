@@ -65,7 +65,7 @@ def test_bc_loss_is_zero_at_initialisation(tiny_policy):
     assert float(bc.detach()) == 0.0 and bc.requires_grad
     with torch.no_grad():
         next(fine.decoder.parameters()).add_(0.05)
-    assert float(actor.bc_loss(fine.encode(*obs_t), obs_t, _gen())) > 0
+    assert float(actor.bc_loss(fine.encode(*obs_t), obs_t, _gen()).detach()) > 0
 
 
 def test_gae_matches_a_hand_computed_case_with_a_termination_and_a_truncation():
