@@ -106,8 +106,10 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
         raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert or straight")
     if not path.is_dir():
         raise NavcmpoError(f"--policy {spec}: not a directory; pass a checkpoint dir, expert or straight")
-    from navcmpo.models.checkpoint import load_policy
+    from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
 
     policy, ckpt_cfg = load_policy(path, device="cpu")
     policy.eval()
-    return PolicyAgent(policy, plan, name=str(path), method=ckpt_cfg.generator.method), ckpt_cfg
+    # the checkpoint's row of the table: a Stage 2 fine-tune of navcmp reports navcmpo
+    method = read_checkpoint_meta(path).get("method") or ckpt_cfg.generator.method
+    return PolicyAgent(policy, plan, name=str(path), method=method), ckpt_cfg

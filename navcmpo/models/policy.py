@@ -137,7 +137,7 @@ class NavPolicy(nn.Module):
             opp = F.smooth_l1_loss(self.opp_head(cond.pooled), batch["opp"].float())
             total = total + s1.w_opp * opp
             terms["opp"] = opp.item()
-        critic = self._critic_loss(x0, batch, cond)
+        critic = self.critic_loss(x0, batch, cond)
         if scorer is not None and s1.critic_samples > 0:
             sampled = self._sampled_critic_loss(batch, cond, scorer)
             critic = critic + sampled
@@ -165,7 +165,7 @@ class NavPolicy(nn.Module):
         pred = self.critic(z, self.critic_memory(cond).repeat_interleave(S, 0)).view(B, S)
         return F.mse_loss(pred, torch.as_tensor(true, dtype=pred.dtype, device=pred.device))
 
-    def _critic_loss(self, x0, batch, cond) -> torch.Tensor:
+    def critic_loss(self, x0, batch, cond) -> torch.Tensor:
         """MSE of the critic on the expert and the A augmented trajectories (paper eq. critic loss)."""
         aug = batch.get("traj_aug")
         B = x0.shape[0]
