@@ -21,7 +21,7 @@ model:
   ffn_mult: 4
 stage1:
   # measured 3.3-5.9 it/s with 1 thread + 1 loader worker on 2 shared cores
-  iters: 1500
+  iters: 1200
   batch_size: 32
   threads: 1
   num_workers: 1
@@ -38,13 +38,13 @@ stage2:
 plan:
   candidates: 16
 aggregate:
-  # quickstart: 3 rounds of 128 episodes, the expert driving half the steps in the first, none after
-  episodes: 128
+  # quickstart: 4 rounds of 96 episodes, the expert driving half the steps in the first, none after
+  episodes: 96
   beta: 0.5
   beta_decay: 0.0
   candidates: 4
-  rounds: 3
-  round_iters: 800
+  rounds: 4
+  round_iters: 600
   workers: 2
 eval:
   episodes: 25
