@@ -50,6 +50,15 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
+def difference_interval(s1: int, n1: int, s2: int, n2: int) -> tuple[float, float, float]:
+    """(p1 - p2, lo, hi): a difference of two success rates with Newcombe's 95% interval (from the two
+    Wilson intervals; sound near 0% and 100% where the normal one is not)."""
+    p1, p2 = s1 / max(n1, 1), s2 / max(n2, 1)
+    (l1, u1), (l2, u2) = wilson_interval(s1, n1), wilson_interval(s2, n2)
+    d = p1 - p2
+    return d, float(d - np.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2)), float(d + np.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2))
+
+
 def summarize(records: Iterable[dict]) -> dict:
     """Rates over a set of episodes -> {sr, sr_ci95, spl, spl_straight, collisions_per_episode, episodes,
     latency_ms, errors, terminations}.

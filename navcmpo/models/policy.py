@@ -233,6 +233,7 @@ class NavPolicy(nn.Module):
             cgtr_ms[0] = clock.since(t0)
             return out
 
+        use_cgtr = use_cgtr and eta > 0  # eta = 0 is no refinement: skip it, so it equals CGTR off exactly
         z = self.generator.sample(cond_k, T, guide=guide if use_cgtr else None, generator=gen,
                                   step_times=timings["generate_steps"] if profile else None)
         total = clock.lap()

@@ -62,3 +62,12 @@ def test_wilson_interval_and_termination_counts():
     s = summarize(recs)
     assert s["terminations"] == {"success": 1, "stuck": 2, "timeout": 1, "error": 0}
     assert s["sr_ci95"] == list(wilson_interval(1, 4))
+
+
+def test_difference_interval_contains_the_difference_and_shrinks_with_more_episodes():
+    from navcmpo.eval.metrics import difference_interval
+
+    d, lo, hi = difference_interval(60, 100, 45, 100)
+    assert d == pytest.approx(0.15) and lo < 0.15 < hi and lo > 0.0  # 15 points over 100 episodes: significant
+    d2, lo2, hi2 = difference_interval(6, 10, 4, 10)
+    assert lo2 < 0 < hi2 and (hi2 - lo2) > (hi - lo)
