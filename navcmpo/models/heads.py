@@ -7,6 +7,11 @@ head its memory is [flow-time tokens, goal token, h] with a causal mask and it
 outputs a velocity per waypoint; as the critic (same weights) its memory is h
 only, no time tokens, no mask, mean-pooled to one score.
 
+Planning (`TrajectoryDecoder.share`) computes the cross-attention keys and
+values of [goal token, h] once per observation and layer (`SharedMemory`);
+all flow steps, CGTR and the ranking of the K candidates reuse them, and only
+the flow-time tokens are projected at each step.
+
 Shapes: B batch, N history frames, H x W pixels, P tokens per image,
 Q queries, D width, W waypoints, n flow-time tokens.
 """
@@ -23,11 +28,24 @@ from navcmpo.models.layers import DecoderBlock, TimeEmbedding
 
 
 @dataclass
+class SharedMemory:
+    """The memory [goal token, h] of B environments, read by the K candidates of each: per decoder layer the
+    cross-attention's keys and values (B, heads, 1 + Q, D / heads), projected once. `goal` False: h only."""
+
+    kv: list[tuple[torch.Tensor, torch.Tensor]]
+    goal: bool = True
+
+    def without_goal(self) -> "SharedMemory":
+        return SharedMemory([(k[:, :, 1:], v[:, :, 1:]) for k, v in self.kv], goal=False)
+
+
+@dataclass
 class Condition:
-    """The encoded observation: h (B, Q, D) and the goal token (B, 1, D)."""
+    """The encoded observation: h (B, Q, D) and the goal token (B, 1, D); `shared` set by TrajectoryDecoder.share."""
 
     memory: torch.Tensor
     goal: torch.Tensor
+    shared: SharedMemory | None = None
 
     def repeat(self, k: int) -> "Condition":
         """Each environment's condition k times (env-major): (B, ...) -> (B*k, ...)."""
@@ -114,13 +132,52 @@ class TrajectoryDecoder(nn.Module):
 
     def velocity(self, z: torch.Tensor, times: torch.Tensor, cond: Condition) -> tuple[torch.Tensor, torch.Tensor]:
         """z (B, W, 3), times (B, n) -> (u (B, W, 3), features (B, D) for the dispersive loss)."""
+        if cond.shared is not None:
+            return self._velocity_shared(z, times, cond.shared)
         mem = torch.cat([self.time(times), cond.goal, cond.memory], dim=1)
         x = self._run(z, mem, causal=True)
         return self.vel_out(x), x.mean(1)
 
-    def critic(self, z: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """z (B, W, 3) normalised deltas, memory (B, Q, D) -> score (B,)."""
-        return self.critic_out(self._run(z, memory, causal=False).mean(1)).squeeze(-1)
+    def critic(self, z: torch.Tensor, memory: torch.Tensor | SharedMemory) -> torch.Tensor:
+        """z (B, W, 3) normalised deltas, memory (B, Q, D) or a SharedMemory -> score (B,)."""
+        if isinstance(memory, SharedMemory):
+            x = self._run_shared(z, memory.kv, causal=False)
+        else:
+            x = self._run(z, memory, causal=False)
+        return self.critic_out(x.mean(1)).squeeze(-1)
+
+    # ---- planning: K candidates per environment over one projected memory ----
+    def share(self, cond: Condition, k: int) -> Condition:
+        """cond of B environments -> that of their B*k candidates (env-major) with the SharedMemory attached.
+
+        In training mode (dropout) it is plain `cond.repeat(k)`.
+        """
+        rep = cond.repeat(k)
+        if self.training:
+            return rep
+        static = torch.cat([cond.goal, cond.memory], dim=1)
+        rep.shared = SharedMemory([blk.cross_attn.project_kv(static) for blk in self.blocks])
+        return rep
+
+    def _run_shared(self, z: torch.Tensor, kv: list, causal: bool) -> torch.Tensor:
+        x = self.embed(z) + self.pe
+        for blk, (k, v) in zip(self.blocks, kv):
+            x = blk.shared_forward(x, k, v, causal)
+        return self.norm(x)
+
+    def _velocity_shared(self, z: torch.Tensor, times: torch.Tensor, shared: SharedMemory):
+        B = shared.kv[0][0].shape[0]
+        per_env = times.view(B, -1, times.shape[-1])
+        # one set of time tokens per environment: sampling steps all its candidates at the same times
+        if per_env.shape[1] > 1 and not torch.equal(per_env, per_env[:, :1].expand_as(per_env)):
+            raise ValueError("shared-memory velocity needs the same flow times for all candidates of an environment")
+        tok = self.time(per_env[:, 0])
+        kv = []
+        for blk, (k, v) in zip(self.blocks, shared.kv):
+            kt, vt = blk.cross_attn.project_kv(tok)
+            kv.append((torch.cat([kt, k], 2), torch.cat([vt, v], 2)))
+        x = self._run_shared(z, kv, causal=True)
+        return self.vel_out(x), x.mean(1)
 
 
 class OPPHead(nn.Module):

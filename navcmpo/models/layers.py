@@ -5,6 +5,12 @@ MeanFlow JVP PyTorch picks its fused kernel. Forward-mode AD is not
 implemented for the fused CPU/GPU kernels, so every `torch.func.jvp` call
 runs inside `jvp_safe()`, which restricts SDPA to the math kernel.
 
+Planning takes a second path (`DecoderBlock.shared_forward`, eval mode only):
+the K candidates of one environment read the same memory, so its
+cross-attention keys/values are projected once per observation and the
+K x L queries of an environment attend to them in one call. It computes the
+same function as `forward` to float rounding (tests/models/test_models_shared.py).
+
 Shapes: B batch, L query tokens, M memory tokens, D model width.
 """
 
@@ -38,12 +44,25 @@ class Attention(nn.Module):
         self.kv = nn.Linear(d, 2 * d)
         self.out = nn.Linear(d, d)
 
+    def project_kv(self, mem: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values of mem (B, M, D) -> k, v (B, heads, M, D / heads)."""
+        B, M, D = mem.shape
+        return F.linear(mem, self.kv.weight, self.kv.bias).view(B, M, 2, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
+
+    def attend_shared(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Inference cross-attention of the R = B * K rows of x (R, L, D), env-major, over each environment's
+        projected memory k, v (B, heads, M, D / heads): an environment's K x L queries attend in one call."""
+        R, L, D = x.shape
+        B = k.shape[0]
+        q = self.q(x).view(B, (R // B) * L, self.heads, D // self.heads).transpose(1, 2)
+        return self.out(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(R, L, D))
+
     def forward(self, x: torch.Tensor, mem: torch.Tensor | None = None, causal: bool = False) -> torch.Tensor:
         mem = x if mem is None else mem
         B, L, D = x.shape
         h = self.heads
         q = self.q(x).view(B, L, h, D // h).transpose(1, 2)
-        k, v = self.kv(mem).view(B, mem.shape[1], 2, h, D // h).permute(2, 0, 3, 1, 4)
+        k, v = self.project_kv(mem)
         p = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=causal)
         return self.out(y.transpose(1, 2).reshape(B, L, D))
@@ -64,6 +83,13 @@ class DecoderBlock(nn.Module):
         x = x + self.drop(self.self_attn(self.n1(x), causal=causal))
         x = x + self.drop(self.cross_attn(self.n2(x), mem))
         return x + self.drop(self.ffn(self.n3(x)))
+
+    def shared_forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor, causal: bool = False) -> torch.Tensor:
+        """`forward` in eval mode for B * K rows x (R, L, D) whose memory is given per environment as the
+        cross-attention's projected k, v (B, heads, M, D / heads)."""
+        x = x + self.self_attn(self.n1(x), causal=causal)
+        x = x + self.cross_attn.attend_shared(self.n2(x), k, v)
+        return x + self.ffn(self.n3(x))
 
 
 def timestep_embedding(t: torch.Tensor, dim: int, scale: float = 100.0) -> torch.Tensor:

@@ -106,6 +106,8 @@ class NavPolicy(nn.Module):
         NavDP's critic sees h only, but NavCMPO's score has a goal-progress term, which a
         goal-blind critic could only learn as an average over goals.
         """
+        if cond.shared is not None:
+            return cond.shared if self.cfg.model.critic_goal else cond.shared.without_goal()
         return torch.cat([cond.goal, cond.memory], 1) if self.cfg.model.critic_goal else cond.memory
 
     def critic(self, z: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
@@ -179,7 +181,7 @@ class NavPolicy(nn.Module):
         cond = self.encode(rgb, depth, goal)
         timings["encode"] = clock.lap()
         B = rgb.shape[0]
-        cond_k = cond.repeat(K)
+        cond_k = self.decoder.share(cond, K)  # memory K/V projected once for all candidates, steps, CGTR, ranking
         critic_mem = self.critic_memory(cond_k)
         cgtr_ms = [0.0]
 
