@@ -1,4 +1,4 @@
-"""Agents the benchmark drives: `expert`, `straight` and a checkpoint's NavPolicy.
+"""Agents the benchmark drives: `expert`, `straight`, a checkpoint's NavPolicy, a planning server (http_agent.py).
 
 An agent has `reset(seed)` (called at the start of every episode) and
 `act(obs, env) -> (24,3)` float32 robot-frame trajectory. `last_ms` is the
@@ -79,13 +79,17 @@ class PolicyAgent(Agent):
         import torch
 
         batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None], "goal": np.asarray(obs["goal"], np.float32)[None]}
-        # The noise of step i of an episode comes from (episode seed, i): an episode's result does not
-        # depend on the worker it ran in nor on the episodes before it.
-        seed = None if self.seed is None else int(np.random.SeedSequence([self.seed, self.step]).generate_state(1)[0])
+        seed = step_seed(self.seed, self.step)
         self.step += 1
         with torch.no_grad():
             result = self.policy.plan(batch, seed=seed, **self.plan)
         return np.asarray(result.trajectory)[0]
+
+
+def step_seed(episode_seed: int | None, step: int) -> int | None:
+    """The noise seed of step i of an episode, from (episode seed, i): an episode's result does not
+    depend on the worker it ran in nor on the episodes before it."""
+    return None if episode_seed is None else int(np.random.SeedSequence([episode_seed, step]).generate_state(1)[0])
 
 
 def resolve_plan(cfg, plan: dict) -> dict:
@@ -103,7 +107,7 @@ def is_checkpoint_spec(spec: str) -> bool:
 
 
 def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, object | None]:
-    """`expert`, `straight` or a checkpoint directory -> (agent, checkpoint config or None).
+    """`expert`, `straight`, a checkpoint directory or a server URL -> (agent, checkpoint config or None).
 
     A path that is not a checkpoint gives one line naming it (from load_policy).
     """
@@ -111,6 +115,10 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
         return ExpertAgent(), None
     if spec == "straight":
         return StraightAgent(), None
+    from navcmpo.eval.http_agent import is_http_spec, load_http_agent
+
+    if is_http_spec(spec):
+        return load_http_agent(spec, cfg, plan)
     path = Path(spec)
     if not path.exists():
         raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert or straight")

@@ -19,6 +19,7 @@ import numpy as np
 
 from navcmpo.eval.agents import is_checkpoint_spec, load_agent, resolve_plan
 from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes, check_families
+from navcmpo.eval.http_agent import is_http_spec
 from navcmpo.eval.metrics import spl
 
 
@@ -225,6 +226,8 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     records = run_specs(env_cfg, specs, policy, plan, robot, workers, progress)
     meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed), "families": families,
             "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers)}
+    if is_http_spec(policy):  # the latency recorded per step is the client's whole request
+        meta["settings"].update(latency="http_round_trip", threads=None, served_checkpoint=(agent.health or {}).get("id"))
     return BenchmarkResult(records, meta, env_cfg, checkpoint_parents(policy))
 
 
@@ -250,6 +253,8 @@ def checkpoint_parents(policy: str) -> list[dict]:
     """[parent_ref] of a checkpoint policy (its config.json), [] for expert/straight."""
     if not is_checkpoint_spec(policy):
         return []
+    if is_http_spec(policy):
+        return []  # a server is no artifact; its checkpoint id is in the summary's settings
     from navcmpo.artifacts import parent_ref, read_json
 
     return [parent_ref(policy, read_json(Path(policy) / "config.json", "navcmpo.checkpoint"))]

@@ -131,6 +131,9 @@ def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
             cells.append(f"{_pct(fam['sr'])} / {_pct(fam['spl'])}" if fam and fam["episodes"] else "-")
         avg = s["average"]
         cells.append(f"{_pct(avg['sr'])} / {_pct(avg['spl'])}")
-        cells.append("-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}")
+        latency = "-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}"
+        if (s.get("settings") or {}).get("latency") == "http_round_trip":
+            latency += " (HTTP round trip)"
+        cells.append(latency)
         rows.append(cells)
     return header, rows

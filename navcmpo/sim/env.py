@@ -15,8 +15,6 @@ Episodes end on success (within cfg.sim.success_radius; terminated), when stuck
 
 from __future__ import annotations
 
-from collections import deque
-
 import gymnasium as gym
 import numpy as np
 
@@ -26,6 +24,7 @@ from navcmpo.sim.control import follow
 from navcmpo.sim.episodes import distance_range, sample_start_goal
 from navcmpo.sim.expert import expert_trajectory, plan_path, straight_trajectory
 from navcmpo.sim.geometry import SceneGeometry
+from navcmpo.sim.history import FrameHistory
 from navcmpo.sim.robots import get_robot
 from navcmpo.sim.scenes import SceneSpec, check_family, generate_scene
 
@@ -98,9 +97,7 @@ class NavEnv(gym.Env):
         self._plan_poses = [self.pose.copy()]
         self._last_geo = self.geodesic_length
         self.expert_path = None
-        keep = self.cfg.sim.history_stride * (self.cfg.sim.rgb_history - 1) + 1
-        self._frames: deque = deque(maxlen=keep)
-        self._frame_count = 0
+        self._history = FrameHistory(self.cfg.sim.rgb_history, self.cfg.sim.history_stride)
         obs = self._observe()
         return obs, self._info(False, {"progress": 0.0, "safety": 0.0, "goal": 0.0}, None)
 
@@ -122,21 +119,12 @@ class NavEnv(gym.Env):
     # ------------------------------------------------------------ observation
     def _observe(self) -> dict:
         rgb, depth = self.renderer.render(self.pose, self.robot, self.t)
-        self._frames.append(rgb)
-        self._frame_count += 1
-        n, stride = self.cfg.sim.rgb_history, self.cfg.sim.history_stride
-        first = self._frame_count - len(self._frames)  # frame number of self._frames[0]
-        blank = np.zeros_like(rgb)
-        history = []
-        for k in range(n):
-            g = self._frame_count - 1 - stride * (n - 1 - k)  # slots before the episode start are zeros
-            history.append(self._frames[g - first] if g >= 0 else blank)
-        return {"rgb": np.stack(history), "depth": depth,
+        return {"rgb": self._history.push(rgb), "depth": depth,
                 "goal": world_to_robot(self.goal, self.pose).astype(np.float32)}
 
     def render(self):
         if self.render_mode == "rgb_array":
-            return self._frames[-1].copy()
+            return self._history.latest.copy()
         return None
 
     # ------------------------------------------------------------ dynamics

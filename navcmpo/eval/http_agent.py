@@ -1,0 +1,162 @@
+"""An agent that plans through any server of NavDP's protocol: `navcmpo eval --policy http://HOST:PORT`.
+
+It talks to the server as NavDP's benchmark client does (navcmpo.serve.protocol):
+one environment (batch_size 1), the current RGB frame only (the server keeps
+the history), the camera intrinsics of the eval robot, the goal in the robot
+frame; the reply's trajectory starts at the camera and is moved back to the
+base. `last_ms` is then the whole round trip (encode, HTTP, plan, decode).
+
+Options travel in the URL so that worker processes get them with the spec:
+`?codec=lossless` sends PNG RGB and float32 depth instead of NavDP's JPEG and
+16-bit PNG (so that records can match the in-process run exactly). A token
+is read from the environment variable NAVCMPO_SERVE_TOKEN, never from the URL.
+A server of ours answers GET /health with its config; the env then renders
+at the served checkpoint's input size, and each step sends a seed derived
+from (episode seed, step) as the in-process agent uses. Other servers
+(NavDP's own) have no /health: the eval config's image size is used.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from urllib.parse import parse_qs, urlsplit, urlunsplit
+
+import numpy as np
+
+from navcmpo.errors import NavcmpoError
+from navcmpo.eval.agents import Agent, step_seed
+
+NO_STOP = -1.0e9  # a stop threshold below any critic value: the server never turns in place
+
+
+def is_http_spec(spec: str) -> bool:
+    return spec.startswith(("http://", "https://"))
+
+
+def parse_spec(spec: str) -> tuple[str, str]:
+    """'http://host:port/?codec=lossless' -> (base URL, codec)."""
+    from navcmpo.serve.protocol import CODECS
+
+    parts = urlsplit(spec)
+    if not parts.hostname:
+        raise NavcmpoError(f"--policy {spec}: no host; write http://HOST:PORT")
+    query = parse_qs(parts.query)
+    unknown = sorted(set(query) - {"codec"})
+    if unknown:
+        raise NavcmpoError(f"--policy {spec}: unknown option {unknown[0]!r} in the URL; only ?codec={'|'.join(CODECS)}")
+    codec = query.get("codec", ["navdp"])[-1]
+    if codec not in CODECS:
+        raise NavcmpoError(f"--policy {spec}: codec {codec!r}; valid: {', '.join(CODECS)}")
+    return urlunsplit((parts.scheme, parts.netloc, parts.path.rstrip("/"), "", "")), codec
+
+
+class HttpAgent(Agent):
+    def __init__(self, spec: str, robot: str, image_hw: tuple[int, int], timeout: float = 60.0) -> None:
+        super().__init__()
+        from navcmpo.sim.robots import get_robot
+
+        self.base, self.codec = parse_spec(spec)
+        self.name = spec
+        self.robot = get_robot(robot)
+        self.intrinsic = self.robot.intrinsics(*image_hw)
+        self.timeout = timeout
+        self.session = _session()
+        self.health = self._health()
+        self.method = (self.health or {}).get("method")
+        self._started = False
+        self.seed, self.step = None, 0
+
+    # ---- HTTP ------------------------------------------------------------
+    def _post(self, route: str, **kwargs) -> dict:
+        import requests
+
+        try:
+            r = self.session.post(f"{self.base}/{route}", timeout=self.timeout, **kwargs)
+        except requests.RequestException as exc:
+            raise NavcmpoError(f"{self.base}/{route}: {type(exc).__name__}; is `navcmpo serve` (or another "
+                               "NavDP-protocol server) running there?") from exc
+        return _json_reply(r, f"{self.base}/{route}")
+
+    def _health(self) -> dict | None:
+        import requests
+
+        try:
+            r = self.session.get(f"{self.base}/health", timeout=self.timeout)
+        except requests.RequestException as exc:
+            raise NavcmpoError(f"{self.base}: cannot connect ({type(exc).__name__}); start the server first "
+                               "(navcmpo serve --policy CKPT --port PORT)") from exc
+        if r.status_code == 404:
+            return None  # a NavDP server: no health endpoint
+        return _json_reply(r, f"{self.base}/health")
+
+    # ---- Agent -----------------------------------------------------------
+    def reset(self, seed: int | None = None) -> None:
+        if not self._started:
+            self._post("navigator_reset", json={"intrinsic": self.intrinsic.tolist(), "stop_threshold": NO_STOP,
+                                                "batch_size": 1})
+            self._started = True
+        else:
+            self._post("navigator_reset_env", json={"env_id": 0})
+        self.seed, self.step = seed, 0
+
+    def _plan(self, obs: dict, env) -> np.ndarray:
+        from navcmpo.serve.protocol import step_request
+
+        seed = step_seed(self.seed, self.step)
+        self.step += 1
+        files, data = step_request(obs["rgb"][-1][None], obs["depth"][None], np.asarray(obs["goal"])[None],
+                                   self.codec, seed=seed, now=time.time())
+        doc = self._post("pointgoal_step", files=files, data=data)
+        try:
+            traj = np.asarray(doc["trajectory"], dtype=np.float64).reshape(-1, 24, 3)[0].copy()
+        except (KeyError, ValueError, TypeError) as exc:
+            raise NavcmpoError(f"{self.base}/pointgoal_step: the reply holds no (1, 24, 3) trajectory") from exc
+        traj[:, 0] += self.robot.camera_forward  # the server's frame starts at the camera
+        return traj
+
+
+def _session():
+    try:
+        import requests
+    except ImportError as exc:
+        raise NavcmpoError("evaluating over HTTP needs requests: pip install -e '.[serve]'") from exc
+    s = requests.Session()
+    token = os.environ.get("NAVCMPO_SERVE_TOKEN")
+    if token:
+        s.headers["Authorization"] = f"Bearer {token}"
+    return s
+
+
+def _json_reply(r, where: str) -> dict:
+    try:
+        doc = r.json()
+    except ValueError:
+        doc = None
+    if r.status_code != 200:
+        reason = doc.get("error") if isinstance(doc, dict) else r.text[:200]
+        raise NavcmpoError(f"{where}: HTTP {r.status_code}: {reason}")
+    if not isinstance(doc, dict):
+        raise NavcmpoError(f"{where}: the reply is not a JSON object")
+    return doc
+
+
+def load_http_agent(spec: str, cfg, plan: dict | None = None) -> tuple[HttpAgent, object | None]:
+    """(agent, the served checkpoint's config from /health or None for a server without one)."""
+    from navcmpo.config import config_from_dict
+
+    given = [k for k, v in (plan or {}).items() if v is not None]
+    if given:
+        raise NavcmpoError(f"--{given[0]} is decided by the server for --policy {spec}; pass it to `navcmpo serve`")
+    probe = HttpAgent(spec, cfg.eval.robot, (cfg.sim.image_height, cfg.sim.image_width))
+    if probe.health is None or "config" not in probe.health:
+        return probe, None
+    served = config_from_dict(probe.health["config"])
+    camera = float(probe.health.get("camera_forward", probe.robot.camera_forward))
+    if abs(camera - probe.robot.camera_forward) > 1e-9:
+        raise NavcmpoError(f"{spec} returns trajectories from a camera {camera:.3f} m ahead of the base, the eval robot "
+                           f"{probe.robot.name} has {probe.robot.camera_forward:.3f} m; restart the server with "
+                           f"--camera-forward {probe.robot.camera_forward}")
+    # intrinsics of the image size the env will render (the served checkpoint's)
+    probe.intrinsic = probe.robot.intrinsics(served.sim.image_height, served.sim.image_width)
+    return probe, served

@@ -1,0 +1,39 @@
+"""The RGB history of an observation: the last n frames at a stride, oldest -> newest.
+
+One implementation for `NavEnv` and for the planning server (which keeps each
+client environment's history itself, as NavDP's agent does), so that a policy
+served over HTTP sees the frames it sees in process. Slots before the first
+frame are zeros (as NavDP's loader and NavDataset).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+
+class FrameHistory:
+    def __init__(self, n: int, stride: int = 1):
+        self.n, self.stride = int(n), int(stride)
+        self.clear()
+
+    def clear(self) -> None:
+        self._frames: deque = deque(maxlen=self.stride * (self.n - 1) + 1)
+        self._count = 0
+
+    @property
+    def latest(self) -> np.ndarray:
+        return self._frames[-1]
+
+    def push(self, frame: np.ndarray) -> np.ndarray:
+        """Add the current frame (H, W, C); returns the history (n, H, W, C)."""
+        self._frames.append(frame)
+        self._count += 1
+        first = self._count - len(self._frames)  # frame number of self._frames[0]
+        blank = np.zeros_like(frame)
+        out = []
+        for k in range(self.n):
+            g = self._count - 1 - self.stride * (self.n - 1 - k)
+            out.append(self._frames[g - first] if g >= 0 else blank)
+        return np.stack(out)
