@@ -122,14 +122,19 @@ class PlanningService:
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,
              batch: int | None = None) -> dict:
-        """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2) -> the reply document (+ timings_ms).
+        """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2) -> the reply document, plus timings_ms
+        {fit (resizing), wait (for another request's planning), plan} that NavDP's clients ignore.
 
         `batch` is the batch size the request was decoded for: a reset in between is a conflict.
         """
         h, w = self.input_hw
+        t_fit = time.perf_counter()
         rgb = np.stack([fit_image(f, h, w) for f in rgb])
         depth = np.stack([fit_image(f, h, w, nearest=True) for f in depth])
+        t_wait = time.perf_counter()
+        fit_ms = 1e3 * (t_wait - t_fit)
         with self.lock:
+            wait_ms = 1e3 * (time.perf_counter() - t_wait)
             B = self.require_reset()
             if (batch is not None and batch != B) or rgb.shape[0] != B:
                 raise ProtocolError(f"the request holds {rgb.shape[0]} environments but batch_size is now {B}", 409)
@@ -148,7 +153,7 @@ class PlanningService:
         best[..., 0] -= self.camera_forward
         cands[..., 0] -= self.camera_forward
         return {"trajectory": best.tolist(), "all_trajectory": cands.tolist(),
-                "all_values": result.scores.astype(np.float64).tolist(), "timings_ms": {"plan": plan_ms}}
+                "all_values": result.scores.astype(np.float64).tolist(), "timings_ms": {"fit": fit_ms, "wait": wait_ms, "plan": plan_ms}}
 
     # ---- description -----------------------------------------------------
     def health(self) -> dict:
