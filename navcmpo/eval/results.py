@@ -135,6 +135,10 @@ def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
         ci, ends = avg.get("sr_ci95"), avg.get("terminations")
         cells.append(f"{_pct(ci[0])}-{_pct(ci[1])}" if ci else "-")
         cells.append(f"{ends['stuck']}/{avg['episodes']}" if ends else "-")
-        cells.append("-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}")
+
+        latency = "-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}"
+        if (s.get("settings") or {}).get("latency") == "http_round_trip":
+            latency += " (HTTP round trip)"
+        cells.append(latency)
         rows.append(cells)
     return header, rows
