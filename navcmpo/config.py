@@ -206,6 +206,27 @@ class EvalConfig(Section):
         return self
 
 
+class SceneFileConfig(Section):
+    """Scenes from mesh, URDF or SDF files (family `custom`, navcmpo.sim.mesh_scenes): `--scene-file` and its options."""
+
+    paths: list[str] = Field(default_factory=list, description="mesh/URDF/SDF files, folders of them, or .txt lists")
+    up: Literal["z", "y"] = Field("z", description="the files' up axis")
+    scale: float = Field(1.0, gt=0, description="file units to metres")
+    floor: float | None = Field(None, description="floor height in metres after scaling; None = detect")
+    obstacle_min: float = Field(0.1, ge=0, description="parts lower than this above the floor are drivable")
+    obstacle_max: float = Field(1.0, gt=0, description="parts higher than this above the floor overhang the robot")
+    distance_range: tuple[float, float] = Field((4.0, 10.0), description="start-goal geodesic range, metres")
+
+    @model_validator(mode="after")
+    def _check(self) -> "SceneFileConfig":
+        if self.obstacle_max <= self.obstacle_min:
+            raise ValueError(f"obstacle_max {self.obstacle_max} must be above obstacle_min {self.obstacle_min}")
+        lo, hi = self.distance_range
+        if not 0 < lo < hi:
+            raise ValueError(f"distance_range {lo}, {hi} must satisfy 0 < low < high")
+        return self
+
+
 class ProfileConfig(Section):
     """`navcmpo profile`: latency of one planning step."""
 
@@ -228,6 +249,7 @@ class NavcmpoConfig(Section):
     plan: PlanConfig = Field(default_factory=PlanConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
     profile: ProfileConfig = Field(default_factory=ProfileConfig)
+    scene_files: SceneFileConfig = Field(default_factory=SceneFileConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")

@@ -1,7 +1,8 @@
 """`navcmpo data build`: drive the privileged expert in procedural scenes and record an episodes store.
 
 One task per scene, in the order of cfg.data.families x cfg.data.num_scenes
-(scene index k). Each scene is built by one process (a PyBullet client per
+(scene index k), then one per scene file (cfg.scene_files.paths, family `custom`; prepared and checked
+before the store is created, their geometry cached next to it; see navcmpo.sim.mesh_scenes). Each scene is built by one process (a PyBullet client per
 process); episodes are appended in scene order as they finish (workers spool
 them to PATH.spool next to the store), so any worker count gives the
 same arrays and memory holds about one episode per process. Seeds derive from
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from navcmpo.errors import NavcmpoError
 from navcmpo.sim.scenes import FAMILY_CODES
 
 TERMINATIONS = {None: 0, "success": 1, "stuck": 2, "timeout": 3}  # 0 = max_frames_per_episode reached
@@ -40,14 +42,18 @@ class SceneTask:
     family: str
     number: int  # scene number within its family
     seed: int  # scene seed for generate_scene
+    spec: str = ""  # the SceneSpec JSON of a scene from a file ("" for generated scenes)
 
 
-def scene_tasks(cfg) -> list[SceneTask]:
+def scene_tasks(cfg, files: list = ()) -> list[SceneTask]:
+    """Generated scenes, then `files` (prepared SceneSpecs of scene files)."""
     tasks = []
     for family in cfg.data.families:
         for i in range(cfg.data.num_scenes):
             state = np.random.SeedSequence([cfg.seed, FAMILY_CODES[family], i]).generate_state(1)[0]
             tasks.append(SceneTask(len(tasks), family, i, int(state & 0x7FFFFFFF)))
+    for i, spec in enumerate(files):
+        tasks.append(SceneTask(len(tasks), spec.family, i, spec.seed, spec.to_json()))
     return tasks
 
 
@@ -67,12 +73,17 @@ class SceneBuilder:
         """Load the task's scene; returns what the store keeps of it (index, family, seed, spec JSON, points)."""
         from navcmpo.sim.env import NavEnv
 
+        from navcmpo.sim.scenes import SceneSpec
+
         if self.env is None:
             self.env = NavEnv(self.cfg, robot=self.cfg.data.robot, family=task.family, scene_seed=task.seed)
-        self.env.load_scene(task.family, task.seed)
+        if task.spec:
+            self.env.load_spec(SceneSpec.from_json(task.spec))
+        else:
+            self.env.load_scene(task.family, task.seed)
         geom = self.env.geometry
         return {"index": task.index, "family": task.family, "seed": task.seed, "spec": geom.spec.to_json(),
-                "points": geom.points}
+                "points": geom.points, "source": geom.spec.source}
 
     def episodes(self, task: SceneTask):
         """Yield the scene's episodes one by one (call `open` first), so only one is held in memory."""
@@ -81,14 +92,14 @@ class SceneBuilder:
             yield self._episode(task, rng)
 
     def _episode(self, task: SceneTask, rng) -> dict:
-        from navcmpo.sim.episodes import distance_range, perturb_start, sample_start_goal
+        from navcmpo.sim.episodes import perturb_start, sample_start_goal, scene_distance_range
         from navcmpo.sim.expert import plan_path
 
         env, cfg = self.env, self.cfg
         radius = env.robot.radius
         horizon = min(cfg.sim.max_episode_s, cfg.data.max_frames_per_episode * cfg.sim.plan_interval_s)
         start, goal, _ = sample_start_goal(env.geometry, task.family, rng, radius,
-                                           distance_range(task.family, 0.5 * env.robot.v_max * horizon))
+                                           scene_distance_range(env.geometry.spec, 0.5 * env.robot.v_max * horizon))
         recovery = False
         if rng.random() < cfg.data.recovery_fraction:
             path = plan_path(env.geometry, start[:2], goal, radius)
@@ -255,6 +266,8 @@ class EpisodeWriter:
         group = g["scenes"].create_group(str(scene["index"]))
         group.create_array("points", data=scene["points"], chunks=(65536, 3))
         group.attrs.update(spec=str(scene["spec"]), family=str(scene["family"]), seed=int(scene["seed"]))
+        if scene.get("source"):  # a scene from a file: its name, content hash and options
+            group.attrs["source"] = scene["source"]
         # A build killed before this line redoes the whole scene.
         self._set_progress(self.scenes_done + 1, self._written["frames"], self.episodes + len(self._rows),
                            self._written["trace"])
@@ -266,13 +279,18 @@ class EpisodeWriter:
 def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
     """Build the episodes store `out` (navcmpo.episodes v1); returns its path."""
     from navcmpo.artifacts import commit_zarr, create_zarr
+    from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files, scene_parents
     from navcmpo.sim.robots import get_robot
 
     robot = get_robot(cfg.data.robot)
-    group, resumed = create_zarr(out, "navcmpo.episodes", cfg.to_dict(), overwrite=overwrite, resume=resume,
-                                 attrs={"robot": robot.name})
+    files = prepare_scene_files(cfg, cache_root(out), robot)  # bad files fail here, before the store exists
+    if not cfg.data.families and not files:
+        raise NavcmpoError("nothing to build: no scene families (data.families) and no scene files; "
+                           "pass --scenes or --scene-file")
+    group, resumed = create_zarr(out, "navcmpo.episodes", cfg.to_dict(), scene_parents(files), overwrite=overwrite,
+                                 resume=resume, attrs={"robot": robot.name})
     writer = EpisodeWriter(group, cfg, robot, resumed)
-    tasks = scene_tasks(cfg)[writer.scenes_done:]
+    tasks = scene_tasks(cfg, files)[writer.scenes_done:]
     bar = _progress_bar(len(tasks) + writer.scenes_done, writer.scenes_done, progress)
     spool = Path(out).with_name(Path(out).name + ".spool")  # a killed build's leftovers go on the next run
     shutil.rmtree(spool, ignore_errors=True)

@@ -75,6 +75,12 @@ class Renderer:
     def set_scene(self, spec: SceneSpec) -> None:
         p, cid = self.p, self.client
         p.resetSimulation(physicsClientId=cid)
+        if spec.source is not None:  # a scene from a file: its own mesh, colours and textures
+            from navcmpo.sim.mesh_scenes import add_render_mesh
+
+            add_render_mesh(p, cid, spec, self._tmp)
+            self.spec = spec
+            return
         tex = {kind: self._load_texture(spec.texture_seed, kind) for kind in TEXTURE_KINDS}
         choice = np.random.default_rng([spec.texture_seed, 99]).integers(0, 3, len(spec.obstacles))
         xmin, ymin, xmax, ymax = spec.bounds

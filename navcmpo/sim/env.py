@@ -8,7 +8,8 @@ by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
 Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal with progress =
 decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
 below d_safe = radius + cfg.labels.safety_margin, goal = 1 within 0.5 m.
-`reset(options={"spec": SceneSpec})` runs in a hand-made scene instead of a generated one.
+`reset(options={"spec": SceneSpec})` runs in a hand-made scene or a scene from a file
+(navcmpo.sim.mesh_scenes) instead of a generated one; a reset without a scene keeps the one loaded.
 Episodes end on success (within cfg.sim.success_radius; terminated), when stuck
 (moved < stuck_distance over stuck_window_s; terminated) or at the time limit (truncated).
 """
@@ -23,7 +24,7 @@ import numpy as np
 from navcmpo.frames import path_length, world_to_robot
 from navcmpo.sim.camera import Renderer
 from navcmpo.sim.control import follow
-from navcmpo.sim.episodes import distance_range, sample_start_goal
+from navcmpo.sim.episodes import sample_start_goal, scene_distance_range
 from navcmpo.sim.expert import expert_trajectory, plan_path, straight_trajectory
 from navcmpo.sim.geometry import SceneGeometry
 from navcmpo.sim.robots import get_robot
@@ -40,7 +41,7 @@ class NavEnv(gym.Env):
 
     def __init__(self, cfg, robot: str = "dingo", family: str = "cluttered-easy", scene_seed: int = 0,
                  render_mode: str | None = None):
-        check_family(family)
+        check_family(family, custom=True)
         self.cfg, self.robot, self.render_mode = cfg, get_robot(robot), render_mode
         sim = cfg.sim
         self.h, self.w = sim.image_height, sim.image_width
@@ -57,6 +58,7 @@ class NavEnv(gym.Env):
         self.scene = (family, int(scene_seed))
         self.geometry: SceneGeometry | None = None
         self._loaded = None
+        self._spec_json = None  # the scene now loaded, so the same spec is not rebuilt every episode
         self.pose = np.zeros(3)
         self.goal = np.zeros(2)
 
@@ -66,23 +68,28 @@ class NavEnv(gym.Env):
         check_family(family)
         if self._loaded != (family, int(seed)):
             self.load_spec(generate_scene(family, seed))
-            self._loaded = self.scene  # generated scenes are cached by key; custom specs always reload
+            self._loaded = self.scene  # generated scenes are cached by key, other specs by their JSON
 
     def load_spec(self, spec: SceneSpec) -> None:
-        """Switch to any scene spec (e.g. a hand-made layout); `scene` becomes (spec.family, spec.seed)."""
-        check_family(spec.family)
+        """Switch to any scene spec (a hand-made layout, a scene from a file); `scene` becomes (spec.family, spec.seed)."""
+        check_family(spec.family, custom=True)
         self.scene = (spec.family, int(spec.seed))
+        self._loaded = None
+        text = spec.to_json()
+        if text == self._spec_json:
+            return
         self.geometry = SceneGeometry.from_spec(spec, self.cfg.sim.grid_resolution)
         self.renderer.set_scene(spec)
-        self._loaded = None
+        self._spec_json = text
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         options = options or {}
         if "spec" in options:
             self.load_spec(options["spec"])
-        else:
+        elif "scene" in options or self._spec_json is None:
             self.load_scene(*options.get("scene", self.scene))
+        # else: the scene loaded last (generated or a spec) stays
         radius = self.robot.radius
         if "start" in options and "goal" in options:
             self.pose = np.asarray(options["start"], dtype=np.float64).copy()
@@ -90,7 +97,7 @@ class NavEnv(gym.Env):
         else:
             cap = 0.5 * self.robot.v_max * self.cfg.sim.max_episode_s
             self.pose, self.goal, _ = sample_start_goal(self.geometry, self.scene[0], self.np_random, radius,
-                                                        distance_range(self.scene[0], cap))
+                                                        scene_distance_range(self.geometry.spec, cap))
         self._field = self.geometry.geodesic(self.goal, radius)
         self.geodesic_length = self._geodesic_to_goal(self.pose)
         self.t, self.collisions, self.path_length = 0.0, 0, 0.0

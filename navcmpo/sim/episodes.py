@@ -24,7 +24,17 @@ GOAL_TRIES = 25
 
 def distance_range(family: str, cap: float | None = None) -> tuple[float, float]:
     check_family(family)
-    lo, hi = DISTANCE_RANGES[family]
+    return _capped(*DISTANCE_RANGES[family], cap)
+
+
+def scene_distance_range(spec, cap: float | None = None) -> tuple[float, float]:
+    """The range of a scene: its family's, or for a scene from a file the range of its options."""
+    if spec.source is None:
+        return distance_range(spec.family, cap)
+    return _capped(*spec.source["options"]["distance_range"], cap)
+
+
+def _capped(lo: float, hi: float, cap: float | None) -> tuple[float, float]:
     if cap is not None and cap < hi:
         hi = max(cap, 1.0)
         lo = min(lo, 0.5 * hi)
@@ -39,10 +49,10 @@ def sample_start_goal(geometry: SceneGeometry, family: str, rng: np.random.Gener
     starts in range. Fails after `max_tries` goals with a NavcmpoError naming
     the scene and the range.
     """
-    lo, hi = dist_range or distance_range(family)
-    free_r, free_c = np.nonzero(geometry.esdf >= radius + START_CLEARANCE)
+    lo, hi = dist_range or scene_distance_range(geometry.spec)
+    free_r, free_c = geometry.start_cells(radius + START_CLEARANCE)
     if len(free_r) == 0:
-        raise NavcmpoError(f"scene {family}/{geometry.spec.seed} has no free space for a robot of radius {radius} m")
+        raise NavcmpoError(f"scene {geometry.spec.name} has no free space for a robot of radius {radius} m")
     for _ in range(max_tries):
         i = rng.integers(len(free_r))
         goal = geometry.cell_to_world(np.array([free_r[i], free_c[i]]))
@@ -55,7 +65,7 @@ def sample_start_goal(geometry: SceneGeometry, family: str, rng: np.random.Gener
             yaw = rng.uniform(-math.pi, math.pi)
             return np.array([start[0], start[1], yaw]), np.asarray(goal, float), float(d[j])
     raise NavcmpoError(
-        f"scene {family}/{geometry.spec.seed}: no start/goal pair with geodesic distance in [{lo:g}, {hi:g}] m "
+        f"scene {geometry.spec.name}: no start/goal pair with geodesic distance in [{lo:g}, {hi:g}] m "
         f"after {max_tries} tries; use another scene or a wider distance range")
 
 

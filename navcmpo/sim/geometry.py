@@ -125,6 +125,10 @@ class SceneGeometry:
 
     @classmethod
     def from_spec(cls, spec: SceneSpec, resolution: float = 0.05) -> "SceneGeometry":
+        if spec.source is not None:  # a scene from a file: its prepared (cached) grid and points
+            from navcmpo.sim.mesh_scenes import load_geometry
+
+            return load_geometry(spec, resolution)
         xmin, ymin, xmax, ymax = spec.bounds
         pad = 2 * resolution
         # Cell centres on multiples of the resolution from the bounds, so round coordinates hit centres.
@@ -156,6 +160,10 @@ class SceneGeometry:
         """(..., 2) (row, col) -> (..., 2) world xy of the cell centres."""
         rc = np.asarray(rc)
         return np.stack([self.origin[0] + rc[..., 1] * self.resolution, self.origin[1] + rc[..., 0] * self.resolution], -1)
+
+    def start_cells(self, clearance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the cells where episodes may start and end: ESDF >= clearance."""
+        return np.nonzero(self.esdf >= clearance)
 
     def inside(self, rc) -> np.ndarray:
         h, w = self.occupancy.shape

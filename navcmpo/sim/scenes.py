@@ -9,6 +9,9 @@ Families (DESIGN section 4), all enclosed by perimeter walls:
 - cluttered-hard: the same area, dense clutter plus short wall segments.
 - home:           a grid of rooms joined by doors (a spanning tree plus extra doors), furniture along walls.
 - commercial:     a hall with blocks of long shelving aisles, pillars and counters.
+
+Scenes from mesh / URDF / SDF files have the family `custom`: their spec has no obstacles but a
+`source` (file, path, sha256, options, cache folder; navcmpo.sim.mesh_scenes builds their geometry).
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from navcmpo.errors import NavcmpoError
 WALL_T = 0.2  # wall thickness, metres
 WALL_H = 1.6
 DOOR_W = (1.0, 1.3)
-FAMILY_CODES = {name: i for i, name in enumerate(FAMILIES)}
+CUSTOM = "custom"  # the family of scenes from files
+FAMILY_CODES = {**{name: i for i, name in enumerate(FAMILIES)}, CUSTOM: len(FAMILIES)}
 
 
 @dataclass
@@ -36,9 +40,18 @@ class SceneSpec:
     obstacles: list[dict] = field(default_factory=list)
     floor_color: tuple[float, float, float] = (0.6, 0.6, 0.6)
     texture_seed: int = 0
+    source: dict | None = None  # a file scene's origin (family custom); None for generated scenes
+
+    @property
+    def name(self) -> str:
+        """The file name of a file scene, family/seed of a generated one (for messages and results)."""
+        return self.source["file"] if self.source else f"{self.family}/{self.seed}"
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        d = asdict(self)
+        if d["source"] is None:
+            del d["source"]  # generated specs serialise as they always did
+        return json.dumps(d, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "SceneSpec":
@@ -48,8 +61,11 @@ class SceneSpec:
         return cls(**d)
 
 
-def check_family(family: str) -> None:
-    if family not in FAMILIES:
+def check_family(family: str, custom: bool = False) -> None:
+    """A generated family, or with `custom` also the family of file scenes."""
+    if family == CUSTOM and not custom:
+        raise NavcmpoError("scene family custom is not generated: its scenes come from files (--scene-file)")
+    if family not in FAMILIES and family != CUSTOM:
         raise NavcmpoError(f"unknown scene family {family!r}; valid: {', '.join(FAMILIES)}")
 
 
