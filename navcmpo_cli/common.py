@@ -21,6 +21,11 @@ ConfigOpt = typer.Option(None, "--config", "-c", help="YAML file with config val
 SetOpt = typer.Option(None, "--set", help="Override one value, e.g. --set stage1.lr=3e-4 (repeatable).")
 DryRunOpt = typer.Option(False, "--dry-run", help="Print the resolved config and exit.")
 OverwriteOpt = typer.Option(False, "--overwrite", help="Replace an existing output.")
+SceneFileOpt = typer.Option(None, "--scene-file", help="A mesh (.obj .ply .stl .glb .gltf .off), URDF or SDF file, a folder of them or a .txt list of them (repeatable): scenes of family `custom`.")
+UpOpt = typer.Option(None, "--up", help="Up axis of the scene files: z or y.")
+ScaleOpt = typer.Option(None, "--scale", help="Scene file units to metres (0.01 for centimetres).")
+FloorOpt = typer.Option(None, "--floor", help="Floor height of the scene files in metres after scaling (default: detected).")
+BandOpt = typer.Option(None, "--obstacle-band", help="LO,HI: heights above the floor in metres where surfaces are obstacles (default 0.1,1.0).")
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -63,6 +68,18 @@ def _drop_none(d: dict) -> dict:
         elif value is not None:
             out[key] = value
     return out
+
+
+def scene_file_values(paths, up, scale, floor, band) -> dict:
+    """The `scene_files` config values of the scene-file options (None = not given)."""
+    values = {"paths": [str(p) for p in paths] if paths else None, "up": up, "scale": scale, "floor": floor}
+    if band is not None:
+        parts = band.split(",")
+        try:
+            values["obstacle_min"], values["obstacle_max"] = (float(v) for v in parts)
+        except ValueError:
+            raise NavcmpoError(f"--obstacle-band {band!r} is not LO,HI in metres; write e.g. 0.1,1.0") from None
+    return values
 
 
 def dry_run_exit(cfg, dry_run: bool) -> None:

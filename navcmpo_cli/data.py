@@ -9,14 +9,20 @@ from typing import Optional
 import typer
 
 from navcmpo_cli.common import (
+    BandOpt,
     ConfigOpt,
     DryRunOpt,
+    FloorOpt,
     OverwriteOpt,
     PresetOpt,
+    ScaleOpt,
+    SceneFileOpt,
     SetOpt,
+    UpOpt,
     dry_run_exit,
     handle_errors,
     resolve_config,
+    scene_file_values,
 )
 
 app = typer.Typer(help="Build, ingest, label and inspect navigation datasets.", no_args_is_help=True)
@@ -34,13 +40,20 @@ def build_command(
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes, one PyBullet client each."),
     resume: bool = typer.Option(False, "--resume", help="Finish a partial store left by an interrupted build."),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+    scene_file: Optional[list[Path]] = SceneFileOpt,
+    up: Optional[str] = UpOpt,
+    scale: Optional[float] = ScaleOpt,
+    floor: Optional[float] = FloorOpt,
+    obstacle_band: Optional[str] = BandOpt,
     preset: Optional[str] = PresetOpt,
     config: Optional[Path] = ConfigOpt,
     sets: Optional[list[str]] = SetOpt,
     dry_run: bool = DryRunOpt,
     overwrite: bool = OverwriteOpt,
 ) -> None:
-    """Drive the privileged expert in PyBullet scenes and record an episodes store (RGB-D, poses, point clouds)."""
+    """Drive the privileged expert in PyBullet scenes and record an episodes store (RGB-D, poses, point clouds).
+
+    With --scene-file (and no --scenes) the scenes are those files only, one scene per file."""
     import time
 
     from navcmpo.config import FAMILIES
@@ -52,8 +65,11 @@ def build_command(
         bad = [f for f in families if f not in FAMILIES]
         if bad or not families:
             raise NavcmpoError(f"--scenes {scenes!r}: unknown family {bad[0] if bad else '(none)'}; valid: {', '.join(FAMILIES)} or all")
+    elif scene_file:
+        families = []
     values = {"seed": seed, "data": {"families": families, "num_scenes": num_scenes, "robot": robot,
-                                     "episodes_per_scene": episodes_per_scene, "workers": workers}}
+                                     "episodes_per_scene": episodes_per_scene, "workers": workers},
+              "scene_files": scene_file_values(scene_file, up, scale, floor, obstacle_band)}
     cfg = resolve_config(preset, config, sets, values)
     dry_run_exit(cfg, dry_run)
     if out is None:
@@ -159,6 +175,9 @@ def _print_description(desc: dict, indent: str = "") -> None:
         typer.echo(f"{indent}  parent {p.get('schema')} {p.get('id')} {p.get('path', '')}")
     for key, value in (desc.get("counts") or {}).items():
         typer.echo(f"{indent}  {key}: {value}")
+    for src in desc.get("scene_files") or []:
+        opts = ", ".join(f"{k}={v}" for k, v in src["options"].items())
+        typer.echo(f"{indent}  scene {src['scene']}: custom, file {src['file']}  sha256 {src['sha256'][:16]}  {opts}")
     rows = _array_rows(desc.get("arrays") or {})
     if rows:
         width = max(len(r[0]) for r in rows)

@@ -8,21 +8,28 @@ from typing import Optional
 import typer
 
 from navcmpo_cli.common import (
+    BandOpt,
     ConfigOpt,
     DryRunOpt,
+    FloorOpt,
     OverwriteOpt,
     PresetOpt,
+    ScaleOpt,
+    SceneFileOpt,
     SetOpt,
+    UpOpt,
     dry_run_exit,
     echo_table,
     handle_errors,
     resolve_config,
+    scene_file_values,
 )
 
 
 def _progress(record: dict, done: int, total: int) -> None:
     extra = f" ({record['reason']})" if record["reason"] else ""
-    typer.echo(f"[{done}/{total}] {record['family']} scene {record['scene']}: {record['termination']}{extra}, "
+    scene = record.get("scene_name") or f"scene {record['scene']}"
+    typer.echo(f"[{done}/{total}] {record['family']} {scene}: {record['termination']}{extra}, "
                f"{record['steps']} steps, {record['path_length']:.1f}/{record['geodesic_length']:.1f} m", err=True)
 
 
@@ -44,21 +51,30 @@ def eval_command(
     plot_with: Optional[list[Path]] = typer.Option(None, "--plot-with", help="Other results files of the same episodes to overlay on the maps (repeatable)."),
     sweep: Optional[str] = typer.Option(None, "--sweep", help="steps=1,2,5,10 (with and without CGTR) or eta=0,0.2,0.4."),
     table_with: Optional[list[Path]] = typer.Option(None, "--table-with", help="Other summary JSONs to add as rows of the printed table (repeatable)."),
+    scene_file: Optional[list[Path]] = SceneFileOpt,
+    up: Optional[str] = UpOpt,
+    scale: Optional[float] = ScaleOpt,
+    floor: Optional[float] = FloorOpt,
+    obstacle_band: Optional[str] = BandOpt,
     preset: Optional[str] = PresetOpt,
     config: Optional[Path] = ConfigOpt,
     sets: Optional[list[str]] = SetOpt,
     dry_run: bool = DryRunOpt,
     overwrite: bool = OverwriteOpt,
 ) -> None:
-    """Point-goal benchmark in PyBullet: SR, SPL, collisions per scene family, for a checkpoint, expert or straight."""
+    """Point-goal benchmark in PyBullet: SR, SPL, collisions per scene family, for a checkpoint, expert or straight.
+
+    With --scene-file (and no --scene) only those files are evaluated, --episodes episodes each (family custom)."""
     from navcmpo.errors import NavcmpoError
     from navcmpo.eval.episodes import check_families
 
     if episodes is not None and episodes < 1:
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")
-    families = check_families(scene.split(",")) if scene else None
+    families = check_families(scene.split(",")) if scene else ([] if scene_file else None)
     cfg = resolve_config(preset, config, sets, {"eval": {"families": families, "episodes": episodes, "seed": seed,
-                                                         "robot": robot, "workers": workers}})
+                                                         "robot": robot, "workers": workers},
+                                                "scene_files": scene_file_values(scene_file, up, scale, floor,
+                                                                                 obstacle_band)})
     dry_run_exit(cfg, dry_run)
     if out is None:
         raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")

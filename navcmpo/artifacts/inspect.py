@@ -54,6 +54,11 @@ def _describe_zarr(path: Path) -> dict:
     out = _header(dict(group.attrs), "zarr", path)
     out["arrays"] = describe_group(group)
     out["counts"] = _episode_counts(group)
+    if "scenes" in dict(group.groups()):  # scenes from files: the file, its content hash and options
+        files = [{"scene": int(k), **{f: sub.attrs["source"][f] for f in ("file", "sha256", "options")}}
+                 for k, sub in group["scenes"].groups() if "source" in sub.attrs]
+        if files:
+            out["scene_files"] = sorted(files, key=lambda f: f["scene"])
     nested = {}
     for name, sub in group.groups():
         if "schema" in sub.attrs:

@@ -47,7 +47,8 @@ def _record(spec: EpisodeSpec, info: dict, steps: int, step_ms: list[float], pat
     straight = float(np.hypot(spec.goal[0] - spec.start[0], spec.goal[1] - spec.start[1]))
     driven = float(info.get("path_length", 0.0)) if info else 0.0
     return {
-        "index": spec.index, "family": spec.family, "scene": spec.scene, "start": np.asarray(spec.start),
+        "index": spec.index, "family": spec.family, "scene": spec.scene, "scene_name": spec.scene_name,
+        "start": np.asarray(spec.start),
         "goal": np.asarray(spec.goal), "success": success, "spl": spl(success, geo, driven),
         "spl_straight": spl(success, straight, driven), "geodesic_length": geo, "path_length": driven,
         "straight_length": straight, "collisions": int(info.get("collisions", 0)) if info else 0, "steps": steps,
@@ -113,7 +114,12 @@ class _Worker:
                 from navcmpo.sim.env import NavEnv
 
                 self.env = NavEnv(self.cfg, robot=self.robot, family=spec.family, scene_seed=spec.scene)
-            return run_episode(self.env, self.agent, spec, self.max_steps)
+            scene = None
+            if spec.scene_spec:  # a scene from a file: its spec (the env keeps it loaded across episodes)
+                from navcmpo.sim.scenes import SceneSpec
+
+                scene = SceneSpec.from_json(spec.scene_spec)
+            return run_episode(self.env, self.agent, spec, self.max_steps, scene)
         except EpisodeError as exc:
             self.close()  # the env may be half-way through a step: start the next episode in a fresh one
             return exc.record
@@ -205,13 +211,20 @@ def map_chunks(fn, chunks: list[list[EpisodeSpec]], workers: int, init_args: tup
 
 def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
                   seed: int | None = None, robot: str | None = None, plan: dict | None = None,
-                  workers: int | None = None, progress=None) -> BenchmarkResult:
+                  workers: int | None = None, progress=None, scene_cache: str | Path | None = None) -> BenchmarkResult:
     """Evaluate `policy` (expert | straight | checkpoint dir) on the benchmark sets.
 
     None arguments take cfg.eval's values; `plan` = NavPolicy.plan overrides
     (steps, candidates, cgtr, eta). For a checkpoint the envs use the
-    checkpoint's observation settings (image size, RGB history).
+    checkpoint's observation settings (image size, RGB history). The scene
+    files of cfg.scene_files (family `custom`) are prepared under `scene_cache`
+    (default: navcmpo-scene-cache in the working directory).
     """
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.sim.mesh_scenes import CACHE_DIR, prepare_scene_files, scene_parents
+    from navcmpo.sim.robots import get_robot
+    from navcmpo.sim.scenes import CUSTOM
+
     ev = cfg.eval
     families = check_families(families or ev.families)
     episodes = ev.episodes if episodes is None else episodes
@@ -221,11 +234,17 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     workers = workers or ev.workers
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
     env_cfg = env_config(cfg, ckpt_cfg)
-    specs = benchmark_episodes(env_cfg, families, seed, episodes, robot)
+    files = prepare_scene_files(env_cfg, scene_cache or Path.cwd() / CACHE_DIR, get_robot(robot))
+    if not families and not files:
+        raise NavcmpoError("nothing to evaluate: no scene families (eval.families) and no scene files; "
+                           "pass --scene or --scene-file")
+    specs = benchmark_episodes(env_cfg, families, seed, episodes, robot, files)
     records = run_specs(env_cfg, specs, policy, plan, robot, workers, progress)
-    meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed), "families": families,
-            "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers)}
-    return BenchmarkResult(records, meta, env_cfg, checkpoint_parents(policy))
+    meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed),
+            "families": families + ([CUSTOM] if files else []),
+            "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers),
+            "scene_specs": {(CUSTOM, s.seed): s.to_json() for s in files}}  # for the maps
+    return BenchmarkResult(records, meta, env_cfg, checkpoint_parents(policy) + scene_parents(files))
 
 
 def evaluate(cfg, policy: str, plan: dict | None = None, out: str | Path = "eval.h5", json_path: str | Path | None = None,
@@ -238,7 +257,9 @@ def evaluate(cfg, policy: str, plan: dict | None = None, out: str | Path = "eval
     out = Path(out)
     json_path = Path(json_path) if json_path is not None else out.with_suffix(".json")
     ensure_new([out, json_path], overwrite)
-    result = run_benchmark(cfg, policy, plan=plan, progress=progress)
+    from navcmpo.sim.mesh_scenes import cache_root
+
+    result = run_benchmark(cfg, policy, plan=plan, progress=progress, scene_cache=cache_root(out))
     config = result.env_config.to_dict()
     write_results(out, result.records, result.meta, config, result.parents, overwrite=overwrite)
     summary = build_summary(result.records, result.meta, config, result.parents)

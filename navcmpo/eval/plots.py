@@ -94,12 +94,15 @@ def _save(fig, plt, out: str | Path) -> Path:
 
 
 def plot_results_maps(out_dir: str | Path, runs: dict[str, list[dict]], cfg, robot: str, *,
-                      limit: int | None = None) -> list[Path]:
+                      limit: int | None = None, scenes: dict | None = None) -> list[Path]:
     """A map per episode of the first run, overlaying every run's driven path of the same episode.
 
     runs = {label: records}; runs are matched by start/goal, so they must come
     from the same episode set (same families, episodes, seed, robot).
+    scenes: {(family, scene): SceneSpec JSON} of scenes that are not generated (files), drawn from their spec.
     """
+    from navcmpo.sim.scenes import SceneSpec
+
     from navcmpo.sim.expert import plan_path
     from navcmpo.sim.geometry import SceneGeometry
     from navcmpo.sim.robots import get_robot
@@ -113,7 +116,8 @@ def plot_results_maps(out_dir: str | Path, runs: dict[str, list[dict]], cfg, rob
     for rec in first:
         key = (rec["family"], int(rec["scene"]))
         if key not in cache:
-            cache = {key: SceneGeometry.from_spec(generate_scene(*key), resolution=cfg.sim.grid_resolution)}
+            spec = SceneSpec.from_json(scenes[key]) if scenes and key in scenes else generate_scene(*key)
+            cache = {key: SceneGeometry.from_spec(spec, resolution=cfg.sim.grid_resolution)}
         geometry = cache[key]
         paths, ok = {}, {}
         for label in labels:
@@ -121,7 +125,8 @@ def plot_results_maps(out_dir: str | Path, runs: dict[str, list[dict]], cfg, rob
             if match is not None:
                 paths[label], ok[label] = np.asarray(match["path"]), bool(match["success"])
         reference = plan_path(geometry, np.asarray(rec["start"])[:2], np.asarray(rec["goal"])[:2], radius)
-        title = f"{rec['family']} scene {rec['scene']} episode {rec['index']}  geodesic {rec['geodesic_length']:.1f} m"
+        name = rec.get("scene_name") or f"scene {rec['scene']}"
+        title = f"{rec['family']} {name} episode {rec['index']}  geodesic {rec['geodesic_length']:.1f} m"
         out = Path(out_dir) / f"episode_{int(rec['index']):04d}_{rec['family']}.png"
         written.append(plot_episode_map(out, geometry.occupancy, geometry.origin, geometry.resolution, paths,
                                         rec["start"], rec["goal"], reference=reference, title=title, success=ok))
@@ -145,4 +150,5 @@ def plot_run_maps(out_dir: str | Path, result, others: list[str | Path] = (), *,
         records, attrs = read_results(path)
         label = attrs.get("method") or attrs["policy"]
         runs[label if label not in runs else f"{label} ({Path(path).stem})"] = records
-    return plot_results_maps(out_dir, runs, result.env_config, result.meta["robot"], limit=limit)
+    return plot_results_maps(out_dir, runs, result.env_config, result.meta["robot"], limit=limit,
+                             scenes=result.meta.get("scene_specs"))

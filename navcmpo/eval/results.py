@@ -1,7 +1,8 @@
 """Benchmark results: the `navcmpo.eval` v1 HDF5 file, the summary JSON and the table rows.
 
 Episode records (one dict per episode, from `navcmpo.eval.benchmark`) hold:
-`family` str, `scene` int (scene seed), `start` (3,) world pose, `goal` (2,)
+`family` str, `scene` int (scene seed), `scene_name` str (the file of a scene
+from a file, "" otherwise; optional), `start` (3,) world pose, `goal` (2,)
 world xy, `success` bool, `spl`, `spl_straight`, `geodesic_length`,
 `path_length`, `straight_length`, `collisions` int, `steps` int,
 `termination` str (success|timeout|stuck|error), `reason` str ("" unless
@@ -47,6 +48,8 @@ def write_results(path: str | Path, records: list[dict], meta: dict, config: dic
         text = h5py.string_dtype()
         for key in _STR_KEYS:
             ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=object), dtype=text)
+        ep.create_dataset("scene_name", data=np.array([r.get("scene_name", "") for r in records], dtype=object),
+                          dtype=text)
         for key in _FLOAT_KEYS:
             ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=np.float64).reshape(-1))
         for key in _INT_KEYS:
@@ -68,7 +71,8 @@ def read_results(path: str | Path) -> tuple[list[dict], dict]:
         attrs = read_attrs(f)
         ep = f["episodes"]
         n = ep["success"].shape[0]
-        cols = {k: [v.decode() if isinstance(v, bytes) else str(v) for v in ep[k][()]] for k in _STR_KEYS}
+        names = [k for k in (*_STR_KEYS, "scene_name") if k in ep]  # files before scene_name have none
+        cols = {k: [v.decode() if isinstance(v, bytes) else str(v) for v in ep[k][()]] for k in names}
         cols.update({k: ep[k][()].tolist() for k in (*_FLOAT_KEYS, *_INT_KEYS)})
         cols["success"] = ep["success"][()].tolist()
         starts, goals = ep["start"][()], ep["goal"][()]

@@ -50,7 +50,7 @@ def sample_start_goal(geometry: SceneGeometry, family: str, rng: np.random.Gener
     the scene and the range.
     """
     lo, hi = dist_range or scene_distance_range(geometry.spec)
-    free_r, free_c = geometry.start_cells(radius + START_CLEARANCE)
+    free_r, free_c = geometry.start_cells(radius, START_CLEARANCE)
     if len(free_r) == 0:
         raise NavcmpoError(f"scene {geometry.spec.name} has no free space for a robot of radius {radius} m")
     for _ in range(max_tries):

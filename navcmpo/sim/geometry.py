@@ -161,9 +161,9 @@ class SceneGeometry:
         rc = np.asarray(rc)
         return np.stack([self.origin[0] + rc[..., 1] * self.resolution, self.origin[1] + rc[..., 0] * self.resolution], -1)
 
-    def start_cells(self, clearance: float) -> tuple[np.ndarray, np.ndarray]:
-        """(rows, cols) of the cells where episodes may start and end: ESDF >= clearance."""
-        return np.nonzero(self.esdf >= clearance)
+    def start_cells(self, radius: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the cells where episodes of a robot of `radius` may start and end: ESDF >= radius + margin."""
+        return np.nonzero(self.esdf >= radius + margin)
 
     def inside(self, rc) -> np.ndarray:
         h, w = self.occupancy.shape

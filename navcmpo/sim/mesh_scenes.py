@@ -6,8 +6,9 @@ Preparing a file (once per file content, options and grid resolution; cached):
    its whole footprint. The scene is shifted so that the floor is at z = 0, where the robots stand;
 3. the grid covers the largest connected piece of floor. A cell is free where floor lies under it (upward
    faces up to `obstacle_min`) and no surface passes through the slab from `obstacle_min` to `obstacle_max`
-   above it (which holds anything overhanging below a camera under `obstacle_max`). Rasterised from the full
-   mesh, however many faces it has;
+   above it (which holds anything overhanging below a camera under `obstacle_max`), and it belongs to the
+   largest connected free region (the insides of closed solids, whose surfaces alone are rasterised, and
+   closed-off rooms are occupied). Rasterised from the full mesh, however many faces it has;
 4. obstacle points: the slab's surfaces sampled at POINT_SPACING (one per 0.05 x 0.05 x 0.25 m voxel, as the
    generated scenes) plus the edges of floor-less cells, for the labels' OPP distances and critic scores;
 5. the render mesh: the parts with their textures or colours, decimated by vertex clustering above
@@ -128,6 +129,11 @@ def _prepare(path: Path, options: SceneFileOptions, res: float) -> tuple[dict, d
     slab = mr.clip_slab(tri, options.obstacle_min, options.obstacle_max)
     occupancy = mr.rasterise(slab[:, :, :2], origin, res, floor_mask.shape) | ~floor_mask
     points = _obstacle_points(slab, floor_mask, occupancy, origin, res, options.obstacle_min)
+    # Free cells cut off from the largest free region (inside closed solids such as walls and pillars,
+    # whose surfaces alone were rasterised, or closed rooms) are out of reach: they count as occupied.
+    labels, n = ndimage.label(~occupancy)
+    if n > 1:
+        occupancy = labels != 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
     bounds = [float(origin[0] - res / 2), float(origin[1] - res / 2),
               float(origin[0] + res * (floor_mask.shape[1] - 0.5)), float(origin[1] + res * (floor_mask.shape[0] - 0.5))]
     render, cell = _render_arrays(parts, bounds if added_floor else None)
@@ -242,11 +248,13 @@ def _write_cache(folder: Path, meta: dict, geometry: dict, render: dict) -> None
 class MeshSceneGeometry(SceneGeometry):
     """A file scene's geometry; episodes start and end in its largest connected free region."""
 
-    def start_cells(self, clearance: float) -> tuple[np.ndarray, np.ndarray]:
-        labels, n = ndimage.label(self.esdf >= clearance)  # 4-connected: every step is a move of the planner
+    def start_cells(self, radius: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        # connected where the planner can drive (ESDF >= radius; 4-connected: every step is a planner move)
+        labels, n = ndimage.label(self.esdf >= radius)
         if n == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.nonzero(labels == 1 + int(np.argmax(np.bincount(labels.ravel())[1:])))
+        largest = labels == 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
+        return np.nonzero(largest & (self.esdf >= radius + margin))
 
 
 def _cache_folder(spec: SceneSpec, resolution: float) -> Path:
@@ -337,7 +345,7 @@ def check_free_space(geometry: SceneGeometry, robot) -> None:
     src = geometry.spec.source
     opts = src["options"]
     hint = f"check --scale (file units to metres, now {opts['scale']:g}), --up (now {opts['up']}) and the obstacle band"
-    rows, cols = geometry.start_cells(robot.radius + START_CLEARANCE)
+    rows, cols = geometry.start_cells(robot.radius, START_CLEARANCE)
     if len(rows) == 0:
         raise NavcmpoError(f"scene file {src['file']}: no free floor wide enough for {robot.name} "
                            f"(radius {robot.radius} m); {hint}")
