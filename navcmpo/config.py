@@ -70,8 +70,9 @@ class LabelConfig(Section):
     """`navcmpo data label`: OPP, trajectories, augmentation, critic scores."""
 
     num_aug: int = Field(4, ge=0, description="augmented trajectories per frame")
-    waypoints: int = 24
-    spacing: float = 0.1
+    waypoints: int = Field(24, ge=2, description="waypoints of a trajectory everywhere: NavEnv's action, the expert, "
+                           "the labels, the network")
+    spacing: float = Field(0.1, gt=0, description="arc length between waypoints, metres")
     opp_sectors: int = 12
     opp_max: float = 5.0
     safety_margin: float = Field(0.1, ge=0, description="d_safe = robot radius + margin")
@@ -113,7 +114,6 @@ class ModelConfig(Section):
     decoder_layers: int = Field(2, ge=1)
     ffn_mult: int = Field(4, ge=1)
     dropout: float = Field(0.0, ge=0, lt=1)
-    waypoints: int = 24
 
 
 class GeneratorConfig(Section):

@@ -3,7 +3,8 @@
 Conventions (DESIGN section 3): metres, radians, right-handed; robot frame +x
 forward, +y left, yaw counter-clockwise. A pose is (x, y, yaw) in the world.
 A trajectory is W waypoints (x, y, yaw) in the robot frame at the current
-pose, spaced `spacing` metres in arc length along the path (W=24, 0.1 m).
+pose, spaced `spacing` metres in arc length along the path (config labels.waypoints
+and labels.spacing, 24 and 0.1 m; DESIGN section 3).
 
 Shapes: P points, W waypoints. Everything here is numpy and vectorised; a
 `pose` is (3,) or, for one pose per batch row, (N, 1, ..., 1, 3) broadcastable
@@ -61,7 +62,7 @@ def path_length(xy: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
 
 
-def resample_arclength(xy: np.ndarray, spacing: float = 0.1, n: int = 24, start_yaw: float | None = None) -> np.ndarray:
+def resample_arclength(xy: np.ndarray, spacing: float, n: int, start_yaw: float | None = None) -> np.ndarray:
     """Resample a polyline to `n` waypoints at `spacing` metres of arc length after its first point.
 
     The first waypoint lies `spacing` along the path (the current position is

@@ -1,7 +1,7 @@
 """Agents the benchmark drives: `expert`, `straight` and a checkpoint's NavPolicy.
 
 An agent has `reset(seed)` (called at the start of every episode) and
-`act(obs, env) -> (24,3)` float32 robot-frame trajectory. `last_ms` is the
+`act(obs, env) -> (W,3)` float32 robot-frame trajectory (W = env's action length). `last_ms` is the
 wall time of the latest `act` (the planning latency of that step).
 The observation history (the last N RGB frames) is kept by NavEnv and reset
 with the episode, so a policy agent plans on `obs` as it comes.
@@ -32,13 +32,13 @@ class Agent(abc.ABC):
 
     def act(self, obs: dict, env) -> np.ndarray:
         t0 = time.perf_counter()
-        traj = np.asarray(self._plan(obs, env), dtype=np.float32).reshape(24, 3)
+        traj = np.asarray(self._plan(obs, env), dtype=np.float32).reshape(env.action_space.shape)
         self.last_ms = 1e3 * (time.perf_counter() - t0)
         return traj
 
     @abc.abstractmethod
     def _plan(self, obs: dict, env) -> np.ndarray:
-        """The (24, 3) robot-frame trajectory for `obs`, defined by each agent."""
+        """The (W, 3) robot-frame trajectory for `obs`, defined by each agent."""
 
 
 class ExpertAgent(Agent):
@@ -58,7 +58,8 @@ class StraightAgent(Agent):
     def _plan(self, obs: dict, env) -> np.ndarray:
         from navcmpo.sim.expert import straight_trajectory
 
-        return straight_trajectory(np.asarray(obs["goal"], dtype=np.float64).reshape(2))
+        lc = env.cfg.labels
+        return straight_trajectory(np.asarray(obs["goal"], dtype=np.float64).reshape(2), lc.spacing, lc.waypoints)
 
 
 class PolicyAgent(Agent):

@@ -9,7 +9,8 @@
 
     save_checkpoint(dir, policy, cfg, stats, trainer_state=None, *, weights=None, iteration=None,
                     parents=None, finished=True) -> dir
-    read_checkpoint_meta(dir) -> config.json document    load_policy(dir, device) -> (policy, cfg)
+    read_checkpoint_meta(dir) -> config.json document    stored_config(doc, dir) -> NavcmpoConfig
+    load_policy(dir, device) -> (policy, cfg)
     load_weights(dir) -> state dict                      load_trainer_state(dir) -> {"tensors", "meta"} | None
     trained_iterations(dir) -> int | None                metrics_path(dir) -> Path
     existing_files(dir) -> [Path]
@@ -33,7 +34,7 @@ import torch
 
 from navcmpo.artifacts import DIRECTORY_DOC, read_json, root_attrs, write_json
 from navcmpo.artifacts.zarr_store import partial_path
-from navcmpo.config import config_from_dict
+from navcmpo.config import NavcmpoConfig, config_from_dict
 from navcmpo.errors import ArtifactError, NavcmpoError
 
 KIND = "navcmpo.checkpoint"
@@ -118,17 +119,27 @@ def _migrate(state: dict, fmt: int, where: Path) -> dict:
 _MODEL_SECTIONS = ("model", "generator")
 # network keys added after v1 checkpoints were written: the value that reproduces the older network
 _LEGACY_VALUES = {"model": {"compact_variant": "cnn", "critic_goal": False}}
+# network keys that moved to another section since: (section, key) -> (section, key)
+_MOVED = {("model", "waypoints"): ("labels", "waypoints")}
+
+
+def stored_config(doc: dict, where) -> NavcmpoConfig:
+    """The config of a checkpoint's config.json document `doc`, as this version reads it (see _known_config)."""
+    return config_from_dict(_known_config(doc["config"], Path(where)))
 
 
 def _known_config(stored: dict, where: Path) -> dict:
     """The stored config read by this version: keys dropped since (outside the network sections)
-    are removed, network keys added since take the value that gives the old network.
+    are removed, network keys moved since go to their new place, network keys added since take
+    the value that gives the old network.
 
     A checkpoint stores the whole config; a later version removing, say, a
     loader option, or changing a default, must not break old checkpoints.
     """
-    from navcmpo.config import NavcmpoConfig
-
+    stored = {k: dict(v) if isinstance(v, dict) else v for k, v in stored.items()}
+    for (section, key), (to_section, to_key) in _MOVED.items():
+        if key in stored.get(section, {}):
+            stored.setdefault(to_section, {})[to_key] = stored[section].pop(key)
     current = NavcmpoConfig().to_dict()
     out = {}
     for section, value in stored.items():
@@ -150,7 +161,7 @@ def load_policy(directory, device: str | torch.device = "cpu"):
 
     directory = Path(directory)
     doc = read_checkpoint_meta(directory)
-    cfg = config_from_dict(_known_config(doc["config"], directory))
+    cfg = stored_config(doc, directory)
     # weights come from the checkpoint: do not read the original pretrained files again
     build_cfg = cfg.model_copy(deep=True)
     build_cfg.model.rgb_weights = None

@@ -39,7 +39,7 @@ def _sync(device: torch.device) -> None:
 class Generator(abc.ABC):
     n_times = 1
 
-    def __init__(self, net: Callable, gcfg, waypoints: int = 24):
+    def __init__(self, net: Callable, gcfg, waypoints: int):
         self.net, self.cfg, self.waypoints = net, gcfg, waypoints
 
     @abc.abstractmethod
@@ -77,7 +77,7 @@ def _logit_normal(n: int, mu: float, sigma: float, device) -> torch.Tensor:
 class MeanFlow(Generator):
     n_times = 2  # embeddings of t and t - r
 
-    def __init__(self, net, gcfg, waypoints: int = 24):
+    def __init__(self, net, gcfg, waypoints: int):
         super().__init__(net, gcfg, waypoints)
         self.dispersive = gcfg.spec.dispersive
 
@@ -164,7 +164,7 @@ def squaredcos_cap_v2(n: int, max_beta: float = 0.999) -> np.ndarray:
 class DDPM(Generator):
     """NavDP's DDPM: epsilon prediction over ddpm_train_steps, ancestral sampling with clip_sample."""
 
-    def __init__(self, net, gcfg, waypoints: int = 24):
+    def __init__(self, net, gcfg, waypoints: int):
         super().__init__(net, gcfg, waypoints)
         self.n_train = gcfg.ddpm_train_steps
         self.alpha_bar = torch.tensor(np.cumprod(1 - squaredcos_cap_v2(self.n_train)), dtype=torch.float32)
@@ -210,6 +210,6 @@ class DDPM(Generator):
 GENERATORS = {"meanflow": MeanFlow, "flow_matching": FlowMatching, "ddpm": DDPM}  # Method.generator -> class
 
 
-def make_generator(gcfg, net: Callable, waypoints: int = 24) -> Generator:
+def make_generator(gcfg, net: Callable, waypoints: int) -> Generator:
     """The generator of `gcfg.method`, from its row of the method table (navcmpo.methods)."""
     return GENERATORS[gcfg.spec.generator](net, gcfg, waypoints)

@@ -95,9 +95,9 @@ class GoalEmbedding(nn.Module):
 class TrajectoryDecoder(nn.Module):
     """Shared decoder: `velocity(z, times, cond)` for the generator, `critic(z, memory)` for scoring."""
 
-    def __init__(self, mcfg, n_times: int):
+    def __init__(self, mcfg, n_times: int, waypoints: int):
         super().__init__()
-        d, W = mcfg.d_model, mcfg.waypoints
+        d, W = mcfg.d_model, waypoints
         self.embed = nn.Linear(3, d)
         self.pe = nn.Parameter(torch.randn(W, d) * 0.02)
         self.time = TimeEmbedding(d, n_times)

@@ -63,11 +63,11 @@ class NavPolicy(nn.Module):
         self.cfg = cfg
         mean, std = _check_stats(stats)
         self.stats = {"delta_mean": mean, "delta_std": std}
-        d, W = cfg.model.d_model, cfg.model.waypoints
+        d, W = cfg.model.d_model, cfg.labels.waypoints
         self.generator = make_generator(cfg.generator, self._velocity, W)
         self.obs_encoder = ObservationEncoder(cfg)
         self.goal_embed = GoalEmbedding(d)
-        self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times)
+        self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W)
         self.opp_head = OPPHead(d, cfg.labels.opp_sectors)
         self.aux_head = AuxGoalHead(d)
         self.register_buffer("delta_mean", torch.tensor(mean, dtype=torch.float32))

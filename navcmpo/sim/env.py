@@ -3,7 +3,7 @@
 Observation (dict): `rgb` (N, H, W, 3) uint8, oldest -> newest, N = cfg.sim.rgb_history,
 one frame per planning step with stride cfg.sim.history_stride; slots before the episode
 start are zeros (as NavDP's loader and NavDataset); `depth` (H, W) float32 metres (0 invalid); `goal` (2,)
-float32 in the robot frame. Action: (24, 3) float32 robot-frame trajectory, followed
+float32 in the robot frame. Action: (W, 3) float32 robot-frame trajectory (W = cfg.labels.waypoints), followed
 by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
 Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal with progress =
 decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
@@ -31,7 +31,6 @@ from navcmpo.sim.scenes import SceneSpec, check_family, generate_scene
 
 REWARD_WEIGHTS = {"progress": 5.0, "safety": 50.0, "goal": 20.0}
 GOAL_BONUS_RADIUS = 0.5
-WAYPOINTS = 24
 GOAL_LIMIT = 1000.0  # metres; a finite bound for the goal's observation space
 
 
@@ -52,7 +51,7 @@ class NavEnv(gym.Env):
             "depth": gym.spaces.Box(0.0, sim.depth_max, (self.h, self.w), np.float32),
             "goal": gym.spaces.Box(-GOAL_LIMIT, GOAL_LIMIT, (2,), np.float32),
         })
-        self.action_space = gym.spaces.Box(-10.0, 10.0, (WAYPOINTS, 3), np.float32)
+        self.action_space = gym.spaces.Box(-10.0, 10.0, (cfg.labels.waypoints, 3), np.float32)
         self.renderer = Renderer(self.h, self.w, sim.depth_min, sim.depth_max)
         self.scene = (family, int(scene_seed))
         self.geometry: SceneGeometry | None = None
@@ -141,7 +140,7 @@ class NavEnv(gym.Env):
 
     # ------------------------------------------------------------ dynamics
     def step(self, action):
-        traj = np.nan_to_num(np.asarray(action, dtype=np.float64).reshape(WAYPOINTS, 3))
+        traj = np.nan_to_num(np.asarray(action, dtype=np.float64).reshape(self.action_space.shape))
         poses, hits = follow(self.geometry, self.robot, traj, self.pose, self.ctrl_steps, self.dt)
         self.path_length += path_length(np.concatenate([self.pose[None], poses]))
         self._path.extend(poses)
@@ -184,11 +183,12 @@ class NavEnv(gym.Env):
 
     # ------------------------------------------------------------ privileged expert
     def expert_action(self) -> np.ndarray:
-        """(24, 3) float32: the expert's trajectory from the current pose (replanned every call)."""
+        """(W, 3) float32: the expert's trajectory from the current pose (replanned every call)."""
+        lc = self.cfg.labels
         self.expert_path = plan_path(self.geometry, self.pose[:2], self.goal, self.robot.radius)
         if self.expert_path is None:  # no free path (never for sampled episodes): head for the goal
-            return straight_trajectory(world_to_robot(self.goal, self.pose))
-        return expert_trajectory(self.geometry, self.expert_path, self.pose)
+            return straight_trajectory(world_to_robot(self.goal, self.pose), lc.spacing, lc.waypoints)
+        return expert_trajectory(self.geometry, self.expert_path, self.pose, lc.spacing, lc.waypoints)
 
     def close(self):
         if getattr(self, "renderer", None) is not None:

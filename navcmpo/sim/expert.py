@@ -5,7 +5,7 @@ with an edge cost that grows where the clearance beyond the radius is small
 (`SceneGeometry.field(..., clearance_cost=True)`). The field is cached per goal,
 so replanning from any position is a walk along the predecessors (A* from the
 start would give the same path; one field serves every replan of an episode).
-Shapes: P path points, W = 24 waypoints.
+Shapes: P path points, W waypoints (cfg.labels.waypoints).
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def plan_path(geometry: SceneGeometry, start_xy, goal_xy, radius: float) -> np.n
     return _smooth(geometry, pts, radius)
 
 
-def expert_trajectory(geometry: SceneGeometry, path_world: np.ndarray, pose, spacing: float = 0.1, n: int = 24) -> np.ndarray:
+def expert_trajectory(geometry: SceneGeometry, path_world: np.ndarray, pose, spacing: float, n: int) -> np.ndarray:
     """(n, 3) float32 robot-frame trajectory along `path_world` from its point nearest to `pose`."""
     pose = np.asarray(pose, dtype=np.float64)
     path = np.asarray(path_world, dtype=np.float64)[:, :2]
@@ -116,7 +116,7 @@ def _nearest_index(path: np.ndarray, xy: np.ndarray) -> int:
     return int(np.argmin(d)) + 1
 
 
-def straight_trajectory(goal_robot, spacing: float = 0.1, n: int = 24) -> np.ndarray:
+def straight_trajectory(goal_robot, spacing: float, n: int) -> np.ndarray:
     """(n, 3) float32 straight line from the robot to a robot-frame goal (the `straight` baseline)."""
     goal = np.asarray(goal_robot, dtype=np.float64)[:2]
     line = np.stack([np.zeros(2), goal])

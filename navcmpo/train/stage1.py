@@ -124,7 +124,8 @@ def check_resume(cfg, out: Path) -> dict:
     if doc["method"] != cfg.generator.method or old.get("preset") != cfg.preset:
         raise NavcmpoError(f"{out} holds a {doc['method']} checkpoint of preset {old.get('preset')}; cannot resume it "
                            f"as {cfg.generator.method}/{cfg.preset}: use the same --method and --preset or a new --out")
-    if old.get("model") != cfg.model.model_dump(mode="json"):
+    stored = checkpoint.stored_config(doc, out)
+    if stored.model != cfg.model or stored.labels.waypoints != cfg.labels.waypoints:
         raise NavcmpoError(f"{out} was trained with another model config; resume with the same config or use a new --out")
     state = checkpoint.load_trainer_state(out)
     if state is None:

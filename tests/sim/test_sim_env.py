@@ -62,7 +62,7 @@ def test_expert_succeeds_and_straight_fails_behind_a_wall(env):
     info = run(env, lambda obs: env.expert_action(), options)
     assert info["termination"] == "success" and info["collisions"] == 0
     assert info["path_length"] >= info["geodesic_length"] - 1.2  # success 1 m before the goal
-    info = run(env, lambda obs: straight_trajectory(obs["goal"]), options)
+    info = run(env, lambda obs: straight_trajectory(obs["goal"], 0.1, 24), options)
     assert info["termination"] in ("stuck", "timeout") and info["collisions"] > 0
 
 

@@ -49,7 +49,7 @@ def test_expert_trajectory_spacing_and_frame():
     g = SceneGeometry.from_spec(SceneSpec("home", 0, (0.0, 0.0, 10.0, 6.0), [box(5.0, 2.25, 0.2, 4.5)]))
     pose = np.array([2.0, 3.0, 0.5])
     path = plan_path(g, pose[:2], (8.0, 3.0), RADIUS)
-    traj = expert_trajectory(g, path, pose)
+    traj = expert_trajectory(g, path, pose, 0.1, 24)
     assert traj.shape == (24, 3) and traj.dtype == np.float32
     steps = np.linalg.norm(np.diff(np.concatenate([[[0, 0]], traj[:, :2]]), axis=0), axis=1)
     np.testing.assert_allclose(steps, 0.1, atol=0.01)
