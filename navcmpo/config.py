@@ -61,7 +61,7 @@ class DataBuildConfig(Section):
 
     @model_validator(mode="after")
     def _check(self) -> "DataBuildConfig":
-        _check_names("family", self.families, FAMILIES)
+        _check_names("scene family", self.families, FAMILIES)
         _check_names("robot", [self.robot], ROBOTS)
         return self
 
@@ -193,7 +193,7 @@ class EvalConfig(Section):
 
     @model_validator(mode="after")
     def _check(self) -> "EvalConfig":
-        _check_names("family", self.families, FAMILIES)
+        _check_names("scene family", self.families, FAMILIES)
         _check_names("robot", [self.robot], ROBOTS)
         return self
 
@@ -232,6 +232,25 @@ def _check_names(what: str, given: list[str], valid: tuple[str, ...]) -> None:
     for name in given:
         if name not in valid:
             raise ValueError(f"unknown {what} {name!r}; valid: {', '.join(valid)}")
+
+
+def check_families(names, *, allow_all: bool = True) -> list[str]:
+    """Scene family names from a user (blanks stripped; `all` = every family unless `allow_all` is off;
+    repeats dropped, order kept). An unknown name or none at all is a one-line NavcmpoError listing the valid names."""
+    from navcmpo.errors import NavcmpoError
+
+    names = [n.strip() for n in names if n.strip()]
+    valid = (*FAMILIES, "all") if allow_all else FAMILIES
+    try:
+        _check_names("scene family", names, valid)
+    except ValueError as exc:
+        raise NavcmpoError(str(exc)) from None
+    out: list[str] = []
+    for name in names:
+        out += [n for n in (FAMILIES if name == "all" else (name,)) if n not in out]
+    if not out:
+        raise NavcmpoError(f"no scene family given; valid: {', '.join(valid)}")
+    return out
 
 
 def _deep_merge(base: dict, update: dict) -> dict:

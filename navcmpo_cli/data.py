@@ -43,15 +43,10 @@ def build_command(
     """Drive the privileged expert in PyBullet scenes and record an episodes store (RGB-D, poses, point clouds)."""
     import time
 
-    from navcmpo.config import FAMILIES
+    from navcmpo.config import check_families
     from navcmpo.errors import NavcmpoError
 
-    families = None
-    if scenes is not None:
-        families = list(FAMILIES) if scenes.strip() == "all" else [f.strip() for f in scenes.split(",") if f.strip()]
-        bad = [f for f in families if f not in FAMILIES]
-        if bad or not families:
-            raise NavcmpoError(f"--scenes {scenes!r}: unknown family {bad[0] if bad else '(none)'}; valid: {', '.join(FAMILIES)} or all")
+    families = check_families(scenes.split(",")) if scenes is not None else None
     values = {"seed": seed, "data": {"families": families, "num_scenes": num_scenes, "robot": robot,
                                      "episodes_per_scene": episodes_per_scene, "workers": workers}}
     cfg = resolve_config(preset, config, sets, values)

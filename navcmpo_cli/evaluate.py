@@ -52,7 +52,7 @@ def eval_command(
 ) -> None:
     """Point-goal benchmark in PyBullet: SR, SPL, collisions per scene family, for a checkpoint, expert or straight."""
     from navcmpo.errors import NavcmpoError
-    from navcmpo.eval.episodes import check_families
+    from navcmpo.config import check_families
 
     if episodes is not None and episodes < 1:
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")

@@ -1,7 +1,7 @@
 import pytest
 
 from navcmpo.config import PRESETS, load_config, parse_override
-from navcmpo.errors import ConfigError
+from navcmpo.errors import ConfigError, NavcmpoError
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -37,3 +37,17 @@ def test_bad_values_are_named(override, fragment):
 def test_unknown_preset_lists_valid():
     with pytest.raises(ConfigError, match="tiny, default, paper"):
         load_config("huge")
+
+
+def test_check_families_is_the_one_family_check():
+    from navcmpo.config import FAMILIES, check_families
+
+    assert check_families(["home", " all", "home"]) == ["home", *[f for f in FAMILIES if f != "home"]]
+    with pytest.raises(NavcmpoError, match="unknown scene family 'mars'; valid: cluttered-easy, .*, all"):
+        check_families(["home", "mars"])
+    with pytest.raises(NavcmpoError, match="valid: cluttered-easy, cluttered-hard, home, commercial$"):
+        check_families(["all"], allow_all=False)
+    with pytest.raises(NavcmpoError, match="no scene family given"):
+        check_families(["", " "])
+    with pytest.raises(ConfigError, match="at data: .*unknown scene family 'mars'"):
+        load_config("tiny", overrides=["data.families=[mars]"])

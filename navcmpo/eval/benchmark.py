@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from navcmpo.config import check_families
 from navcmpo.eval.agents import is_checkpoint_spec, load_agent
-from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes, check_families
+from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes
 from navcmpo.eval.metrics import spl
 from navcmpo.methods import resolve_plan
 

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from navcmpo.config import FAMILIES
+from navcmpo.config import FAMILIES, check_families
 from navcmpo.errors import NavcmpoError
 
 _TAG = 0x6E61_7665  # "nave": keeps benchmark seeds apart from other uses of the same seed
@@ -37,19 +37,6 @@ class EpisodeSpec:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def check_families(families: list[str]) -> list[str]:
-    """`all` expands to every family; an unknown name is a one-line error listing the valid ones."""
-    out: list[str] = []
-    for name in families:
-        names = list(FAMILIES) if name == "all" else [name]
-        for n in names:
-            if n not in FAMILIES:
-                raise NavcmpoError(f"unknown scene family {n!r}; valid: {', '.join(FAMILIES)}, all")
-            if n not in out:
-                out.append(n)
-    return out
 
 
 def _family_index(family: str) -> int:

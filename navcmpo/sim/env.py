@@ -20,6 +20,7 @@ from collections import deque
 import gymnasium as gym
 import numpy as np
 
+from navcmpo.config import check_families
 from navcmpo.frames import path_length, world_to_robot
 from navcmpo.sim.camera import Renderer
 from navcmpo.sim.control import follow
@@ -27,7 +28,7 @@ from navcmpo.sim.episodes import distance_range, sample_start_goal
 from navcmpo.sim.expert import expert_trajectory, plan_path, straight_trajectory
 from navcmpo.sim.geometry import SceneGeometry
 from navcmpo.sim.robots import get_robot
-from navcmpo.sim.scenes import SceneSpec, check_family, generate_scene
+from navcmpo.sim.scenes import SceneSpec, generate_scene
 
 REWARD_WEIGHTS = {"progress": 5.0, "safety": 50.0, "goal": 20.0}
 GOAL_BONUS_RADIUS = 0.5
@@ -39,7 +40,7 @@ class NavEnv(gym.Env):
 
     def __init__(self, cfg, robot: str = "dingo", family: str = "cluttered-easy", scene_seed: int = 0,
                  render_mode: str | None = None):
-        check_family(family)
+        check_families([family], allow_all=False)
         self.cfg, self.robot, self.render_mode = cfg, get_robot(robot), render_mode
         sim = cfg.sim
         self.h, self.w = sim.image_height, sim.image_width
@@ -62,14 +63,14 @@ class NavEnv(gym.Env):
     # ------------------------------------------------------------ scene and episode
     def load_scene(self, family: str, seed: int) -> None:
         """Switch to the generated scene (family, seed); the next reset samples or takes an episode in it."""
-        check_family(family)
+        check_families([family], allow_all=False)
         if self._loaded != (family, int(seed)):
             self.load_spec(generate_scene(family, seed))
             self._loaded = self.scene  # generated scenes are cached by key; custom specs always reload
 
     def load_spec(self, spec: SceneSpec) -> None:
         """Switch to any scene spec (e.g. a hand-made layout); `scene` becomes (spec.family, spec.seed)."""
-        check_family(spec.family)
+        check_families([spec.family], allow_all=False)
         self.scene = (spec.family, int(spec.seed))
         self.geometry = SceneGeometry.from_spec(spec, self.cfg.sim.grid_resolution)
         self.renderer.set_scene(spec)

@@ -11,10 +11,10 @@ import math
 
 import numpy as np
 
+from navcmpo.config import check_families
 from navcmpo.errors import NavcmpoError
 from navcmpo.frames import wrap_angle
 from navcmpo.sim.geometry import SceneGeometry
-from navcmpo.sim.scenes import check_family
 
 DISTANCE_RANGES = {"cluttered-easy": (10.0, 30.0), "cluttered-hard": (10.0, 30.0), "home": (4.0, 10.0),
                    "commercial": (4.0, 10.0)}
@@ -23,7 +23,7 @@ GOAL_TRIES = 25
 
 
 def distance_range(family: str, cap: float | None = None) -> tuple[float, float]:
-    check_family(family)
+    check_families([family], allow_all=False)
     lo, hi = DISTANCE_RANGES[family]
     if cap is not None and cap < hi:
         hi = max(cap, 1.0)

@@ -19,8 +19,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from navcmpo.config import FAMILIES
-from navcmpo.errors import NavcmpoError
+from navcmpo.config import FAMILIES, check_families
 
 WALL_T = 0.2  # wall thickness, metres
 WALL_H = 1.6
@@ -48,14 +47,9 @@ class SceneSpec:
         return cls(**d)
 
 
-def check_family(family: str) -> None:
-    if family not in FAMILIES:
-        raise NavcmpoError(f"unknown scene family {family!r}; valid: {', '.join(FAMILIES)}")
-
-
 def generate_scene(family: str, seed: int) -> SceneSpec:
     """The scene of `family` for `seed` (deterministic)."""
-    check_family(family)
+    check_families([family], allow_all=False)
     rng = np.random.default_rng([int(seed), FAMILY_CODES[family], 7])
     maker = {"cluttered-easy": _cluttered_easy, "cluttered-hard": _cluttered_hard,
              "home": _home, "commercial": _commercial}[family]
