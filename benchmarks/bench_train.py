@@ -4,7 +4,7 @@
                                           [--encoders] [--data LABELLED.zarr --train-iters 150]
 
 Times `train_step` (forward, loss, backward, clip, AdamW) on random batches of
-the preset's shapes (navcmpo.models.synthetic), so the figure is the model's
+the preset's shapes (tests/synthetic.py), so the figure is the model's
 cost without the loader (bench_labels.py times the loader). Reports samples/s
 per method and the MeanFlow / flow-matching step-time ratio, with the two
 measured interleaved so load on the machine affects both alike. --encoders
@@ -17,7 +17,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root: tests/synthetic.py makes the batches
 
 
 def _setup(preset: str, method: str, extra: list[str]):
@@ -25,7 +29,7 @@ def _setup(preset: str, method: str, extra: list[str]):
 
     from navcmpo.config import load_config
     from navcmpo.models.policy import build_policy
-    from navcmpo.models.synthetic import STATS, synthetic_batch
+    from tests.synthetic import STATS, synthetic_batch
     from navcmpo.train.stage1 import make_optimizer
 
     torch.manual_seed(0)

@@ -57,6 +57,15 @@ def poses_to_world(poses: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, yaw[..., None]], axis=-1)
 
 
+def arc_length(xy: np.ndarray, episode: np.ndarray | None = None) -> np.ndarray:
+    """(N,) XY distance along the points (N, 2+) from the first one. With `episode` (N,), no distance
+    is counted between consecutive points of different episodes, so the result stays monotone over all."""
+    step = np.linalg.norm(np.diff(np.asarray(xy)[:, :2], axis=0), axis=1)
+    if episode is not None:
+        step[np.diff(np.asarray(episode)) != 0] = 0.0
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
 def path_length(xy: np.ndarray) -> float:
     xy = np.asarray(xy)[:, :2]
     return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0

@@ -8,7 +8,7 @@ Every artifact records `schema`, `schema_version`, `id`, `created`, `producer`,
 from navcmpo.artifacts.hdf5_store import open_h5, read_attrs, write_h5
 from navcmpo.artifacts.inspect import describe
 from navcmpo.artifacts.json_doc import DIRECTORY_DOC, read_json, write_json
-from navcmpo.artifacts.lineage import parent_ref, recipe_id, root_attrs
+from navcmpo.artifacts.lineage import parent_ref, recipe_id, root_attrs, stamp
 from navcmpo.artifacts.schemas import CURRENT_VERSIONS
 from navcmpo.artifacts.zarr_store import (
     commit_subgroup,
@@ -37,6 +37,7 @@ __all__ = [
     "read_json",
     "recipe_id",
     "root_attrs",
+    "stamp",
     "write_h5",
     "write_json",
 ]

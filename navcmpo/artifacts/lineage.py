@@ -29,14 +29,19 @@ def recipe_id(kind: str, config: dict, parents: list[dict]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def stamp(kind: str, *, created: bool = True) -> dict:
+    """schema, schema_version (the version this code writes), producer and, with `created`, the time now."""
+    out = {"schema": kind, "schema_version": CURRENT_VERSIONS[kind], "producer": f"navcmpo {navcmpo.__version__}"}
+    if created:
+        out["created"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return out
+
+
 def root_attrs(kind: str, config: dict, parents: list[dict] | None = None, **extra: Any) -> dict:
     parents = list(parents or [])
     return {
-        "schema": kind,
-        "schema_version": CURRENT_VERSIONS[kind],
+        **stamp(kind),
         "id": recipe_id(kind, config, parents),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "producer": f"navcmpo {navcmpo.__version__}",
         "config": config,
         "parents": parents,
         "state": PARTIAL,

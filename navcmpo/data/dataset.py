@@ -31,7 +31,7 @@ import torch
 
 from navcmpo.data.labels import critic_from_unsafe, episode_bounds
 from navcmpo.errors import NavcmpoError
-from navcmpo.frames import world_to_robot
+from navcmpo.frames import arc_length, world_to_robot
 
 
 def _episode_goals(root) -> np.ndarray:
@@ -111,9 +111,7 @@ class NavDataset(torch.utils.data.Dataset):
         hist = self.index[:, None] + stride * np.arange(-(n_hist - 1), 1)[None, :]
         self.history = np.where(hist >= starts[self.index, None], hist, -1)
         # Distance along the whole frame sequence, monotone, so one searchsorted serves all episodes.
-        step = np.linalg.norm(np.diff(self.poses[:, :2], axis=0), axis=1)
-        step[np.diff(episode) != 0] = 0.0
-        cum = np.concatenate([[0.0], np.cumsum(step)])
+        cum = arc_length(self.poses, episode)
         self.later_lo = np.searchsorted(cum, cum[self.index] + horizon, side="left")
         self.later_hi = ends[self.index]
 

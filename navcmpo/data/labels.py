@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from navcmpo.data.augment import augment_trajectories
-from navcmpo.frames import per_row, poses_to_world
+from navcmpo.frames import arc_length, per_row, poses_to_world
 
 __all__ = ["augment_trajectories", "critic_from_unsafe", "critic_scores", "label_store", "obstacle_tree", "opp_labels",
            "unsafe_fraction"]
@@ -113,9 +113,7 @@ def episode_bounds(episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def arc_lengths(poses: np.ndarray, episode: np.ndarray) -> np.ndarray:
     """(N,) distance travelled since the start of each frame's episode."""
-    step = np.linalg.norm(np.diff(np.asarray(poses)[:, :2], axis=0), axis=1)
-    step[np.diff(np.asarray(episode)) != 0] = 0.0
-    cum = np.concatenate([[0.0], np.cumsum(step)])
+    cum = arc_length(poses, episode)
     first, _ = episode_bounds(episode)
     return cum - cum[first]
 

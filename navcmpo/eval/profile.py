@@ -13,13 +13,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
-import navcmpo
-from navcmpo.artifacts import write_h5, write_json
+from navcmpo.artifacts import stamp, write_h5, write_json
 from navcmpo.errors import NavcmpoError
 
 PROFILE_KIND = "navcmpo.profile"
@@ -103,20 +101,15 @@ def check_device(device: str) -> str:
     raise NavcmpoError(f"unknown device {device!r}; use cpu or cuda")
 
 
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        import torch
-
-        torch.cuda.synchronize()
-
-
 def _timed_plan(entry: ProfileEntry, obs: dict, device: str) -> tuple[float, dict]:
     """(wall ms, timings_ms) of one planning step."""
+    from navcmpo.models.generators import cuda_sync
+
     kwargs = {k: v for k, v in entry.plan.items() if v is not None}
-    _sync(device)
+    cuda_sync(device)
     t0 = time.perf_counter()
     result = entry.policy.plan(obs, profile=True, **kwargs)
-    _sync(device)
+    cuda_sync(device)
     return 1e3 * (time.perf_counter() - t0), result.timings_ms or {}
 
 
@@ -169,8 +162,7 @@ def profile_policies(entries: list[ProfileEntry], *, repeats: int, warmup: int, 
     for item in items:
         item["ratio_to_first"] = float(item["median_ms"] / first) if first > 0 else None
     device_name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
-    doc = {"schema": PROFILE_KIND, "schema_version": 1, "producer": f"navcmpo {navcmpo.__version__}",
-           "created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "device": device, "device_name": device_name,
+    doc = {**stamp(PROFILE_KIND), "device": device, "device_name": device_name,
            "threads": int(torch.get_num_threads()), "repeats": int(repeats), "warmup": int(warmup),
            "batch": int(batch), "policies": items}
     return doc, raws

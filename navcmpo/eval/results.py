@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-import navcmpo
-from navcmpo.artifacts import open_h5, read_attrs, recipe_id, write_h5, write_json
+from navcmpo.artifacts import open_h5, read_attrs, recipe_id, stamp, write_h5, write_json
 from navcmpo.errors import ArtifactError
 from navcmpo.eval.metrics import summarize_families
 
@@ -85,18 +84,16 @@ def read_results(path: str | Path) -> tuple[list[dict], dict]:
 def build_summary(records: list[dict], meta: dict, config: dict | None = None, parents: list[dict] | None = None) -> dict:
     """The summary document (schema navcmpo.eval_summary v1); meta as for write_results, plus `settings`.
 
-    With `config`, the lineage keys id (that of the results file), producer and parents are added;
+    With `config`, the lineage keys id (that of the results file), state and parents are added;
     no creation time, so two runs of the same evaluation give the same document (latency aside).
     """
     per, avg = summarize_families(records, meta["families"])
     lineage = {}
     if config is not None:
         parents = list(parents or [])
-        lineage = {"id": recipe_id(EVAL_KIND, config, parents), "producer": f"navcmpo {navcmpo.__version__}",
-                   "state": "complete", "parents": parents}
+        lineage = {"id": recipe_id(EVAL_KIND, config, parents), "state": "complete", "parents": parents}
     return {
-        "schema": SUMMARY_KIND,
-        "schema_version": 1,
+        **stamp(SUMMARY_KIND, created=False),
         **lineage,
         "policy": meta["policy"],
         "method": meta.get("method"),

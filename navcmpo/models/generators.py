@@ -31,7 +31,9 @@ from navcmpo.errors import NavcmpoError
 from navcmpo.models.layers import jvp_safe
 
 
-def _sync(device: torch.device) -> None:
+def cuda_sync(device: torch.device | str) -> None:
+    """Wait for the GPU's queued work (a no-op on the CPU), so wall times count it where it happens."""
+    device = torch.device(device)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
@@ -64,7 +66,7 @@ class Generator(abc.ABC):
             t0 = time.perf_counter()
             z = self.step(z, k, steps, cond, generator)
             if step_times is not None:
-                _sync(z.device)
+                cuda_sync(z.device)
                 step_times.append(1000.0 * (time.perf_counter() - t0))
             chain.append(z)
         return (z, torch.stack(chain)) if return_chain else z

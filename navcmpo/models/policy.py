@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navcmpo.methods import resolve_plan
-from navcmpo.models.generators import _sync, make_generator
+from navcmpo.models.generators import cuda_sync, make_generator
 from navcmpo.models.heads import (
     AuxGoalHead,
     Condition,
@@ -217,7 +217,7 @@ class _Clock:
 
     def now(self) -> float:
         if self.on:
-            _sync(self.device)
+            cuda_sync(self.device)
         return time.perf_counter()
 
     def since(self, t0: float) -> float:

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from navcmpo.frames import poses_to_world, world_to_robot
+from navcmpo.frames import arc_length, poses_to_world, world_to_robot
 from navcmpo.sim.geometry import SceneGeometry
 from navcmpo.sim.robots import Embodiment
 
@@ -44,8 +44,7 @@ class Tracker:
         traj = np.asarray(traj_robot, dtype=np.float64).reshape(-1, 3)
         self.robot = robot
         self.path = np.concatenate([np.asarray(pose, float)[None, :2], poses_to_world(traj, pose)[:, :2]])
-        seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
-        self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        self.s = arc_length(self.path)
         self.progress = 0  # index of the last waypoint passed (monotonic)
 
     def command(self, pose: np.ndarray) -> tuple[float, float]:

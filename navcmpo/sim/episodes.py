@@ -13,7 +13,7 @@ import numpy as np
 
 from navcmpo.config import check_families
 from navcmpo.errors import NavcmpoError
-from navcmpo.frames import wrap_angle
+from navcmpo.frames import arc_length, wrap_angle
 from navcmpo.sim.geometry import SceneGeometry
 
 DISTANCE_RANGES = {"cluttered-easy": (10.0, 30.0), "cluttered-hard": (10.0, 30.0), "home": (4.0, 10.0),
@@ -65,8 +65,7 @@ def perturb_start(geometry: SceneGeometry, path: np.ndarray, rng: np.random.Gene
 
     Returns a pose (3,), or None when no shifted point with clearance exists.
     """
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = arc_length(path)
     for _ in range(tries):
         at = min(rng.uniform(1.0, 3.0), s[-1] * 0.5)
         k = min(int(np.searchsorted(s, at)), len(path) - 2)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from navcmpo.frames import poses_to_robot, resample_arclength
+from navcmpo.frames import arc_length, poses_to_robot, resample_arclength
 from navcmpo.sim.geometry import SceneGeometry
 
 MARGIN = 0.1  # wanted clearance beyond the radius when shortcutting, metres
@@ -53,8 +53,7 @@ def _shortcut(geometry: SceneGeometry, pts: np.ndarray, radius: float) -> np.nda
 
 
 def _densify(pts: np.ndarray, spacing: float) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = arc_length(pts)
     if s[-1] <= 0:
         return pts[:1]
     q = np.append(np.arange(0.0, s[-1], spacing), s[-1])

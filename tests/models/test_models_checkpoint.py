@@ -12,7 +12,7 @@ from navcmpo.errors import NavcmpoError
 from navcmpo.models.checkpoint import load_policy, save_checkpoint
 from navcmpo.models.policy import build_policy
 
-from navcmpo.models.synthetic import STATS, synthetic_batch
+from tests.synthetic import STATS, synthetic_batch
 
 FIXTURE = Path(__file__).parent / "fixtures" / "ckpt_tiny_navcmp_v1"
 

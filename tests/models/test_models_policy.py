@@ -8,7 +8,7 @@ from navcmpo.methods import METHODS
 from navcmpo.models.heads import Condition
 from navcmpo.models.policy import build_policy
 
-from navcmpo.models.synthetic import STATS, synthetic_batch
+from tests.synthetic import STATS, synthetic_batch
 
 
 def _policy(method="navcmp", *overrides, preset="tiny"):

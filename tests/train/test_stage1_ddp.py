@@ -14,7 +14,7 @@ def _worker(rank: int, world: int, init_file: str, out_dir: str) -> None:
     from navcmpo.models.policy import build_policy
     from navcmpo.train.distributed import broadcast_module
     from navcmpo.train.stage1 import make_optimizer, train_step
-    from navcmpo.models.synthetic import STATS, synthetic_batch
+    from tests.synthetic import STATS, synthetic_batch
 
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)

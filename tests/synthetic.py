@@ -1,4 +1,4 @@
-"""Random batches in the NavDataset item format (contract): for tests and benchmarks without a store."""
+"""Random batches in the NavDataset item format (contract), for tests and benchmarks/bench_train.py without a store."""
 
 import math
 
