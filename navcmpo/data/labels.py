@@ -20,9 +20,12 @@ waypoints, S sectors.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial import cKDTree
 
+from navcmpo.config import LabelConfig
 from navcmpo.data.augment import augment_trajectories
 from navcmpo.frames import arc_length, per_row, poses_to_world
 
@@ -120,13 +123,31 @@ def arc_lengths(poses: np.ndarray, episode: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- labelling a store
 
-_CTX: dict = {}  # per-process labelling context (set by _init_worker or label_store)
+@dataclass(frozen=True)
+class LabelContext:
+    """What labelling a store needs in every process: the store's small per-frame arrays and the settings."""
+
+    path: str
+    poses: np.ndarray  # (N,3) frame poses
+    episode: np.ndarray  # (N,) episode of each frame
+    goal: np.ndarray  # (E,2) episode goals
+    scene: np.ndarray  # (E,) scene of each episode
+    route_xy: np.ndarray  # (M,2) the driven path the expert labels follow (see _route)
+    route_s: np.ndarray  # (M,) arc length along it within its episode
+    route_end: np.ndarray  # (M,) one past the last route row of the row's episode
+    route_row: np.ndarray  # (N,) route row of each frame
+    seed: int
+    d_safe: float
+    labels: LabelConfig
+
+
+_CTX: LabelContext | None = None  # this process's context (set by _init_worker)
 _TREES: dict = {}  # scene index -> cKDTree | None, cached per process
 
 
-def _init_worker(ctx: dict) -> None:
-    _CTX.clear()
-    _CTX.update(ctx)
+def _init_worker(ctx: LabelContext | None) -> None:
+    global _CTX
+    _CTX = ctx
     _TREES.clear()
 
 
@@ -134,7 +155,7 @@ def _scene_tree(k: int):
     if k not in _TREES:
         import zarr
 
-        root = zarr.open_group(_CTX["path"], mode="r")
+        root = zarr.open_group(_CTX.path, mode="r")
         _TREES[k] = obstacle_tree(root[f"scenes/{k}/points"][:])
     return _TREES[k]
 
@@ -143,31 +164,31 @@ def _expert_at(f: int) -> np.ndarray:
     """(W,3) robot-frame expert trajectory of frame f along its episode's future driven route."""
     from navcmpo.frames import poses_to_robot, resample_arclength
 
-    c = _CTX
-    r = int(c["route_row"][f])
-    end = int(c["route_end"][r])
-    s = c["route_s"]
-    stop = min(end, r + int(np.searchsorted(s[r:end], s[r] + c["W"] * c["spacing"], side="left")) + 1)
-    path = np.concatenate([c["poses"][f : f + 1, :2], c["route_xy"][r + 1 : stop]])
-    world = resample_arclength(path, c["spacing"], c["W"], start_yaw=c["poses"][f, 2])
-    return poses_to_robot(world, c["poses"][f])
+    c, lc = _CTX, _CTX.labels
+    r = int(c.route_row[f])
+    end = int(c.route_end[r])
+    s = c.route_s
+    stop = min(end, r + int(np.searchsorted(s[r:end], s[r] + lc.waypoints * lc.spacing, side="left")) + 1)
+    path = np.concatenate([c.poses[f : f + 1, :2], c.route_xy[r + 1 : stop]])
+    world = resample_arclength(path, lc.spacing, lc.waypoints, start_yaw=c.poses[f, 2])
+    return poses_to_robot(world, c.poses[f])
 
 
 def _augment_scene(expert, poses, tree, rng) -> np.ndarray:
     """(n,W,3) expert trajectories of frames of one scene -> (n,A,W,3)."""
     from navcmpo.frames import world_to_robot
 
-    c = _CTX
-    A, kinds = c["A"], c["kinds"]
+    lc = _CTX.labels
+    A, kinds = lc.num_aug, tuple(lc.aug_kinds)
     near = None
     if tree is not None and "obstacle" in [kinds[a % len(kinds)] for a in range(A)]:
-        near = tree.query_ball_point(poses[:, :2], c["W"] * c["spacing"])
-    out = np.empty((len(expert), A, c["W"], 3))
+        near = tree.query_ball_point(poses[:, :2], lc.waypoints * lc.spacing)
+    out = np.empty((len(expert), A, lc.waypoints, 3))
     for k in range(len(expert)):
         obstacles = world_to_robot(tree.data[near[k]], poses[k]) if near is not None and near[k] else None
         out[k] = augment_trajectories(
-            expert[k], rng, A, kinds=kinds, rotate_max=c["rotate_max"], lateral_max=c["lateral_max"],
-            spacing=c["spacing"], obstacles=obstacles,
+            expert[k], rng, A, kinds=kinds, rotate_max=lc.rotate_max, lateral_max=lc.lateral_max,
+            spacing=lc.spacing, obstacles=obstacles,
         )
     return out
 
@@ -176,25 +197,26 @@ def _label_chunk(bounds: tuple[int, int]) -> dict:
     """Labels of frames [start, stop): a dict of float32 arrays plus delta sums."""
     from navcmpo.frames import trajectory_to_deltas
 
-    c = _CTX
+    c, lc = _CTX, _CTX.labels
+    A = lc.num_aug
     start, stop = bounds
     idx = np.arange(start, stop)
-    poses = c["poses"][idx]
-    episode = c["episode"][idx]
-    rng = np.random.default_rng([c["seed"], start])  # fixed chunking: same labels for any worker count
+    poses = c.poses[idx]
+    episode = c.episode[idx]
+    rng = np.random.default_rng([c.seed, start])  # fixed chunking: same labels for any worker count
     expert = np.stack([_expert_at(int(f)) for f in idx])
-    aug = np.empty((len(idx), c["A"], c["W"], 3))
-    opp = np.empty((len(idx), c["S"]))
-    unsafe_e, unsafe_a = np.empty(len(idx)), np.empty((len(idx), c["A"]))
-    scene = c["scene"][episode]
+    aug = np.empty((len(idx), A, lc.waypoints, 3))
+    opp = np.empty((len(idx), lc.opp_sectors))
+    unsafe_e, unsafe_a = np.empty(len(idx)), np.empty((len(idx), A))
+    scene = c.scene[episode]
     for k in np.unique(scene):
         m = scene == k
         tree = _scene_tree(int(k))
-        opp[m] = opp_labels(tree, poses[m], c["S"], c["opp_max"])
+        opp[m] = opp_labels(tree, poses[m], lc.opp_sectors, lc.opp_max)
         aug[m] = _augment_scene(expert[m], poses[m], tree, rng)
-        unsafe_e[m] = unsafe_fraction(to_world(expert[m], poses[m]), tree, c["d_safe"])
-        unsafe_a[m] = unsafe_fraction(to_world(aug[m], poses[m]), tree, c["d_safe"])
-    goal = c["goal"][episode]
+        unsafe_e[m] = unsafe_fraction(to_world(expert[m], poses[m]), tree, c.d_safe)
+        unsafe_a[m] = unsafe_fraction(to_world(aug[m], poses[m]), tree, c.d_safe)
+    goal = c.goal[episode]
     world_e, world_a = to_world(expert, poses), to_world(aug, poses)
     deltas = trajectory_to_deltas(expert).reshape(-1, 3)
     f32 = np.float32
@@ -204,8 +226,8 @@ def _label_chunk(bounds: tuple[int, int]) -> dict:
         "traj_aug": aug.astype(f32),
         "unsafe_expert": unsafe_e.astype(f32),
         "unsafe_aug": unsafe_a.astype(f32),
-        "critic_expert": critic_from_unsafe(unsafe_e, world_e, goal, c["lambda_c"], c["lambda_g"]).astype(f32),
-        "critic_aug": critic_from_unsafe(unsafe_a, world_a, goal[:, None], c["lambda_c"], c["lambda_g"]).astype(f32),
+        "critic_expert": critic_from_unsafe(unsafe_e, world_e, goal, lc.lambda_c, lc.lambda_g).astype(f32),
+        "critic_aug": critic_from_unsafe(unsafe_a, world_a, goal[:, None], lc.lambda_c, lc.lambda_g).astype(f32),
         "_sum": deltas.sum(axis=0),
         "_sumsq": (deltas**2).sum(axis=0),
         "_count": len(deltas),
@@ -238,10 +260,9 @@ def safety_distance(root, cfg) -> tuple[float, list[str], float]:
     return radius + float(cfg.labels.safety_margin), names, radius
 
 
-def _context(path, root, cfg, d_safe: float) -> dict:
+def _context(path, root, cfg, d_safe: float) -> LabelContext:
     from navcmpo.errors import ArtifactError
 
-    lc = cfg.labels
     poses = np.asarray(root["frames/pose"][:], dtype=np.float64)[:, :3]
     episode = np.asarray(root["frames/episode"][:], dtype=np.int64)
     goal = np.asarray(root["episodes/goal"][:], dtype=np.float64)[:, :2]
@@ -252,13 +273,8 @@ def _context(path, root, cfg, d_safe: float) -> dict:
     missing = sorted({int(k) for k in scene[np.unique(episode)]} - {int(k) for k in have if k.isdigit()})
     if missing:
         raise ArtifactError(f"{path}: scenes {missing} have no scenes/<k>/points; rebuild or re-ingest the store")
-    return {
-        "path": str(path), "poses": poses, "episode": episode, **_route(root, poses, episode),
-        "goal": goal, "scene": scene, "seed": int(cfg.seed),
-        "W": lc.waypoints, "spacing": lc.spacing, "A": lc.num_aug, "kinds": tuple(lc.aug_kinds),
-        "rotate_max": lc.rotate_max, "lateral_max": lc.lateral_max, "S": lc.opp_sectors,
-        "opp_max": lc.opp_max, "d_safe": d_safe, "lambda_c": lc.lambda_c, "lambda_g": lc.lambda_g,
-    }
+    return LabelContext(str(path), poses, episode, goal, scene, **_route(root, poses, episode), seed=int(cfg.seed),
+                        d_safe=float(d_safe), labels=cfg.labels)
 
 
 def _route(root, poses: np.ndarray, episode: np.ndarray) -> dict:
@@ -288,7 +304,7 @@ def _create_arrays(group, n: int, lc) -> dict:
     }
 
 
-def _run_chunks(ctx: dict, n: int, lc, progress: bool):
+def _run_chunks(ctx: LabelContext, n: int, lc, progress: bool):
     """Yield (start, stop, result) for consecutive chunks, in processes when lc.workers > 1."""
     bounds = [(lo, min(n, lo + lc.chunk_frames)) for lo in range(0, n, lc.chunk_frames)]
     bar = None
@@ -314,8 +330,7 @@ def _run_chunks(ctx: dict, n: int, lc, progress: bool):
     finally:
         if bar is not None:
             bar.close()
-        _CTX.clear()  # the inline run's arrays and KD-trees are not needed after labelling
-        _TREES.clear()
+        _init_worker(None)  # the inline run's arrays and KD-trees are not needed after labelling
 
 
 def _progress(bounds, results, bar):
@@ -339,7 +354,7 @@ def label_store(path, cfg, *, overwrite: bool = False, progress: bool = False) -
     root = open_zarr(path, "navcmpo.episodes")
     d_safe, robots, radius = safety_distance(root, cfg)
     ctx = _context(path, root, cfg, d_safe)
-    n = len(ctx["poses"])
+    n = len(ctx.poses)
     group = create_subgroup(path, "labels", "navcmpo.labels", cfg.to_dict(), [parent_ref(str(path), dict(root.attrs))],
                             overwrite=overwrite)
     arrays = _create_arrays(group, n, lc)
