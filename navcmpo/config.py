@@ -310,19 +310,19 @@ def load_config(
         data = _deep_merge(data, parse_override(text))
     data = _deep_merge(data, values or {})
     data["preset"] = name
-    try:
-        return NavcmpoConfig.model_validate(data)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(p) for p in err["loc"]) or "config"
-        raise ConfigError(f"invalid config value at {where}: {err['msg']}") from exc
+    return _validated(data, "invalid config value")
 
 
 def config_from_dict(data: dict) -> NavcmpoConfig:
     """Rebuild a config stored in an artifact or checkpoint."""
+    return _validated(data, "stored config is invalid")
+
+
+def _validated(data: dict, what: str) -> NavcmpoConfig:
+    """The config of `data`; a one-line ConfigError "<what> at <key>: <reason>" otherwise."""
     try:
         return NavcmpoConfig.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err["loc"]) or "config"
-        raise ConfigError(f"stored config is invalid at {where}: {err['msg']}") from exc
+        raise ConfigError(f"{what} at {where}: {err['msg']}") from exc
