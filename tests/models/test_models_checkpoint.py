@@ -9,7 +9,9 @@ import torch
 
 from navcmpo.config import load_config
 from navcmpo.errors import NavcmpoError
+from navcmpo.methods import METHODS, resolve_plan
 from navcmpo.models.checkpoint import load_policy, save_checkpoint
+from navcmpo.models.generators import GENERATORS
 from navcmpo.models.policy import build_policy
 
 from tests.synthetic import STATS, synthetic_batch
@@ -22,7 +24,7 @@ def _obs(cfg, seed=0):
     return {k: b[k].numpy() for k in ("rgb", "depth", "goal")}
 
 
-@pytest.mark.parametrize("method", ["navcmp", "navdp", "flownav", "mp1"])
+@pytest.mark.parametrize("method", list(METHODS))
 def test_round_trip_gives_identical_plans(tmp_path, method):
     torch.manual_seed(0)
     cfg = load_config("tiny", overrides=[f"generator.method={method}"])
@@ -35,6 +37,9 @@ def test_round_trip_gives_identical_plans(tmp_path, method):
     np.testing.assert_array_equal(a.scores, b.scores)
     doc = json.loads((tmp_path / "ckpt" / "config.json").read_text())
     assert doc["schema"] == "navcmpo.checkpoint" and doc["method"] == method and doc["stats"] == STATS
+    row = METHODS[method]  # the loaded policy is the table's row
+    assert type(loaded.generator) is GENERATORS[row.generator] and loaded.use_opp == row.opp
+    assert resolve_plan(cfg2)["steps"] == row.steps and resolve_plan(cfg2)["cgtr"] == row.cgtr
 
 
 def test_a_checkpoint_saved_earlier_still_loads_and_plans_the_same():
@@ -62,6 +67,23 @@ def test_config_keys_removed_later_do_not_break_loading(tmp_path):
 def test_a_directory_without_a_model_is_a_clear_error(tmp_path):
     with pytest.raises(NavcmpoError, match="holds no model"):
         load_policy(tmp_path)
+
+
+def test_checkpoint_helpers_know_the_files(tmp_path):
+    from navcmpo.models import checkpoint as C
+
+    cfg = load_config("tiny")
+    policy = build_policy(cfg, STATS)
+    out = tmp_path / "c"
+    C.save_checkpoint(out, policy, cfg, STATS)
+    assert C.trained_iterations(out) is None and C.load_trainer_state(out) is None
+    state = {"tensors": {"optim/0/exp_avg": torch.ones(2)}, "meta": {"iteration": 7}}
+    C.save_checkpoint(out, policy, cfg, STATS, state, iteration=7)
+    assert C.trained_iterations(out) == 7 and C.load_trainer_state(out)["meta"] == {"iteration": 7}
+    assert {p.name for p in C.existing_files(out)} == {C.CONFIG, C.WEIGHTS, C.STATE_TENSORS, C.STATE_META}
+    assert C.metrics_path(out).parent == out and C.metrics_path(out).name in C.FILES
+    weights = C.load_weights(out)
+    assert all(torch.equal(weights[k], v) for k, v in policy.state_dict().items())
 
 
 def make_fixture(out: Path = FIXTURE) -> None:

@@ -8,6 +8,7 @@ import torch
 
 from navcmpo.config import load_config
 from navcmpo.errors import NavcmpoError
+from navcmpo.methods import METHODS
 from navcmpo.models.checkpoint import load_policy
 from navcmpo.train.stage1 import BatchOrder, lr_factor, train_stage1
 
@@ -20,7 +21,7 @@ def _curve(out):
     return [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
 
 
-@pytest.mark.parametrize("method", ["navcmp", "navdp", "flownav", "mp1"])
+@pytest.mark.parametrize("method", list(METHODS))
 def test_every_method_trains_a_step_and_writes_a_loadable_checkpoint(labelled_tiny, tmp_path, method):
     out = train_stage1(_cfg(method, "stage1.iters=1"), labelled_tiny, tmp_path / method, progress=False)
     (row,) = _curve(out)

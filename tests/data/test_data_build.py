@@ -126,6 +126,11 @@ def test_cli_build_and_errors(tmp_path):
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "1 scenes, 1 episodes" in result.output
+    # the command builds what the library builds from the same config
+    lib = build_dataset(load_config("tiny", overrides=["data.episodes_per_scene=1"]), tmp_path / "lib.zarr", progress=False)
+    assert_same(arrays(out), arrays(lib))
+    info = runner.invoke(app, ["data", "info", str(out)])
+    assert info.exit_code == 0 and "navcmpo.episodes v1" in info.output and "frames/expert" in info.output
     result = runner.invoke(app, args)
     assert result.exit_code == 2 and "--overwrite" in result.output
     for bad, word in ((["--scenes", "office"], "valid: cluttered-easy"), (["--robot", "spot"], "dingo, go2")):
