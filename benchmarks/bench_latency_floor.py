@@ -40,7 +40,7 @@ def main() -> None:
     with torch.no_grad():
         cond = p.encode(rgb, depth, goal)
         shared = p.decoder.share(cond, K)
-    z = torch.randn(K, cfg.model.waypoints, 3)
+    z = torch.randn(K, cfg.labels.waypoints, p.generator.channels)
     times = torch.tensor([[0.6, 0.2]]).repeat(K, 1)
     mem = p.critic_memory(shared)
     parts = {

@@ -23,6 +23,7 @@ from navcmpo.methods import METHODS, Method
 PRESET_DIR = Path(__file__).parent / "presets"
 PRESETS = ("tiny", "default", "paper")
 FAMILIES = ("cluttered-easy", "cluttered-hard", "home", "commercial")
+CUSTOM = "custom"  # the family of scenes from files (navcmpo.sim.mesh_scenes)
 ROBOTS = ("dingo", "go2")
 
 
@@ -61,7 +62,7 @@ class DataBuildConfig(Section):
 
     @model_validator(mode="after")
     def _check(self) -> "DataBuildConfig":
-        _check_names("family", self.families, FAMILIES)
+        _check_names("scene family", self.families, FAMILIES)
         _check_names("robot", [self.robot], ROBOTS)
         return self
 
@@ -72,8 +73,9 @@ class LabelConfig(Section):
     num_aug: int = Field(4, ge=0, description="augmented trajectories per frame")
     trajectory: Literal["plan", "trace"] = Field(
         "plan", description="expert label: the planner's answer at the frame (frames/expert) or the driven trace")
-    waypoints: int = 24
-    spacing: float = 0.1
+    waypoints: int = Field(24, ge=2, description="waypoints of a trajectory everywhere: NavEnv's action, the expert, "
+                           "the labels, the network")
+    spacing: float = Field(0.1, gt=0, description="arc length between waypoints, metres")
     opp_sectors: int = 12
     opp_max: float = 5.0
     safety_margin: float = Field(0.1, ge=0, description="d_safe = robot radius + margin")
@@ -115,7 +117,6 @@ class ModelConfig(Section):
     decoder_layers: int = Field(2, ge=1)
     ffn_mult: int = Field(4, ge=1)
     dropout: float = Field(0.0, ge=0, lt=1)
-    waypoints: int = 24
     trajectory: Literal["scaled_xy", "pooled_deltas"] = Field(
         "scaled_xy", description="what the generator models (navcmpo.models.trajectory); pooled_deltas = before v0.2")
 
@@ -261,7 +262,7 @@ class EvalConfig(Section):
 
     @model_validator(mode="after")
     def _check(self) -> "EvalConfig":
-        _check_names("family", self.families, FAMILIES)
+        _check_names("scene family", self.families, FAMILIES)
         _check_names("robot", [self.robot], ROBOTS)
         return self
 
@@ -326,6 +327,28 @@ def _check_names(what: str, given: list[str], valid: tuple[str, ...]) -> None:
             raise ValueError(f"unknown {what} {name!r}; valid: {', '.join(valid)}")
 
 
+def check_families(names, *, allow_all: bool = True, allow_custom: bool = False) -> list[str]:
+    """Scene family names from a user (blanks stripped; `all` = every family unless `allow_all` is off;
+    repeats dropped, order kept). An unknown name or none at all is a one-line NavcmpoError listing the valid names.
+    `custom` (scenes from files) is valid only with `allow_custom`: it is no generated family."""
+    from navcmpo.errors import NavcmpoError
+
+    names = [n.strip() for n in names if n.strip()]
+    if CUSTOM in names and not allow_custom:
+        raise NavcmpoError("scene family custom is not generated: its scenes come from files (--scene-file)")
+    valid = (*FAMILIES, *((CUSTOM,) if allow_custom else ()), *(("all",) if allow_all else ()))
+    try:
+        _check_names("scene family", names, valid)
+    except ValueError as exc:
+        raise NavcmpoError(str(exc)) from None
+    out: list[str] = []
+    for name in names:
+        out += [n for n in (FAMILIES if name == "all" else (name,)) if n not in out]
+    if not out:
+        raise NavcmpoError(f"no scene family given; valid: {', '.join(valid)}")
+    return out
+
+
 def _deep_merge(base: dict, update: dict) -> dict:
     out = copy.deepcopy(base)
     for key, value in update.items():
@@ -383,19 +406,19 @@ def load_config(
         data = _deep_merge(data, parse_override(text))
     data = _deep_merge(data, values or {})
     data["preset"] = name
-    try:
-        return NavcmpoConfig.model_validate(data)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(p) for p in err["loc"]) or "config"
-        raise ConfigError(f"invalid config value at {where}: {err['msg']}") from exc
+    return _validated(data, "invalid config value")
 
 
 def config_from_dict(data: dict) -> NavcmpoConfig:
     """Rebuild a config stored in an artifact or checkpoint."""
+    return _validated(data, "stored config is invalid")
+
+
+def _validated(data: dict, what: str) -> NavcmpoConfig:
+    """The config of `data`; a one-line ConfigError "<what> at <key>: <reason>" otherwise."""
     try:
         return NavcmpoConfig.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err["loc"]) or "config"
-        raise ConfigError(f"stored config is invalid at {where}: {err['msg']}") from exc
+        raise ConfigError(f"{what} at {where}: {err['msg']}") from exc

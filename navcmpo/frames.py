@@ -3,7 +3,8 @@
 Conventions (DESIGN section 3): metres, radians, right-handed; robot frame +x
 forward, +y left, yaw counter-clockwise. A pose is (x, y, yaw) in the world.
 A trajectory is W waypoints (x, y, yaw) in the robot frame at the current
-pose, spaced `spacing` metres in arc length along the path (W=24, 0.1 m).
+pose, spaced `spacing` metres in arc length along the path (config labels.waypoints
+and labels.spacing, 24 and 0.1 m; DESIGN section 3).
 
 Shapes: P points, W waypoints. Everything here is numpy and vectorised; a
 `pose` is (3,) or, for one pose per batch row, (N, 1, ..., 1, 3) broadcastable
@@ -56,12 +57,21 @@ def poses_to_world(poses: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, yaw[..., None]], axis=-1)
 
 
+def arc_length(xy: np.ndarray, episode: np.ndarray | None = None) -> np.ndarray:
+    """(N,) XY distance along the points (N, 2+) from the first one. With `episode` (N,), no distance
+    is counted between consecutive points of different episodes, so the result stays monotone over all."""
+    step = np.linalg.norm(np.diff(np.asarray(xy)[:, :2], axis=0), axis=1)
+    if episode is not None:
+        step[np.diff(np.asarray(episode)) != 0] = 0.0
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
 def path_length(xy: np.ndarray) -> float:
     xy = np.asarray(xy)[:, :2]
     return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
 
 
-def resample_arclength(xy: np.ndarray, spacing: float = 0.1, n: int = 24, start_yaw: float | None = None) -> np.ndarray:
+def resample_arclength(xy: np.ndarray, spacing: float, n: int, start_yaw: float | None = None) -> np.ndarray:
     """Resample a polyline to `n` waypoints at `spacing` metres of arc length after its first point.
 
     The first waypoint lies `spacing` along the path (the current position is

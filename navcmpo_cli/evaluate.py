@@ -67,7 +67,7 @@ def eval_command(
 
     With --scene-file (and no --scene) only those files are evaluated, --episodes episodes each (family custom)."""
     from navcmpo.errors import NavcmpoError
-    from navcmpo.eval.episodes import check_families
+    from navcmpo.config import check_families
 
     if episodes is not None and episodes < 1:
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")
@@ -81,7 +81,7 @@ def eval_command(
         raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")
     plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta, "fallback": fallback}
     from navcmpo.artifacts import read_json
-    from navcmpo.eval.agents import is_checkpoint_spec
+    from navcmpo.eval.policy_spec import is_checkpoint_spec
     from navcmpo.eval.results import table_rows
 
     given = [f"--{k}" for k, v in plan.items() if v is not None]
@@ -104,7 +104,7 @@ def eval_command(
     header, rows = table_rows([*others, summary])
     echo_table(rows, header)
     if plot is not None:
-        from navcmpo.eval.agents import is_checkpoint_spec
+        from navcmpo.eval.policy_spec import is_checkpoint_spec
         from navcmpo.eval.plots import plot_run_maps, plot_stage2_curves
 
         written = plot_run_maps(plot, result, plot_with or [])

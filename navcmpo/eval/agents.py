@@ -1,7 +1,7 @@
 """Agents the benchmark drives: `expert`, `straight`, a checkpoint's NavPolicy, a planning server (http_agent.py).
 
 An agent has `reset(seed)` (called at the start of every episode) and
-`act(obs, env) -> (24,3)` float32 robot-frame trajectory. `last_ms` is the
+`act(obs, env) -> (W,3)` float32 robot-frame trajectory (W = env's action length). `last_ms` is the
 wall time of the latest `act` (the planning latency of that step).
 The observation history (the last N RGB frames) is kept by NavEnv and reset
 with the episode, so a policy agent plans on `obs` as it comes.
@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import abc
 import time
-from pathlib import Path
 
 import numpy as np
 
-from navcmpo.errors import NavcmpoError
 
 REFERENCE_AGENTS = ("expert", "straight")
 
@@ -32,13 +30,13 @@ class Agent(abc.ABC):
 
     def act(self, obs: dict, env) -> np.ndarray:
         t0 = time.perf_counter()
-        traj = np.asarray(self._plan(obs, env), dtype=np.float32).reshape(24, 3)
+        traj = np.asarray(self._plan(obs, env), dtype=np.float32).reshape(env.action_space.shape)
         self.last_ms = 1e3 * (time.perf_counter() - t0)
         return traj
 
     @abc.abstractmethod
     def _plan(self, obs: dict, env) -> np.ndarray:
-        """The (24, 3) robot-frame trajectory for `obs`, defined by each agent."""
+        """The (W, 3) robot-frame trajectory for `obs`, defined by each agent."""
 
 
 class ExpertAgent(Agent):
@@ -58,7 +56,8 @@ class StraightAgent(Agent):
     def _plan(self, obs: dict, env) -> np.ndarray:
         from navcmpo.sim.expert import straight_trajectory
 
-        return straight_trajectory(np.asarray(obs["goal"], dtype=np.float64).reshape(2))
+        lc = env.cfg.labels
+        return straight_trajectory(np.asarray(obs["goal"], dtype=np.float64).reshape(2), lc.spacing, lc.waypoints)
 
 
 class PolicyAgent(Agent):
@@ -90,34 +89,3 @@ def step_seed(episode_seed: int | None, step: int) -> int | None:
     """The noise seed of step i of an episode, from (episode seed, i): an episode's result does not
     depend on the worker it ran in nor on the episodes before it."""
     return None if episode_seed is None else int(np.random.SeedSequence([episode_seed, step]).generate_state(1)[0])
-
-
-def is_checkpoint_spec(spec: str) -> bool:
-    return spec not in REFERENCE_AGENTS
-
-
-def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, object | None]:
-    """`expert`, `straight`, a checkpoint directory or a server URL -> (agent, checkpoint config or None).
-
-    A path that is not a checkpoint gives one line naming what is missing (from load_policy).
-    """
-    if spec == "expert":
-        return ExpertAgent(), None
-    if spec == "straight":
-        return StraightAgent(), None
-    from navcmpo.eval.http_agent import is_http_spec, load_http_agent
-
-    if is_http_spec(spec):
-        return load_http_agent(spec, cfg, plan)
-    path = Path(spec)
-    if not path.exists():
-        raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert or straight")
-    if not path.is_dir():
-        raise NavcmpoError(f"--policy {spec}: not a directory; pass a checkpoint dir, expert or straight")
-    from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
-
-    policy, ckpt_cfg = load_policy(path, device="cpu")
-    policy.eval()
-    # the checkpoint's row of the table: a Stage 2 fine-tune of navcmp reports navcmpo
-    method = read_checkpoint_meta(path).get("method") or ckpt_cfg.generator.method
-    return PolicyAgent(policy, plan, name=str(path), method=method), ckpt_cfg

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from navcmpo.eval.agents import is_checkpoint_spec, load_agent
-from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes, check_families
+from navcmpo.config import check_families
+from navcmpo.eval.policy_spec import is_checkpoint_spec, load_agent
+from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes
 from navcmpo.eval.http_agent import is_http_spec
 from navcmpo.eval.metrics import spl
 from navcmpo.methods import resolve_plan
@@ -228,7 +229,8 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     from navcmpo.sim.scenes import CUSTOM
 
     ev = cfg.eval
-    families = check_families(families or ev.families)
+    named = ev.families if families is None else families
+    families = check_families(named) if named else []  # none: only the scene files (checked below)
     episodes = ev.episodes if episodes is None else episodes
     seed = ev.seed if seed is None else seed
     robot = robot or ev.robot

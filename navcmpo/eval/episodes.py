@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from navcmpo.config import FAMILIES
+from navcmpo.config import FAMILIES, check_families
 from navcmpo.errors import NavcmpoError
 
 _TAG = 0x6E61_7665  # "nave": keeps benchmark seeds apart from other uses of the same seed
@@ -48,19 +48,6 @@ class EpisodeSpec:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def check_families(families: list[str]) -> list[str]:
-    """`all` expands to every family; an unknown name is a one-line error listing the valid ones."""
-    out: list[str] = []
-    for name in families:
-        names = list(FAMILIES) if name == "all" else [name]
-        for n in names:
-            if n not in FAMILIES:
-                raise NavcmpoError(f"unknown scene family {n!r}; valid: {', '.join(FAMILIES)}, all")
-            if n not in out:
-                out.append(n)
-    return out
 
 
 def _family_index(family: str) -> int:
@@ -110,14 +97,14 @@ def file_episodes(files: list, seed: int, episodes: int, radius: float, start_in
                   grid_resolution: float = 0.05, cap: float | None = None) -> list[EpisodeSpec]:
     """`episodes` episodes in each prepared file scene (SceneSpecs of family custom), files in order."""
     from navcmpo.sim.episodes import sample_start_goal, scene_distance_range
-    from navcmpo.sim.geometry import SceneGeometry
+    from navcmpo.sim.mesh_scenes import scene_geometry
     from navcmpo.sim.scenes import CUSTOM, FAMILY_CODES
 
     if episodes < 1:
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per scene file")
     out = []
     for spec in files:
-        geometry = SceneGeometry.from_spec(spec, resolution=grid_resolution)
+        geometry = scene_geometry(spec, resolution=grid_resolution)
         dist_range, text = scene_distance_range(spec, cap), spec.to_json()
         for k in range(episodes):
             # keyed by the file's content (spec.seed), so a file keeps its episodes wherever it is listed
@@ -137,7 +124,7 @@ def benchmark_episodes(cfg, families: list[str], seed: int, episodes: int, robot
     # The same cap as NavEnv's own sampling: half the time limit at full speed.
     cap = 0.5 * body.v_max * cfg.sim.max_episode_s
     specs: list[EpisodeSpec] = []
-    for family in check_families(families):
+    for family in check_families(families) if families else []:
         specs += family_episodes(family, seed, episodes, cfg.eval.scenes_per_family, body.radius, len(specs),
                                  cfg.sim.grid_resolution, cap)
     if files:

@@ -106,7 +106,7 @@ def plot_results_maps(out_dir: str | Path, runs: dict[str, list[dict]], cfg, rob
     from navcmpo.sim.scenes import SceneSpec
 
     from navcmpo.sim.expert import plan_path
-    from navcmpo.sim.geometry import SceneGeometry
+    from navcmpo.sim.mesh_scenes import scene_geometry
     from navcmpo.sim.robots import get_robot
     from navcmpo.sim.scenes import generate_scene
 
@@ -119,7 +119,7 @@ def plot_results_maps(out_dir: str | Path, runs: dict[str, list[dict]], cfg, rob
         key = (rec["family"], int(rec["scene"]))
         if key not in cache:
             spec = SceneSpec.from_json(scenes[key]) if scenes and key in scenes else generate_scene(*key)
-            cache = {key: SceneGeometry.from_spec(spec, resolution=cfg.sim.grid_resolution)}
+            cache = {key: scene_geometry(spec, resolution=cfg.sim.grid_resolution)}
         geometry = cache[key]
         paths, ok = {}, {}
         for label in labels:

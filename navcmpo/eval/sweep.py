@@ -85,7 +85,7 @@ def run_sweep(cfg, policy: str, sweep: str, plan: dict | None = None, out: str |
     the figure goes to plot_dir (default: out's folder) as sweep_<param>.png.
     `on_point(point, tag)` is called before each run (for progress lines).
     """
-    from navcmpo.eval.agents import is_checkpoint_spec
+    from navcmpo.eval.policy_spec import is_checkpoint_spec
     from navcmpo.eval.benchmark import evaluate
     from navcmpo.eval.plots import plot_sweep
 

@@ -42,7 +42,9 @@ from navcmpo.models.layers import jvp_safe
 LOG_2PI = math.log(2 * math.pi)
 
 
-def _sync(device: torch.device) -> None:
+def cuda_sync(device: torch.device | str) -> None:
+    """Wait for the GPU's queued work (a no-op on the CPU), so wall times count it where it happens."""
+    device = torch.device(device)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
@@ -82,7 +84,7 @@ class Generator(abc.ABC):
     n_times = 1
     fine_tunable = False  # Stage 2 fine-tunes the chain of this generator (a MeanFlow chain)
 
-    def __init__(self, net: Callable, gcfg, waypoints: int = 24, channels: int = 3):
+    def __init__(self, net: Callable, gcfg, waypoints: int, channels: int = 3):
         self.net, self.cfg, self.waypoints, self.channels = net, gcfg, waypoints, channels
 
     @abc.abstractmethod
@@ -130,7 +132,7 @@ class IterativeGenerator(Generator):
                 xi = torch.randn(z.shape, device=z.device, generator=generator).clamp(-noise_clip, noise_clip)
                 z = z + sigma * xi
             if step_times is not None:
-                _sync(z.device)
+                cuda_sync(z.device)
                 step_times.append(1000.0 * (time.perf_counter() - t0))
             states.append(z)
         return (z, Chain(torch.stack(states), guided, start, steps)) if return_chain else z
@@ -152,7 +154,7 @@ class MeanFlow(IterativeGenerator):
     n_times = 2  # embeddings of t and t - r
     fine_tunable = True
 
-    def __init__(self, net, gcfg, waypoints: int = 24, channels: int = 3):
+    def __init__(self, net, gcfg, waypoints: int, channels: int = 3):
         super().__init__(net, gcfg, waypoints, channels)
         self.dispersive = gcfg.spec.dispersive
 
@@ -239,7 +241,7 @@ def squaredcos_cap_v2(n: int, max_beta: float = 0.999) -> np.ndarray:
 class DDPM(IterativeGenerator):
     """NavDP's DDPM: epsilon prediction over ddpm_train_steps, ancestral sampling with clip_sample."""
 
-    def __init__(self, net, gcfg, waypoints: int = 24, channels: int = 3):
+    def __init__(self, net, gcfg, waypoints: int, channels: int = 3):
         super().__init__(net, gcfg, waypoints, channels)
         self.n_train = gcfg.ddpm_train_steps
         self.alpha_bar = torch.tensor(np.cumprod(1 - squaredcos_cap_v2(self.n_train)), dtype=torch.float32)
@@ -289,6 +291,6 @@ class DDPM(IterativeGenerator):
 GENERATORS = {"meanflow": MeanFlow, "flow_matching": FlowMatching, "ddpm": DDPM}  # Method.generator -> class
 
 
-def make_generator(gcfg, net: Callable, waypoints: int = 24, channels: int = 3) -> Generator:
+def make_generator(gcfg, net: Callable, waypoints: int, channels: int = 3) -> Generator:
     """The generator of `gcfg.method`, from its row of the method table (navcmpo.methods)."""
     return GENERATORS[gcfg.spec.generator](net, gcfg, waypoints, channels)

@@ -25,7 +25,7 @@ from torch import nn
 
 from navcmpo.methods import resolve_plan
 from navcmpo.models import trajectory
-from navcmpo.models.generators import _sync, make_generator
+from navcmpo.models.generators import cuda_sync, make_generator
 from navcmpo.models.heads import (
     AuxGoalHead,
     Condition,
@@ -70,14 +70,14 @@ class NavPolicy(nn.Module):
         self.cfg = cfg
         mean, std = _check_stats(stats)
         self.stats = {"delta_mean": mean, "delta_std": std}
-        d, W = cfg.model.d_model, cfg.model.waypoints
+        d, W = cfg.model.d_model, cfg.labels.waypoints
         self.representation = cfg.model.trajectory
         self.scale = 1.0 / cfg.labels.spacing
         channels = trajectory.channels(self.representation)
         self.generator = make_generator(cfg.generator, self._velocity, W, channels)
         self.obs_encoder = ObservationEncoder(cfg)
         self.goal_embed = GoalEmbedding(d)
-        self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, channels)
+        self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels)
         self.opp_head = OPPHead(d, cfg.labels.opp_sectors)
         self.aux_head = AuxGoalHead(d)
         # the store's statistics (used by pooled_deltas only; kept in every checkpoint's state dict)
@@ -272,7 +272,7 @@ class _Clock:
 
     def now(self) -> float:
         if self.on:
-            _sync(self.device)
+            cuda_sync(self.device)
         return time.perf_counter()
 
     def since(self, t0: float) -> float:

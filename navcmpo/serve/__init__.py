@@ -18,7 +18,7 @@ from navcmpo.errors import NavcmpoError
 def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", camera_forward: float | None = None):
     """A PlanningService over the checkpoint `policy_dir`; camera_forward None = that of the robot it was trained on."""
     from navcmpo.artifacts import read_json
-    from navcmpo.eval.agents import load_agent
+    from navcmpo.eval.policy_spec import load_agent
     from navcmpo.serve.service import PlanningService
     from navcmpo.sim.robots import get_robot
 

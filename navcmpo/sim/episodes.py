@@ -11,10 +11,10 @@ import math
 
 import numpy as np
 
+from navcmpo.config import check_families
 from navcmpo.errors import NavcmpoError
-from navcmpo.frames import wrap_angle
+from navcmpo.frames import arc_length, wrap_angle
 from navcmpo.sim.geometry import SceneGeometry
-from navcmpo.sim.scenes import check_family
 
 DISTANCE_RANGES = {"cluttered-easy": (10.0, 30.0), "cluttered-hard": (10.0, 30.0), "home": (4.0, 10.0),
                    "commercial": (4.0, 10.0)}
@@ -23,7 +23,7 @@ GOAL_TRIES = 25
 
 
 def distance_range(family: str, cap: float | None = None) -> tuple[float, float]:
-    check_family(family)
+    check_families([family], allow_all=False)
     return _capped(*DISTANCE_RANGES[family], cap)
 
 
@@ -75,8 +75,7 @@ def perturb_start(geometry: SceneGeometry, path: np.ndarray, rng: np.random.Gene
 
     Returns a pose (3,), or None when no shifted point with clearance exists.
     """
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = arc_length(path)
     for _ in range(tries):
         at = min(rng.uniform(1.0, 3.0), s[-1] * 0.5)
         k = min(int(np.searchsorted(s, at)), len(path) - 2)

@@ -5,14 +5,14 @@ with an edge cost that grows where the clearance beyond the radius is small
 (`SceneGeometry.field(..., clearance_cost=True)`). The field is cached per goal,
 so replanning from any position is a walk along the predecessors (A* from the
 start would give the same path; one field serves every replan of an episode).
-Shapes: P path points, W = 24 waypoints.
+Shapes: P path points, W waypoints (cfg.labels.waypoints).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from navcmpo.frames import poses_to_robot, resample_arclength
+from navcmpo.frames import arc_length, poses_to_robot, resample_arclength
 from navcmpo.sim.geometry import SceneGeometry
 
 MARGIN = 0.1  # wanted clearance beyond the radius when shortcutting, metres
@@ -53,8 +53,7 @@ def _shortcut(geometry: SceneGeometry, pts: np.ndarray, radius: float) -> np.nda
 
 
 def _densify(pts: np.ndarray, spacing: float) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = arc_length(pts)
     if s[-1] <= 0:
         return pts[:1]
     q = np.append(np.arange(0.0, s[-1], spacing), s[-1])
@@ -95,7 +94,7 @@ def plan_path(geometry: SceneGeometry, start_xy, goal_xy, radius: float) -> np.n
     return _smooth(geometry, pts, radius)
 
 
-def expert_trajectory(geometry: SceneGeometry, path_world: np.ndarray, pose, spacing: float = 0.1, n: int = 24) -> np.ndarray:
+def expert_trajectory(geometry: SceneGeometry, path_world: np.ndarray, pose, spacing: float, n: int) -> np.ndarray:
     """(n, 3) float32 robot-frame trajectory along `path_world` from its point nearest to `pose`."""
     pose = np.asarray(pose, dtype=np.float64)
     path = np.asarray(path_world, dtype=np.float64)[:, :2]
@@ -116,7 +115,7 @@ def _nearest_index(path: np.ndarray, xy: np.ndarray) -> int:
     return int(np.argmin(d)) + 1
 
 
-def straight_trajectory(goal_robot, spacing: float = 0.1, n: int = 24) -> np.ndarray:
+def straight_trajectory(goal_robot, spacing: float, n: int) -> np.ndarray:
     """(n, 3) float32 straight line from the robot to a robot-frame goal (the `straight` baseline)."""
     goal = np.asarray(goal_robot, dtype=np.float64)[:2]
     line = np.stack([np.zeros(2), goal])

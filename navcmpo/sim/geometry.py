@@ -125,10 +125,9 @@ class SceneGeometry:
 
     @classmethod
     def from_spec(cls, spec: SceneSpec, resolution: float = 0.05) -> "SceneGeometry":
-        if spec.source is not None:  # a scene from a file: its prepared (cached) grid and points
-            from navcmpo.sim.mesh_scenes import load_geometry
-
-            return load_geometry(spec, resolution)
+        """The geometry of a procedural spec (for any spec, files included: mesh_scenes.scene_geometry)."""
+        if spec.source is not None:
+            raise ValueError(f"{spec.name} is a scene from a file; use navcmpo.sim.mesh_scenes.scene_geometry")
         xmin, ymin, xmax, ymax = spec.bounds
         pad = 2 * resolution
         # Cell centres on multiples of the resolution from the bounds, so round coordinates hit centres.

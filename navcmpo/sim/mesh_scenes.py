@@ -271,6 +271,11 @@ def _cache_folder(spec: SceneSpec, resolution: float) -> Path:
     return Path(again.source["cache"])
 
 
+def scene_geometry(spec: SceneSpec, resolution: float = 0.05) -> SceneGeometry:
+    """The geometry of any scene spec: a file's prepared (cached) grid and points, or a procedural one's."""
+    return load_geometry(spec, resolution) if spec.source is not None else SceneGeometry.from_spec(spec, resolution)
+
+
 def load_geometry(spec: SceneSpec, resolution: float) -> MeshSceneGeometry:
     folder = _cache_folder(spec, resolution)
     meta = json.loads((folder / "meta.json").read_text())

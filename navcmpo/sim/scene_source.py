@@ -18,13 +18,14 @@ from __future__ import annotations
 import numpy as np
 
 from navcmpo.errors import NavcmpoError
-from navcmpo.sim.scenes import SceneSpec, check_family, generate_scene
+from navcmpo.config import check_families
+from navcmpo.sim.scenes import SceneSpec, generate_scene
 
 
 class SceneSource:
     def __init__(self, families: list[str], files: list[SceneSpec]):
         for family in families:
-            check_family(family)
+            check_families([family], allow_all=False)
         if not families and not files:
             raise NavcmpoError("no scenes to draw from: give scene families or scene files (--scene-file)")
         self.families, self.files = list(families), list(files)

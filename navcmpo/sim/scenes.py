@@ -22,13 +22,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from navcmpo.config import FAMILIES
-from navcmpo.errors import NavcmpoError
+from navcmpo.config import CUSTOM, FAMILIES, check_families
 
 WALL_T = 0.2  # wall thickness, metres
 WALL_H = 1.6
 DOOR_W = (1.0, 1.3)
-CUSTOM = "custom"  # the family of scenes from files
 FAMILY_CODES = {**{name: i for i, name in enumerate(FAMILIES)}, CUSTOM: len(FAMILIES)}
 
 
@@ -61,17 +59,9 @@ class SceneSpec:
         return cls(**d)
 
 
-def check_family(family: str, custom: bool = False) -> None:
-    """A generated family, or with `custom` also the family of file scenes."""
-    if family == CUSTOM and not custom:
-        raise NavcmpoError("scene family custom is not generated: its scenes come from files (--scene-file)")
-    if family not in FAMILIES and family != CUSTOM:
-        raise NavcmpoError(f"unknown scene family {family!r}; valid: {', '.join(FAMILIES)}")
-
-
 def generate_scene(family: str, seed: int) -> SceneSpec:
     """The scene of `family` for `seed` (deterministic)."""
-    check_family(family)
+    check_families([family], allow_all=False)
     rng = np.random.default_rng([int(seed), FAMILY_CODES[family], 7])
     maker = {"cluttered-easy": _cluttered_easy, "cluttered-hard": _cluttered_hard,
              "home": _home, "commercial": _commercial}[family]

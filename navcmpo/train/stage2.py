@@ -37,7 +37,7 @@ import torch
 from navcmpo.errors import NavcmpoError
 from navcmpo.train import distributed as dist_utils
 from navcmpo.train.ppo import ChainActor, ReturnScaler, explained_variance, gae, obs_tensors, policy_loss
-from navcmpo.train.rollout import TERMS, collect, episode_stats
+from navcmpo.train.rollout import collect, episode_stats
 
 METHOD = "navcmpo"
 # stage2 keys a resumed run may change: how long and how fast, never what is learnt
@@ -45,10 +45,11 @@ _RESUMABLE = ("iters", "threads", "async_envs", "ckpt_every")
 
 
 def fine_tunable_methods() -> list[str]:
-    from navcmpo.config import METHODS, GeneratorConfig
-    from navcmpo.models.generators import make_generator
+    """The methods whose generator has a chain Stage 2 can fine-tune (rows of navcmpo.methods)."""
+    from navcmpo.methods import METHODS
+    from navcmpo.models.generators import GENERATORS
 
-    return [m for m in METHODS if make_generator(GeneratorConfig(method=m), None).fine_tunable]
+    return [m for m, row in METHODS.items() if GENERATORS[row.generator].fine_tunable]
 
 
 def load_init(init, device: str):

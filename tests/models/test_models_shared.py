@@ -7,7 +7,7 @@ import torch
 from navcmpo.config import load_config
 from navcmpo.eval.profile import synthetic_observation
 from navcmpo.models.policy import build_policy
-from navcmpo.models.synthetic import STATS
+from tests.synthetic import STATS
 
 
 def _policy(method, *overrides):

@@ -104,6 +104,6 @@ def test_ddpm_chain_has_no_likelihood(tiny_policy):
     from navcmpo.errors import NavcmpoError
     from navcmpo.models.generators import make_generator
 
-    gen = make_generator(load_config("tiny", overrides=["generator.method=navdp"]).generator, tiny_policy._velocity)
+    gen = make_generator(load_config("tiny", overrides=["generator.method=navdp"]).generator, tiny_policy._velocity, 24)
     with pytest.raises(NavcmpoError, match="navcmp, mp1"):
         gen.log_prob(None, None, 0.1)

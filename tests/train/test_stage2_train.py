@@ -20,7 +20,7 @@ def _curve(out):
 
 
 def test_a_run_logs_the_diagnostics_and_writes_a_navcmpo_checkpoint(tiny_init, tmp_path):
-    from navcmpo.eval.agents import load_agent
+    from navcmpo.eval.policy_spec import load_agent
 
     out = train_stage2(_cfg(), tiny_init, tmp_path / "s2", progress=False)
     rows = _curve(out)
