@@ -9,14 +9,20 @@ from typing import Optional
 import typer
 
 from navcmpo_cli.common import (
+    BandOpt,
     ConfigOpt,
     DryRunOpt,
+    FloorOpt,
     OverwriteOpt,
     PresetOpt,
+    ScaleOpt,
+    SceneFileOpt,
     SetOpt,
+    UpOpt,
     dry_run_exit,
     handle_errors,
     resolve_config,
+    scene_file_values,
 )
 
 app = typer.Typer(help="Train policies: stage 1 (supervised) and stage 2 (PPO fine-tuning).", no_args_is_help=True)
@@ -74,6 +80,11 @@ def stage2_command(
     steps_per_env: Optional[int] = typer.Option(None, "--steps-per-env", help="Planning steps per env per iteration (stage2.steps_per_env)."),
     no_bc: bool = typer.Option(False, "--no-bc", help="Fine-tune without the BC loss (ablation)."),
     no_critic_update: bool = typer.Option(False, "--no-critic-update", help="Keep the trajectory critic frozen (ablation)."),
+    scene_file: Optional[list[Path]] = SceneFileOpt,
+    up: Optional[str] = UpOpt,
+    scale: Optional[float] = ScaleOpt,
+    floor: Optional[float] = FloorOpt,
+    obstacle_band: Optional[str] = BandOpt,
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
     overwrite: bool = OverwriteOpt,
     dry_run: bool = DryRunOpt,
@@ -86,7 +97,8 @@ def stage2_command(
     update is data-parallel.
     """
     values = {"stage2": {"robot": robot, "iters": iters, "envs": envs, "steps_per_env": steps_per_env,
-                         "bc": False if no_bc else None, "critic_update": False if no_critic_update else None}}
+                         "bc": False if no_bc else None, "critic_update": False if no_critic_update else None},
+              "scene_files": scene_file_values(scene_file, up, scale, floor, obstacle_band)}
     cfg = resolve_config(preset, config, sets, values)
     dry_run_exit(cfg, dry_run)
     from navcmpo.train.stage2 import train_stage2

@@ -72,11 +72,11 @@ _OBS_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "de
 
 
 def run_config(cfg, ckpt_cfg):
-    """The Stage 1 checkpoint's config (network, labels, plan) with this run's stage2 section, seed and
-    episode rules (sim), the observation keys of sim kept from the checkpoint."""
+    """The Stage 1 checkpoint's config (network, labels, plan) with this run's stage2 section, seed,
+    scene files and episode rules (sim), the observation keys of sim kept from the checkpoint."""
     sim = cfg.sim.model_copy(update={k: getattr(ckpt_cfg.sim, k) for k in _OBS_KEYS})
-    return ckpt_cfg.model_copy(update={"stage2": cfg.stage2.model_copy(deep=True), "seed": cfg.seed, "sim": sim},
-                               deep=True)
+    return ckpt_cfg.model_copy(update={"stage2": cfg.stage2.model_copy(deep=True), "seed": cfg.seed, "sim": sim,
+                                       "scene_files": cfg.scene_files.model_copy(deep=True)}, deep=True)
 
 
 def seed_of(*keys: int) -> int:
@@ -112,6 +112,8 @@ class _Stage2Run:
     def __init__(self, cfg, init: Path, out: Path, info, device: str, resume: bool, overwrite: bool, scenes):
         from navcmpo.artifacts import parent_ref
         from navcmpo.models.value import ValueNet
+        from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files, scene_parents
+        from navcmpo.sim.robots import get_robot
         from navcmpo.train.envs import make_vector_env, training_scenes
         from navcmpo.train.stage1 import prepare_out
 
@@ -122,6 +124,9 @@ class _Stage2Run:
         self.ref, ckpt_cfg, init_doc = load_init(init, device)
         self.cfg = run_config(cfg, ckpt_cfg)
         self.parents = [parent_ref(str(init), init_doc)]
+        # scenes from files (--scene-file) join the training pool; bad files fail before anything is written
+        files = prepare_scene_files(self.cfg, cache_root(out), get_robot(s2.robot))
+        self.parents += scene_parents(files)
         if info.main:
             prepare_out(out, resume, overwrite)
         state = self._check_resume() if resume else None
@@ -146,7 +151,10 @@ class _Stage2Run:
 
             out.mkdir(parents=True, exist_ok=True)
             truncate_metrics(self.metrics, self.it)
-        choices = scenes or training_scenes(s2.families, self.cfg.seed, s2.scenes_per_family)
+        pool = training_scenes(s2.families, self.cfg.seed, s2.scenes_per_family) if s2.families else []
+        choices = scenes or pool + [{"spec": spec} for spec in files]
+        if not choices:
+            raise NavcmpoError("no training scenes: stage2.families is empty and no --scene-file was given")
         n_aug = s2.critic_aug if s2.critic_update else 0
         self.envs = make_vector_env(self.cfg, s2.robot, choices, s2.envs, s2.async_envs, n_aug)
 

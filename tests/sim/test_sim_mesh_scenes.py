@@ -274,29 +274,3 @@ def test_lattice_covers_every_triangle_point():
     u[u.sum(-1) > 1] = 1 - u[u.sum(-1) > 1]
     q = tri[:, None, 0] + u[..., :1] * (tri[:, None, 1] - tri[:, None, 0]) + u[..., 1:] * (tri[:, None, 2] - tri[:, None, 0])
     assert cKDTree(pts).query(q.reshape(-1, 3))[0].max() <= 0.05
-
-
-def test_scene_source_draws_families_and_files(tmp_path, tiny_cfg):
-    from navcmpo.sim.env import NavEnv
-    from navcmpo.sim.scene_source import SceneSource
-
-    write_room(tmp_path / "room.ply")
-    cfg = tiny_cfg.model_copy(deep=True)
-    cfg.scene_files.paths = [str(tmp_path / "room.ply")]
-    source = SceneSource.from_config(cfg, tmp_path / "cache", get_robot("dingo"), families=["home"])
-    rng = np.random.default_rng(0)
-    drawn = [source.draw(rng) for _ in range(12)]
-    assert {s.family for s in drawn} == {"home", "custom"} and len(source) == 2
-    assert source.parents[0]["sha256"] == source.files[0].source["sha256"]
-    env = NavEnv(cfg)
-    try:
-        spec = next(s for s in drawn if s.family == "custom")
-        obs, info = env.reset(seed=1, options={"spec": spec})
-        assert info["scene"][0] == "custom" and 0 < info["geodesic_length"] < 10
-        geometry = env.geometry
-        env.reset(seed=2, options={"spec": spec})
-        assert env.geometry is geometry  # the same spec is not rebuilt
-    finally:
-        env.close()
-    with pytest.raises(NavcmpoError, match="no scenes to draw from"):
-        SceneSource([], [])

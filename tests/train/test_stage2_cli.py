@@ -38,3 +38,19 @@ def test_cli_stage2_errors_are_one_line(tiny_init, tmp_path):
     res = runner.invoke(app, ["train", "stage2", "--init", str(tiny_init), "--out", str(tmp_path / "o"), "--preset", "tiny",
                               "--no-bc", "--dry-run"])
     assert res.exit_code == 0 and "bc: false" in res.output
+
+
+def test_cli_fine_tunes_in_a_scene_from_a_file_and_records_it(tiny_init, tmp_path):
+    from tests.sim.rooms import write_room
+
+    room = write_room(tmp_path / "room.ply")
+    out = tmp_path / "s2f"
+    res = runner.invoke(app, ["train", "stage2", "--init", str(tiny_init), "--out", str(out), "--preset", "tiny",
+                              "--device", "cpu", "--envs", "1", "--steps-per-env", "3", "--iters", "1",
+                              "--set", "stage2.families=[]", "--scene-file", str(room)])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((out / "config.json").read_text())
+    assert any(p.get("path", "").endswith("room.ply") for p in doc["parents"]), doc["parents"]
+    bad = runner.invoke(app, ["train", "stage2", "--init", str(tiny_init), "--out", str(tmp_path / "x"), "--preset",
+                              "tiny", "--scene-file", str(tmp_path / "missing.obj")])
+    assert bad.exit_code == 2 and "missing.obj" in bad.output and not (tmp_path / "x").exists()
