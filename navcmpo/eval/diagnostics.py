@@ -10,8 +10,8 @@ the simulator's geometry says:
   chosen candidate and for the best of the K (what a perfect ranker could pick);
   split by the frame's obstacle distance (min OPP label) and by the expert's
   turn (heading of waypoint 4);
-- ranking: the true critic score of every candidate (labels.critic_scores on the
-  scene's point cloud), the Spearman correlation of the critic's scores with the
+- ranking: the true critic score of every candidate (train.critic_targets.TrueScorer,
+  the labels' score on the scene's point cloud), the Spearman correlation of the critic's scores with the
   true ones per frame, and the true unsafe fraction of the chosen candidate
   against the candidates' mean;
 - CGTR: how far the refinement moves the waypoints (metres, max over waypoints).
@@ -70,18 +70,12 @@ def open_loop(policy, store, frames: int = 256, candidates: int = 16, near: int 
               batch: int = 16, cgtr: bool | None = None) -> dict:
     """The diagnostics above for `policy` (a NavPolicy) on `frames` frames of the labelled `store`;
     `cgtr` None = the policy's default."""
-    import zarr
-
     from navcmpo.data.dataset import NavDataset
-    from navcmpo.data.labels import critic_scores, obstacle_tree, to_world, unsafe_fraction
+    from navcmpo.train.critic_targets import TrueScorer
 
     policy.eval()
     ds = NavDataset(store, policy.cfg, later_goal_prob=0.0)
-    root = zarr.open_group(str(store), mode="r")
-    labels = dict(root["labels"].attrs)
-    d_safe, lc, lg = float(labels["d_safe"]), float(labels["lambda_c"]), float(labels["lambda_g"])
-    scene_of = np.asarray(root["episodes/scene"][:])
-    trees: dict[int, object] = {}
+    scorer = TrueScorer(store, ds.labels_attrs)
     picked = _frames(ds, frames, seed)
     rows = {k: [] for k in ("err_chosen", "err_best", "opp_min", "turn", "rho", "unsafe_chosen", "unsafe_mean",
                             "true_chosen", "true_best", "cgtr_move")}
@@ -89,28 +83,21 @@ def open_loop(policy, store, frames: int = 256, candidates: int = 16, near: int 
         items = ds.__getitems__(picked[lo:lo + batch].tolist())
         obs = {k: torch.stack([it[k] for it in items]).numpy() for k in ("rgb", "depth", "goal")}
         res = policy.plan(obs, candidates=candidates, seed=seed + lo, cgtr=cgtr)
-        frame_ids = np.array([int(it["frame"]) for it in items])
         label = np.stack([it["traj"].numpy() for it in items])
         err = np.linalg.norm(res.candidates[..., :near, :2] - label[:, None, :near, :2], axis=-1).mean(-1)  # (F,K)
-        chosen = res.scores.argmax(1)
-        rows["err_chosen"] += err[np.arange(len(items)), chosen].tolist()
+        chosen, rows_f = res.scores.argmax(1), np.arange(len(items))
+        rows["err_chosen"] += err[rows_f, chosen].tolist()
         rows["err_best"] += err.min(1).tolist()
         rows["opp_min"] += [float(it["opp"].min()) for it in items]
         rows["turn"] += np.degrees(np.abs(np.arctan2(label[:, 3, 1], label[:, 3, 0]))).tolist()
-        poses = ds.poses[frame_ids]
-        goals = ds.goals[ds.episode[picked[lo:lo + batch]]]
-        for b, f in enumerate(frame_ids):
-            k = int(scene_of[ds.episode[picked[lo + b]]])
-            if k not in trees:
-                trees[k] = obstacle_tree(root[f"scenes/{k}/points"][:])
-            world = to_world(res.candidates[b:b + 1], poses[b:b + 1])[0]  # (K, W, 3)
-            true = critic_scores(world, trees[k], np.broadcast_to(goals[b], (candidates, 2)), d_safe, lc, lg)
-            unsafe = unsafe_fraction(world, trees[k], d_safe)
-            rows["rho"].append(_spearman(res.scores[b], true))
-            rows["unsafe_chosen"].append(float(unsafe[chosen[b]]))
-            rows["unsafe_mean"].append(float(unsafe.mean()))
-            rows["true_chosen"].append(float(true[chosen[b]]))
-            rows["true_best"].append(float(true.max()))
+        pose, scene, goal = (np.stack([it[k].numpy() for it in items]) for k in ("pose", "scene", "goal_world"))
+        unsafe = scorer.unsafe(res.candidates, pose, scene)  # (F,K)
+        true = scorer.scores(res.candidates, pose, goal, unsafe)
+        rows["rho"] += [_spearman(res.scores[b], true[b]) for b in rows_f]
+        rows["unsafe_chosen"] += unsafe[rows_f, chosen].tolist()
+        rows["unsafe_mean"] += unsafe.mean(1).tolist()
+        rows["true_chosen"] += true[rows_f, chosen].tolist()
+        rows["true_best"] += true.max(1).tolist()
         rows["cgtr_move"] += _cgtr_moves(policy, obs, candidates, seed + lo).tolist()
     r = {k: np.asarray(v, dtype=float) for k, v in rows.items()}
     return {

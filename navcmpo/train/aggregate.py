@@ -64,19 +64,12 @@ class _Roller:
         self.plan = {k: v for k, v in plan.items() if v is not None}
         self.root = zarr.open_group(store, mode="r")
         self.env = NavEnv(self.cfg, robot=robot)
-        self.scene_option: dict = {}  # how env.reset finds the current task's scene
 
     def run(self, task: _Task) -> list[dict]:
-        from navcmpo.sim.scenes import SceneSpec, generate_scene
+        from navcmpo.sim.scenes import SceneSpec
 
-        text = str(dict(self.root[f"scenes/{task.scene}"].attrs)["spec"])
-        spec = SceneSpec.from_json(text)
-        if generate_scene(spec.family, spec.seed).to_json() == text:  # a procedural scene: the env caches its geometry
-            self.scene_option = {"scene": (spec.family, spec.seed)}
-            self.env.load_scene(spec.family, spec.seed)
-        else:
-            self.scene_option = {"spec": spec}
-            self.env.load_spec(spec)
+        spec = SceneSpec.from_json(str(dict(self.root[f"scenes/{task.scene}"].attrs)["spec"]))
+        self.env.load_spec(spec)  # resets then keep it (the env rebuilds nothing for an identical spec)
         return [self._episode(spec, e) for e in task.episodes]
 
     def _episode(self, spec, e: int) -> dict:
@@ -99,7 +92,7 @@ class _Roller:
             seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
             return self.policy.plan(batch, seed=seed, **self.plan).trajectory[0]
 
-        out = drive_episode(env, {**self.scene_option, "start": start, "goal": goal}, max_frames, choose)
+        out = drive_episode(env, {"start": start, "goal": goal}, max_frames, choose)
         out.update(recovery=False, beta=np.float32(agg.beta))
         return out
 
@@ -179,11 +172,11 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
     from navcmpo.config import config_from_dict
     from navcmpo.data.build import episode_columns
     from navcmpo.data.episode_store import EpisodeWriter
-    from navcmpo.models.checkpoint import _known_config
+    from navcmpo.models.checkpoint import stored_config
 
     data, policy, out = Path(data), Path(policy), Path(out)
     attrs, doc = check_inputs(cfg, data, policy)
-    ck_cfg = config_from_dict(_known_config(doc["config"], policy))
+    ck_cfg = stored_config(doc, policy)
     robot = attrs.get("robot") or ck_cfg.data.robot
     # the env runs the checkpoint's simulator settings; aggregation settings and seed are this run's
     run_cfg = ck_cfg.model_copy(update={"aggregate": cfg.aggregate, "seed": cfg.seed})

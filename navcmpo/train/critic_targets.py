@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from navcmpo.data.labels import critic_scores, obstacle_tree, to_world
+from navcmpo.data.labels import critic_from_unsafe, obstacle_tree, to_world, unsafe_fraction
 
 
 class TrueScorer:
@@ -38,12 +38,19 @@ class TrueScorer:
             self._trees[scene] = obstacle_tree(self._root[f"scenes/{scene}/points"][:])
         return self._trees[scene]
 
-    def __call__(self, traj: np.ndarray, pose: np.ndarray, scene: np.ndarray, goal_world: np.ndarray) -> np.ndarray:
-        """traj (B, S, W, 3) robot frame, pose (B, 3) world, scene (B,), goal_world (B, 2) -> scores (B, S)."""
+    def unsafe(self, traj: np.ndarray, pose: np.ndarray, scene: np.ndarray) -> np.ndarray:
+        """traj (B, S, W, 3) robot frame, pose (B, 3) world, scene (B,) -> fraction of unsafe waypoints (B, S)."""
         world = to_world(traj, pose)
         out = np.empty(traj.shape[:2])
         for k in np.unique(scene):
             m = scene == k
-            goal = np.broadcast_to(goal_world[m][:, None], (int(m.sum()), traj.shape[1], 2))
-            out[m] = critic_scores(world[m], self._tree(int(k)), goal, self.d_safe, self.lambda_c, self.lambda_g)
+            out[m] = unsafe_fraction(world[m], self._tree(int(k)), self.d_safe)
         return out
+
+    def __call__(self, traj: np.ndarray, pose: np.ndarray, scene: np.ndarray, goal_world: np.ndarray) -> np.ndarray:
+        """traj (B, S, W, 3) robot frame, pose (B, 3) world, scene (B,), goal_world (B, 2) -> scores (B, S)."""
+        return self.scores(traj, pose, goal_world, self.unsafe(traj, pose, scene))
+
+    def scores(self, traj: np.ndarray, pose: np.ndarray, goal_world: np.ndarray, unsafe: np.ndarray) -> np.ndarray:
+        """The critic score of trajectories whose unsafe fractions (B, S) are known (labels.critic_from_unsafe)."""
+        return critic_from_unsafe(unsafe, to_world(traj, pose), goal_world[:, None], self.lambda_c, self.lambda_g)
