@@ -1,5 +1,5 @@
 # CPU quickstart: about 20 minutes on 2 cores (README). Expert data alone (256 episodes, 2000
-# iterations) reached 17-22% average SR (straight: 15%); each DAgger round added 5-7 points (README).
+# iterations) reached 17-22% average SR (straight: 15%); the DAgger rounds' learning curve is in the README.
 sim:
   image_height: 64
   image_width: 64

@@ -2,12 +2,12 @@
 
 The labelled trajectories (the expert's and its augmentations) are not what the
 critic ranks at inference: it ranks the generator's candidates, refined by
-CGTR. Measured on a held-out store before this: the critic's rank correlation
-with the true score over generated candidates was -0.2 (CGTR off) and -0.33
-(CGTR on), the refinement exploiting the critic's errors. So Stage 1 also
-scores fresh samples (and CGTR-refined ones) of every batch with the
+CGTR, and its rank correlation with the true score over those candidates is
+low, lowest after CGTR (benchmarks/bench_learning.py measures it). So Stage 1
+can also score fresh samples (and CGTR-refined ones) of every batch with the
 simulator's geometry, by the same function as the labels
-(`navcmpo.data.labels.critic_scores`), and trains the critic on them.
+(`navcmpo.data.labels.critic_from_unsafe`), and train the critic on them
+(stage1.critic_samples).
 
 Shapes: B batch, S samples per item, W waypoints.
 """

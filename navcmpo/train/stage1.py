@@ -243,9 +243,8 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
 
 
 def _repeats(cfg, dataset) -> np.ndarray | None:
-    """Items near an obstacle appear stage1.near_repeat times an epoch: they are few (about 5% of an
-    aggregated store within 0.35 m) and where the policy fails (measured: on such training frames the
-    chosen plan headed 9 degrees off straight where the expert turned 35)."""
+    """Items near an obstacle appear stage1.near_repeat times an epoch: they are few, and they are where
+    the plan errs most (benchmarks/bench_learning.py: waypoint error by obstacle distance)."""
     s1 = cfg.stage1
     if s1.near_repeat <= 1:
         return None
