@@ -216,6 +216,9 @@ class Stage2Config(Section):
     critic_update: bool = Field(True, description="keep training the trajectory critic on simulator scores")
     w_critic: float | None = Field(None, ge=0, description="None = stage1.w_critic")
     critic_aug: int = Field(2, ge=0, description="augmented trajectories scored per rollout step")
+    train_encoder: bool = Field(True, description="fine-tune the observation encoders and goal embeddings (policy and "
+                                "value); off: the Stage 1 features stay frozen, are computed once per stored step, "
+                                "and only the decoder, critic and value head train (the CPU preset)")
     ckpt_every: int = Field(5, ge=1)
     threads: int | None = Field(None, ge=1, description="torch intra-op threads")
 
@@ -234,6 +237,8 @@ class PlanConfig(Section):
     eta: float = Field(0.4, ge=0, description="CGTR step; with model.trajectory=scaled_xy eta*delta bounds the move in metres")
     delta: float = Field(1.0, gt=0)
     fallback: float | None = Field(None, description="NavDP's rule: turn in place when the best critic score is below this (None = off)")
+    hold_turn: bool = Field(True, description="hysteresis: while the last executed plan turns the robot in place one "
+                            "way, candidates that turn it in place the other way are not chosen (unless all do)")
 
 
 class AggregateConfig(Section):
@@ -248,6 +253,15 @@ class AggregateConfig(Section):
     rounds: int = Field(0, ge=0, description="quickstart: aggregate-label-train rounds after the first training")
     beta_decay: float = Field(0.5, ge=0, le=1, description="quickstart: round r uses beta * beta_decay^(r-1) (0: beta, then the pure policy)")
     round_iters: int | None = Field(None, ge=1, description="quickstart: iterations of each round's fine-tune (None = stage1.iters)")
+
+
+class QuickstartConfig(Section):
+    """`navcmpo quickstart`: the embodiment adaptation after the Stage 1 rounds (issue 10)."""
+
+    stage2: bool = Field(True, description="fine-tune the last navcmp checkpoint on stage2.robot (Stage 2) and "
+                         "evaluate it there before and after (summaries navcmp-ROBOT and navcmpo-ROBOT)")
+    adapt_episodes: int | None = Field(None, ge=1, description="episodes per family of those two evaluations; "
+                                       "None = eval.episodes")
 
 
 class EvalConfig(Section):
@@ -310,6 +324,7 @@ class NavcmpoConfig(Section):
     stage2: Stage2Config = Field(default_factory=Stage2Config)
     plan: PlanConfig = Field(default_factory=PlanConfig)
     aggregate: AggregateConfig = Field(default_factory=AggregateConfig)
+    quickstart: QuickstartConfig = Field(default_factory=QuickstartConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
     profile: ProfileConfig = Field(default_factory=ProfileConfig)
     scene_files: SceneFileConfig = Field(default_factory=SceneFileConfig)

@@ -33,9 +33,11 @@ METHODS = {
 }
 
 
-def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None, fallback=None) -> dict:
-    """steps, candidates, cgtr, eta, delta, fallback a policy of config `cfg` plans with: each given value (None,
-    or 0 for steps and candidates, = not given), else cfg.plan's, else the method's default (fallback None = off)."""
+def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None, fallback=None,
+                 hold_turn=None) -> dict:
+    """steps, candidates, cgtr, eta, delta, fallback, hold_turn a policy of config `cfg` plans with: each given
+    value (None, or 0 for steps and candidates, = not given), else cfg.plan's, else the method's default
+    (fallback None = off)."""
     pc = cfg.plan
     if cgtr is None:
         cgtr = pc.cgtr if pc.cgtr is not None else METHODS[cfg.generator.method].cgtr
@@ -43,4 +45,5 @@ def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=No
     return {"steps": int(steps or cfg.generator.sample_steps), "candidates": int(candidates or pc.candidates),
             "cgtr": bool(cgtr), "eta": float(pc.eta if eta is None else eta),
             "delta": float(pc.delta if delta is None else delta),
-            "fallback": None if fallback is None else float(fallback)}
+            "fallback": None if fallback is None else float(fallback),
+            "hold_turn": bool(pc.hold_turn if hold_turn is None else hold_turn)}

@@ -1,4 +1,5 @@
-"""The whole chain on one preset: build -> label -> train -> [aggregate -> label -> train]* -> eval -> profile.
+"""The whole chain on one preset: build -> label -> train -> [aggregate -> label -> train]* -> eval ->
+[Stage 2 on another robot -> eval] -> profile.
 
 Every step writes its artifact under one output directory and is skipped when
 that artifact is already complete, so an interrupted quickstart resumes where
@@ -13,6 +14,8 @@ Layout of `out`:
   agg_<method>_r<k>.zarr   round k's store: round k-1's plus its aggregated episodes (+ labels)
   ckpt_<method>_r<k>/      round k's checkpoint (train stage1 --init the previous one)
   eval_<policy>.h5/.json   eval of each method's last checkpoint, expert and straight
+  ckpt_navcmpo_<robot>/    Stage 2 of the last navcmp checkpoint on cfg.stage2.robot (cfg.quickstart.stage2)
+  eval_navcmp-<robot>.*    the navcmp checkpoint on that robot, before Stage 2; eval_navcmpo-<robot>.* after
   profile.h5/.json         latency of the trained checkpoints and of navdp's 10 steps
   results.json             navcmpo.quickstart: preset, minutes, every summary, the profile
 """
@@ -135,6 +138,32 @@ def _evaluate(cfg, policy: str, name: str, out: Path, log, progress) -> dict:
     return summary
 
 
+def _stage2(cfg, init: Path, ckpt: Path, log) -> None:
+    from navcmpo.models.checkpoint import trained_iterations
+    from navcmpo.train.stage2 import train_stage2
+
+    done = trained_iterations(ckpt)
+    if done is not None and done >= cfg.stage2.iters:
+        _say(log, f"[train stage2] {ckpt} has {cfg.stage2.iters} iterations, kept")
+        return
+    resume = done is not None
+    _say(log, f"[train stage2] {init} on {cfg.stage2.robot} -> {ckpt}{' (resuming)' if resume else ''}")
+    train_stage2(cfg, init, ckpt, resume=resume, overwrite=not resume)
+
+
+def _adapt(cfg, navcmp: Path, out: Path, log, progress) -> list[tuple[str, dict]]:
+    """Stage 1 navcmp on cfg.stage2.robot, its Stage 2 fine-tune there, and that checkpoint on the same episodes."""
+    robot = cfg.stage2.robot
+    qs = cfg.quickstart
+    ecfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={
+        "robot": robot, "episodes": qs.adapt_episodes or cfg.eval.episodes})})
+    before = _evaluate(ecfg, str(navcmp), f"navcmp-{robot}", out, log, progress)
+    ckpt = out / f"ckpt_navcmpo_{robot}"
+    _stage2(cfg, navcmp, ckpt, log)
+    after = _evaluate(ecfg, str(ckpt), f"navcmpo-{robot}", out, log, progress)
+    return [(f"navcmp-{robot}", before), (f"navcmpo-{robot}", after)]
+
+
 def _profile(cfg, checkpoints: list[str], out: Path, log) -> dict:
     from navcmpo.artifacts import read_json
     from navcmpo.eval.profile import run_profile
@@ -165,6 +194,10 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
     for policy, name in [*zip(checkpoints, methods), ("expert", "expert"), ("straight", "straight")]:
         report.summaries.append(_evaluate(cfg, policy, name, out, log, progress))
         report.names.append(name)
+    if cfg.quickstart.stage2 and "navcmp" in methods:
+        for name, summary in _adapt(cfg, Path(checkpoints[methods.index("navcmp")]), out, log, progress):
+            report.names.append(name)
+            report.summaries.append(summary)
     report.profile = _profile(cfg, checkpoints, out, log)
     write_json(out / "results.json", {
         "schema": RESULTS_KIND, "schema_version": 1, "preset": cfg.preset,

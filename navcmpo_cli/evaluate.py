@@ -45,6 +45,7 @@ def eval_command(
     cgtr: Optional[bool] = typer.Option(None, "--cgtr/--no-cgtr", help="Critic-guided refinement on or off."),
     eta: Optional[float] = typer.Option(None, "--eta", help="CGTR step size."),
     fallback: Optional[float] = typer.Option(None, "--fallback", help="NavDP's rule: turn in place when the best critic score is below this (e.g. -3)."),
+    hold_turn: Optional[bool] = typer.Option(None, "--hold-turn/--no-hold-turn", help="Hysteresis: keep turning in place the way the last plan turned (default: the checkpoint's plan.hold_turn)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (one simulator each)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Results HDF5 (navcmpo.eval v1)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Summary JSON (default: next to --out)."),
@@ -79,7 +80,8 @@ def eval_command(
     dry_run_exit(cfg, dry_run)
     if out is None:
         raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")
-    plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta, "fallback": fallback}
+    plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta, "fallback": fallback,
+            "hold_turn": hold_turn}
     from navcmpo.artifacts import read_json
     from navcmpo.eval.policy_spec import is_checkpoint_spec
     from navcmpo.eval.results import table_rows

@@ -17,14 +17,19 @@ def test_quickstart_runs_and_resumes(tmp_path):
     assert result.exit_code == 0, result.output
     for name in ["episodes.zarr/labels", "ckpt_navcmp_r0/model.safetensors", "agg_navcmp_r1.zarr/labels",
                  "ckpt_navcmp_r1/model.safetensors", "eval_navcmp.h5", "eval_expert.json", "eval_straight.json",
-                 "profile.json"]:
+                 "ckpt_navcmpo_go2/model.safetensors", "eval_navcmp-go2.json", "eval_navcmpo-go2.json", "profile.json"]:
         assert (out / name).exists(), name
     assert "expert" in result.output and "straight" in result.output
     results = read_json(out / "results.json", "navcmpo.quickstart")
-    assert set(results["summaries"]) == {"navcmp", "expert", "straight"} and results["preset"] == "tiny"
-    assert results["summaries"]["navcmp"]["policy"] == str(out / "ckpt_navcmp_r1")  # the last round is evaluated
+    summaries = results["summaries"]
+    assert set(summaries) == {"navcmp", "expert", "straight", "navcmp-go2", "navcmpo-go2"} and results["preset"] == "tiny"
+    assert summaries["navcmp"]["policy"] == str(out / "ckpt_navcmp_r1")  # the last round is evaluated
+    # the go2 pair: the same Stage 1 checkpoint on go2, then its Stage 2 fine-tune there, on the same episodes
+    assert summaries["navcmp-go2"]["policy"] == str(out / "ckpt_navcmp_r1") and summaries["navcmp-go2"]["robot"] == "go2"
+    assert summaries["navcmpo-go2"]["method"] == "navcmpo" and summaries["navcmpo-go2"]["robot"] == "go2"
+    assert summaries["navcmpo-go2"]["parents"][0]["path"] == str(out / "ckpt_navcmpo_go2")
     again = runner.invoke(app, ["quickstart", "--out", str(out), *FAST])
     assert again.exit_code == 0, again.output
-    assert again.output.count("kept") == 10
+    assert again.output.count("kept") == 13
     changed = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "seed=5"])
     assert changed.exit_code == 2 and "another preset or data config" in changed.output

@@ -69,20 +69,24 @@ class PolicyAgent(Agent):
         self.plan = {k: v for k, v in (plan or {}).items() if v is not None}
         self.name = name
         self.method = method
-        self.seed, self.step = None, 0
+        self.seed, self.step, self.turn = None, 0, 0
 
     def reset(self, seed: int | None = None) -> None:
-        self.seed, self.step = seed, 0
+        self.seed, self.step, self.turn = seed, 0, 0
 
     def _plan(self, obs: dict, env) -> np.ndarray:
         import torch
+
+        from navcmpo.sim.control import turn_side
 
         batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None], "goal": np.asarray(obs["goal"], np.float32)[None]}
         seed = step_seed(self.seed, self.step)
         self.step += 1
         with torch.no_grad():
-            result = self.policy.plan(batch, seed=seed, **self.plan)
-        return np.asarray(result.trajectory)[0]
+            result = self.policy.plan(batch, seed=seed, turn=[self.turn], **self.plan)
+        traj = np.asarray(result.trajectory)[0]
+        self.turn = int(turn_side(traj))  # the plan's hysteresis (plan.hold_turn) reads it next step
+        return traj
 
 
 def step_seed(episode_seed: int | None, step: int) -> int | None:

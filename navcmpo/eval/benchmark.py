@@ -297,10 +297,11 @@ def env_config(cfg, ckpt_cfg):
 def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int) -> dict:
     """The planner settings the run used (None where the agent has none) and the torch threads per worker."""
     out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
-           "steps": None, "candidates": None, "cgtr": None, "eta": None, "fallback": None, "threads": None}
+           "steps": None, "candidates": None, "cgtr": None, "eta": None, "fallback": None, "hold_turn": None,
+           "threads": None}
     if ckpt_cfg is not None:
         res = resolve_plan(ckpt_cfg, **plan)
-        out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "fallback")})
+        out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "fallback", "hold_turn")})
         if workers > 1:
             out["threads"] = worker_threads(workers)
         else:

@@ -203,7 +203,8 @@ class NavPolicy(nn.Module):
 
     @torch.no_grad()
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None,
-             profile: bool = False, seed: int | None = None, fallback: float | None = None) -> PlanResult:
+             profile: bool = False, seed: int | None = None, fallback: float | None = None,
+             hold_turn: bool | None = None, turn=None) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
 
         CGTR is applied once, to the state entering the last step (the output of
@@ -211,9 +212,14 @@ class NavPolicy(nn.Module):
         `seed` makes the noise reproducible (else the global torch RNG).
         `fallback` (else cfg.plan.fallback; None = off): NavDP's rule, where the best
         critic score is below it the robot turns in place towards the goal's side.
+        `turn` (B,): `sim.control.turn_side` of each environment's last executed plan
+        (None or 0 at an episode's start). With `hold_turn` (else cfg.plan.hold_turn)
+        candidates that turn in place against it are passed over unless all do: where
+        the goal lies behind an obstacle, left and right candidates score alike and
+        a fresh choice every step would turn the robot back and forth on the spot.
         """
         dev = self.device
-        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback)
+        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn)
         K, T, use_cgtr, eta, delta = res["candidates"], res["steps"], res["cgtr"], res["eta"], res["delta"]
         was_training = self.training
         self.eval()
@@ -243,7 +249,10 @@ class NavPolicy(nn.Module):
         timings["generate"] = total - cgtr_ms[0]
         scores = self.critic(z, critic_mem).view(B, K)
         cands = self.denormalize(z).view(B, K, z.shape[1], 3)
-        best = cands[torch.arange(B, device=dev), scores.argmax(1)]
+        ranked = scores
+        if res["hold_turn"] and turn is not None:
+            ranked = torch.where(_against(cands, turn, dev), -torch.inf, scores)
+        best = cands[torch.arange(B, device=dev), ranked.argmax(1)]
         fallback = res["fallback"]
         turn = torch.zeros(B, dtype=torch.bool, device=dev)
         if fallback is not None:
@@ -253,6 +262,16 @@ class NavPolicy(nn.Module):
         self.train(was_training)
         return PlanResult(best.cpu().numpy(), cands.cpu().numpy(), scores.cpu().numpy(), timings if profile else {},
                           turn.cpu().numpy())
+
+
+def _against(cands: torch.Tensor, turn, device) -> torch.Tensor:
+    """(B, K) bool: candidates that turn in place opposite to `turn` (B,), none where all of a row would."""
+    from navcmpo.sim.control import turn_side
+
+    turn = np.asarray(turn, dtype=np.int8).reshape(-1, 1)
+    against = (turn != 0) & (turn_side(cands.cpu().numpy()) == -turn)
+    against &= ~against.all(1, keepdims=True)
+    return torch.as_tensor(against, device=device)
 
 
 def _tensor(x, device) -> torch.Tensor:

@@ -2,7 +2,10 @@
 
 Its own copy of the observation encoder and goal embedding (initialised from
 the Stage 1 policy, so it starts from features that already know the scene),
-then an MLP on [pooled h, goal token] -> V. Shapes: B batch, D width.
+then an MLP on [pooled h, goal token] -> V. Where Stage 2 freezes the encoders
+(`stage2.train_encoder` off) the copy equals the policy's, so V reads the
+policy's Condition (`from_condition`) and only the head trains.
+Shapes: B batch, D width.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from navcmpo.models.heads import GoalEmbedding, ObservationEncoder
+from navcmpo.models.heads import Condition, GoalEmbedding, ObservationEncoder
 
 
 class ValueNet(nn.Module):
@@ -28,12 +31,16 @@ class ValueNet(nn.Module):
         net = cls(policy.cfg, hidden)
         net.obs_encoder.load_state_dict(policy.obs_encoder.state_dict())
         net.goal_embed.load_state_dict(policy.goal_embed.state_dict())
-        for p_net, p_pol in zip(net.obs_encoder.parameters(), policy.obs_encoder.parameters()):
-            p_net.requires_grad_(p_pol.requires_grad)  # a frozen DINOv2 stays frozen here too
+        pairs = [*zip(net.obs_encoder.parameters(), policy.obs_encoder.parameters()),
+                 *zip(net.goal_embed.parameters(), policy.goal_embed.parameters())]
+        for p_net, p_pol in pairs:
+            p_net.requires_grad_(p_pol.requires_grad)  # a frozen DINOv2 (or a frozen Stage 2 encoder) stays frozen
         return net.to(policy.device)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2) -> V (B,)."""
-        h = self.obs_encoder(rgb, depth).mean(1)
-        g = self.goal_embed(goal).squeeze(1)
-        return self.head(torch.cat([h, g], dim=1)).squeeze(-1)
+        return self.from_condition(Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal)))
+
+    def from_condition(self, cond: Condition) -> torch.Tensor:
+        """V (B,) of encoded observations: h (B, Q, D) pooled, the goal token (B, 1, D)."""
+        return self.head(torch.cat([cond.memory.mean(1), cond.goal.squeeze(1)], dim=1)).squeeze(-1)

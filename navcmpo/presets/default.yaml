@@ -28,9 +28,11 @@ stage1:
   near_repeat: 4
 stage2:
   # 4 envs x 64 steps = 256 planning steps per iteration; envs in-process: on 2 shared cores one process
-  # per env measured 0.34x the steps/s (benchmarks/bench_stage2.py, README)
+  # per env measured 0.34x the steps/s (benchmarks/bench_stage2.py, README). Frozen Stage 1 encoders:
+  # one iteration ~11 s instead of ~15 s on the idle 2-core machine (README, Stage 2)
   async_envs: false
-  iters: 40
+  train_encoder: false
+  iters: 30
   envs: 4
   steps_per_env: 64
   minibatch: 64
@@ -46,6 +48,10 @@ aggregate:
   rounds: 4
   round_iters: 600
   workers: 2
+quickstart:
+  # the go2 pair (before / after Stage 2) on 10 episodes per family keeps the quickstart near 30 minutes;
+  # the README's go2 table uses 25 per family
+  adapt_episodes: 10
 eval:
   episodes: 25
   scenes_per_family: 3

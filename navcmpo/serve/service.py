@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from navcmpo.serve.protocol import ProtocolError, finite_number
+from navcmpo.sim.control import turn_side
 from navcmpo.sim.history import FrameHistory
 
 MAX_BATCH = 256
@@ -74,6 +75,7 @@ class PlanningService:
         self.stop_threshold: float | None = None
         self.intrinsic: np.ndarray | None = None
         self.histories: list[FrameHistory] = []
+        self.turns = np.zeros(0, np.int8)  # per env: turn_side of the last reply, for the plan's hold_turn
         self.steps_served = 0
 
     # ---- session ---------------------------------------------------------
@@ -101,6 +103,7 @@ class PlanningService:
         with self.lock:
             self.batch_size, self.stop_threshold, self.intrinsic = batch, threshold, intrinsic
             self.histories = [FrameHistory(n, stride) for _ in range(batch)]
+            self.turns = np.zeros(batch, np.int8)
         return {"algo": self.name}
 
     def reset_env(self, doc: dict) -> dict:
@@ -114,6 +117,7 @@ class PlanningService:
             if not 0 <= i < len(self.histories):
                 raise ProtocolError(f"env_id {i} is outside 0..{len(self.histories) - 1} (batch_size {len(self.histories)})")
             self.histories[i].clear()
+            self.turns[i] = 0
         return {"algo": self.name}
 
     def require_reset(self) -> int:
@@ -143,15 +147,15 @@ class PlanningService:
             history = np.stack([hist.push(frame) for hist, frame in zip(self.histories, rgb)])
             t0 = time.perf_counter()
             result = self.policy.plan({"rgb": history, "depth": depth, "goal": goals.astype(np.float32)},
-                                      seed=seed, **self.plan_kwargs)
+                                      seed=seed, turn=self.turns, **self.plan_kwargs)
             plan_ms = 1e3 * (time.perf_counter() - t0)
             self.steps_served += 1
-            threshold = self.stop_threshold
-        best = result.trajectory.astype(np.float64)
+            best = result.trajectory.astype(np.float64)
+            for i in range(B):
+                if result.scores[i].max() < self.stop_threshold:
+                    best[i] = turn_in_place(best[i])
+            self.turns = turn_side(best)
         cands = result.candidates.astype(np.float64)
-        for i in range(B):
-            if result.scores[i].max() < threshold:
-                best[i] = turn_in_place(best[i])
         best[..., 0] -= self.camera_forward
         cands[..., 0] -= self.camera_forward
         return {"trajectory": best.tolist(), "all_trajectory": cands.tolist(),

@@ -83,14 +83,20 @@ class _Roller:
         start, goal, _ = sample_start_goal(env.geometry, spec.family, rng, env.robot.radius,
                                            distance_range(spec.family, 0.5 * env.robot.v_max * horizon))
         noise_seed = int(rng.integers(2**31))
+        turn = [0]  # turn_side of the executed plan, for the policy's hysteresis (plan.hold_turn)
 
         def choose(obs, expert, step):
+            from navcmpo.sim.control import turn_side
+
             if rng.random() < agg.beta:
-                return expert
-            batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None],
-                     "goal": np.asarray(obs["goal"], np.float32)[None]}
-            seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
-            return self.policy.plan(batch, seed=seed, **self.plan).trajectory[0]
+                chosen = expert
+            else:
+                batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None],
+                         "goal": np.asarray(obs["goal"], np.float32)[None]}
+                seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
+                chosen = self.policy.plan(batch, seed=seed, turn=turn, **self.plan).trajectory[0]
+            turn[0] = int(turn_side(chosen))
+            return chosen
 
         out = drive_episode(env, {"start": start, "goal": goal}, max_frames, choose)
         out.update(recovery=False, beta=np.float32(agg.beta))

@@ -77,15 +77,17 @@ class ChainActor:
         """(B, K) log-probability of each stored stochastic step under the current weights."""
         return self.policy.generator.log_prob(cond, chain, self.sigma, self.clamp)
 
-    def bc_loss(self, cond, obs_t, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Mean squared waypoint difference of deterministic chains of the policy and the reference, same noise."""
+    def bc_loss(self, cond, ref_cond, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Mean squared XY waypoint difference (m^2) of deterministic chains of the policy (on `cond`) and the
+        reference (on `ref_cond`, its own encoding of the same observations), same noise. Yaw is left out: it is
+        derived from the path's tangent, undefined where the path stalls, and the tracker does not read it."""
         gen = self.policy.generator
         noise = torch.randn(cond.memory.shape[0], gen.waypoints, gen.channels, device=cond.memory.device,
                             generator=generator)
         mine = self.policy.denormalize(self.policy.generator.sample(cond, self.steps, noise=noise))
         with torch.no_grad():
-            ref = self.ref.denormalize(self.ref.generator.sample(self.ref.encode(*obs_t), self.steps, noise=noise))
-        return (mine - ref).pow(2).mean()
+            ref = self.ref.denormalize(self.ref.generator.sample(ref_cond, self.steps, noise=noise))
+        return (mine[..., :2] - ref[..., :2]).pow(2).mean()
 
     def critic_loss(self, cond, traj: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
         """The Stage 1 critic loss on rollout trajectories (B, 1+A, W, 3) with simulator scores (B, 1+A)."""

@@ -14,7 +14,9 @@ One iteration (cleanrl / DPPO layout, STYLE.md item 8):
      stochastic chain steps, 0.5 MSE value loss, BC to the frozen Stage 1
      policy (`--no-bc` drops it), the critic loss on simulator scores
      (`--no-critic-update` drops it); the first `value_warmup_iters`
-     iterations train V only; early stop on approx_kl.
+     iterations train V only; early stop on approx_kl. With
+     `stage2.train_encoder` off the Stage 1 encoders stay frozen and each
+     stored step is encoded once, in step 2, for every epoch.
 The policy stays in eval mode throughout (no dropout), so the rollout's and
 the update's log-probs of a chain agree (ratio 1 before the first step).
 `out` is a checkpoint directory that `eval` and `profile` load (method
@@ -35,6 +37,7 @@ import numpy as np
 import torch
 
 from navcmpo.errors import NavcmpoError
+from navcmpo.models.heads import Condition
 from navcmpo.train import distributed as dist_utils
 from navcmpo.train.ppo import ChainActor, ReturnScaler, explained_variance, gae, obs_tensors, policy_loss
 from navcmpo.train.rollout import collect, episode_stats
@@ -133,6 +136,13 @@ class _Stage2Run:
         for p in self.ref.parameters():
             p.requires_grad_(False)
         self.policy = _copy_policy(self.ref, self.cfg)
+        # frozen encoders: the policy's, the reference's and the value's copy stay equal, so one
+        # Condition per stored step (computed in _recompute) serves all three
+        self.frozen = not s2.train_encoder
+        if self.frozen:
+            self.policy.obs_encoder.requires_grad_(False)
+            self.policy.goal_embed.requires_grad_(False)
+        self._conds = None
         torch.manual_seed(self.cfg.seed)
         self.value = ValueNet.from_policy(self.policy, s2.value_hidden)
         dist_utils.broadcast_module(self.value)
@@ -265,21 +275,32 @@ class _Stage2Run:
         guided = None if ro.guided is None else torch.from_numpy(ro.guided.reshape(S * E, *ro.guided.shape[2:])[flat_idx]).to(self.device)
         return Chain(states.transpose(0, 1), guided, ro.chain_start, ro.chain_steps)
 
+    def _value(self, obs_t, cond=None) -> torch.Tensor:
+        """V of observation tensors; from their (frozen-encoder) Condition where the encoders are frozen."""
+        if not self.frozen:
+            return self.value(*obs_t)
+        return self.value.from_condition(cond if cond is not None else self.policy.encode(*obs_t))
+
     @torch.no_grad()
     def _recompute(self, ro):
-        """Old log-probs (S, E, K), values (S, E) and next-state values (S, E) of a rollout, batched."""
+        """Old log-probs (S, E, K), values (S, E) and next-state values (S, E) of a rollout, batched.
+        With frozen encoders the Conditions of the stored steps are kept for the update."""
         S, E = ro.shape
         mb = self.cfg.stage2.minibatch
-        logp, values = [], []
+        logp, values, conds = [], [], []
         for idx in np.array_split(np.arange(S * E), max(1, math.ceil(S * E / mb))):
             obs_t = self._obs(ro, idx)
-            logp.append(self.actor.log_prob(self.policy.encode(*obs_t), self._chain(ro, idx)).cpu().numpy())
-            values.append(self.value(*obs_t).cpu().numpy())
+            cond = self.policy.encode(*obs_t)
+            conds.append(cond)
+            logp.append(self.actor.log_prob(cond, self._chain(ro, idx)).cpu().numpy())
+            values.append(self._value(obs_t, cond).cpu().numpy())
+        if self.frozen:
+            self._conds = Condition(torch.cat([c.memory for c in conds]), torch.cat([c.goal for c in conds]))
         values = np.concatenate(values).reshape(S, E)
-        last = self.value(*obs_tensors({k: v[S] for k, v in ro.obs.items()}, self.device)).cpu().numpy()
+        last = self._value(obs_tensors({k: v[S] for k, v in ro.obs.items()}, self.device)).cpu().numpy()
         next_values = np.concatenate([values[1:], last[None]])
         for (s, e), final in ro.final_obs.items():  # the time limit: bootstrap from where the episode ended
-            next_values[s, e] = float(self.value(*obs_tensors({k: v[None] for k, v in final.items()}, self.device))[0])
+            next_values[s, e] = float(self._value(obs_tensors({k: v[None] for k, v in final.items()}, self.device))[0])
         return np.concatenate(logp).reshape(S, E, -1), values, next_values
 
     def _update(self, ro, logp_old, adv, ret) -> dict:
@@ -328,18 +349,25 @@ class _Stage2Run:
 
     def _minibatch(self, ro, idx, batch, disc, warm: bool, noise_gen) -> dict:
         s2 = self.cfg.stage2
-        obs_t = self._obs(ro, idx)
         b = {k: v[idx] for k, v in batch.items()}
-        value_loss = 0.5 * (self.value(*obs_t) - b["ret"]).pow(2).mean()
+        if self.frozen:
+            rows = torch.from_numpy(idx).to(self.device)
+            obs_t, cond = None, Condition(self._conds.memory[rows], self._conds.goal[rows])
+            value_loss = 0.5 * (self.value.from_condition(cond) - b["ret"]).pow(2).mean()
+        else:
+            obs_t, cond = self._obs(ro, idx), None
+            value_loss = 0.5 * (self.value(*obs_t) - b["ret"]).pow(2).mean()
         loss = s2.value_coef * value_loss
         terms = {"value_loss": value_loss.item()}
         if not warm:
-            cond = self.policy.encode(*obs_t)
+            cond = cond if cond is not None else self.policy.encode(*obs_t)
             pg, diag = policy_loss(self.actor.log_prob(cond, self._chain(ro, idx)), b["logp_old"], b["adv"], disc, s2.clip)
             loss = loss + pg
             terms.update(policy_loss=pg.item(), **diag)
             if s2.bc:
-                bc = self.actor.bc_loss(cond, obs_t, noise_gen)
+                with torch.no_grad():
+                    ref_cond = cond if self.frozen else self.ref.encode(*obs_t)
+                bc = self.actor.bc_loss(cond, ref_cond, noise_gen)
                 loss = loss + s2.w_bc * bc
                 terms["bc_loss"] = bc.item()
             if s2.critic_update:

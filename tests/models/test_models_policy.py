@@ -152,3 +152,35 @@ def test_tangent_yaw_holds_the_heading_where_the_path_stops():
 
     xy = torch.tensor([[[0.1, 0.0], [0.1, 0.1], [0.1, 0.1], [0.0, 0.1]]])
     np.testing.assert_allclose(tangent_yaw(xy)[0].numpy(), [0.0, np.pi / 2, np.pi / 2, np.pi], atol=1e-6)
+
+
+def test_hold_turn_passes_over_candidates_that_turn_in_place_against_the_last_plan():
+    from navcmpo.sim.control import turn_side
+
+    policy, cfg = _policy()
+    b = synthetic_batch(cfg, 1, seed=3)
+    obs = {k: b[k].numpy() for k in ("rgb", "depth", "goal")}
+    for seed in range(50):  # an untrained policy's candidates point anywhere: find a turning choice with others
+        free = policy.plan(obs, candidates=8, seed=seed)
+        side, sides = int(turn_side(free.trajectory[0])), turn_side(free.candidates[0])
+        if side != 0 and (sides != side).any():
+            break
+    else:
+        pytest.fail("no seed gave a choice that turns in place beside a candidate that does not")
+    held = policy.plan(obs, candidates=8, seed=seed, turn=[-side])
+    assert int(turn_side(held.trajectory[0])) != side
+    np.testing.assert_array_equal(held.candidates, free.candidates)
+    np.testing.assert_array_equal(held.scores, free.scores)
+    off = policy.plan(obs, candidates=8, seed=seed, turn=[-side], hold_turn=False)
+    np.testing.assert_array_equal(off.trajectory, free.trajectory)
+
+
+def test_hold_turn_keeps_the_ranking_where_every_candidate_turns_against():
+    from navcmpo.models.policy import _against
+
+    s = 0.1 * torch.arange(1, 5, dtype=torch.float32)[:, None]
+    left, right, ahead = (torch.cat([x * s, y * s, 0 * s], 1) for x, y in ((0, 1), (0, -1), (1, 0)))
+    cands = torch.stack([torch.stack([left, right, ahead]), torch.stack([left, left, left])])  # (B=2, K=3, W, 3)
+    against = _against(cands, [-1, -1], "cpu").numpy()
+    assert against.tolist() == [[True, False, False], [False, False, False]]
+    assert not _against(cands, [0, 0], "cpu").any()

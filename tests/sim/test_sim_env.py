@@ -106,3 +106,12 @@ def test_async_vector_env(tiny_cfg):
         assert np.isfinite(reward).all() and info["collisions"].shape == (2,)
     finally:
         venv.close()
+
+
+def test_turn_side_is_where_the_tracker_turns_in_place():
+    from navcmpo.sim.control import turn_side
+
+    s = 0.1 * np.arange(1, 25)[:, None]
+    ahead, left = np.concatenate([s, 0 * s, 0 * s], 1), np.concatenate([0 * s, s, 0 * s], 1)
+    slight = np.concatenate([s, 0.3 * s, 0 * s], 1)  # 17 degrees: the tracker drives and steers
+    assert turn_side(np.stack([ahead, left, left * [1, -1, 1], slight, np.zeros((24, 3))])).tolist() == [0, 1, -1, 0, 0]

@@ -62,11 +62,11 @@ def test_bc_loss_is_zero_at_initialisation(tiny_policy):
     fine = _copy_policy(tiny_policy, tiny_policy.cfg)
     actor = ChainActor(fine, tiny_policy, load_config("tiny").stage2)
     obs_t = obs_tensors(_obs(), "cpu")
-    bc = actor.bc_loss(fine.encode(*obs_t), obs_t, _gen())
+    bc = actor.bc_loss(fine.encode(*obs_t), tiny_policy.encode(*obs_t), _gen())
     assert float(bc.detach()) == 0.0 and bc.requires_grad
     with torch.no_grad():
         next(fine.decoder.parameters()).add_(0.05)
-    assert float(actor.bc_loss(fine.encode(*obs_t), obs_t, _gen()).detach()) > 0
+    assert float(actor.bc_loss(fine.encode(*obs_t), tiny_policy.encode(*obs_t), _gen()).detach()) > 0
 
 
 def test_gae_matches_a_hand_computed_case_with_a_termination_and_a_truncation():

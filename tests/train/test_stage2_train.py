@@ -39,6 +39,18 @@ def test_a_run_logs_the_diagnostics_and_writes_a_navcmpo_checkpoint(tiny_init, t
     assert any("decoder" in k for k in moved) and any("obs_encoder" in k for k in moved)
 
 
+def test_frozen_encoders_train_the_decoder_and_value_head_only(tiny_init, tmp_path):
+    from navcmpo.models.checkpoint import load_policy
+
+    out = train_stage2(_cfg("stage2.train_encoder=false"), tiny_init, tmp_path / "s2", progress=False)
+    rows = _curve(out)
+    assert rows[0]["ratio_first_dev"] <= 1e-6 and all(np.isfinite(r["value_loss"]) for r in rows)
+    start = load_policy(tiny_init)[0].state_dict()
+    moved = {k for k, v in load_policy(out)[0].state_dict().items() if not torch.equal(v, start[k])}
+    assert any(k.startswith("decoder") for k in moved)
+    assert not any(k.startswith(("obs_encoder", "goal_embed")) for k in moved)
+
+
 class _Killed(Exception):
     pass
 
@@ -134,3 +146,26 @@ def test_a_short_run_on_an_open_scene_with_a_near_goal_raises_the_return(tmp_pat
     tuned, frozen = curves[1e-3], curves[1e-12]
     assert tuned[0] == pytest.approx(frozen[0])  # the same first iteration: nothing has been learnt yet
     assert np.mean(tuned[1:]) > tuned[0] and np.mean(tuned[1:]) > np.mean(frozen[1:]) + 5.0
+
+
+def test_a_very_large_bc_weight_keeps_the_policy_at_the_reference(tiny_init, tmp_path):
+    """Same rollouts and updates but for BC: without it the actor's deterministic chain moves away from Stage 1's,
+    with a weight of 1e4 it stays much closer (measured: a fifth of the squared distance)."""
+    from navcmpo.models.checkpoint import load_policy
+    from tests.synthetic import synthetic_batch
+
+    ref, cfg = load_policy(tiny_init)
+    b = synthetic_batch(cfg, 8, seed=1)
+    noise = torch.randn(8, ref.generator.waypoints, ref.generator.channels, generator=torch.Generator().manual_seed(0))
+
+    def chain(policy):
+        with torch.no_grad():
+            return policy.denormalize(policy.generator.sample(policy.encode(b["rgb"], b["depth"], b["goal"]),
+                                                              5, noise=noise))[..., :2]
+
+    sets = ["stage2.iters=3", "stage2.lr_actor=1e-3", "stage2.target_kl=null", "stage2.critic_update=false"]
+    moved = {}
+    for name, extra in (("off", "stage2.bc=false"), ("heavy", "stage2.w_bc=1e4")):
+        out = train_stage2(_cfg(*sets, extra), tiny_init, tmp_path / name, progress=False)
+        moved[name] = float((chain(load_policy(out)[0]) - chain(ref)).pow(2).mean())
+    assert moved["off"] > 0 and moved["heavy"] < 0.5 * moved["off"], moved
