@@ -9,7 +9,8 @@
 2. the time shares of one PPO iteration: rollout, log-prob (and value)
    recomputation, update, from `--iters` iterations of `train_stage2` on a
    random-weight navcmp checkpoint of the preset (the first iteration, which
-   pays for warm-up, is left out).
+   pays for warm-up, is left out), with the Stage 1 encoders frozen
+   (`stage2.train_encoder=false`) and fine-tuned, one after the other.
 The weights are random: speed does not depend on them.
 """
 
@@ -60,14 +61,15 @@ def rollout_rate(preset: str, envs: int, steps: int, asynchronous: bool) -> floa
         venv.close()
 
 
-def iteration_shares(preset: str, iters: int, envs: int, steps: int) -> dict:
+def iteration_shares(preset: str, iters: int, envs: int, steps: int, train_encoder: bool) -> dict:
     from navcmpo.config import load_config
     from navcmpo.train.stage2 import train_stage2
 
     with tempfile.TemporaryDirectory() as tmp:
         init = random_checkpoint(preset, Path(tmp) / "init")
         cfg = load_config(preset, overrides=[f"stage2.iters={iters}", f"stage2.envs={envs}",
-                                             f"stage2.steps_per_env={steps}", "stage2.value_warmup_iters=0"])
+                                             f"stage2.steps_per_env={steps}", "stage2.value_warmup_iters=0",
+                                             f"stage2.train_encoder={str(train_encoder).lower()}"])
         out = train_stage2(cfg, init, Path(tmp) / "s2", progress=False)
         rows = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()][1:]
     return {k: sum(r[k] for r in rows) / len(rows) for k in ("rollout_s", "logprob_s", "update_s", "steps_per_s")}
@@ -84,12 +86,13 @@ def main() -> None:
     many = rollout_rate(args.preset, args.envs, args.steps, asynchronous=True)
     print(f"rollout {args.envs} envs in 1 process: {one:.1f} env steps/s; in {args.envs} processes: {many:.1f} "
           f"env steps/s ({many / one:.2f}x)")
-    t = iteration_shares(args.preset, args.iters, args.envs, args.steps)
-    total = t["rollout_s"] + t["logprob_s"] + t["update_s"]
-    print(f"iteration ({args.envs} envs x {args.steps} steps, mean of {args.iters - 1}): {total:.2f} s = rollout "
-          f"{t['rollout_s']:.2f} s ({100 * t['rollout_s'] / total:.0f}%) + log-prob/value recomputation "
-          f"{t['logprob_s']:.2f} s ({100 * t['logprob_s'] / total:.0f}%) + update {t['update_s']:.2f} s "
-          f"({100 * t['update_s'] / total:.0f}%)")
+    for train_encoder in (False, True):
+        t = iteration_shares(args.preset, args.iters, args.envs, args.steps, train_encoder)
+        total = t["rollout_s"] + t["logprob_s"] + t["update_s"]
+        print(f"iteration, encoders {'fine-tuned' if train_encoder else 'frozen'} ({args.envs} envs x {args.steps} "
+              f"steps, mean of {args.iters - 1}): {total:.2f} s = rollout {t['rollout_s']:.2f} s "
+              f"({100 * t['rollout_s'] / total:.0f}%) + log-prob/value recomputation {t['logprob_s']:.2f} s "
+              f"({100 * t['logprob_s'] / total:.0f}%) + update {t['update_s']:.2f} s ({100 * t['update_s'] / total:.0f}%)")
 
 
 if __name__ == "__main__":

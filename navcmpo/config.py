@@ -110,6 +110,8 @@ class ModelConfig(Section):
     encoder_width: int = Field(32, ge=4, description="channels of the compact CNN encoder")
     compact_variant: Literal["cnn", "cnn_pool", "patch"] = Field("patch", description="compact encoder stem (chosen by benchmarks/bench_train.py --encoders)")
     critic_goal: bool = Field(True, description="the critic reads the goal token with h (its score has a goal term)")
+    critic_fork: bool = Field(False, description="the critic has a decoder of its own (Stage 2 forks it from the shared "
+                              "one, so that the actor's and the critic's updates do not move each other)")
     d_model: int = Field(64, ge=8)
     n_heads: int = Field(4, ge=1)
     fusion_layers: int = Field(1, ge=1)
@@ -215,6 +217,10 @@ class Stage2Config(Section):
     w_bc: float = Field(0.05, ge=0)
     critic_update: bool = Field(True, description="keep training the trajectory critic on simulator scores")
     w_critic: float | None = Field(None, ge=0, description="None = stage1.w_critic")
+    critic_fork: bool = Field(True, description="the critic gets a decoder of its own, a copy of Stage 1's shared one: "
+                              "PPO and BC then move the generator only and the critic loss the critic only "
+                              "(shared, each update also moves the other); off = NavDP's shared decoder")
+    lr_critic: float = Field(1e-4, gt=0, description="learning rate of the forked critic decoder")
     critic_aug: int = Field(2, ge=0, description="augmented trajectories scored per rollout step")
     train_encoder: bool = Field(True, description="fine-tune the observation encoders and goal embeddings (policy and "
                                 "value); off: the Stage 1 features stay frozen, are computed once per stored step, "

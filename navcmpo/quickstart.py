@@ -96,15 +96,21 @@ def _aggregate(cfg, store: Path, ckpt: Path, out: Path, beta: float, log) -> Non
     _label(cfg, out, log)
 
 
-def _train(cfg, episodes: Path, ckpt: Path, log, init: Path | None = None) -> None:
+def _resume(ckpt: Path, iters: int) -> bool | None:
+    """None when the checkpoint `ckpt` already has `iters` iterations (kept), else whether a partial one resumes."""
     from navcmpo.models.checkpoint import trained_iterations
-    from navcmpo.train.stage1 import train_stage1
 
     done = trained_iterations(ckpt)
-    if done is not None and done >= cfg.stage1.iters:
+    return None if done is not None and done >= iters else done is not None
+
+
+def _train(cfg, episodes: Path, ckpt: Path, log, init: Path | None = None) -> None:
+    from navcmpo.train.stage1 import train_stage1
+
+    resume = _resume(ckpt, cfg.stage1.iters)
+    if resume is None:
         _say(log, f"[train stage1] {cfg.generator.method}: {ckpt} has {cfg.stage1.iters} iterations, kept")
         return
-    resume = done is not None
     _say(log, f"[train stage1] {cfg.generator.method} on {episodes.name} -> {ckpt}{' (resuming)' if resume else ''}")
     train_stage1(cfg, episodes, ckpt, resume=resume, init=init)
 
@@ -139,14 +145,12 @@ def _evaluate(cfg, policy: str, name: str, out: Path, log, progress) -> dict:
 
 
 def _stage2(cfg, init: Path, ckpt: Path, log) -> None:
-    from navcmpo.models.checkpoint import trained_iterations
     from navcmpo.train.stage2 import train_stage2
 
-    done = trained_iterations(ckpt)
-    if done is not None and done >= cfg.stage2.iters:
+    resume = _resume(ckpt, cfg.stage2.iters)
+    if resume is None:
         _say(log, f"[train stage2] {ckpt} has {cfg.stage2.iters} iterations, kept")
         return
-    resume = done is not None
     _say(log, f"[train stage2] {init} on {cfg.stage2.robot} -> {ckpt}{' (resuming)' if resume else ''}")
     train_stage2(cfg, init, ckpt, resume=resume, overwrite=not resume)
 

@@ -83,7 +83,7 @@ class PolicyAgent(Agent):
         seed = step_seed(self.seed, self.step)
         self.step += 1
         with torch.no_grad():
-            result = self.policy.plan(batch, seed=seed, turn=[self.turn], **self.plan)
+            result = self.policy.plan(batch, seed=seed, last_turn=[self.turn], **self.plan)
         traj = np.asarray(result.trajectory)[0]
         self.turn = int(turn_side(traj))  # the plan's hysteresis (plan.hold_turn) reads it next step
         return traj

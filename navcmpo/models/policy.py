@@ -78,6 +78,9 @@ class NavPolicy(nn.Module):
         self.obs_encoder = ObservationEncoder(cfg)
         self.goal_embed = GoalEmbedding(d)
         self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels)
+        # NavDP's critic shares the generator's decoder; a forked critic (Stage 2) has its own copy
+        self.critic_decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels) \
+            if cfg.model.critic_fork else None
         self.opp_head = OPPHead(d, cfg.labels.opp_sectors)
         self.aux_head = AuxGoalHead(d)
         # the store's statistics (used by pooled_deltas only; kept in every checkpoint's state dict)
@@ -119,8 +122,20 @@ class NavPolicy(nn.Module):
         return torch.cat([cond.goal, cond.memory], 1) if self.cfg.model.critic_goal else cond.memory
 
     def critic(self, z: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """Trajectories z (B, W, C) with critic memory (B, M, D) -> scores (B,)."""
-        return self.decoder.critic(z, memory)
+        """Trajectories z (B, W, C) with critic memory (B, M, D) or a SharedMemory -> scores (B,)."""
+        return self._critic_decoder.critic(z, memory)
+
+    @property
+    def _critic_decoder(self) -> TrajectoryDecoder:
+        return self.decoder if self.critic_decoder is None else self.critic_decoder
+
+    def fork_critic(self) -> None:
+        """Give the critic a decoder of its own, a copy of the shared one (scores unchanged)."""
+        import copy
+
+        if self.critic_decoder is None:
+            self.critic_decoder = copy.deepcopy(self.decoder)
+            self.cfg = self.cfg.model_copy(update={"model": self.cfg.model.model_copy(update={"critic_fork": True})})
 
     # ---- training --------------------------------------------------------
     def compute_loss(self, batch: dict, scorer=None) -> tuple[torch.Tensor, dict]:
@@ -204,7 +219,7 @@ class NavPolicy(nn.Module):
     @torch.no_grad()
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None,
              profile: bool = False, seed: int | None = None, fallback: float | None = None,
-             hold_turn: bool | None = None, turn=None) -> PlanResult:
+             hold_turn: bool | None = None, last_turn=None) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
 
         CGTR is applied once, to the state entering the last step (the output of
@@ -212,7 +227,7 @@ class NavPolicy(nn.Module):
         `seed` makes the noise reproducible (else the global torch RNG).
         `fallback` (else cfg.plan.fallback; None = off): NavDP's rule, where the best
         critic score is below it the robot turns in place towards the goal's side.
-        `turn` (B,): `sim.control.turn_side` of each environment's last executed plan
+        `last_turn` (B,): `sim.control.turn_side` of each environment's last executed plan
         (None or 0 at an episode's start). With `hold_turn` (else cfg.plan.hold_turn)
         candidates that turn in place against it are passed over unless all do: where
         the goal lies behind an obstacle, left and right candidates score alike and
@@ -232,7 +247,7 @@ class NavPolicy(nn.Module):
         timings["encode"] = clock.lap()
         B = rgb.shape[0]
         cond_k = self.decoder.share(cond, K)  # memory K/V projected once for all candidates, steps, CGTR, ranking
-        critic_mem = self.critic_memory(cond_k)
+        critic_mem = self.critic_memory(cond_k if self.critic_decoder is None else self.critic_decoder.share(cond, K))
         cgtr_ms = [0.0]
 
         def guide(z):
@@ -250,8 +265,8 @@ class NavPolicy(nn.Module):
         scores = self.critic(z, critic_mem).view(B, K)
         cands = self.denormalize(z).view(B, K, z.shape[1], 3)
         ranked = scores
-        if res["hold_turn"] and turn is not None:
-            ranked = torch.where(_against(cands, turn, dev), -torch.inf, scores)
+        if res["hold_turn"] and last_turn is not None:
+            ranked = torch.where(_against(cands, last_turn, dev), -torch.inf, scores)
         best = cands[torch.arange(B, device=dev), ranked.argmax(1)]
         fallback = res["fallback"]
         turn = torch.zeros(B, dtype=torch.bool, device=dev)

@@ -147,7 +147,7 @@ class PlanningService:
             history = np.stack([hist.push(frame) for hist, frame in zip(self.histories, rgb)])
             t0 = time.perf_counter()
             result = self.policy.plan({"rgb": history, "depth": depth, "goal": goals.astype(np.float32)},
-                                      seed=seed, turn=self.turns, **self.plan_kwargs)
+                                      seed=seed, last_turn=self.turns, **self.plan_kwargs)
             plan_ms = 1e3 * (time.perf_counter() - t0)
             self.steps_served += 1
             best = result.trajectory.astype(np.float64)

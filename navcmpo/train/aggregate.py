@@ -94,7 +94,7 @@ class _Roller:
                 batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None],
                          "goal": np.asarray(obs["goal"], np.float32)[None]}
                 seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
-                chosen = self.policy.plan(batch, seed=seed, turn=turn, **self.plan).trajectory[0]
+                chosen = self.policy.plan(batch, seed=seed, last_turn=turn, **self.plan).trajectory[0]
             turn[0] = int(turn_side(chosen))
             return chosen
 

@@ -136,6 +136,9 @@ class _Stage2Run:
         for p in self.ref.parameters():
             p.requires_grad_(False)
         self.policy = _copy_policy(self.ref, self.cfg)
+        if s2.critic_fork:
+            self.policy.fork_critic()
+            self.cfg = self.policy.cfg  # the checkpoint's config says the critic has its own decoder
         # frozen encoders: the policy's, the reference's and the value's copy stay equal, so one
         # Condition per stored step (computed in _recompute) serves all three
         self.frozen = not s2.train_encoder
@@ -149,9 +152,12 @@ class _Stage2Run:
         self.actor = ChainActor(self.policy, self.ref, s2)
         if self.actor.k_ft < 1:
             raise NavcmpoError("stage2.ft_steps = 0 leaves no chain step to fine-tune; set it to 1 or more (or null = all)")
-        self.opt = torch.optim.Adam([
-            {"params": [p for p in self.policy.parameters() if p.requires_grad], "lr": s2.lr_actor},
-            {"params": [p for p in self.value.parameters() if p.requires_grad], "lr": s2.lr_value}])
+        critic = set(self.policy.critic_decoder.parameters()) if self.policy.critic_decoder is not None else set()
+        groups = [{"params": [p for p in self.policy.parameters() if p.requires_grad and p not in critic], "lr": s2.lr_actor},
+                  {"params": [p for p in self.value.parameters() if p.requires_grad], "lr": s2.lr_value}]
+        if critic:
+            groups.append({"params": [p for p in self.policy.critic_decoder.parameters()], "lr": s2.lr_critic})
+        self.opt = torch.optim.Adam(groups)
         self.scaler = ReturnScaler(s2.envs, s2.gamma)
         self.it = self._restore(state) if state is not None else 0
         self.last_saved = self.it or None
@@ -386,6 +392,8 @@ class _Stage2Run:
         if not warm:
             terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[0]["params"], s2.grad_clip))
         terms["grad_norm_value"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[1]["params"], s2.grad_clip))
+        if len(self.opt.param_groups) > 2 and s2.critic_update and not warm:
+            terms["grad_norm_critic"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[2]["params"], s2.grad_clip))
         self.opt.step()
         return terms
 

@@ -167,11 +167,11 @@ def test_hold_turn_passes_over_candidates_that_turn_in_place_against_the_last_pl
             break
     else:
         pytest.fail("no seed gave a choice that turns in place beside a candidate that does not")
-    held = policy.plan(obs, candidates=8, seed=seed, turn=[-side])
+    held = policy.plan(obs, candidates=8, seed=seed, last_turn=[-side])
     assert int(turn_side(held.trajectory[0])) != side
     np.testing.assert_array_equal(held.candidates, free.candidates)
     np.testing.assert_array_equal(held.scores, free.scores)
-    off = policy.plan(obs, candidates=8, seed=seed, turn=[-side], hold_turn=False)
+    off = policy.plan(obs, candidates=8, seed=seed, last_turn=[-side], hold_turn=False)
     np.testing.assert_array_equal(off.trajectory, free.trajectory)
 
 

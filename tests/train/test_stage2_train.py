@@ -35,7 +35,7 @@ def test_a_run_logs_the_diagnostics_and_writes_a_navcmpo_checkpoint(tiny_init, t
     agent, cfg = load_agent(str(out))
     assert agent.method == "navcmpo" and cfg.stage2.robot == "go2"
     start = load_agent(str(tiny_init))[0].policy.state_dict()
-    moved = [k for k, v in agent.policy.state_dict().items() if not torch.equal(v, start[k])]
+    moved = [k for k, v in agent.policy.state_dict().items() if k in start and not torch.equal(v, start[k])]
     assert any("decoder" in k for k in moved) and any("obs_encoder" in k for k in moved)
 
 
@@ -46,7 +46,7 @@ def test_frozen_encoders_train_the_decoder_and_value_head_only(tiny_init, tmp_pa
     rows = _curve(out)
     assert rows[0]["ratio_first_dev"] <= 1e-6 and all(np.isfinite(r["value_loss"]) for r in rows)
     start = load_policy(tiny_init)[0].state_dict()
-    moved = {k for k, v in load_policy(out)[0].state_dict().items() if not torch.equal(v, start[k])}
+    moved = {k for k, v in load_policy(out)[0].state_dict().items() if k in start and not torch.equal(v, start[k])}
     assert any(k.startswith("decoder") for k in moved)
     assert not any(k.startswith(("obs_encoder", "goal_embed")) for k in moved)
 
@@ -169,3 +169,20 @@ def test_a_very_large_bc_weight_keeps_the_policy_at_the_reference(tiny_init, tmp
         out = train_stage2(_cfg(*sets, extra), tiny_init, tmp_path / name, progress=False)
         moved[name] = float((chain(load_policy(out)[0]) - chain(ref)).pow(2).mean())
     assert moved["off"] > 0 and moved["heavy"] < 0.5 * moved["off"], moved
+
+
+def test_a_forked_critic_keeps_the_actor_and_the_critic_updates_apart(tiny_init, tmp_path):
+    """NavDP's critic shares the generator's decoder; Stage 2 forks it, so each loss moves only its own network."""
+    from navcmpo.models.checkpoint import load_policy
+
+    start = load_policy(tiny_init)[0].state_dict()
+    no_critic = load_policy(train_stage2(_cfg("stage2.critic_update=false"), tiny_init, tmp_path / "a", progress=False))[0]
+    assert no_critic.cfg.model.critic_fork and no_critic.critic_decoder is not None
+    for k, v in no_critic.critic_decoder.state_dict().items():  # the critic is exactly Stage 1's
+        assert torch.equal(v, start[f"decoder.{k}"]), k
+    assert any(not torch.equal(v, start[f"decoder.{k}"]) for k, v in no_critic.decoder.state_dict().items())
+    critic_only = load_policy(train_stage2(_cfg("stage2.lr_actor=1e-12", "stage2.bc=false"), tiny_init, tmp_path / "b",
+                                           progress=False))[0]
+    for k, v in critic_only.decoder.state_dict().items():  # the generator does not follow the critic loss
+        assert torch.allclose(v, start[f"decoder.{k}"], atol=1e-8), k
+    assert any(not torch.equal(v, start[f"decoder.{k}"]) for k, v in critic_only.critic_decoder.state_dict().items())
