@@ -47,6 +47,11 @@ class SimConfig(Section):
     grid_resolution: float = Field(0.05, gt=0)
     depth_min: float = 0.1
     depth_max: float = 5.0
+    # the reward of DESIGN section 3 (Stage 2): progress per metre of geodesic, safety per step within
+    # d_safe, goal per step at the goal
+    reward_progress: float = Field(5.0, ge=0, description="beta_p: reward per metre of geodesic progress")
+    reward_safety: float = Field(50.0, ge=0, description="beta_s: penalty per step within d_safe of an obstacle")
+    reward_goal: float = Field(20.0, ge=0, description="beta_g: bonus per step at the goal")
 
 
 class DataBuildConfig(Section):
