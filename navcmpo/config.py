@@ -47,11 +47,6 @@ class SimConfig(Section):
     grid_resolution: float = Field(0.05, gt=0)
     depth_min: float = 0.1
     depth_max: float = 5.0
-    # the reward of DESIGN section 3 (Stage 2): progress per metre of geodesic, safety per step within
-    # d_safe, goal per step at the goal
-    reward_progress: float = Field(5.0, ge=0, description="beta_p: reward per metre of geodesic progress")
-    reward_safety: float = Field(50.0, ge=0, description="beta_s: penalty per step within d_safe of an obstacle")
-    reward_goal: float = Field(20.0, ge=0, description="beta_g: bonus per step at the goal")
 
 
 class DataBuildConfig(Section):
@@ -226,6 +221,10 @@ class Stage2Config(Section):
                               "PPO and BC then move the generator only and the critic loss the critic only "
                               "(shared, each update also moves the other); off = NavDP's shared decoder")
     lr_critic: float = Field(1e-4, gt=0, description="learning rate of the forked critic decoder")
+    # the reward NavEnv pays (DESIGN section 3)
+    reward_progress: float = Field(5.0, ge=0, description="beta_p: reward per metre of geodesic progress")
+    reward_safety: float = Field(50.0, ge=0, description="beta_s: penalty per step within d_safe of an obstacle")
+    reward_goal: float = Field(20.0, ge=0, description="beta_g: bonus per step at the goal")
     critic_aug: int = Field(2, ge=0, description="augmented trajectories scored per rollout step")
     train_encoder: bool = Field(True, description="fine-tune the observation encoders and goal embeddings (policy and "
                                 "value); off: the Stage 1 features stay frozen, are computed once per stored step, "

@@ -27,9 +27,9 @@ stage1:
   num_workers: 1
   near_repeat: 4
 stage2:
-  # 4 envs x 64 steps = 256 planning steps per iteration; envs in-process: on 2 shared cores one process
-  # per env measured 0.34x the steps/s (benchmarks/bench_stage2.py, README). Frozen Stage 1 encoders:
-  # one iteration ~11 s instead of ~15 s on the idle 2-core machine (README, Stage 2)
+  # 4 envs x 64 steps = 256 planning steps per iteration; envs in-process: on 2 cores one process per
+  # env measured 0.88x (0.34x when busy) the steps/s (benchmarks/bench_stage2.py, README). Frozen Stage 1
+  # encoders: the update 1.15 s instead of 1.63 s per 32 steps (same benchmark); 30 iterations ~5.5 min
   async_envs: false
   train_encoder: false
   iters: 30

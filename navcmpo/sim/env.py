@@ -5,7 +5,7 @@ one frame per planning step with stride cfg.sim.history_stride; slots before the
 start are zeros (as NavDP's loader and NavDataset); `depth` (H, W) float32 metres (0 invalid); `goal` (2,)
 float32 in the robot frame. Action: (W, 3) float32 robot-frame trajectory (W = cfg.labels.waypoints), followed
 by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
-Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal (cfg.sim.reward_*) with progress =
+Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal (cfg.stage2.reward_*) with progress =
 decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
 below d_safe = radius + cfg.labels.safety_margin, goal = 1 within 0.5 m of the goal or where the
 episode ends in success (the paper's 0.5 m bonus would never be paid while success, at 1 m as in
@@ -152,8 +152,8 @@ class NavEnv(gym.Env):
                  "safety": -1.0 if float(self.geometry.esdf_at(self.pose[:2])) < self.d_safe else 0.0,
                  "goal": 1.0 if dist < max(GOAL_BONUS_RADIUS, self.cfg.sim.success_radius) else 0.0}
         self._last_geo = geo
-        sim = self.cfg.sim
-        weights = {"progress": sim.reward_progress, "safety": sim.reward_safety, "goal": sim.reward_goal}
+        s2 = self.cfg.stage2
+        weights = {"progress": s2.reward_progress, "safety": s2.reward_safety, "goal": s2.reward_goal}
         reward = float(sum(weights[k] * v for k, v in terms.items()))
         termination = self._termination(dist)
         obs = self._observe()
