@@ -284,6 +284,8 @@ def _against(cands: torch.Tensor, turn, device) -> torch.Tensor:
     from navcmpo.sim.control import turn_side
 
     turn = np.asarray(turn, dtype=np.int8).reshape(-1, 1)
+    if len(turn) != cands.shape[0]:
+        raise ValueError(f"last_turn has {len(turn)} entries for {cands.shape[0]} environments")
     against = (turn != 0) & (turn_side(cands.cpu().numpy()) == -turn)
     against &= ~against.all(1, keepdims=True)
     return torch.as_tensor(against, device=device)

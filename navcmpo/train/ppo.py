@@ -19,6 +19,7 @@ import math
 import numpy as np
 import torch
 
+from navcmpo.models.heads import Condition
 from navcmpo.models.policy import _tensor
 
 
@@ -90,7 +91,10 @@ class ChainActor:
         return (mine[..., :2] - ref[..., :2]).pow(2).mean()
 
     def critic_loss(self, cond, traj: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
-        """The Stage 1 critic loss on rollout trajectories (B, 1+A, W, 3) with simulator scores (B, 1+A)."""
+        """The Stage 1 critic loss on rollout trajectories (B, 1+A, W, 3) with simulator scores (B, 1+A).
+        A forked critic (its own decoder) learns alone: the encoders' features are held constant here."""
+        if self.policy.critic_decoder is not None:
+            cond = Condition(cond.memory.detach(), cond.goal.detach())
         batch = {"traj_aug": traj[:, 1:], "critic_expert": score[:, 0], "critic_aug": score[:, 1:]}
         return self.policy.critic_loss(self.policy.normalize(traj[:, 0]), batch, cond)
 

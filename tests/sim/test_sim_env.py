@@ -115,3 +115,18 @@ def test_turn_side_is_where_the_tracker_turns_in_place():
     ahead, left = np.concatenate([s, 0 * s, 0 * s], 1), np.concatenate([0 * s, s, 0 * s], 1)
     slight = np.concatenate([s, 0.3 * s, 0 * s], 1)  # 17 degrees: the tracker drives and steers
     assert turn_side(np.stack([ahead, left, left * [1, -1, 1], slight, np.zeros((24, 3))])).tolist() == [0, 1, -1, 0, 0]
+
+
+def test_reward_weights_come_from_the_stage2_config(tiny_cfg):
+    rewards = {}
+    for w in (1.0, 3.0):
+        cfg = tiny_cfg.model_copy(update={"stage2": tiny_cfg.stage2.model_copy(update={"reward_progress": w})})
+        env = NavEnv(cfg)
+        obs, _ = env.reset(seed=4)
+        traj = straight_trajectory(np.asarray(obs["goal"], np.float64), cfg.labels.spacing, cfg.labels.waypoints)
+        _, reward, _, _, info = env.step(traj.astype(np.float32))
+        t = info["reward_terms"]
+        assert t["progress"] > 0
+        rewards[w] = reward - cfg.stage2.reward_safety * t["safety"] - cfg.stage2.reward_goal * t["goal"]
+        env.close()
+    assert rewards[3.0] == pytest.approx(3.0 * rewards[1.0])

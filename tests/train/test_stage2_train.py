@@ -181,8 +181,18 @@ def test_a_forked_critic_keeps_the_actor_and_the_critic_updates_apart(tiny_init,
     for k, v in no_critic.critic_decoder.state_dict().items():  # the critic is exactly Stage 1's
         assert torch.equal(v, start[f"decoder.{k}"]), k
     assert any(not torch.equal(v, start[f"decoder.{k}"]) for k, v in no_critic.decoder.state_dict().items())
-    critic_only = load_policy(train_stage2(_cfg("stage2.lr_actor=1e-12", "stage2.bc=false"), tiny_init, tmp_path / "b",
-                                           progress=False))[0]
-    for k, v in critic_only.decoder.state_dict().items():  # the generator does not follow the critic loss
-        assert torch.allclose(v, start[f"decoder.{k}"], atol=1e-8), k
-    assert any(not torch.equal(v, start[f"decoder.{k}"]) for k, v in critic_only.critic_decoder.state_dict().items())
+    # the critic loss reaches the critic's decoder only: not the generator's, not the encoders
+    from navcmpo.train.ppo import ChainActor, obs_tensors
+    from tests.synthetic import synthetic_batch
+
+    policy = load_policy(tiny_init)[0]
+    policy.fork_critic()
+    actor = ChainActor(policy, policy, policy.cfg.stage2)
+    b = synthetic_batch(policy.cfg, 2, seed=2)
+    cond = policy.encode(b["rgb"], b["depth"], b["goal"])
+    traj = torch.stack([b["traj"], b["traj"] + 0.05], 1).float()
+    actor.critic_loss(cond, traj, torch.tensor([[-1.0, -2.0], [0.0, -0.5]])).backward()
+    grads = {n: p.grad for n, p in policy.named_parameters()}
+    assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("critic_decoder."))
+    assert all(g is None for n, g in grads.items() if not n.startswith("critic_decoder.")), \
+        [n for n, g in grads.items() if g is not None and not n.startswith("critic_decoder.")]
