@@ -42,7 +42,7 @@ def main() -> None:
         shared = p.decoder.share(cond, K)
     z = torch.randn(K, cfg.labels.waypoints, p.generator.channels)
     times = torch.tensor([[0.6, 0.2]]).repeat(K, 1)
-    mem = p.critic_memory(shared)
+    mem = p.critic_memory(p.critic_share(cond, K, shared))
     parts = {
         "encode": lambda: p.encode(rgb, depth, goal),
         "decoder pass": lambda: p.decoder.velocity(z, times, shared),

@@ -129,6 +129,13 @@ class NavPolicy(nn.Module):
     def _critic_decoder(self) -> TrajectoryDecoder:
         return self.decoder if self.critic_decoder is None else self.critic_decoder
 
+    def critic_share(self, cond: Condition, k: int, generator_share: Condition | None = None) -> Condition:
+        """`cond` for k candidates each with the critic's SharedMemory: the generator's (`generator_share`, or
+        projected here) unless the critic has its own decoder, whose projections it then needs."""
+        if self.critic_decoder is not None:
+            return self.critic_decoder.share(cond, k)
+        return generator_share if generator_share is not None else self.decoder.share(cond, k)
+
     def fork_critic(self) -> None:
         """Give the critic a decoder of its own, a copy of the shared one (scores unchanged)."""
         import copy
@@ -247,7 +254,7 @@ class NavPolicy(nn.Module):
         timings["encode"] = clock.lap()
         B = rgb.shape[0]
         cond_k = self.decoder.share(cond, K)  # memory K/V projected once for all candidates, steps, CGTR, ranking
-        critic_mem = self.critic_memory(cond_k if self.critic_decoder is None else self.critic_decoder.share(cond, K))
+        critic_mem = self.critic_memory(self.critic_share(cond, K, cond_k))
         cgtr_ms = [0.0]
 
         def guide(z):

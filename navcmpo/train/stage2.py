@@ -139,6 +139,9 @@ class _Stage2Run:
         if s2.critic_fork:
             self.policy.fork_critic()
             self.cfg = self.policy.cfg  # the checkpoint's config says the critic has its own decoder
+        elif self.policy.critic_decoder is not None:
+            raise NavcmpoError(f"--init {init} has a forked critic (its own decoder); stage2.critic_fork=false "
+                               "cannot share it back: fine-tune it with critic_fork on, or start from a Stage 1 checkpoint")
         # frozen encoders: the policy's, the reference's and the value's copy stay equal, so one
         # Condition per stored step (computed in _recompute) serves all three
         self.frozen = not s2.train_encoder

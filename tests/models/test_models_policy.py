@@ -184,3 +184,21 @@ def test_hold_turn_keeps_the_ranking_where_every_candidate_turns_against():
     against = _against(cands, [-1, -1], "cpu").numpy()
     assert against.tolist() == [[True, False, False], [False, False, False]]
     assert not _against(cands, [0, 0], "cpu").any()
+
+
+def test_a_forked_critic_scores_plans_with_its_own_projections():
+    policy, cfg = _policy()
+    policy.fork_critic()
+    with torch.no_grad():  # the fork now differs from the generator's decoder
+        for p in policy.critic_decoder.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    b = synthetic_batch(cfg, 1, seed=5)
+    obs = {k: b[k].numpy() for k in ("rgb", "depth", "goal")}
+    res = policy.plan(obs, candidates=3, seed=0, cgtr=False)
+    with torch.no_grad():
+        cond = policy.encode(b["rgb"], b["depth"], b["goal"])
+        z = policy.normalize(torch.as_tensor(res.candidates[0]).float())
+        direct = policy.critic(z, policy.critic_memory(cond).repeat_interleave(3, 0))  # no shared K/V
+        generator_kv = policy.decoder.critic(z, policy.critic_memory(policy.decoder.share(cond, 3)))
+    np.testing.assert_allclose(res.scores[0], direct.numpy(), atol=1e-4)
+    assert not np.allclose(res.scores[0], generator_kv.numpy(), atol=1e-4)

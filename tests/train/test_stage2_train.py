@@ -196,3 +196,9 @@ def test_a_forked_critic_keeps_the_actor_and_the_critic_updates_apart(tiny_init,
     assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("critic_decoder."))
     assert all(g is None for n, g in grads.items() if not n.startswith("critic_decoder.")), \
         [n for n, g in grads.items() if g is not None and not n.startswith("critic_decoder.")]
+
+
+def test_a_forked_init_refuses_to_share_its_critic_back(tiny_init, tmp_path):
+    forked = train_stage2(_cfg("stage2.iters=1"), tiny_init, tmp_path / "a", progress=False)
+    with pytest.raises(NavcmpoError, match="forked critic"):
+        train_stage2(_cfg("stage2.iters=1", "stage2.critic_fork=false"), forked, tmp_path / "b", progress=False)
