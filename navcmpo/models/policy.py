@@ -271,9 +271,10 @@ class NavPolicy(nn.Module):
         timings["generate"] = total - cgtr_ms[0]
         scores = self.critic(z, critic_mem).view(B, K)
         cands = self.denormalize(z).view(B, K, z.shape[1], 3)
+        cands_np = cands.cpu().numpy()  # the result's copy, also what the turn hysteresis reads
         ranked = scores
         if res["hold_turn"] and last_turn is not None:
-            ranked = torch.where(_against(cands, last_turn, dev), -torch.inf, scores)
+            ranked = torch.where(_against(cands_np, last_turn, dev), -torch.inf, scores)
         best = cands[torch.arange(B, device=dev), ranked.argmax(1)]
         fallback = res["fallback"]
         turn = torch.zeros(B, dtype=torch.bool, device=dev)
@@ -282,18 +283,19 @@ class NavPolicy(nn.Module):
             best = torch.where(turn[:, None, None], turn_in_place(goal.float(), best.shape[1]), best)
         timings["rank"] = clock.lap()
         self.train(was_training)
-        return PlanResult(best.cpu().numpy(), cands.cpu().numpy(), scores.cpu().numpy(), timings if profile else {},
+        return PlanResult(best.cpu().numpy(), cands_np, scores.cpu().numpy(), timings if profile else {},
                           turn.cpu().numpy())
 
 
-def _against(cands: torch.Tensor, turn, device) -> torch.Tensor:
-    """(B, K) bool: candidates that turn in place opposite to `turn` (B,), none where all of a row would."""
+def _against(cands: np.ndarray, turn, device) -> torch.Tensor:
+    """(B, K) bool: candidates (B, K, W, 3) that turn in place opposite to `turn` (B,), none where all of a
+    row would."""
     from navcmpo.sim.control import turn_side
 
     turn = np.asarray(turn, dtype=np.int8).reshape(-1, 1)
     if len(turn) != cands.shape[0]:
         raise ValueError(f"last_turn has {len(turn)} entries for {cands.shape[0]} environments")
-    against = (turn != 0) & (turn_side(cands.cpu().numpy()) == -turn)
+    against = (turn != 0) & (turn_side(cands) == -turn)
     against &= ~against.all(1, keepdims=True)
     return torch.as_tensor(against, device=device)
 

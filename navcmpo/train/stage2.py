@@ -359,13 +359,12 @@ class _Stage2Run:
     def _minibatch(self, ro, idx, batch, disc, warm: bool, noise_gen) -> dict:
         s2 = self.cfg.stage2
         b = {k: v[idx] for k, v in batch.items()}
-        if self.frozen:
+        if self.frozen:  # the Conditions kept by _recompute; no observation is read again
             rows = torch.from_numpy(idx).to(self.device)
             obs_t, cond = None, Condition(self._conds.memory[rows], self._conds.goal[rows])
-            value_loss = 0.5 * (self.value.from_condition(cond) - b["ret"]).pow(2).mean()
         else:
             obs_t, cond = self._obs(ro, idx), None
-            value_loss = 0.5 * (self.value(*obs_t) - b["ret"]).pow(2).mean()
+        value_loss = 0.5 * (self._value(obs_t, cond) - b["ret"]).pow(2).mean()
         loss = s2.value_coef * value_loss
         terms = {"value_loss": value_loss.item()}
         if not warm:

@@ -1,0 +1,73 @@
+"""How the stuck episodes of an eval run ended (issue 9). Prints figures only.
+
+    python benchmarks/bench_stuck.py RESULTS.h5 [--plans 30] [--low 15]
+
+For every episode that ended `stuck`: its collisions; how often the heading
+reversed its turning direction over the last `--plans` planning steps
+(dithering on the spot); and, at the final pose, the clearance (the scene's
+ESDF minus the robot radius) and whether 5 cm straight ahead is blocked by the
+contact rule (sim.control.step_unicycle: closer than the radius and closer than
+before). "Pinned from the side" is blocked ahead with no obstacle on the
+heading line within 1 m (the ESDF stays above 5 cm along it): what holds the
+robot is beside its body, outside a forward camera's view.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("results")
+    ap.add_argument("--plans", type=int, default=30, help="last planning steps looked at")
+    ap.add_argument("--low", type=int, default=15, help="fewer collisions than this: a low-contact episode")
+    args = ap.parse_args()
+    from navcmpo.config import load_config
+    from navcmpo.eval.results import read_results
+    from navcmpo.sim.control import step_unicycle
+    from navcmpo.sim.mesh_scenes import scene_geometry
+    from navcmpo.sim.robots import get_robot
+    from navcmpo.sim.scenes import generate_scene
+
+    records, attrs = read_results(args.results)
+    cfg = load_config("default")
+    robot = get_robot(str(attrs.get("robot") or "dingo"))
+    window = int(round(args.plans * cfg.sim.plan_interval_s * cfg.sim.control_hz))
+    stuck = [r for r in records if r["termination"] == "stuck"]
+    geometries: dict = {}
+    rows = []
+    for r in stuck:
+        key = (r["family"], int(r["scene"]))
+        if key not in geometries:
+            geometries[key] = scene_geometry(generate_scene(*key), cfg.sim.grid_resolution)
+        geo, pose = geometries[key], np.asarray(r["path"][-1], dtype=np.float64)
+        dyaw = np.diff(np.unwrap(np.asarray(r["path"][-window:])[:, 2]))
+        turning = np.sign(dyaw[np.abs(dyaw) > 1e-4])
+        reversals = int((np.diff(turning) != 0).sum())
+        _, blocked = step_unicycle(geo, robot, pose, 0.5, 0.0, 0.1)
+        line = [float(geo.esdf_point(pose[0] + s * np.cos(pose[2]), pose[1] + s * np.sin(pose[2])))
+                for s in np.linspace(0.0, 1.0, 21)]
+        front = min(line) < 0.05
+        rows.append((r["collisions"], reversals, float(geo.esdf_point(pose[0], pose[1])) - robot.radius, blocked, front))
+    n = len(rows)
+    low = [x for x in rows if x[0] < args.low]
+    pinned = [x for x in rows if x[3] and not x[4]]
+    print(f"{args.results}: {n} of {len(records)} episodes stuck ({robot.name}, last {args.plans} plans = {window} "
+          "control steps)")
+    if not n:
+        return
+    rev = sorted(x[1] for x in low)
+    print(f"  fewer than {args.low} collisions: {len(low)}; heading reversals among them: "
+          f"{rev[0] if rev else '-'}-{rev[-1] if rev else '-'} (median {np.median(rev) if rev else '-'})")
+    print(f"  blocked 5 cm straight ahead at the final pose: {sum(x[3] for x in rows)}; of those pinned from the side "
+          f"(no obstacle within 1 m ahead): {len(pinned)}")
+    clear = sorted(x[2] for x in pinned)
+    if clear:
+        print(f"  clearance of the pinned ones: {clear[0]:.3f}-{clear[-1]:.3f} m (median {np.median(clear):.3f})")
+
+
+if __name__ == "__main__":
+    main()
