@@ -45,6 +45,7 @@ class SimConfig(Section):
     stuck_window_s: float = Field(15.0, gt=0, description="window for stuck detection")
     stuck_distance: float = Field(0.1, ge=0, description="stuck if moved less than this in the window")
     grid_resolution: float = Field(0.05, gt=0)
+    expert_margin: float = Field(0.1, ge=0, description="clearance beyond the radius the expert keeps where it can, metres")
     depth_min: float = 0.1
     depth_max: float = 5.0
 
@@ -127,7 +128,9 @@ class GeneratorConfig(Section):
     """The trajectory generator; `method` selects a row of the paper's table."""
 
     method: str = "navcmp"
-    steps: int | None = Field(None, ge=1, description="sampling steps; None = the method's default")
+    steps: int | None = Field(None, ge=1, description="sampling steps of whatever method runs; None = method_steps' or the method's default")
+    method_steps: dict[str, int] = Field(default_factory=dict, description="a preset's sampling steps per method where "
+                                         "they differ from the method table (navcmpo.methods); steps overrides them")
     flow_ratio: float | None = Field(None, ge=0, le=1, description="MeanFlow: fraction of the batch with r = t; None = the method's (navcmpo.methods)")
     t_mu: float = -0.4
     t_sigma: float = 1.0
@@ -140,7 +143,9 @@ class GeneratorConfig(Section):
 
     @model_validator(mode="after")
     def _check(self) -> "GeneratorConfig":
-        _check_names("method", [self.method], tuple(METHODS))
+        _check_names("method", [self.method, *self.method_steps], tuple(METHODS))
+        if any(v < 1 for v in self.method_steps.values()):
+            raise ValueError(f"method_steps must be >= 1, got {self.method_steps}")
         return self
 
     @property
@@ -150,7 +155,9 @@ class GeneratorConfig(Section):
 
     @property
     def sample_steps(self) -> int:
-        return self.steps if self.steps is not None else self.spec.steps
+        if self.steps is not None:
+            return self.steps
+        return self.method_steps.get(self.method, self.spec.steps)
 
     @property
     def mean_flow_ratio(self) -> float | None:

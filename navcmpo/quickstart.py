@@ -186,6 +186,12 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
     from navcmpo.artifacts import write_json
 
     t0 = time.perf_counter()
+    if log is not None:  # every step's line says when it started, so the log shows where the minutes went
+        plain = log
+
+        def log(text: str) -> None:
+            elapsed = time.perf_counter() - t0
+            plain(f"{int(elapsed // 60):02d}:{int(elapsed % 60):02d} {text}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     episodes = out / "episodes.zarr"

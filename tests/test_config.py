@@ -27,7 +27,8 @@ def test_override_parsing():
 
 @pytest.mark.parametrize(
     "override, fragment",
-    [("stage1.lrr=1", "stage1.lrr"), ("generator.method=foo", "unknown method"), ("data.robot=spot", "unknown robot")],
+    [("stage1.lrr=1", "stage1.lrr"), ("generator.method=foo", "unknown method"), ("data.robot=spot", "unknown robot"),
+     ("generator.method_steps.foo=2", "unknown method"), ("generator.method_steps.navcmp=0", "method_steps")],
 )
 def test_bad_values_are_named(override, fragment):
     with pytest.raises(ConfigError, match=fragment):
@@ -51,3 +52,13 @@ def test_check_families_is_the_one_family_check():
         check_families(["", " "])
     with pytest.raises(ConfigError, match="at data: .*unknown scene family 'mars'"):
         load_config("tiny", overrides=["data.families=[mars]"])
+
+
+def test_method_steps_are_per_method_and_steps_overrides_them():
+    cfg = load_config("default")
+    assert cfg.generator.method_steps == {"navcmp": 2}
+    assert cfg.generator.sample_steps == 2  # navcmp, the preset's method
+    for method, steps in (("navdp", 10), ("mp1", 1)):  # the method table's where the preset says nothing
+        assert load_config("default", overrides=[f"generator.method={method}"]).generator.sample_steps == steps
+    assert load_config("default", overrides=["generator.steps=4"]).generator.sample_steps == 4
+    assert load_config("paper").generator.sample_steps == 5

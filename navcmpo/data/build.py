@@ -100,7 +100,7 @@ class SceneBuilder:
                                            scene_distance_range(env.geometry.spec, 0.5 * env.robot.v_max * horizon))
         recovery = False
         if rng.random() < cfg.data.recovery_fraction:
-            path = plan_path(env.geometry, start[:2], goal, radius)
+            path = plan_path(env.geometry, start[:2], goal, radius, cfg.sim.expert_margin)
             moved = None if path is None else perturb_start(env.geometry, path, rng, radius)
             if moved is not None:
                 start, recovery = moved, True

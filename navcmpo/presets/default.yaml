@@ -19,6 +19,12 @@ model:
   num_queries: 16
   decoder_layers: 2
   ffn_mult: 4
+generator:
+  # navcmp samples in 2 MeanFlow steps here (the paper's 5 stay in the paper preset): on the same 100
+  # episodes 48% SR at 2 steps, 49% at 3, 50% at 5 (differences within +-15 points), and 2 steps put
+  # planning at about half of navdp's 10 (README, "Planning latency")
+  method_steps:
+    navcmp: 2
 stage1:
   # measured 3.3-5.9 it/s with 1 thread + 1 loader worker on 2 shared cores
   iters: 1200

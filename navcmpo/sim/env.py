@@ -185,7 +185,8 @@ class NavEnv(gym.Env):
     def expert_action(self) -> np.ndarray:
         """(W, 3) float32: the expert's trajectory from the current pose (replanned every call)."""
         lc = self.cfg.labels
-        self.expert_path = plan_path(self.geometry, self.pose[:2], self.goal, self.robot.radius)
+        self.expert_path = plan_path(self.geometry, self.pose[:2], self.goal, self.robot.radius,
+                                     self.cfg.sim.expert_margin)
         if self.expert_path is None:  # no free path (never for sampled episodes): head for the goal
             return straight_trajectory(world_to_robot(self.goal, self.pose), lc.spacing, lc.waypoints)
         return expert_trajectory(self.geometry, self.expert_path, self.pose, lc.spacing, lc.waypoints)

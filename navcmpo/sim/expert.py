@@ -15,7 +15,7 @@ import numpy as np
 from navcmpo.frames import arc_length, poses_to_robot, resample_arclength
 from navcmpo.sim.geometry import SceneGeometry
 
-MARGIN = 0.1  # wanted clearance beyond the radius when shortcutting, metres
+MARGIN = 0.1  # default wanted clearance beyond the radius when shortcutting and smoothing, metres (sim.expert_margin)
 DECIMATE = 4  # keep every 4th grid cell of the raw path (0.2 m at 0.05 m cells)
 SHORTCUT_MAX = 20  # furthest point (in decimated steps) a shortcut may reach
 SAMPLE = 0.05  # spacing of clearance checks along a segment, metres
@@ -35,8 +35,8 @@ def _cell_path(field, start_cell, width: int) -> np.ndarray:
     return np.stack([nodes // width, nodes % width], 1)
 
 
-def _shortcut(geometry: SceneGeometry, pts: np.ndarray, radius: float) -> np.ndarray:
-    """Greedy line-of-sight shortcutting that never lowers clearance below min(radius + MARGIN, the path's own)."""
+def _shortcut(geometry: SceneGeometry, pts: np.ndarray, radius: float, margin: float) -> np.ndarray:
+    """Greedy line-of-sight shortcutting that never lowers clearance below min(radius + margin, the path's own)."""
     clear = geometry.esdf_at(pts)
     keep, i, n = [0], 0, len(pts)
     steps = max(2, int(np.ceil(SHORTCUT_MAX * DECIMATE * geometry.resolution / SAMPLE)) + 1)
@@ -45,7 +45,7 @@ def _shortcut(geometry: SceneGeometry, pts: np.ndarray, radius: float) -> np.nda
         js = np.arange(i + 1, min(n, i + SHORTCUT_MAX + 1))
         seg = pts[i] + t[None, :, None] * (pts[js] - pts[i])[:, None, :]  # (J, S, 2)
         seg_clear = geometry.esdf_at(seg).min(axis=1)
-        need = np.minimum(radius + MARGIN, np.minimum.accumulate(clear[i + 1:js[-1] + 1])) - 1e-6
+        need = np.minimum(radius + margin, np.minimum.accumulate(clear[i + 1:js[-1] + 1])) - 1e-6
         ok = np.nonzero(seg_clear >= np.minimum(need, clear[i]))[0]
         i = int(js[ok[-1]]) if len(ok) else i + 1
         keep.append(i)
@@ -60,7 +60,7 @@ def _densify(pts: np.ndarray, spacing: float) -> np.ndarray:
     return np.stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])], 1)
 
 
-def _smooth(geometry: SceneGeometry, pts: np.ndarray, radius: float) -> np.ndarray:
+def _smooth(geometry: SceneGeometry, pts: np.ndarray, radius: float, margin: float) -> np.ndarray:
     """Moving average over the densified path; a smoothed point is kept only where it stays clear."""
     dense = _densify(pts, SAMPLE)
     if len(dense) < 3:
@@ -70,13 +70,14 @@ def _smooth(geometry: SceneGeometry, pts: np.ndarray, radius: float) -> np.ndarr
     kernel = np.ones(2 * k + 1) / (2 * k + 1)
     sm = np.stack([np.convolve(pad[:, d], kernel, mode="valid") for d in range(2)], 1)
     sm[0], sm[-1] = dense[0], dense[-1]
-    ok = geometry.esdf_at(sm) >= np.minimum(geometry.esdf_at(dense), radius + MARGIN)
+    ok = geometry.esdf_at(sm) >= np.minimum(geometry.esdf_at(dense), radius + margin)
     return np.where(ok[:, None], sm, dense)
 
 
-def plan_path(geometry: SceneGeometry, start_xy, goal_xy, radius: float) -> np.ndarray | None:
+def plan_path(geometry: SceneGeometry, start_xy, goal_xy, radius: float, margin: float = MARGIN) -> np.ndarray | None:
     """(P, 2) world path from start to goal, collision-free for a disc of `radius`; None if unreachable.
 
+    `margin`: the clearance beyond the radius that shortcutting and smoothing keep where the grid path has it.
     A goal too close to an obstacle is replaced by the nearest free cell within 1 m (None beyond that).
     """
     start_xy, goal_xy = np.asarray(start_xy, float)[:2], np.asarray(goal_xy, float)[:2]
@@ -90,8 +91,8 @@ def plan_path(geometry: SceneGeometry, start_xy, goal_xy, radius: float) -> np.n
     if geometry.esdf_at(goal_xy) >= radius:  # else the path ends at the free cell nearest to the goal
         ends.append(goal_xy[None])
     pts = np.concatenate([start_xy[None], pts[1:], *ends])
-    pts = _shortcut(geometry, pts, radius)
-    return _smooth(geometry, pts, radius)
+    pts = _shortcut(geometry, pts, radius, margin)
+    return _smooth(geometry, pts, radius, margin)
 
 
 def expert_trajectory(geometry: SceneGeometry, path_world: np.ndarray, pose, spacing: float, n: int) -> np.ndarray:

@@ -64,6 +64,16 @@ def test_config_keys_removed_later_do_not_break_loading(tmp_path):
         load_policy(tmp_path / "c")
 
 
+def test_a_checkpoint_from_before_method_steps_plans_with_the_method_tables_steps(tmp_path):
+    cfg = load_config("tiny", overrides=["generator.method_steps.navcmp=2"])
+    save_checkpoint(tmp_path / "c", build_policy(cfg, STATS), cfg, STATS)
+    assert resolve_plan(load_policy(tmp_path / "c")[1])["steps"] == 2
+    doc = json.loads((tmp_path / "c" / "config.json").read_text())
+    del doc["config"]["generator"]["method_steps"]  # as every checkpoint saved before the key existed
+    (tmp_path / "c" / "config.json").write_text(json.dumps(doc))
+    assert resolve_plan(load_policy(tmp_path / "c")[1])["steps"] == METHODS["navcmp"].steps == 5
+
+
 def test_a_directory_without_a_model_is_a_clear_error(tmp_path):
     with pytest.raises(NavcmpoError, match="holds no model"):
         load_policy(tmp_path)

@@ -89,3 +89,11 @@ def test_tracker_follows_and_contact_blocks():
     # A trajectory behind the robot: it turns in place first.
     poses, _ = follow(g, robot, line * [-1, 1, 1], np.array([2.0, 3.0, 0.0]), steps=3, dt=0.1)
     assert np.allclose(poses[:, :2], [2.0, 3.0]) and poses[-1, 2] > 0.1
+
+
+def test_expert_margin_is_the_clearance_kept_around_a_corner():
+    # a wall with a 1.5 m gap above it: the path rounds the wall's end, where there is room for any margin here
+    g = SceneGeometry.from_spec(SceneSpec("home", 0, (0.0, 0.0, 10.0, 6.0), [box(5.0, 2.25, 0.2, 4.5)]))
+    clear = [g.esdf_at(dense(plan_path(g, (2.0, 3.0), (8.0, 3.0), RADIUS, m))).min() - RADIUS for m in (0.0, 0.1, 0.3)]
+    assert clear[0] < clear[1] < clear[2]
+    assert clear[1] >= 0.1 - 0.01 and clear[2] >= 0.3 - 0.01  # each margin kept, to the grid's resolution
