@@ -5,8 +5,8 @@ the ranking critic, measured part by part beside the full `plan` of navcmp and n
 
 Random weights on the preset (latency does not depend on them), K = plan.candidates, all parts and both plans
 timed in turn in every round so that machine load spreads over all of them; medians. The floor ratio
-(e + 5 s + g + c) / (e + 10 s + c) bounds navcmp / navdp from below for any implementation in which a
-decoder pass costs the same for both methods.
+(e + T s + g + c) / (e + T' s + c), with each method's steps T (navcmp) and T' (navdp) on the preset, bounds
+navcmp / navdp from below for any implementation in which a decoder pass costs the same for both methods.
 """
 
 from __future__ import annotations
@@ -27,13 +27,16 @@ def main() -> None:
 
     from navcmpo.config import load_config
     from navcmpo.eval.profile import RANDOM_STATS, synthetic_observation
+    from navcmpo.methods import resolve_plan
     from navcmpo.models.policy import build_policy
 
     torch.set_num_threads(args.threads)
     cfg = load_config(args.preset)
     K = cfg.plan.candidates
-    pols = {m: build_policy(cfg.model_copy(update={"generator": cfg.generator.model_copy(update={"method": m})}),
-                            RANDOM_STATS).eval() for m in ("navcmp", "navdp")}
+    cfgs = {m: cfg.model_copy(update={"generator": cfg.generator.model_copy(update={"method": m})})
+            for m in ("navcmp", "navdp")}
+    pols = {m: build_policy(c, RANDOM_STATS).eval() for m, c in cfgs.items()}
+    steps = {m: resolve_plan(c)["steps"] for m, c in cfgs.items()}
     obs = synthetic_observation(cfg)
     p = pols["navcmp"]
     rgb, depth, goal = (torch.as_tensor(obs[k]) for k in ("rgb", "depth", "goal"))
@@ -63,9 +66,10 @@ def main() -> None:
     print(f"{args.preset} preset, K={K}, {args.threads} thread(s), {args.repeats} rounds; medians in ms:")
     print("  " + ", ".join(f"{k} {v:.2f}" for k, v in med.items()))
     e, s, c, g = med["encode"], med["decoder pass"], med["critic fwd"], med["critic fwd+bwd"]
-    floor_cmp, floor_dp = e + 5 * s + g + c, e + 10 * s + c
-    print(f"  floor navcmp = encode + 5 passes + critic fwd/bwd + ranking critic = {floor_cmp:.1f}; "
-          f"floor navdp = encode + 10 passes + ranking critic = {floor_dp:.1f}; floor ratio {floor_cmp / floor_dp:.2f}")
+    t, t_dp = steps["navcmp"], steps["navdp"]
+    floor_cmp, floor_dp = e + t * s + g + c, e + t_dp * s + c
+    print(f"  floor navcmp = encode + {t} passes + critic fwd/bwd + ranking critic = {floor_cmp:.1f}; "
+          f"floor navdp = encode + {t_dp} passes + ranking critic = {floor_dp:.1f}; floor ratio {floor_cmp / floor_dp:.2f}")
     print(f"  measured plans: navcmp {med['plan navcmp']:.1f}, navdp {med['plan navdp']:.1f}, "
           f"ratio {med['plan navcmp'] / med['plan navdp']:.2f} (target <= 0.55)")
 
