@@ -1,6 +1,9 @@
 # CPU quickstart: about 20 minutes on 2 cores (README). Expert data alone (256 episodes, 2000
 # iterations) reached 17-22% average SR (straight: 15%); the DAgger rounds' learning curve is in the README.
 sim:
+  # the expert keeps 0.2 m beyond the radius where it can (0.1 before): same chain at 2 steps, 100 episodes:
+  # 58% SR, stuck 42, against 50% and 50 at 0.1 (README); the expert stays at 100%
+  expert_margin: 0.2
   image_height: 64
   image_width: 64
   rgb_history: 4
