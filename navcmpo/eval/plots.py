@@ -126,7 +126,8 @@ def plot_results_maps(out_dir: str | Path, runs: dict[str, list[dict]], cfg, rob
             match = _matching(runs[label], rec)
             if match is not None:
                 paths[label], ok[label] = np.asarray(match["path"]), bool(match["success"])
-        reference = plan_path(geometry, np.asarray(rec["start"])[:2], np.asarray(rec["goal"])[:2], radius)
+        reference = plan_path(geometry, np.asarray(rec["start"])[:2], np.asarray(rec["goal"])[:2], radius,
+                              cfg.sim.expert_margin)
         name = rec.get("scene_name") or f"scene {rec['scene']}"
         title = f"{rec['family']} {name} episode {rec['index']}  geodesic {rec['geodesic_length']:.1f} m"
         out = Path(out_dir) / f"episode_{int(rec['index']):04d}_{rec['family']}.png"
