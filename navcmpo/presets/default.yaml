@@ -1,8 +1,9 @@
-# CPU quickstart: about 20 minutes on 2 cores (README). Expert data alone (256 episodes, 2000
-# iterations) reached 17-22% average SR (straight: 15%); the DAgger rounds' learning curve is in the README.
+# CPU quickstart: about 25 minutes on 2 idle cores, 20 of them the Stage 1 chain and its evals (README).
+# Expert data alone (256 episodes, 2000 iterations) reached 17-22% average SR (straight: 15%); the DAgger
+# rounds' learning curve is in the README.
 sim:
   # the expert keeps 0.2 m beyond the radius where it can (0.1 before): same chain at 2 steps, 100 episodes:
-  # 58% SR, stuck 42, against 50% and 50 at 0.1 (README); the expert stays at 100%
+  # 58% SR, stuck 42, against 50% and 50 at 0.1, and 45% and 55 at 0.3 (README); the expert stays at 100%
   expert_margin: 0.2
   image_height: 64
   image_width: 64
@@ -58,7 +59,7 @@ aggregate:
   round_iters: 600
   workers: 2
 quickstart:
-  # the go2 pair (before / after Stage 2) on 10 episodes per family keeps the quickstart near 30 minutes;
+  # the go2 pair (before / after Stage 2) on 10 episodes per family keeps the quickstart under 30 minutes (5 measured);
   # the README's go2 table uses 25 per family
   adapt_episodes: 10
 eval:
