@@ -5,8 +5,8 @@
 1. episodes per minute of the benchmark (all four families, `--episodes` per
    family) with 1 worker and with 2 workers, one after the other in this
    process, and the speed-up; the two runs must give the same records.
-2. latency of one planning step of navcmp (5 MeanFlow steps + CGTR) against
-   navdp (10 DDPM steps), random weights on the preset, all candidates in one
+2. latency of one planning step of navcmp (its MeanFlow steps on the preset + CGTR) against
+   navdp (its DDPM steps), random weights on the preset, all candidates in one
    batch, the two taking turns: median / p10 / p90, the breakdown and the ratio
    (the paper: 60 / 85 ms = 0.71).
 """

@@ -12,10 +12,10 @@ from __future__ import annotations
 import copy
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, model_validator
 
 from navcmpo.errors import ConfigError
 from navcmpo.methods import METHODS, Method
@@ -129,7 +129,7 @@ class GeneratorConfig(Section):
 
     method: str = "navcmp"
     steps: int | None = Field(None, ge=1, description="sampling steps of whatever method runs; None = method_steps' or the method's default")
-    method_steps: dict[str, int] = Field(default_factory=dict, description="a preset's sampling steps per method where "
+    method_steps: dict[str, Annotated[StrictInt, Field(ge=1)]] = Field(default_factory=dict, description="a preset's sampling steps per method where "
                                          "they differ from the method table (navcmpo.methods); steps overrides them")
     flow_ratio: float | None = Field(None, ge=0, le=1, description="MeanFlow: fraction of the batch with r = t; None = the method's (navcmpo.methods)")
     t_mu: float = -0.4
@@ -144,8 +144,6 @@ class GeneratorConfig(Section):
     @model_validator(mode="after")
     def _check(self) -> "GeneratorConfig":
         _check_names("method", [self.method, *self.method_steps], tuple(METHODS))
-        if any(v < 1 for v in self.method_steps.values()):
-            raise ValueError(f"method_steps must be >= 1, got {self.method_steps}")
         return self
 
     @property

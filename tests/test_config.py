@@ -28,7 +28,8 @@ def test_override_parsing():
 @pytest.mark.parametrize(
     "override, fragment",
     [("stage1.lrr=1", "stage1.lrr"), ("generator.method=foo", "unknown method"), ("data.robot=spot", "unknown robot"),
-     ("generator.method_steps.foo=2", "unknown method"), ("generator.method_steps.navcmp=0", "method_steps")],
+     ("generator.method_steps.foo=2", "unknown method"), ("generator.method_steps.navcmp=0", "method_steps"),
+     ("generator.method_steps.navcmp=true", "method_steps")],
 )
 def test_bad_values_are_named(override, fragment):
     with pytest.raises(ConfigError, match=fragment):

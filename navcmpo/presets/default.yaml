@@ -24,9 +24,9 @@ model:
   decoder_layers: 2
   ffn_mult: 4
 generator:
-  # navcmp samples in 2 MeanFlow steps here (the paper's 5 stay in the paper preset): on the same 100
-  # episodes 48% SR at 2 steps, 49% at 3, 50% at 5 (differences within +-15 points), and 2 steps put
-  # planning at about half of navdp's 10 (README, "Planning latency")
+  # navcmp samples in 2 MeanFlow steps here (the paper's 5 stay in the paper preset): on the second
+  # episode set (seed 1, the previous checkpoint) 48% SR at 2 steps, 49% at 3, 50% at 5 (differences
+  # within +-15 points), and 2 steps put planning at about half of navdp's 10 (README, "Planning latency")
   method_steps:
     navcmp: 2
 stage1:
@@ -39,7 +39,8 @@ stage1:
 stage2:
   # 4 envs x 64 steps = 256 planning steps per iteration; envs in-process: on 2 cores one process per
   # env measured 0.88x (0.34x when busy) the steps/s (benchmarks/bench_stage2.py, README). Frozen Stage 1
-  # encoders: the update 1.15 s instead of 1.63 s per 32 steps (same benchmark); 30 iterations ~5.5 min
+  # encoders: the update 1.15 s instead of 1.63 s per 32 steps (same benchmark); 30 iterations ~5.5 min at 5 steps,
+  # 3.5 min at the preset's 2 (quickstart)
   async_envs: false
   train_encoder: false
   iters: 30
