@@ -33,3 +33,20 @@ def test_quickstart_runs_and_resumes(tmp_path):
     assert again.output.count("kept") == 13
     changed = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "seed=5"])
     assert changed.exit_code == 2 and "another preset or data config" in changed.output
+
+
+def test_a_store_from_before_a_new_sim_key_is_kept_only_where_the_key_has_its_old_default(tmp_path):
+    import pytest
+    import zarr
+
+    from navcmpo.config import load_config
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.quickstart import _check_same_recipe
+
+    cfg = load_config("tiny")
+    stored = cfg.to_dict()
+    del stored["sim"]["expert_margin"]  # as written by a version before the key
+    zarr.open_group(str(tmp_path / "e.zarr"), mode="w").attrs["config"] = stored
+    _check_same_recipe(cfg, tmp_path / "e.zarr")  # built with the margin that is still the default: kept
+    with pytest.raises(NavcmpoError, match="another preset or data config"):
+        _check_same_recipe(load_config("tiny", overrides=["sim.expert_margin=0.2"]), tmp_path / "e.zarr")
