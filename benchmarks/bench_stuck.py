@@ -10,6 +10,13 @@ contact rule (sim.control.step_unicycle: closer than the radius and closer than
 before). "Pinned from the side" is blocked ahead with no obstacle on the
 heading line within 1 m (the ESDF stays above 5 cm along it): what holds the
 robot is beside its body, outside a forward camera's view.
+
+    python benchmarks/bench_stuck.py RESULTS.h5 --trace CKPT [--trace-episodes 2] [--trace-plans 15]
+
+replays the first stuck episodes with the checkpoint that ran them (the same per-step noise seeds and turn
+hold as `navcmpo eval`, the checkpoint's plan settings) and prints, for their last plans, the clearance, the
+bearings of the nearest obstacle and of the goal, and the target bearing (first waypoint 0.4 m out) of the
+chosen plan, of the expert's plan from the same pose and the range over the candidates.
 """
 
 from __future__ import annotations
@@ -24,6 +31,9 @@ def main() -> None:
     ap.add_argument("results")
     ap.add_argument("--plans", type=int, default=30, help="last planning steps looked at")
     ap.add_argument("--low", type=int, default=15, help="fewer collisions than this: a low-contact episode")
+    ap.add_argument("--trace", metavar="CKPT", help="replay stuck episodes with this checkpoint, plan by plan")
+    ap.add_argument("--trace-episodes", type=int, default=2)
+    ap.add_argument("--trace-plans", type=int, default=15, help="last plans printed per traced episode")
     args = ap.parse_args()
     from navcmpo.config import load_config
     from navcmpo.eval.results import read_results
@@ -67,6 +77,60 @@ def main() -> None:
     clear = sorted(x[2] for x in pinned)
     if clear:
         print(f"  clearance of the pinned ones: {clear[0]:.3f}-{clear[-1]:.3f} m (median {np.median(clear):.3f})")
+    if args.trace:
+        trace(args, records, attrs)
+
+
+def _bearing(traj) -> float:
+    """Degrees to a trajectory's first waypoint 0.4 m out (else its last)."""
+    xy = np.asarray(traj, dtype=np.float64)[:, :2]
+    far = np.linalg.norm(xy, axis=1) >= 0.4
+    x, y = xy[int(far.argmax()) if far.any() else -1]
+    return float(np.degrees(np.arctan2(y, x)))
+
+
+def trace(args, records, attrs) -> None:
+    from navcmpo.eval.agents import step_seed
+    from navcmpo.eval.episodes import benchmark_episodes
+    from navcmpo.models.checkpoint import load_policy
+    from navcmpo.sim.control import turn_side
+    from navcmpo.sim.env import NavEnv
+
+    policy, cfg = load_policy(args.trace)
+    robot = str(attrs.get("robot") or "dingo")
+    ecfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={
+        "scenes_per_family": int(attrs["settings_scenes_per_family"])})})
+    specs = benchmark_episodes(ecfg, list(attrs["families"]), int(attrs["seed"]),
+                               int(attrs["settings_episodes_per_family"]), robot)
+    stuck = [i for i, r in enumerate(records) if r["termination"] == "stuck"][:args.trace_episodes]
+    for i in stuck:
+        spec, rec = specs[i], records[i]
+        env = NavEnv(cfg, robot, spec.family, spec.scene)
+        obs, _ = env.reset(seed=spec.seed, options={"scene": (spec.family, spec.scene), "start": np.asarray(spec.start),
+                                                    "goal": np.asarray(spec.goal)})
+        turn, rows, info = 0, [], {}
+        for step in range(rec["steps"]):
+            batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None], "goal": np.asarray(obs["goal"], np.float32)[None]}
+            res = policy.plan(batch, seed=step_seed(spec.seed, step), last_turn=[turn])
+            traj, pose, geo = res.trajectory[0], env.pose, env.geometry
+            turn = int(turn_side(traj))
+            h = 0.02  # the ESDF's gradient points away from the nearest obstacle
+            gx = geo.esdf_point(pose[0] + h, pose[1]) - geo.esdf_point(pose[0] - h, pose[1])
+            gy = geo.esdf_point(pose[0], pose[1] + h) - geo.esdf_point(pose[0], pose[1] - h)
+            obstacle = (np.degrees(np.arctan2(-gy, -gx) - pose[2]) + 180) % 360 - 180
+            cands = [_bearing(c) for c in res.candidates[0]]
+            rows.append((step, geo.esdf_point(pose[0], pose[1]) - env.robot.radius, obstacle,
+                         np.degrees(np.arctan2(obs["goal"][1], obs["goal"][0])), _bearing(traj),
+                         _bearing(env.expert_action()), min(cands), max(cands)))
+            obs, _, terminated, truncated, info = env.step(traj)
+            if terminated or truncated:
+                break
+        same = info.get("termination") == rec["termination"] and len(rows) == rec["steps"]
+        print(f"episode {i} ({spec.family}): replayed {len(rows)} plans, ended {info.get('termination')} "
+              f"({'as recorded' if same else 'NOT as recorded: ' + rec['termination']})")
+        print("  plan  clearance  obstacle  goal  chosen  expert  candidates (degrees from the heading)")
+        for row in rows[-args.trace_plans:]:
+            print("  %4d  %9.3f  %8.0f  %4.0f  %6.0f  %6.0f  %5.0f..%.0f" % row)
 
 
 if __name__ == "__main__":
