@@ -51,13 +51,13 @@ def _check_same_recipe(cfg, episodes: Path) -> None:
     import zarr
 
     from navcmpo.artifacts.lineage import recipe_config
-    from navcmpo.config import NavcmpoConfig
     from navcmpo.errors import NavcmpoError
+    from navcmpo.models.checkpoint import stored_config
 
-    stored = dict(zarr.open_group(str(episodes), mode="r").attrs).get("config") or {}
+    # read as a checkpoint's config is: a key added since takes its default, the behaviour when the store was built
+    stored = stored_config({"config": dict(zarr.open_group(str(episodes), mode="r").attrs).get("config") or {}},
+                           episodes).to_dict()
     keys = ("seed", "sim", "data")
-    defaults = NavcmpoConfig().to_dict()  # a key added since was its default (the old behaviour) when the store was built
-    stored = {k: {**defaults[k], **stored[k]} if isinstance(stored.get(k), dict) else stored.get(k) for k in keys}
     if {k: recipe_config({k: stored[k]}) for k in keys} != {k: recipe_config({k: cfg.to_dict()[k]}) for k in keys}:
         raise NavcmpoError(f"{episodes} was built with another preset or data config; "
                            "rerun with the same options or choose a new --out")

@@ -49,6 +49,8 @@ class NavEnv(gym.Env):
         self.ctrl_steps = max(1, int(round(sim.plan_interval_s * sim.control_hz)))
         self.dt = sim.plan_interval_s / self.ctrl_steps
         self.d_safe = self.robot.radius + cfg.labels.safety_margin
+        s2 = cfg.stage2
+        self.reward_weights = {"progress": s2.reward_progress, "safety": s2.reward_safety, "goal": s2.reward_goal}
         self.observation_space = gym.spaces.Dict({
             "rgb": gym.spaces.Box(0, 255, (sim.rgb_history, self.h, self.w, 3), np.uint8),
             "depth": gym.spaces.Box(0.0, sim.depth_max, (self.h, self.w), np.float32),
@@ -152,9 +154,7 @@ class NavEnv(gym.Env):
                  "safety": -1.0 if float(self.geometry.esdf_at(self.pose[:2])) < self.d_safe else 0.0,
                  "goal": 1.0 if dist < max(GOAL_BONUS_RADIUS, self.cfg.sim.success_radius) else 0.0}
         self._last_geo = geo
-        s2 = self.cfg.stage2
-        weights = {"progress": s2.reward_progress, "safety": s2.reward_safety, "goal": s2.reward_goal}
-        reward = float(sum(weights[k] * v for k, v in terms.items()))
+        reward = float(sum(self.reward_weights[k] * v for k, v in terms.items()))
         termination = self._termination(dist)
         obs = self._observe()
         truncated = termination == "timeout"
