@@ -268,6 +268,8 @@ class AggregateConfig(Section):
     rounds: int = Field(0, ge=0, description="quickstart: aggregate-label-train rounds after the first training")
     beta_decay: float = Field(0.5, ge=0, le=1, description="quickstart: round r uses beta * beta_decay^(r-1) (0: beta, then the pure policy)")
     round_iters: int | None = Field(None, ge=1, description="quickstart: iterations of each round's fine-tune (None = stage1.iters)")
+    round_critic_samples: int | None = Field(None, ge=0, description="quickstart: stage1.critic_samples of each round's "
+                                             "fine-tune (None = stage1's)")
 
 
 class QuickstartConfig(Section):

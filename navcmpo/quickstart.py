@@ -127,8 +127,10 @@ def _rounds(cfg, episodes: Path, out: Path, log) -> Path:
     for k in range(1, agg.rounds + 1):
         nxt = out / f"agg_{method}_r{k}.zarr"
         _aggregate(cfg, store, ckpt, nxt, agg.beta * agg.beta_decay ** (k - 1), log)
-        iters = agg.round_iters or cfg.stage1.iters
-        rcfg = cfg.model_copy(update={"stage1": cfg.stage1.model_copy(update={"iters": iters})})
+        s1 = {"iters": agg.round_iters or cfg.stage1.iters}
+        if agg.round_critic_samples is not None:
+            s1["critic_samples"] = agg.round_critic_samples
+        rcfg = cfg.model_copy(update={"stage1": cfg.stage1.model_copy(update=s1)})
         store, prev, ckpt = nxt, ckpt, out / f"ckpt_{method}_r{k}"
         _train(rcfg, store, ckpt, log, init=prev)
     return ckpt

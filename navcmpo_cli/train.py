@@ -43,7 +43,7 @@ def stage1_command(
     workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader worker processes (stage1.num_workers)."),
     no_opp: bool = typer.Option(False, "--no-opp", help="Train without the OPP loss (ablation)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint in --out."),
-    init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights (same method and model), e.g. after `data aggregate`."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights (same method and model; a shared critic may start a model.critic_fork run), e.g. after `data aggregate`."),
     overwrite: bool = OverwriteOpt,
     dry_run: bool = DryRunOpt,
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),

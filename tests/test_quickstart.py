@@ -7,7 +7,7 @@ from navcmpo.artifacts import read_json
 from navcmpo_cli.main import app
 
 FAST = ["--preset", "tiny", "--set", "stage1.iters=3", "--set", "stage1.ckpt_every=3", "--set", "eval.episodes=1",
-        "--set", "profile.repeats=1", "--set", "profile.warmup=0"]
+        "--set", "profile.repeats=1", "--set", "profile.warmup=0", "--set", "aggregate.round_critic_samples=1"]
 
 
 def test_quickstart_runs_and_resumes(tmp_path):
@@ -24,6 +24,11 @@ def test_quickstart_runs_and_resumes(tmp_path):
     summaries = results["summaries"]
     assert set(summaries) == {"navcmp", "expert", "straight", "navcmp-go2", "navcmpo-go2"} and results["preset"] == "tiny"
     assert summaries["navcmp"]["policy"] == str(out / "ckpt_navcmp_r1")  # the last round is evaluated
+    # the rounds' critic also learns on generated samples (aggregate.round_critic_samples), round 0's does not
+    trained = {r: read_json(out / f"ckpt_navcmp_r{r}" / "config.json", "navcmpo.checkpoint")["config"]["stage1"]
+               for r in (0, 1)}
+    assert (trained[0]["critic_samples"], trained[1]["critic_samples"]) == (0, 1), trained
+    assert "critic_samples" in (out / "ckpt_navcmp_r1" / "metrics.jsonl").read_text()
     # the go2 pair: the same Stage 1 checkpoint on go2, then its Stage 2 fine-tune there, on the same episodes
     assert summaries["navcmp-go2"]["policy"] == str(out / "ckpt_navcmp_r1") and summaries["navcmp-go2"]["robot"] == "go2"
     assert summaries["navcmpo-go2"]["method"] == "navcmpo" and summaries["navcmpo-go2"]["robot"] == "go2"

@@ -186,7 +186,8 @@ def train_stage1(cfg, data, out, *, resume: bool = False, overwrite: bool = Fals
     """Train `cfg.generator.method` on a labelled episodes store; returns the checkpoint directory `out`.
 
     `init`: a checkpoint of the same method and model whose weights the run starts from (a fresh
-    optimizer and schedule), e.g. the previous round's on an aggregated store.
+    optimizer and schedule), e.g. the previous round's on an aggregated store. A run with
+    model.critic_fork may start from a shared-critic checkpoint: its critic decoder starts as the shared one.
     """
     data, out, device = Path(data), Path(out), _device(device)
     started_group = dist_utils.current().world == 1
@@ -261,6 +262,9 @@ def _init_from(policy, cfg, init: Path) -> dict:
 
     doc = read_checkpoint_meta(init)
     source, ck_cfg = load_policy(init)
+    if cfg.model.critic_fork and not ck_cfg.model.critic_fork:  # a shared critic starts a forked one as its copy
+        source.fork_critic()
+        ck_cfg = source.cfg
     if ck_cfg.generator.method != cfg.generator.method or ck_cfg.model != cfg.model:
         raise NavcmpoError(f"--init {init}: a {ck_cfg.generator.method} checkpoint of another model config cannot start "
                            f"this {cfg.generator.method} run; use the same --method and --preset")

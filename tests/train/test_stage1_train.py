@@ -125,6 +125,21 @@ def test_init_starts_from_a_checkpoint_of_the_same_network_only(labelled_tiny, t
         train_stage1(_cfg("navdp", "stage1.iters=1"), labelled_tiny, tmp_path / "c", init=first, progress=False)
 
 
+def test_a_shared_critic_checkpoint_starts_a_forked_critic_run_as_its_copy(labelled_tiny, tmp_path):
+    first = train_stage1(_cfg("navcmp", "stage1.iters=2"), labelled_tiny, tmp_path / "a", progress=False)
+    zero = _cfg("navcmp", "stage1.iters=1", "stage1.lr=1e-12", "model.critic_fork=true")
+    forked = train_stage1(zero, labelled_tiny, tmp_path / "f", init=first, progress=False)
+    a, _ = load_policy(first)
+    f, cfg = load_policy(forked)
+    assert cfg.model.critic_fork and f.critic_decoder is not None
+    shared = a.decoder.state_dict()
+    for name, value in f.critic_decoder.state_dict().items():  # the critic's own decoder starts as the shared one
+        torch.testing.assert_close(value, shared[name], atol=1e-6, rtol=0, msg=name)
+    # a forked critic cannot be shared back
+    with pytest.raises(NavcmpoError, match="another model config"):
+        train_stage1(_cfg("navcmp", "stage1.iters=1"), labelled_tiny, tmp_path / "s", init=forked, progress=False)
+
+
 def test_critic_learns_scores_of_generated_samples(labelled_tiny, tmp_path):
     import json
 
