@@ -2,16 +2,18 @@
 
     python benchmarks/bench_ranking.py CKPT [--episodes 10] [--seed 0] [--rank critic,true,geodesic] [--workers 2]
 
-Runs the benchmark's episodes (cfg.eval's families and scenes, `--episodes` per
-family, the same per-step noise seeds as `navcmpo eval`) with the checkpoint's
-own candidates, and picks the executed one three ways:
-- `critic`: the learned critic, as `navcmpo eval` does (hold_turn included);
+Runs the benchmark's episodes (the checkpoint's own config: its eval families,
+scenes and robot, as `navcmpo eval` of a quickstart checkpoint with the same
+preset; `--episodes` per family, the same per-step noise seeds) with the
+checkpoint's own candidates, and picks the executed one three ways:
+- `critic`: the learned critic, as `navcmpo eval` does;
 - `true`: the score the critic is trained to predict (paper eq. critic, the
-  labels' lambda_c and lambda_g), computed on the simulator's privileged
-  geometry: unsafe waypoints from the ESDF, goal progress in straight-line
-  distance;
+  labels' function and settings: unsafe waypoints against the scene's
+  obstacle points, straight-line goal progress from the first waypoint to
+  the last), computed in the simulator's scene;
 - `geodesic`: the same score with the goal progress measured along the
   geodesic field the expert plans on (a stronger privileged target).
+All three keep the plan's turn hold (plan.hold_turn).
 The last two are oracles (they read the map): they bound what a better critic
 could give from the same candidates, and the gap between them is what the
 score definition itself costs. Differences are paired on the same episodes.
@@ -29,22 +31,27 @@ _WORKER: dict = {}
 
 
 def _true_scores(env, cands: np.ndarray, geodesic: bool) -> np.ndarray:
-    """(K,) the critic target of (K, W, 3) robot-frame candidates on the env's geometry."""
+    """(K,) the critic's training target of (K, W, 3) robot-frame candidates in the env's scene: the labels'
+    function on the scene's obstacle points (as Stage 2's critic update scores, train/envs.py), or the same
+    with geodesic goal progress from the first waypoint to the last."""
+    from navcmpo.data.labels import critic_scores, obstacle_tree, unsafe_fraction
     from navcmpo.frames import poses_to_world
 
     lc = env.cfg.labels
-    world = poses_to_world(cands.astype(np.float64), env.pose)[..., :2]
-    unsafe = (env.geometry.esdf_at(world) < env.robot.radius + lc.safety_margin).mean(-1)
-    if geodesic:
-        start = env._geodesic_to_goal(env.pose)
-        gain = np.array([start - env._geodesic_to_goal(np.array([*w[-1], 0.0])) for w in world])
-    else:
-        gain = np.linalg.norm(env.goal - env.pose[:2]) - np.linalg.norm(env.goal - world[:, -1], axis=-1)
-    return -lc.lambda_c * unsafe + lc.lambda_g * gain
+    if _WORKER.get("geometry") is not env.geometry:
+        _WORKER.update(geometry=env.geometry, tree=obstacle_tree(env.geometry.points))
+    tree, d_safe = _WORKER["tree"], (lc.robot_radius or env.robot.radius) + lc.safety_margin
+    world = poses_to_world(cands.astype(np.float64), env.pose)
+    if not geodesic:
+        return critic_scores(world, tree, env.goal, d_safe, lc.lambda_c, lc.lambda_g)
+    geo = [[env._geodesic_to_goal(np.array([*w[i, :2], 0.0])) for i in (0, -1)] for w in world]
+    gain = np.array([a - b for a, b in geo])
+    return -lc.lambda_c * unsafe_fraction(world, tree, d_safe) + lc.lambda_g * gain
 
 
 def _agent(policy, rank: str):
     from navcmpo.eval.agents import PolicyAgent, step_seed
+    from navcmpo.models.policy import _against
     from navcmpo.sim.control import turn_side
 
     class RankedAgent(PolicyAgent):
@@ -60,7 +67,10 @@ def _agent(policy, rank: str):
             with torch.no_grad():
                 result = self.policy.plan(batch, seed=seed, last_turn=[self.turn])
             cands = np.asarray(result.candidates)[0]
-            traj = cands[int(np.argmax(_true_scores(env, cands, rank == "geodesic")))]
+            scores = _true_scores(env, cands, rank == "geodesic")
+            if self.policy.cfg.plan.hold_turn:  # the same turn hysteresis as the critic's pick
+                scores = np.where(_against(cands[None], [self.turn], "cpu").numpy()[0], -np.inf, scores)
+            traj = cands[int(np.argmax(scores))]
             self.turn = int(turn_side(traj))
             return traj
 
@@ -81,13 +91,16 @@ def _run(spec) -> tuple[int, str]:
     from navcmpo.eval.benchmark import _max_steps, run_episode
     from navcmpo.sim.env import NavEnv
 
+    from navcmpo.eval.benchmark import EpisodeError
+
     cfg = _WORKER["cfg"]
     env = NavEnv(cfg, robot=cfg.eval.robot, family=spec.family, scene_seed=spec.scene)
     try:
-        record = run_episode(env, _WORKER["agent"], spec, _max_steps(cfg))
+        return spec.index, run_episode(env, _WORKER["agent"], spec, _max_steps(cfg))["termination"]
+    except EpisodeError:  # an episode that raises is a result, as in navcmpo eval
+        return spec.index, "error"
     finally:
         env.close()
-    return spec.index, record["termination"]
 
 
 def main() -> None:
@@ -103,11 +116,17 @@ def main() -> None:
     from navcmpo.eval.metrics import wilson_interval
     from navcmpo.models.checkpoint import load_policy
 
-    ranks = [r.strip() for r in args.rank.split(",") if r.strip()]
-    bad = [r for r in ranks if r not in RANKS]
-    if bad or not ranks:
+    from navcmpo.errors import NavcmpoError
+
+    ranks = list(dict.fromkeys(r.strip() for r in args.rank.split(",") if r.strip()))
+    if not ranks or any(r not in RANKS for r in ranks):
         raise SystemExit(f"--rank {args.rank}: choose among {', '.join(RANKS)}")
-    _, cfg = load_policy(args.checkpoint)
+    if args.episodes < 1 or args.workers < 1:
+        raise SystemExit("--episodes and --workers must be at least 1")
+    try:
+        _, cfg = load_policy(args.checkpoint)
+    except NavcmpoError as exc:
+        raise SystemExit(str(exc)) from None
     cfg = env_config(cfg, cfg)
     specs = benchmark_episodes(cfg, list(cfg.eval.families), args.seed, args.episodes, cfg.eval.robot)
     outcomes = {}
@@ -115,7 +134,7 @@ def main() -> None:
         with mp.get_context("spawn").Pool(args.workers, initializer=_init, initargs=(args.checkpoint, rank)) as pool:
             outcomes[rank] = dict(pool.map(_run, specs, chunksize=1))
     n = len(specs)
-    print(f"{args.checkpoint}: {n} episodes (seed {args.seed}), the checkpoint's candidates ranked three ways")
+    print(f"{args.checkpoint}: {n} episodes (seed {args.seed}), the checkpoint's candidates ranked by {', '.join(ranks)}")
     print(f"{'ranking':<10} {'SR %':>6} {'95% CI':>13} {'stuck':>6}  paired against critic")
     for rank in ranks:
         ok = np.array([outcomes[rank][s.index] == "success" for s in specs])

@@ -265,6 +265,9 @@ def _init_from(policy, cfg, init: Path) -> dict:
     if cfg.model.critic_fork and not ck_cfg.model.critic_fork:  # a shared critic starts a forked one as its copy
         source.fork_critic()
         ck_cfg = source.cfg
+    if ck_cfg.model.critic_fork and not cfg.model.critic_fork:
+        raise NavcmpoError(f"--init {init} has a forked critic (its own decoder), which cannot be shared back; "
+                           "set model.critic_fork=true")
     if ck_cfg.generator.method != cfg.generator.method or ck_cfg.model != cfg.model:
         raise NavcmpoError(f"--init {init}: a {ck_cfg.generator.method} checkpoint of another model config cannot start "
                            f"this {cfg.generator.method} run; use the same --method and --preset")

@@ -136,7 +136,7 @@ def test_a_shared_critic_checkpoint_starts_a_forked_critic_run_as_its_copy(label
     for name, value in f.critic_decoder.state_dict().items():  # the critic's own decoder starts as the shared one
         torch.testing.assert_close(value, shared[name], atol=1e-6, rtol=0, msg=name)
     # a forked critic cannot be shared back
-    with pytest.raises(NavcmpoError, match="another model config"):
+    with pytest.raises(NavcmpoError, match="set model.critic_fork=true"):
         train_stage1(_cfg("navcmp", "stage1.iters=1"), labelled_tiny, tmp_path / "s", init=forked, progress=False)
 
 
