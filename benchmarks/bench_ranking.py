@@ -50,29 +50,18 @@ def _true_scores(env, cands: np.ndarray, geodesic: bool) -> np.ndarray:
 
 
 def _agent(policy, rank: str):
-    from navcmpo.eval.agents import PolicyAgent, step_seed
+    from navcmpo.eval.agents import PolicyAgent
     from navcmpo.models.policy import _against
-    from navcmpo.sim.control import turn_side
 
     class RankedAgent(PolicyAgent):
         """The checkpoint's candidates, executed by another ranking than its critic's."""
 
-        def _plan(self, obs, env):
-            import torch
-
-            batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None],
-                     "goal": np.asarray(obs["goal"], np.float32)[None]}
-            seed = step_seed(self.seed, self.step)
-            self.step += 1
-            with torch.no_grad():
-                result = self.policy.plan(batch, seed=seed, last_turn=[self.turn])
+        def _pick(self, result, env):
             cands = np.asarray(result.candidates)[0]
             scores = _true_scores(env, cands, rank == "geodesic")
             if self.policy.cfg.plan.hold_turn:  # the same turn hysteresis as the critic's pick
                 scores = np.where(_against(cands[None], [self.turn], "cpu").numpy()[0], -np.inf, scores)
-            traj = cands[int(np.argmax(scores))]
-            self.turn = int(turn_side(traj))
-            return traj
+            return cands[int(np.argmax(scores))]
 
     return PolicyAgent(policy) if rank == "critic" else RankedAgent(policy)
 
@@ -88,19 +77,17 @@ def _init(ckpt: str, rank: str) -> None:
 
 
 def _run(spec) -> tuple[int, str]:
-    from navcmpo.eval.benchmark import _max_steps, run_episode
+    from navcmpo.eval.benchmark import EpisodeError, _max_steps, run_episode
     from navcmpo.sim.env import NavEnv
 
-    from navcmpo.eval.benchmark import EpisodeError
-
     cfg = _WORKER["cfg"]
-    env = NavEnv(cfg, robot=cfg.eval.robot, family=spec.family, scene_seed=spec.scene)
+    if _WORKER.get("env") is None:  # one env per worker, as navcmpo eval's: each episode loads its scene
+        _WORKER["env"] = NavEnv(cfg, robot=cfg.eval.robot, family=spec.family, scene_seed=spec.scene)
     try:
-        return spec.index, run_episode(env, _WORKER["agent"], spec, _max_steps(cfg))["termination"]
-    except EpisodeError:  # an episode that raises is a result, as in navcmpo eval
+        return spec.index, run_episode(_WORKER["env"], _WORKER["agent"], spec, _max_steps(cfg))["termination"]
+    except EpisodeError:  # an episode that raises is a result, as in navcmpo eval; the next one gets a fresh env
+        _WORKER.pop("env").close()
         return spec.index, "error"
-    finally:
-        env.close()
 
 
 def main() -> None:

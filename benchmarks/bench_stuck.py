@@ -90,13 +90,13 @@ def _bearing(traj) -> float:
 
 
 def trace(args, records, attrs) -> None:
-    from navcmpo.eval.agents import step_seed
+    from navcmpo.eval.agents import PolicyAgent
     from navcmpo.eval.episodes import benchmark_episodes
     from navcmpo.models.checkpoint import load_policy
-    from navcmpo.sim.control import turn_side
     from navcmpo.sim.env import NavEnv
 
     policy, cfg = load_policy(args.trace)
+    agent = PolicyAgent(policy)  # as navcmpo eval plans: per-step seeds, turn hold
     robot = str(attrs.get("robot") or "dingo")
     ecfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={
         "scenes_per_family": int(attrs["settings_scenes_per_family"])})})
@@ -108,12 +108,12 @@ def trace(args, records, attrs) -> None:
         env = NavEnv(cfg, robot, spec.family, spec.scene)
         obs, _ = env.reset(seed=spec.seed, options={"scene": (spec.family, spec.scene), "start": np.asarray(spec.start),
                                                     "goal": np.asarray(spec.goal)})
-        turn, rows, info = 0, [], {}
+        agent.reset(spec.seed)
+        rows, info = [], {}
         for step in range(rec["steps"]):
-            batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None], "goal": np.asarray(obs["goal"], np.float32)[None]}
-            res = policy.plan(batch, seed=step_seed(spec.seed, step), last_turn=[turn])
-            traj, pose, geo = res.trajectory[0], env.pose, env.geometry
-            turn = int(turn_side(traj))
+            pose, geo = env.pose.copy(), env.geometry
+            traj = agent.act(obs, env)
+            res = agent.last_result
             h = 0.02  # the ESDF's gradient points away from the nearest obstacle
             gx = geo.esdf_point(pose[0] + h, pose[1]) - geo.esdf_point(pose[0] - h, pose[1])
             gy = geo.esdf_point(pose[0], pose[1] + h) - geo.esdf_point(pose[0], pose[1] - h)

@@ -70,6 +70,7 @@ class PolicyAgent(Agent):
         self.name = name
         self.method = method
         self.seed, self.step, self.turn = None, 0, 0
+        self.last_result = None  # the latest PlanResult (candidates and scores), for diagnostics
 
     def reset(self, seed: int | None = None) -> None:
         self.seed, self.step, self.turn = seed, 0, 0
@@ -83,10 +84,15 @@ class PolicyAgent(Agent):
         seed = step_seed(self.seed, self.step)
         self.step += 1
         with torch.no_grad():
-            result = self.policy.plan(batch, seed=seed, last_turn=[self.turn], **self.plan)
-        traj = np.asarray(result.trajectory)[0]
+            self.last_result = self.policy.plan(batch, seed=seed, last_turn=[self.turn], **self.plan)
+        traj = self._pick(self.last_result, env)
         self.turn = int(turn_side(traj))  # the plan's hysteresis (plan.hold_turn) reads it next step
         return traj
+
+    def _pick(self, result, env) -> np.ndarray:
+        """The (W, 3) trajectory executed from a PlanResult: the policy's choice (a diagnostic may rank the
+        candidates otherwise; benchmarks/bench_ranking.py)."""
+        return np.asarray(result.trajectory)[0]
 
 
 def step_seed(episode_seed: int | None, step: int) -> int | None:
