@@ -11,7 +11,7 @@ before). "Pinned from the side" is blocked ahead with no obstacle on the
 heading line within 1 m (the ESDF stays above 5 cm along it): what holds the
 robot is beside its body, outside a forward camera's view.
 
-    python benchmarks/bench_stuck.py RESULTS.h5 --trace CKPT [--trace-episodes 2] [--trace-plans 15]
+    python benchmarks/bench_stuck.py RESULTS.h5 --trace CKPT [--trace-episodes 2] [--trace-plans 15] [--trace-family F]
 
 replays the first stuck episodes with the checkpoint that ran them (the same per-step noise seeds and turn
 hold as `navcmpo eval`, the checkpoint's plan settings) and prints, for their last plans, the clearance, the
@@ -33,6 +33,7 @@ def main() -> None:
     ap.add_argument("--low", type=int, default=15, help="fewer collisions than this: a low-contact episode")
     ap.add_argument("--trace", metavar="CKPT", help="replay stuck episodes with this checkpoint, plan by plan")
     ap.add_argument("--trace-episodes", type=int, default=2)
+    ap.add_argument("--trace-family", help="trace only stuck episodes of this family")
     ap.add_argument("--trace-plans", type=int, default=15, help="last plans printed per traced episode")
     args = ap.parse_args()
     from navcmpo.config import load_config
@@ -102,7 +103,8 @@ def trace(args, records, attrs) -> None:
         "scenes_per_family": int(attrs["settings_scenes_per_family"])})})
     specs = benchmark_episodes(ecfg, list(attrs["families"]), int(attrs["seed"]),
                                int(attrs["settings_episodes_per_family"]), robot)
-    stuck = [i for i, r in enumerate(records) if r["termination"] == "stuck"][:args.trace_episodes]
+    stuck = [i for i, r in enumerate(records) if r["termination"] == "stuck"
+             and args.trace_family in (None, r["family"])][:args.trace_episodes]
     for i in stuck:
         spec, rec = specs[i], records[i]
         env = NavEnv(cfg, robot, spec.family, spec.scene)

@@ -20,9 +20,12 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   `goal_world` (2,) float64 the goal in the world, `scene` () int64 its scene.
 
 Window indices and goal ranges are computed once in the constructor; images
-and labels are read per item from the Zarr chunks (never the whole store).
-The Zarr handles are opened lazily in each process, so the dataset works with
-DataLoader workers.
+and labels are read per item from the Zarr chunks, or, where they fit in
+`in_memory_bytes`, from copies read once into RAM (the per-batch Zarr reads are
+about 97% of the loader's time: 87 ms for a batch of 32 of the default preset,
+benchmarks/bench_labels.py). The same items come out either way. The Zarr
+handles are opened lazily in each process, so the dataset works with DataLoader
+workers.
 """
 
 from __future__ import annotations
@@ -35,6 +38,11 @@ import torch
 from navcmpo.data.labels import critic_from_unsafe, episode_bounds
 from navcmpo.errors import NavcmpoError
 from navcmpo.frames import arc_length, world_to_robot
+
+
+# what an item reads per frame: key -> path in the store
+_ARRAYS = {"rgb": "frames/rgb", "depth": "frames/depth", "opp": "labels/opp",
+           "traj": "labels/traj_expert", "traj_aug": "labels/traj_aug"}
 
 
 def _episode_goals(root) -> np.ndarray:
@@ -62,7 +70,7 @@ def split_episodes(path, val_fraction: float, seed: int = 0) -> tuple[list[int],
 class NavDataset(torch.utils.data.Dataset):
     """Frames of a labelled episodes store as training items (see the module docstring)."""
 
-    def __init__(self, path, cfg, episodes=None, *, later_goal_prob: float | None = None):
+    def __init__(self, path, cfg, episodes=None, *, later_goal_prob: float | None = None, in_memory_bytes: int = 0):
         from navcmpo.artifacts import open_subgroup, open_zarr
 
         self.path, self.cfg = str(path), cfg
@@ -100,6 +108,14 @@ class NavDataset(torch.utils.data.Dataset):
         self._handles = None
         self._pid = None
         self._rng = None
+        self._memory = None
+        arrays = {k: root[v] if v.startswith("frames/") else labels[v.split("/", 1)[1]] for k, v in _ARRAYS.items()}
+        if in_memory_bytes and sum(a.nbytes for a in arrays.values()) <= in_memory_bytes:
+            self._memory = {k: np.asarray(a[:]) for k, a in arrays.items()}
+
+    @property
+    def in_memory(self) -> bool:
+        return self._memory is not None
 
     def _select(self, episode: np.ndarray, episodes) -> np.ndarray:
         if episodes is None:
@@ -141,11 +157,11 @@ class NavDataset(torch.utils.data.Dataset):
         if self._handles is None or self._pid != os.getpid():
             import zarr
 
-            root = zarr.open_group(self.path, mode="r")
-            self._handles = {
-                "rgb": root["frames/rgb"], "depth": root["frames/depth"], "opp": root["labels/opp"],
-                "traj": root["labels/traj_expert"], "traj_aug": root["labels/traj_aug"],
-            }
+            if self._memory is not None:
+                self._handles = self._memory
+            else:
+                root = zarr.open_group(self.path, mode="r")
+                self._handles = {k: root[v] for k, v in _ARRAYS.items()}
             self._pid = os.getpid()
             self._rng = np.random.default_rng(torch.initial_seed())  # distinct per DataLoader worker and epoch
         return self._handles
@@ -175,6 +191,8 @@ class NavDataset(torch.utils.data.Dataset):
     @staticmethod
     def _rows(arr, rows: np.ndarray) -> np.ndarray:
         """arr[rows] with one Zarr read of the distinct rows (chunks are fetched concurrently)."""
+        if isinstance(arr, np.ndarray):
+            return arr[rows]
         uniq, inverse = np.unique(rows, return_inverse=True)
         return np.asarray(arr.oindex[uniq])[inverse.reshape(-1)]
 

@@ -30,11 +30,13 @@ generator:
   method_steps:
     navcmp: 2
 stage1:
-  # measured 3.3-5.9 it/s with 1 thread + 1 loader worker on 2 shared cores
-  iters: 1200
+  # the store in RAM, 2 threads, no loader worker: 8.8 it/s against 5.7 with 1 thread + 1 worker reading
+  # the store per batch (same batches; 300 iterations on the quickstart's last store, idle machine)
+  iters: 1800
   batch_size: 32
-  threads: 1
-  num_workers: 1
+  threads: 2
+  num_workers: 0
+  memory_gb: 4
   near_repeat: 4
 stage2:
   # 4 envs x 64 steps = 256 planning steps per iteration; envs in-process: on 2 cores one process per
@@ -57,7 +59,7 @@ aggregate:
   beta_decay: 0.0
   candidates: 4
   rounds: 4
-  round_iters: 600
+  round_iters: 900
   workers: 2
 quickstart:
   # the go2 pair (before / after Stage 2) on 10 episodes per family keeps the quickstart under 30 minutes (5 measured);

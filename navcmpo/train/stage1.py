@@ -212,7 +212,7 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
         prepare_out(out, resume, overwrite)
     state = check_resume(cfg, out) if resume else None
     parents = check_store(cfg, data)
-    dataset = NavDataset(data, cfg)
+    dataset = NavDataset(data, cfg, in_memory_bytes=int(cfg.stage1.memory_gb * 2**30))
     stats = dict(dataset.stats)
 
     if cfg.stage1.threads:

@@ -88,3 +88,20 @@ def test_dataloader_with_two_workers_and_split(make_store, tiny_cfg):
         assert batch["rgb"].shape[1:] == (cfg.sim.rgb_history, 16, 16, 3)
         frames.extend(batch["frame"].tolist())
     assert sorted(frames) == sorted(ds.index.tolist())
+
+
+def test_in_memory_items_equal_the_streamed_ones(make_store, tiny_cfg):
+    path, cfg = _labelled(make_store, tiny_cfg)
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"rgb_history": 3, "history_stride": 2})})
+    streamed, held = NavDataset(path, cfg), NavDataset(path, cfg, in_memory_bytes=2**30)
+    assert held.in_memory and not streamed.in_memory
+    assert not NavDataset(path, cfg, in_memory_bytes=1024).in_memory  # over the budget: read per batch
+    items = [0, 2, 2, 31, 60, 17]  # padding, a repeated frame, episode starts
+    for ds in (streamed, held):
+        ds.reseed(7)
+    for a, b in zip(streamed.__getitems__(items), held.__getitems__(items)):
+        assert a.keys() == b.keys()
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, equal_nan=True)
+    loader = torch.utils.data.DataLoader(held, batch_size=8, num_workers=2)  # the RAM copy reaches the workers
+    assert sum(len(batch["frame"]) for batch in loader) == len(held)
