@@ -5,7 +5,9 @@
 Without --store it first builds a store with `data build` (2 scenes of each
 family, 4 episodes each) in a temporary folder. It labels a copy of the store with 1 and
 with 2 worker processes (labelled frames/s), then times NavDataset through a
-DataLoader with 0 and 2 workers (samples/s).
+DataLoader with 0 and 2 workers (samples/s), reading the store per batch, and
+with 0 workers from the copy in RAM that `stage1.memory_gb` makes (its one-off
+read timed apart).
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ def _label(store: Path, tmp: Path, preset: str, workers: int) -> Path:
     return copy
 
 
-def _loader(store: Path, preset: str, workers: int, batches: int, batch_size: int, threads: int | None = None) -> None:
+def _loader(store: Path, preset: str, workers: int, batches: int, batch_size: int, threads: int | None = None,
+            in_memory: bool = False) -> None:
     import torch
 
     if threads is not None:  # collate's torch.stack contends with Zarr's threads on a busy machine
@@ -57,7 +60,9 @@ def _loader(store: Path, preset: str, workers: int, batches: int, batch_size: in
     from navcmpo.data.dataset import NavDataset
 
     cfg = load_config(preset)
-    ds = NavDataset(store, cfg)
+    t0 = time.perf_counter()
+    ds = NavDataset(store, cfg, in_memory_bytes=2**40 if in_memory else 0)
+    read = f", store read into RAM in {time.perf_counter() - t0:.1f} s" if in_memory else ""
     loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=workers,
                                          persistent_workers=workers > 0)
     it = iter(loader)
@@ -71,9 +76,9 @@ def _loader(store: Path, preset: str, workers: int, batches: int, batch_size: in
             batch = next(it)
         seen += len(batch["frame"])
     dt = time.perf_counter() - t0
-    print(f"loader workers={workers} torch threads={torch.get_num_threads()}: {seen} samples in {dt:.2f} s = "
-          f"{seen / dt:.0f} samples/s "
-          f"(batch {batch_size}, rgb {tuple(batch['rgb'].shape[1:])})")
+    print(f"loader {'in RAM' if in_memory else 'per batch'} workers={workers} torch threads={torch.get_num_threads()}: "
+          f"{seen} samples in {dt:.2f} s = {seen / dt:.0f} samples/s "
+          f"(batch {batch_size}, rgb {tuple(batch['rgb'].shape[1:])}{read})")
 
 
 def main() -> None:
@@ -93,6 +98,7 @@ def main() -> None:
         _label(store, tmp, args.preset, 2)
         for workers, threads in ((0, None), (2, None), (0, 1)):
             _loader(labelled, args.preset, workers, args.batches, args.batch_size, threads)
+        _loader(labelled, args.preset, 0, args.batches, args.batch_size, 1, in_memory=True)
 
 
 if __name__ == "__main__":

@@ -37,6 +37,9 @@ stage1:
   threads: 2
   num_workers: 0
   memory_gb: 4
+  # the checkpoints hold an exponential moving average of the weights: the same chain reached 62% SR
+  # (stuck 38) against 59% (stuck 41) without it, steps ~15% dearer (README)
+  ema_decay: 0.995
   near_repeat: 4
 stage2:
   # 4 envs x 64 steps = 256 planning steps per iteration; envs in-process: on 2 cores one process per
@@ -69,3 +72,7 @@ eval:
   episodes: 25
   scenes_per_family: 3
   workers: 2
+profile:
+  # one robot's planner on one core, as the README's latency figures (without it the profile took the
+  # threads stage1 left set in the quickstart's process)
+  threads: 1
