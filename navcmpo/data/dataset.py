@@ -190,7 +190,8 @@ class NavDataset(torch.utils.data.Dataset):
 
     @staticmethod
     def _rows(arr, rows: np.ndarray) -> np.ndarray:
-        """arr[rows] with one Zarr read of the distinct rows (chunks are fetched concurrently)."""
+        """arr[rows]: indexed directly in RAM, else with one Zarr read of the distinct rows (chunks are fetched
+        concurrently)."""
         if isinstance(arr, np.ndarray):
             return arr[rows]
         uniq, inverse = np.unique(rows, return_inverse=True)
