@@ -21,9 +21,9 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
 
 Window indices and goal ranges are computed once in the constructor; images
 and labels are read per item from the Zarr chunks, or, where they fit in
-`in_memory_bytes`, from copies read once into RAM (the per-batch Zarr reads are
-about 97% of the loader's time: 87 ms for a batch of 32 of the default preset,
-benchmarks/bench_labels.py). The same items come out either way. The Zarr
+`in_memory_bytes`, from copies read once into RAM (per batch the Zarr reads take
+nearly all of the loader's time: 260-361 samples/s against about 10,000 from RAM,
+default preset, benchmarks/bench_labels.py). The same items come out either way. The Zarr
 handles are opened lazily in each process, so the dataset works with DataLoader
 workers.
 """
