@@ -178,7 +178,8 @@ class Stage1Config(Section):
     num_workers: int = Field(0, ge=0)
     threads: int | None = Field(None, ge=1, description="torch intra-op threads; None = torch's default (on a busy machine 1 is often faster)")
     memory_gb: float = Field(0.0, ge=0, description="read the store's images and labels into RAM once when they fit "
-                             "in this many GiB (0 = read them from the store per batch)")
+                             "in this many GiB (0 = read them from the store per batch); one copy per process "
+                             "(per rank under torchrun, per loader worker where workers are spawned)")
     w_gen: float = 1.0
     w_opp: float = 0.5
     w_critic: float = 0.2

@@ -213,6 +213,9 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
     state = check_resume(cfg, out) if resume else None
     parents = check_store(cfg, data)
     dataset = NavDataset(data, cfg, in_memory_bytes=int(cfg.stage1.memory_gb * 2**30))
+    if progress and info.main and cfg.stage1.memory_gb:
+        held = "held in RAM" if dataset.in_memory else f"larger than stage1.memory_gb={cfg.stage1.memory_gb:g}, read per batch"
+        print(f"[train stage1] {data}: {dataset.store_bytes / 2**30:.2f} GiB of images and labels, {held}", flush=True)
     stats = dict(dataset.stats)
 
     if cfg.stage1.threads:

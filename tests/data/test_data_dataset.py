@@ -95,13 +95,29 @@ def test_in_memory_items_equal_the_streamed_ones(make_store, tiny_cfg):
     cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"rgb_history": 3, "history_stride": 2})})
     streamed, held = NavDataset(path, cfg), NavDataset(path, cfg, in_memory_bytes=2**30)
     assert held.in_memory and not streamed.in_memory
-    assert not NavDataset(path, cfg, in_memory_bytes=1024).in_memory  # over the budget: read per batch
-    items = [0, 2, 2, 31, 60, 17]  # padding, a repeated frame, episode starts
-    for ds in (streamed, held):
-        ds.reseed(7)
-    for a, b in zip(streamed.__getitems__(items), held.__getitems__(items)):
-        assert a.keys() == b.keys()
-        for k in a:
-            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, equal_nan=True)
-    loader = torch.utils.data.DataLoader(held, batch_size=8, num_workers=2)  # the RAM copy reaches the workers
-    assert sum(len(batch["frame"]) for batch in loader) == len(held)
+    assert not NavDataset(path, cfg, in_memory_bytes=held.store_bytes - 1).in_memory  # over the budget: per batch
+    items = [0, 2, 2, 31, 60, 17, 1]  # padding, a repeated frame, episode starts, the NaN and inf depth frames
+    for _ in range(2):  # a second read sees the same: making items leaves the RAM copy as it was
+        for ds in (streamed, held):
+            ds.reseed(7)
+        for a, b in zip(streamed.__getitems__(items), held.__getitems__(items)):
+            assert a.keys() == b.keys()
+            for k in a:
+                torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, equal_nan=True)
+    assert np.isnan(held._memory["depth"][0, 0, 0])  # sanitised in the item, not in RAM
+
+
+def test_in_memory_dataset_reaches_spawned_workers(make_store, tiny_cfg):
+    path, cfg = _labelled(make_store, tiny_cfg)
+    streamed = NavDataset(path, cfg, later_goal_prob=0.0)
+    held = NavDataset(path, cfg, later_goal_prob=0.0, in_memory_bytes=2**30)
+    loader = torch.utils.data.DataLoader(held, batch_size=16, num_workers=1, multiprocessing_context="spawn",
+                                         worker_init_fn=_assert_worker_in_memory)
+    for batch in loader:
+        ref = streamed.__getitems__(batch["frame"].tolist())
+        for k in ("rgb", "depth", "goal", "traj", "opp"):
+            torch.testing.assert_close(batch[k], torch.stack([r[k] for r in ref]), rtol=0, atol=0)
+
+
+def _assert_worker_in_memory(_worker_id):
+    assert torch.utils.data.get_worker_info().dataset.in_memory
