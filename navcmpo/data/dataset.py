@@ -109,7 +109,7 @@ class NavDataset(torch.utils.data.Dataset):
         self._pid = None
         self._rng = None
         self._memory = None
-        arrays = {k: root[v] if v.startswith("frames/") else labels[v.split("/", 1)[1]] for k, v in _ARRAYS.items()}
+        arrays = {k: root[v] for k, v in _ARRAYS.items()}
         self.store_bytes = int(sum(a.nbytes for a in arrays.values()))  # the whole store's, whatever `episodes` picks
         if in_memory_bytes and self.store_bytes <= in_memory_bytes:
             self._memory = {k: np.asarray(a[:]) for k, a in arrays.items()}

@@ -38,7 +38,7 @@ stage1:
   num_workers: 0
   memory_gb: 4
   # the checkpoints hold an exponential moving average of the weights: the same chain reached 62% SR
-  # (stuck 38) against 59% (stuck 41) without it, steps ~15% dearer (README)
+  # (stuck 38) against 59% (stuck 41) without it, steps ~15% dearer; another training seed: 53% (README)
   ema_decay: 0.995
   near_repeat: 4
 stage2:
