@@ -114,11 +114,11 @@ def _breakdown(preset: str, method: str, iters: int, data: str | None) -> dict:
 
     cfg, policy, opt, sched, b = _setup(preset, method, [])
     with torch.no_grad():
-        cond = policy.encode(b["rgb"], b["depth"], b["goal"])
+        cond = policy.encode(b["rgb"], b["depth"], b["goal"], b.get("odom"))
     x0 = policy.normalize(b["traj"])
 
     def encode():
-        c = policy.encode(b["rgb"], b["depth"], b["goal"])
+        c = policy.encode(b["rgb"], b["depth"], b["goal"], b.get("odom"))
         (c.memory.sum() + c.goal.sum()).backward()
 
     def generator():

@@ -38,6 +38,8 @@ class SimConfig(Section):
     image_width: int = Field(64, ge=8)
     rgb_history: int = Field(4, ge=1, description="RGB frames in an observation, the last is current")
     history_stride: int = Field(1, ge=1, description="planning steps between history frames")
+    odometry: int = Field(0, ge=0, description="past planning-step poses in the observation (`odom`, robot frame) "
+                          "and the policy's input; 0 = none (the RGB history alone)")
     control_hz: float = Field(10.0, gt=0, description="controller and kinematics rate")
     plan_interval_s: float = Field(0.5, gt=0, description="time one planned trajectory is followed")
     max_episode_s: float = Field(120.0, gt=0)

@@ -29,4 +29,5 @@ def synthetic_batch(cfg, batch: int = 4, seed: int = 0) -> dict:
         "critic_expert": torch.rand(batch, generator=g) * 0.2,
         "critic_aug": -torch.rand(batch, A, generator=g) * 5.0,
         "opp": torch.rand(batch, 12, generator=g) * 5.0,
+        **({"odom": torch.randn(batch, s.odometry, 3, generator=g)} if s.odometry else {}),
     }

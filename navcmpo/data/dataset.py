@@ -16,6 +16,8 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
 - `traj` (24,3), `traj_aug` (A,24,3), `opp` (12,) from the labels group, and
   `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
   stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
+- `odom` (P,3) float32 with cfg.sim.odometry = P > 0: the poses of frames f-P ... f-1 in the robot
+  frame of f, those before the episode's first frame its first pose (as NavEnv's PoseHistory).
 - `frame` () int64 index of f in the store; `pose` (3,) float64 its world pose,
   `goal_world` (2,) float64 the goal in the world, `scene` () int64 its scene.
 
@@ -37,7 +39,7 @@ import torch
 
 from navcmpo.data.labels import critic_from_unsafe, episode_bounds
 from navcmpo.errors import NavcmpoError
-from navcmpo.frames import arc_length, world_to_robot
+from navcmpo.frames import arc_length, poses_to_robot, world_to_robot
 
 
 # what an item reads per frame: key -> path in the store
@@ -137,6 +139,8 @@ class NavDataset(torch.utils.data.Dataset):
         n_hist, stride = self.cfg.sim.rgb_history, self.cfg.sim.history_stride
         hist = self.index[:, None] + stride * np.arange(-(n_hist - 1), 1)[None, :]
         self.history = np.where(hist >= starts[self.index, None], hist, -1)
+        past = self.index[:, None] + np.arange(-self.cfg.sim.odometry, 0)[None, :]
+        self.odom_frames = np.maximum(past, starts[self.index, None])
         # Distance along the whole frame sequence, monotone, so one searchsorted serves all episodes.
         cum = arc_length(self.poses, episode)
         self.later_lo = np.searchsorted(cum, cum[self.index] + horizon, side="left")
@@ -221,9 +225,11 @@ class NavDataset(torch.utils.data.Dataset):
         crit_e = critic_from_unsafe(self.unsafe_expert[frames], traj, goal, self.lambda_c, self.lambda_g)
         crit_a = critic_from_unsafe(self.unsafe_aug[frames], aug, goal[:, None], self.lambda_c, self.lambda_g)
         opp = self._rows(h["opp"], frames)
+        odom = poses_to_robot(self.poses[self.odom_frames[items]], poses[:, None]).astype(np.float32)
         f32 = torch.float32
         return [
             {
+                **({"odom": torch.from_numpy(odom[b])} if self.cfg.sim.odometry else {}),
                 "rgb": torch.from_numpy(rgb[b]),
                 "depth": torch.from_numpy(depth[b]),
                 "goal": torch.as_tensor(goal[b], dtype=f32),

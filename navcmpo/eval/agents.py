@@ -78,13 +78,13 @@ class PolicyAgent(Agent):
     def _plan(self, obs: dict, env) -> np.ndarray:
         import torch
 
+        from navcmpo.models.policy import batch_of_one
         from navcmpo.sim.control import turn_side
 
-        batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None], "goal": np.asarray(obs["goal"], np.float32)[None]}
         seed = step_seed(self.seed, self.step)
         self.step += 1
         with torch.no_grad():
-            self.last_result = self.policy.plan(batch, seed=seed, last_turn=[self.turn], **self.plan)
+            self.last_result = self.policy.plan(batch_of_one(obs), seed=seed, last_turn=[self.turn], **self.plan)
         traj = self._pick(self.last_result, env)
         self.turn = int(turn_side(traj))  # the plan's hysteresis (plan.hold_turn) reads it next step
         return traj

@@ -59,7 +59,8 @@ def _cgtr_moves(policy, obs: dict, K: int, seed: int) -> np.ndarray:
         return out
 
     with torch.no_grad():
-        cond = policy.encode(*(torch.as_tensor(obs[k]) for k in ("rgb", "depth", "goal"))).repeat(K)
+        cond = policy.encode(*(torch.as_tensor(obs[k]) if k in obs else None
+                               for k in ("rgb", "depth", "goal", "odom"))).repeat(K)
         mem = policy.critic_memory(cond)
         gen = torch.Generator().manual_seed(seed)
         policy.generator.sample(cond, policy.cfg.generator.sample_steps, guide=record, generator=gen)

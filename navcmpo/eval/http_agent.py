@@ -3,7 +3,8 @@
 It talks to the server as NavDP's benchmark client does (navcmpo.serve.protocol):
 one environment (batch_size 1), the current RGB frame only (the server keeps
 the history), the camera intrinsics of the eval robot, the goal in the robot
-frame; the reply's trajectory starts at the camera and is moved back to the
+frame, and ours beside it: the robot's pose as odometry (pose_data, which NavDP's
+servers ignore and ours read for policies trained with sim.odometry); the reply's trajectory starts at the camera and is moved back to the
 base. `last_ms` is then the whole round trip (encode, HTTP, plan, decode).
 
 Options travel in the URL so that worker processes get them with the spec:
@@ -106,7 +107,7 @@ class HttpAgent(Agent):
         seed = step_seed(self.seed, self.step)
         self.step += 1
         files, data = step_request(obs["rgb"][-1][None], obs["depth"][None], np.asarray(obs["goal"])[None],
-                                   self.codec, seed=seed, now=time.time())
+                                   self.codec, seed=seed, now=time.time(), poses=np.asarray(env.pose)[None])
         doc = self._post("pointgoal_step", files=files, data=data)
         try:
             traj = np.asarray(doc["trajectory"], dtype=np.float64).reshape(-1, 24, 3)[0].copy()

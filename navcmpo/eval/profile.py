@@ -80,13 +80,18 @@ def timing_stats(samples_ms) -> dict:
 
 
 def synthetic_observation(cfg, batch: int = 1, seed: int = 0) -> dict:
-    """obs dict: rgb (B,N,H,W,3) uint8, depth (B,H,W) float32 in [0.1, 5], goal (B,2) float32 4 m ahead."""
+    """obs dict: rgb (B,N,H,W,3) uint8, depth (B,H,W) float32 in [0.1, 5], goal (B,2) float32 4 m ahead,
+    with sim.odometry odom (B,P,3)."""
     rng = np.random.default_rng(seed)
     s = cfg.sim
     rgb = rng.integers(0, 256, (batch, s.rgb_history, s.image_height, s.image_width, 3), dtype=np.uint8)
     depth = rng.uniform(s.depth_min, s.depth_max, (batch, s.image_height, s.image_width)).astype(np.float32)
     goal = np.tile(np.array([[4.0, 0.5]], dtype=np.float32), (batch, 1))
-    return {"rgb": rgb, "depth": depth, "goal": goal}
+    obs = {"rgb": rgb, "depth": depth, "goal": goal}
+    if s.odometry:  # the robot drove straight at 0.5 m/s
+        past = np.arange(-s.odometry, 0, dtype=np.float32) * 0.5 * s.plan_interval_s
+        obs["odom"] = np.tile(np.stack([past, 0 * past, 0 * past], -1)[None], (batch, 1, 1))
+    return obs
 
 
 def check_device(device: str) -> str:

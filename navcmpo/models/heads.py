@@ -93,21 +93,41 @@ class ObservationEncoder(nn.Module):
 
 
 class GoalEmbedding(nn.Module):
-    """Point goal (B, 2) robot frame -> token (B, 1, D) from (x, y, 1), coordinates clipped to +-10 m."""
+    """Point goal (B, 2) robot frame -> token (B, 1, D) from (x, y, 1), coordinates clipped to +-10 m.
+
+    With `odometry` = P > 0 the token also carries the robot's last P poses (B, P, 3) in its frame
+    (sim.odometry): an MLP of (x, y, cos yaw, sin yaw) added to it, its output layer zero at
+    initialisation. Images alone cannot tell a robot pressed against a wall beside it from one driving
+    freely, nor where its earlier frames were taken.
+    """
 
     LIMIT = 10.0
 
-    def __init__(self, d: int):
+    def __init__(self, d: int, odometry: int = 0):
         super().__init__()
         self.lin = nn.Linear(3, d)
+        self.odometry = int(odometry)
+        self.odom = _mlp(4 * self.odometry, d, d) if self.odometry else None
+        if self.odom is not None:
+            nn.init.zeros_(self.odom[-1].weight)
+            nn.init.zeros_(self.odom[-1].bias)
 
     @classmethod
     def clip(cls, goal: torch.Tensor) -> torch.Tensor:
         return goal.float().clamp(-cls.LIMIT, cls.LIMIT)
 
-    def forward(self, goal: torch.Tensor) -> torch.Tensor:
+    def forward(self, goal: torch.Tensor, odom: torch.Tensor | None = None) -> torch.Tensor:
         g = self.clip(goal)
-        return self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1)).unsqueeze(1)
+        token = self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1))
+        if self.odom is not None:
+            if odom is None or tuple(odom.shape[1:]) != (self.odometry, 3):
+                got = "none" if odom is None else tuple(odom.shape)
+                raise ValueError(f"this policy reads odometry: expected odom (B, {self.odometry}, 3), got {got}")
+            o = odom.float()
+            xy = o[..., :2].clamp(-self.LIMIT, self.LIMIT)
+            feats = torch.cat([xy, torch.cos(o[..., 2:]), torch.sin(o[..., 2:])], dim=-1).flatten(1)
+            token = token + self.odom(feats)
+        return token.unsqueeze(1)
 
 
 class TrajectoryDecoder(nn.Module):

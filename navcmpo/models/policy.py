@@ -76,7 +76,7 @@ class NavPolicy(nn.Module):
         channels = trajectory.channels(self.representation)
         self.generator = make_generator(cfg.generator, self._velocity, W, channels)
         self.obs_encoder = ObservationEncoder(cfg)
-        self.goal_embed = GoalEmbedding(d)
+        self.goal_embed = GoalEmbedding(d, cfg.sim.odometry)
         self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels)
         # NavDP's critic shares the generator's decoder; a forked critic (Stage 2) has its own copy
         self.critic_decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels) \
@@ -107,9 +107,11 @@ class NavPolicy(nn.Module):
         return trajectory.decode(z, self.representation, self.scale, self.delta_mean, self.delta_std)
 
     # ---- networks --------------------------------------------------------
-    def encode(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor) -> Condition:
-        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2) -> Condition."""
-        return Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal))
+    def encode(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor,
+               odom: torch.Tensor | None = None) -> Condition:
+        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0
+        -> Condition."""
+        return Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal, odom))
 
     def critic_memory(self, cond: Condition) -> torch.Tensor:
         """What the critic attends to: h and, unless an old checkpoint says otherwise, the goal token.
@@ -152,7 +154,7 @@ class NavPolicy(nn.Module):
         also learns the true scores of the generator's own samples of this batch.
         """
         s1 = self.cfg.stage1
-        cond = self.encode(batch["rgb"], batch["depth"], batch["goal"])
+        cond = self.encode(batch["rgb"], batch["depth"], batch["goal"], batch.get("odom"))
         x0 = self.normalize(batch["traj"].float())
         gen, terms = self.generator.loss(x0, cond)
         total = s1.w_gen * gen
@@ -250,7 +252,8 @@ class NavPolicy(nn.Module):
         clock = _Clock(dev, profile)
 
         rgb, depth, goal = (_tensor(obs[k], dev) for k in ("rgb", "depth", "goal"))
-        cond = self.encode(rgb, depth, goal)
+        odom = _tensor(obs["odom"], dev) if obs.get("odom") is not None else None
+        cond = self.encode(rgb, depth, goal, odom)
         timings["encode"] = clock.lap()
         B = rgb.shape[0]
         cond_k = self.decoder.share(cond, K)  # memory K/V projected once for all candidates, steps, CGTR, ranking
@@ -298,6 +301,12 @@ def _against(cands: np.ndarray, turn, device) -> torch.Tensor:
     against = (turn != 0) & (turn_side(cands) == -turn)
     against &= ~against.all(1, keepdims=True)
     return torch.as_tensor(against, device=device)
+
+
+def batch_of_one(obs: dict) -> dict:
+    """One environment's observation (NavEnv's: rgb, depth, goal, odom with sim.odometry) -> the batch of one
+    NavPolicy.plan reads."""
+    return {k: np.asarray(v)[None] for k, v in obs.items()}
 
 
 def _tensor(x, device) -> torch.Tensor:

@@ -21,7 +21,7 @@ class ValueNet(nn.Module):
         super().__init__()
         d = cfg.model.d_model
         self.obs_encoder = ObservationEncoder(cfg)
-        self.goal_embed = GoalEmbedding(d)
+        self.goal_embed = GoalEmbedding(d, cfg.sim.odometry)
         self.head = nn.Sequential(nn.Linear(2 * d, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
                                   nn.Linear(hidden, 1))
 
@@ -37,9 +37,10 @@ class ValueNet(nn.Module):
             p_net.requires_grad_(p_pol.requires_grad)  # a frozen DINOv2 (or a frozen Stage 2 encoder) stays frozen
         return net.to(policy.device)
 
-    def forward(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2) -> V (B,)."""
-        return self.from_condition(Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal)))
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor,
+                odom: torch.Tensor | None = None) -> torch.Tensor:
+        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0 -> V (B,)."""
+        return self.from_condition(Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal, odom)))
 
     def from_condition(self, cond: Condition) -> torch.Tensor:
         """V (B,) of encoded observations: h (B, Q, D) pooled, the goal token (B, 1, D)."""

@@ -8,6 +8,9 @@ sim:
   image_height: 64
   image_width: 64
   rgb_history: 4
+  # the policy reads its last 8 poses (4 s of odometry): the same chain reached 78% SR (stuck 19) against
+  # 62% (stuck 38) without them; the stuck robots were mostly pinned by a wall beside them, out of view (README)
+  odometry: 8
 data:
   num_scenes: 8
   episodes_per_scene: 8

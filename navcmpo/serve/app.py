@@ -2,7 +2,7 @@
 
     POST /navigator_reset      JSON {intrinsic, stop_threshold, batch_size} -> {"algo"}
     POST /navigator_reset_env  JSON {env_id} -> {"algo"}
-    POST /pointgoal_step       multipart image, depth, goal_data [, seed] -> {trajectory, all_trajectory, all_values}
+    POST /pointgoal_step       multipart image, depth, goal_data [, pose_data, seed] -> {trajectory, all_trajectory, all_values}
     POST /nogoal_step, /imagegoal_step, /pixelgoal_step  -> 501: this policy plans to point goals only
     GET  /health               checkpoint id, method, input size, plan settings, served config
 
@@ -21,7 +21,7 @@ import threading
 import time
 
 from navcmpo.errors import NavcmpoError
-from navcmpo.serve.protocol import ProtocolError, decode_depth, decode_rgb, parse_goal, parse_seed
+from navcmpo.serve.protocol import ProtocolError, decode_depth, decode_rgb, parse_goal, parse_pose, parse_seed
 
 TOKEN_ENV = "NAVCMPO_SERVE_TOKEN"
 UNSUPPORTED = {"nogoal_step": "no-goal exploration", "imagegoal_step": "image goals", "pixelgoal_step": "pixel goals"}
@@ -101,9 +101,10 @@ def create_app(service, token: str | None = None, max_bytes: int = 32 * 2**20):
             raise ProtocolError(f"image {rgb.shape[1]}x{rgb.shape[2]} and depth {depth.shape[1]}x{depth.shape[2]} "
                                 "frames differ in size; send registered RGB and depth of one camera")
         goals = parse_goal(req.form.get("goal_data"), batch)
+        poses = parse_pose(req.form.get("pose_data"), batch)
         seed = parse_seed(req.form.get("seed"))
         decode_ms = 1e3 * (time.perf_counter() - t0)
-        doc = service.step(rgb, depth, goals, seed=seed, batch=batch)
+        doc = service.step(rgb, depth, goals, seed=seed, batch=batch, poses=poses)
         doc["timings_ms"]["decode"] = decode_ms
         return reply(doc)
 

@@ -6,6 +6,8 @@ A point-goal step is a multipart POST (REFERENCES.md, "NavDP's policy-server pro
     file  depth      the B depth frames stacked the same way, 16-bit PNG, metres x 10000
                      clipped to 65535 (units of 0.1 mm)
     field goal_data  JSON {"goal_x": [B floats], "goal_y": [B floats]}
+    field pose_data  (ours, optional) JSON {"x": [B], "y": [B], "yaw": [B]}: each robot's odometry pose
+                     (metres, radians) in any fixed frame, needed by policies trained with sim.odometry
     fields depth_time, rgb_time (seconds; read by no server)
 
 and the reply is JSON {"trajectory": (B, W, 3), "all_trajectory": (B, K, W, 3),
@@ -85,9 +87,16 @@ def goal_field(goals: np.ndarray) -> str:
     return json.dumps({"goal_x": g[:, 0].tolist(), "goal_y": g[:, 1].tolist()})
 
 
+def pose_field(poses: np.ndarray) -> str:
+    """(B, 3) odometry poses (x, y, yaw) -> the pose_data JSON."""
+    p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    return json.dumps({"x": p[:, 0].tolist(), "y": p[:, 1].tolist(), "yaw": p[:, 2].tolist()})
+
+
 def step_request(rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, codec: str = "navdp",
-                 seed: int | None = None, now: float = 0.0) -> tuple[dict, dict]:
-    """(files, form fields) of a /pointgoal_step request for B environments, as NavDP's client builds it."""
+                 seed: int | None = None, now: float = 0.0, poses: np.ndarray | None = None) -> tuple[dict, dict]:
+    """(files, form fields) of a /pointgoal_step request for B environments, as NavDP's client builds it,
+    with our pose_data where `poses` (B, 3) are given (NavDP's servers ignore the field)."""
     if codec not in CODECS:
         raise ValueError(f"unknown codec {codec!r}; valid: {', '.join(CODECS)}")
     ext, mime = ("jpg", "image/jpeg") if codec == "navdp" else ("png", "image/png")
@@ -97,6 +106,8 @@ def step_request(rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, codec: s
     data = {"goal_data": goal_field(goals), "depth_time": str(now), "rgb_time": str(now)}
     if seed is not None:
         data["seed"] = str(int(seed))
+    if poses is not None:
+        data["pose_data"] = pose_field(poses)
     return files, data
 
 
@@ -167,6 +178,23 @@ def parse_goal(text: str | None, batch: int) -> np.ndarray:
     if not np.isfinite(goals).all():
         raise ProtocolError("goal_data: a goal coordinate is NaN or infinite; send finite metres in the robot frame")
     return goals
+
+
+def parse_pose(text: str | None, batch: int) -> np.ndarray | None:
+    """The pose_data field -> (B, 3) float64, None where it is not sent; malformed or non-finite is an error."""
+    if text is None:
+        return None
+    try:
+        doc = json.loads(text)
+        poses = np.stack([np.asarray(doc[k], dtype=np.float64).reshape(-1) for k in ("x", "y", "yaw")], 1)
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ProtocolError('pose_data: not JSON {"x": [B numbers], "y": [B numbers], "yaw": [B numbers]} '
+                            "(each robot's odometry pose)") from exc
+    if poses.shape[0] != batch:
+        raise ProtocolError(f"pose_data: {poses.shape[0]} poses for batch_size {batch}; send one pose per environment")
+    if not np.isfinite(poses).all():
+        raise ProtocolError("pose_data: a pose is NaN or infinite; send finite metres and radians")
+    return poses
 
 
 def parse_seed(text: str | None) -> int | None:

@@ -1,7 +1,8 @@
 """The planning service behind the HTTP endpoints: one policy, B client environments.
 
 It does what NavDP's agent does for its server: keeps each environment's RGB
-history (the client sends the current frame only), resets it on
+history (the client sends the current frame only) and, for a policy trained with
+sim.odometry, its pose history (from the request's pose_data), resets it on
 navigator_reset / navigator_reset_env, fits camera images to the policy's
 input size, plans all environments in one batch and turns in place where the
 best critic value is below the client's stop threshold.
@@ -25,7 +26,7 @@ import numpy as np
 
 from navcmpo.serve.protocol import ProtocolError, finite_number
 from navcmpo.sim.control import turn_side
-from navcmpo.sim.history import FrameHistory
+from navcmpo.sim.history import FrameHistory, PoseHistory
 
 MAX_BATCH = 256
 
@@ -75,6 +76,7 @@ class PlanningService:
         self.stop_threshold: float | None = None
         self.intrinsic: np.ndarray | None = None
         self.histories: list[FrameHistory] = []
+        self.odometry: list[PoseHistory] = []
         self.turns = np.zeros(0, np.int8)  # per env: turn_side of the last reply, for the plan's hold_turn
         self.steps_served = 0
 
@@ -103,6 +105,7 @@ class PlanningService:
         with self.lock:
             self.batch_size, self.stop_threshold, self.intrinsic = batch, threshold, intrinsic
             self.histories = [FrameHistory(n, stride) for _ in range(batch)]
+            self.odometry = [PoseHistory(self.cfg.sim.odometry) for _ in range(batch)]
             self.turns = np.zeros(batch, np.int8)
         return {"algo": self.name}
 
@@ -117,6 +120,7 @@ class PlanningService:
             if not 0 <= i < len(self.histories):
                 raise ProtocolError(f"env_id {i} is outside 0..{len(self.histories) - 1} (batch_size {len(self.histories)})")
             self.histories[i].clear()
+            self.odometry[i].clear()
             self.turns[i] = 0
         return {"algo": self.name}
 
@@ -127,12 +131,16 @@ class PlanningService:
 
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,
-             batch: int | None = None) -> dict:
-        """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2) -> the reply document, plus timings_ms
+             batch: int | None = None, poses: np.ndarray | None = None) -> dict:
+        """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2), poses (B, 3) odometry (required by a
+        policy with sim.odometry, else ignored) -> the reply document, plus timings_ms
         {fit (resizing), wait (for another request's planning), plan} that NavDP's clients ignore.
 
         `batch` is the batch size the request was decoded for: a reset in between is a conflict.
         """
+        if self.cfg.sim.odometry and poses is None:
+            raise ProtocolError(f"pose_data: missing; this policy reads the last {self.cfg.sim.odometry} odometry poses: "
+                                'send the form field pose_data = {"x": [...], "y": [...], "yaw": [...]}')
         h, w = self.input_hw
         t_fit = time.perf_counter()
         rgb = np.stack([fit_image(f, h, w) for f in rgb])
@@ -145,9 +153,11 @@ class PlanningService:
             if (batch is not None and batch != B) or rgb.shape[0] != B:
                 raise ProtocolError(f"the request holds {rgb.shape[0]} environments but batch_size is now {B}", 409)
             history = np.stack([hist.push(frame) for hist, frame in zip(self.histories, rgb)])
+            obs = {"rgb": history, "depth": depth, "goal": goals.astype(np.float32)}
+            if self.cfg.sim.odometry:
+                obs["odom"] = np.stack([odo.push(p) for odo, p in zip(self.odometry, poses)])
             t0 = time.perf_counter()
-            result = self.policy.plan({"rgb": history, "depth": depth, "goal": goals.astype(np.float32)},
-                                      seed=seed, last_turn=self.turns, **self.plan_kwargs)
+            result = self.policy.plan(obs, seed=seed, last_turn=self.turns, **self.plan_kwargs)
             plan_ms = 1e3 * (time.perf_counter() - t0)
             self.steps_served += 1
             best = result.trajectory.astype(np.float64)
@@ -169,7 +179,7 @@ class PlanningService:
         served = self.served_config()
         return {"status": "ok", "algo": self.name, "id": self.ckpt_id, "method": self.cfg.generator.method,
                 "input": {"height": h, "width": w, "rgb_history": self.cfg.sim.rgb_history,
-                          "history_stride": self.cfg.sim.history_stride},
+                          "history_stride": self.cfg.sim.history_stride, "odometry": self.cfg.sim.odometry},
                 "plan": resolve_plan(self.cfg, **self.plan_kwargs), "camera_forward": self.camera_forward,
                 "batch_size": self.batch_size, "steps_served": self.steps_served, "config": served.to_dict()}
 

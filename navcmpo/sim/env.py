@@ -3,7 +3,8 @@
 Observation (dict): `rgb` (N, H, W, 3) uint8, oldest -> newest, N = cfg.sim.rgb_history,
 one frame per planning step with stride cfg.sim.history_stride; slots before the episode
 start are zeros (as NavDP's loader and NavDataset); `depth` (H, W) float32 metres (0 invalid); `goal` (2,)
-float32 in the robot frame. Action: (W, 3) float32 robot-frame trajectory (W = cfg.labels.waypoints), followed
+float32 in the robot frame; with cfg.sim.odometry = P > 0 also `odom` (P, 3) float32, the poses of the
+last P planning steps in the robot frame (navcmpo.sim.history.PoseHistory). Action: (W, 3) float32 robot-frame trajectory (W = cfg.labels.waypoints), followed
 by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
 Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal (cfg.stage2.reward_*) with progress =
 decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
@@ -29,7 +30,7 @@ from navcmpo.sim.episodes import sample_start_goal, scene_distance_range
 from navcmpo.sim.expert import expert_trajectory, plan_path, straight_trajectory
 from navcmpo.sim.geometry import SceneGeometry
 from navcmpo.sim.mesh_scenes import scene_geometry
-from navcmpo.sim.history import FrameHistory
+from navcmpo.sim.history import FrameHistory, PoseHistory
 from navcmpo.sim.robots import get_robot
 from navcmpo.sim.scenes import SceneSpec, generate_scene
 
@@ -55,6 +56,7 @@ class NavEnv(gym.Env):
             "rgb": gym.spaces.Box(0, 255, (sim.rgb_history, self.h, self.w, 3), np.uint8),
             "depth": gym.spaces.Box(0.0, sim.depth_max, (self.h, self.w), np.float32),
             "goal": gym.spaces.Box(-GOAL_LIMIT, GOAL_LIMIT, (2,), np.float32),
+            **({"odom": gym.spaces.Box(-GOAL_LIMIT, GOAL_LIMIT, (sim.odometry, 3), np.float32)} if sim.odometry else {}),
         })
         self.action_space = gym.spaces.Box(-10.0, 10.0, (cfg.labels.waypoints, 3), np.float32)
         self.renderer = Renderer(self.h, self.w, sim.depth_min, sim.depth_max)
@@ -109,6 +111,7 @@ class NavEnv(gym.Env):
         self._last_geo = self.geodesic_length
         self.expert_path = None
         self._history = FrameHistory(self.cfg.sim.rgb_history, self.cfg.sim.history_stride)
+        self._odometry = PoseHistory(self.cfg.sim.odometry) if self.cfg.sim.odometry else None
         obs = self._observe()
         return obs, self._info(False, {"progress": 0.0, "safety": 0.0, "goal": 0.0}, None)
 
@@ -130,8 +133,11 @@ class NavEnv(gym.Env):
     # ------------------------------------------------------------ observation
     def _observe(self) -> dict:
         rgb, depth = self.renderer.render(self.pose, self.robot, self.t)
-        return {"rgb": self._history.push(rgb), "depth": depth,
-                "goal": world_to_robot(self.goal, self.pose).astype(np.float32)}
+        obs = {"rgb": self._history.push(rgb), "depth": depth,
+               "goal": world_to_robot(self.goal, self.pose).astype(np.float32)}
+        if self._odometry is not None:
+            obs["odom"] = self._odometry.push(self.pose)
+        return obs
 
     def render(self):
         if self.render_mode == "rgb_array":

@@ -37,3 +37,27 @@ class FrameHistory:
             g = self._count - 1 - self.stride * (self.n - 1 - k)
             out.append(self._frames[g - first] if g >= 0 else blank)
         return np.stack(out)
+
+
+class PoseHistory:
+    """The odometry of an observation: the robot's poses at the last n planning steps before the current one,
+    oldest -> newest, in the current robot frame (x, y, yaw). Slots before the first pose repeat it: the robot
+    stood at its start (as NavDataset).
+    """
+
+    def __init__(self, n: int):
+        self.n = int(n)
+        self.clear()
+
+    def clear(self) -> None:
+        self._poses: deque = deque(maxlen=self.n + 1)
+
+    def push(self, pose: np.ndarray) -> np.ndarray:
+        """Add the current world (or odometry-frame) pose (3,); returns (n, 3) float32."""
+        from navcmpo.frames import poses_to_robot
+
+        pose = np.asarray(pose, dtype=np.float64).reshape(3)
+        self._poses.append(pose)
+        past = list(self._poses)[:-1]
+        past = [past[0] if past else pose] * (self.n - len(past)) + past
+        return poses_to_robot(np.asarray(past).reshape(self.n, 3), pose).astype(np.float32)

@@ -86,15 +86,14 @@ class _Roller:
         turn = [0]  # turn_side of the executed plan, for the policy's hysteresis (plan.hold_turn)
 
         def choose(obs, expert, step):
+            from navcmpo.models.policy import batch_of_one
             from navcmpo.sim.control import turn_side
 
             if rng.random() < agg.beta:
                 chosen = expert
             else:
-                batch = {"rgb": obs["rgb"][None], "depth": obs["depth"][None],
-                         "goal": np.asarray(obs["goal"], np.float32)[None]}
                 seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
-                chosen = self.policy.plan(batch, seed=seed, last_turn=turn, **self.plan).trajectory[0]
+                chosen = self.policy.plan(batch_of_one(obs), seed=seed, last_turn=turn, **self.plan).trajectory[0]
             turn[0] = int(turn_side(chosen))
             return chosen
 

@@ -23,9 +23,11 @@ from navcmpo.models.heads import Condition
 from navcmpo.models.policy import _tensor
 
 
-def obs_tensors(obs: dict, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A batch of NavEnv observations -> (rgb uint8, depth, goal) tensors on `device`."""
-    return _tensor(obs["rgb"], device), _tensor(obs["depth"], device).float(), _tensor(obs["goal"], device).float()
+def obs_tensors(obs: dict, device) -> tuple:
+    """A batch of NavEnv observations -> (rgb uint8, depth, goal, odom or None) tensors on `device`: the
+    arguments of NavPolicy.encode and ValueNet."""
+    odom = _tensor(obs["odom"], device).float() if "odom" in obs else None
+    return _tensor(obs["rgb"], device), _tensor(obs["depth"], device).float(), _tensor(obs["goal"], device).float(), odom
 
 
 class ChainActor:
@@ -62,12 +64,12 @@ class ChainActor:
     @torch.no_grad()
     def act(self, obs: dict, generator: torch.Generator | None = None):
         """One trajectory per environment: (waypoints (E, W, 3) tensor, Chain of the K stochastic steps)."""
-        rgb, depth, goal = obs_tensors(obs, self.policy.device)
-        cond = self.policy.encode(rgb, depth, goal)
+        obs_t = obs_tensors(obs, self.policy.device)
+        cond = self.policy.encode(*obs_t)
         guide = self._guide(cond)
         z = None
         if self.start > 0:
-            z = self.ref.generator.sample(self.ref.encode(rgb, depth, goal), self.steps, guide=guide,
+            z = self.ref.generator.sample(self.ref.encode(*obs_t), self.steps, guide=guide,
                                           generator=generator, stop=self.start)
         z, chain = self.policy.generator.sample(cond, self.steps, return_chain=True, noise=z, guide=guide,
                                                 generator=generator, sigma=self.sigma, stochastic=self.k_ft,

@@ -71,7 +71,7 @@ def load_init(init, device: str):
 
 
 # sim keys that shape the observation: they must be the checkpoint's (the network was trained on them)
-_OBS_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "depth_min", "depth_max")
+_OBS_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "odometry", "depth_min", "depth_max")
 
 
 def run_config(cfg, ckpt_cfg):

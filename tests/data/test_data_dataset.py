@@ -55,6 +55,22 @@ def test_history_is_zero_padded_and_depth_sanitised(make_store, tiny_cfg):
     assert np.all(first[:-1] == -1) and first[-1] == 30
 
 
+def test_odometry_items_are_what_the_env_would_have_given(make_store, tiny_cfg):
+    from navcmpo.sim.history import PoseHistory
+
+    path, cfg = _labelled(make_store, tiny_cfg)
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"odometry": 4})})
+    ds = NavDataset(path, cfg, later_goal_prob=0.0)
+    poses = zarr.open_group(str(path), mode="r")["frames/pose"][:].astype(np.float64)
+    history = PoseHistory(4)
+    for f in range(30, 40):  # episode 1's first frames: its padding repeats frame 30, never episode 0's
+        want = history.push(poses[f])
+        item = ds[int(np.flatnonzero(ds.index == f)[0])]
+        assert item["odom"].shape == (4, 3)
+        np.testing.assert_allclose(item["odom"].numpy(), want, atol=1e-5)
+    assert "odom" not in NavDataset(path, tiny_cfg.model_copy(update={"labels": cfg.labels}))[0]
+
+
 def test_later_goals_come_from_the_same_episode(make_store, tiny_cfg):
     path, cfg = _labelled(make_store, tiny_cfg)
     ds = NavDataset(path, cfg, episodes=[1], later_goal_prob=1.0)

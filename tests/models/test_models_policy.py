@@ -202,3 +202,20 @@ def test_a_forked_critic_scores_plans_with_its_own_projections():
         generator_kv = policy.decoder.critic(z, policy.critic_memory(policy.decoder.share(cond, 3)))
     np.testing.assert_allclose(res.scores[0], direct.numpy(), atol=1e-4)
     assert not np.allclose(res.scores[0], generator_kv.numpy(), atol=1e-4)
+
+
+def test_an_odometry_policy_reads_its_poses_and_says_when_they_are_missing():
+    policy, cfg = _policy("navcmp", "sim.odometry=3")
+    batch = synthetic_batch(cfg, 4)
+    assert batch["odom"].shape == (4, 3, 3)
+    loss, _ = policy.compute_loss(batch)
+    loss.backward()
+    # the poses reach the loss: the output layer (zero at initialisation) gets a gradient
+    assert policy.goal_embed.odom[-1].weight.grad.abs().sum() > 0
+    obs = {k: batch[k] for k in ("rgb", "depth", "goal")}
+    with pytest.raises(ValueError, match=r"reads odometry: expected odom \(B, 3, 3\), got none"):
+        policy.plan(obs, seed=0)
+    torch.nn.init.normal_(policy.goal_embed.odom[-1].weight)
+    a = policy.plan({**obs, "odom": batch["odom"]}, seed=0).trajectory
+    b = policy.plan({**obs, "odom": torch.zeros_like(batch["odom"])}, seed=0).trajectory
+    assert not np.allclose(a, b)  # the plan depends on where the robot was

@@ -11,7 +11,7 @@ from PIL import Image
 
 from navcmpo.serve.protocol import decode_depth, decode_rgb, encode_depth, encode_rgb, step_request
 from navcmpo.serve.service import fit_image, turn_in_place
-from navcmpo.sim.history import FrameHistory
+from navcmpo.sim.history import FrameHistory, PoseHistory
 
 TIMEOUT = 30
 
@@ -125,5 +125,43 @@ def test_unsupported_goal_kinds_say_so(server):
 def test_health_names_the_checkpoint(server, service):
     doc = requests.get(f"{server.url}/health", timeout=TIMEOUT).json()
     assert doc["id"] == service.ckpt_id and doc["method"] == "navcmp"
-    assert doc["input"] == {"height": 32, "width": 32, "rgb_history": 2, "history_stride": 1}
+    assert doc["input"] == {"height": 32, "width": 32, "rgb_history": 2, "history_stride": 1, "odometry": 0}
     assert doc["plan"]["steps"] == 5 and doc["camera_forward"] == pytest.approx(0.15)
+
+
+def test_an_odometry_policy_is_served_with_the_poses_it_was_trained_on():
+    """A policy with sim.odometry: pose_data is required (a one-line 400 without it), and the reply is the
+    in-process plan on the pose history the server kept."""
+    import torch
+
+    from navcmpo.config import load_config
+    from navcmpo.models.policy import build_policy
+    from navcmpo.serve.app import BackgroundServer, create_app
+    from navcmpo.serve.service import PlanningService
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["sim.odometry=3"])
+    torch.manual_seed(0)
+    policy = build_policy(cfg, STATS).eval()
+    torch.nn.init.normal_(policy.goal_embed.odom[-1].weight)  # make the poses matter
+    service = PlanningService(policy, cfg, name="navcmpo-navcmp")
+    h, w = service.input_hw
+    rng = np.random.default_rng(2)
+    frames, odometry = FrameHistory(cfg.sim.rgb_history), PoseHistory(3)
+    with BackgroundServer(create_app(service), "127.0.0.1", 0) as server:
+        requests.post(f"{server.url}/navigator_reset", json={"batch_size": 1, "stop_threshold": -1e9}, timeout=TIMEOUT)
+        rgb, depth = _frames(rng, 1, h, w)
+        goal = np.array([[2.0, 1.0]])
+        files, data = step_request(rgb, depth[..., 0], goal, "lossless", seed=3)
+        r = requests.post(f"{server.url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT)
+        assert r.status_code == 400 and r.json()["error"].startswith("pose_data: missing; this policy reads the last 3")
+        for step in range(4):
+            pose = np.array([[0.2 * step, 0.05 * step, 0.1 * step]])
+            files, data = step_request(rgb, depth[..., 0], goal, "lossless", seed=3 + step, poses=pose)
+            reply = requests.post(f"{server.url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT).json()
+            want = policy.plan({"rgb": frames.push(rgb[0])[None], "depth": depth[..., 0], "goal": goal.astype(np.float32),
+                                "odom": odometry.push(pose[0])[None]}, seed=3 + step)
+            np.testing.assert_allclose(np.array(reply["trajectory"]), want.trajectory, atol=1e-6)
+        files, data = step_request(rgb, depth[..., 0], goal, "lossless", poses=np.array([[0.0, np.nan, 0.0]]))
+        r = requests.post(f"{server.url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT)
+        assert r.status_code == 400 and "pose_data: a pose is NaN" in r.json()["error"]

@@ -96,6 +96,25 @@ def test_history_stride_and_zero_padding():
     env.close()
 
 
+def test_odometry_is_the_last_poses_in_the_robot_frame():
+    from navcmpo.config import load_config
+    from navcmpo.frames import poses_to_robot
+
+    env = NavEnv(load_config("tiny", overrides=["sim.odometry=3"]), family="home", scene_seed=1)
+    check_env(env)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs["odom"], np.zeros((3, 3), np.float32))  # it stood at its start
+    poses = [env.pose.copy()]
+    for step in range(5):
+        obs, *_ = env.step(env.expert_action())
+        poses.append(env.pose.copy())
+        past = [poses[max(i, 0)] for i in range(len(poses) - 4, len(poses) - 1)]
+        np.testing.assert_allclose(obs["odom"], poses_to_robot(np.array(past), poses[-1]), atol=1e-6)
+    assert np.linalg.norm(obs["odom"][0, :2]) > 0.1  # the expert drove: the oldest pose lies behind
+    env.close()
+    assert "odom" not in NavEnv(load_config("tiny"), family="home", scene_seed=1).reset(seed=0)[0]
+
+
 def test_async_vector_env(tiny_cfg):
     venv = gym.vector.AsyncVectorEnv([lambda s=s: NavEnv(tiny_cfg, family="home", scene_seed=s) for s in range(2)])
     try:
