@@ -56,6 +56,10 @@ stage2:
   steps_per_env: 64
   minibatch: 64
   threads: 1
+  # the critic stays Stage 1's: on go2 from the quickstart's checkpoint (which reads odometry) the critic
+  # update took the ranked plan from 52.5% to 12.5% SR (40 episodes; 55.0% without it), and before odometry
+  # it changed nothing (50.0% either way, 100 episodes; README "Embodiment adaptation")
+  critic_update: false
 plan:
   candidates: 16
 aggregate:

@@ -15,7 +15,7 @@ def test_open_loop_reports_errors_ranking_and_cgtr_moves(tiny_store, tmp_path):
     store = tmp_path / "s.zarr"
     shutil.copytree(tiny_store, store)
     shutil.rmtree(store / "labels", ignore_errors=True)
-    cfg = load_config("tiny", overrides=["stage1.iters=2"])
+    cfg = load_config("tiny", overrides=["stage1.iters=2", "sim.odometry=2"])  # a policy that reads its poses
     label_store(store, cfg)
     policy, _ = load_policy(train_stage1(cfg, store, tmp_path / "ck", progress=False))
     d = open_loop(policy, store, frames=6, candidates=3, batch=4, cgtr=True)

@@ -127,3 +127,15 @@ def test_aggregated_episodes_always_take_their_episode_goal(labelled_tiny, tiny_
         ds.reseed(seed)
         for it in ds.__getitems__(new.tolist()):
             np.testing.assert_allclose(it["goal_world"].numpy(), ds.goals[ds.episode.max()])
+
+
+def test_a_checkpoint_that_reads_odometry_drives_on_its_poses(labelled_tiny, tmp_path):
+    from navcmpo.config import load_config
+    from navcmpo.train.aggregate import aggregate_store
+    from navcmpo.train.stage1 import train_stage1
+
+    ck = train_stage1(load_config("tiny", overrides=["stage1.iters=2", "sim.odometry=3"]), labelled_tiny,
+                      tmp_path / "ck", progress=False)
+    out = aggregate_store(_cfg(episodes=1, beta=0.0, max_frames_per_episode=4), labelled_tiny, ck,
+                          tmp_path / "agg.zarr", progress=False)  # beta 0: every step is the policy's plan
+    assert len(_arrays(out)["episodes/beta"]) == len(_arrays(labelled_tiny)["episodes/beta"]) + 1
