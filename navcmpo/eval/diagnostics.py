@@ -82,7 +82,8 @@ def open_loop(policy, store, frames: int = 256, candidates: int = 16, near: int 
                             "true_chosen", "true_best", "cgtr_move")}
     for lo in range(0, len(picked), batch):
         items = ds.__getitems__(picked[lo:lo + batch].tolist())
-        obs = {k: torch.stack([it[k] for it in items]).numpy() for k in ("rgb", "depth", "goal", "odom") if k in items[0]}
+        obs = {k: torch.stack([it[k] for it in items]).numpy()
+               for k in ("rgb", "depth", "goal", "odom") if k in items[0]}
         res = policy.plan(obs, candidates=candidates, seed=seed + lo, cgtr=cgtr)
         label = np.stack([it["traj"].numpy() for it in items])
         err = np.linalg.norm(res.candidates[..., :near, :2] - label[:, None, :near, :2], axis=-1).mean(-1)  # (F,K)

@@ -4,8 +4,9 @@ It talks to the server as NavDP's benchmark client does (navcmpo.serve.protocol)
 one environment (batch_size 1), the current RGB frame only (the server keeps
 the history), the camera intrinsics of the eval robot, the goal in the robot
 frame, and ours beside it: the robot's pose as odometry (pose_data, which NavDP's
-servers ignore and ours read for policies trained with sim.odometry); the reply's trajectory starts at the camera and is moved back to the
-base. `last_ms` is then the whole round trip (encode, HTTP, plan, decode).
+servers ignore and ours read for policies trained with sim.odometry); the reply's
+trajectory starts at the camera and is moved back to the base. `last_ms` is then
+the whole round trip (encode, HTTP, plan, decode).
 
 Options travel in the URL so that worker processes get them with the spec:
 `?codec=lossless` sends PNG RGB and float32 depth instead of NavDP's JPEG and

@@ -39,7 +39,8 @@ class ValueNet(nn.Module):
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor,
                 odom: torch.Tensor | None = None) -> torch.Tensor:
-        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0 -> V (B,)."""
+        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0
+        -> V (B,)."""
         return self.from_condition(Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal, odom)))
 
     def from_condition(self, cond: Condition) -> torch.Tensor:

@@ -4,8 +4,9 @@ Observation (dict): `rgb` (N, H, W, 3) uint8, oldest -> newest, N = cfg.sim.rgb_
 one frame per planning step with stride cfg.sim.history_stride; slots before the episode
 start are zeros (as NavDP's loader and NavDataset); `depth` (H, W) float32 metres (0 invalid); `goal` (2,)
 float32 in the robot frame; with cfg.sim.odometry = P > 0 also `odom` (P, 3) float32, the poses of the
-last P planning steps in the robot frame (navcmpo.sim.history.PoseHistory). Action: (W, 3) float32 robot-frame trajectory (W = cfg.labels.waypoints), followed
-by the tracker for cfg.sim.plan_interval_s at cfg.sim.control_hz.
+last P planning steps in the robot frame (navcmpo.sim.history.PoseHistory). Action: (W, 3) float32
+robot-frame trajectory (W = cfg.labels.waypoints), followed by the tracker for cfg.sim.plan_interval_s
+at cfg.sim.control_hz.
 Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal (cfg.stage2.reward_*) with progress =
 decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
 below d_safe = radius + cfg.labels.safety_margin, goal = 1 within 0.5 m of the goal or where the
