@@ -24,7 +24,16 @@ PRESET_DIR = Path(__file__).parent / "presets"
 PRESETS = ("tiny", "default", "paper")
 FAMILIES = ("cluttered-easy", "cluttered-hard", "home", "commercial")
 CUSTOM = "custom"  # the family of scenes from files (navcmpo.sim.mesh_scenes)
+# sim keys that shape a policy's observation: a checkpoint's network was trained on them, so eval, Stage 2 and
+# --init / --resume take or require the checkpoint's
+OBSERVATION_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "odometry", "depth_min", "depth_max")
 ROBOTS = ("dingo", "go2")
+
+
+def observation_mismatch(sim, other) -> str:
+    """'' where two SimConfigs shape observations alike, else 'key A vs B, ...' for the OBSERVATION_KEYS that differ."""
+    return ", ".join(f"sim.{k} {getattr(sim, k)} vs {getattr(other, k)}" for k in OBSERVATION_KEYS
+                     if getattr(sim, k) != getattr(other, k))
 
 
 class Section(BaseModel):

@@ -17,7 +17,9 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
   stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
 - `odom` (P,3) float32 with cfg.sim.odometry = P > 0: the poses of frames f-P ... f-1 in the robot
-  frame of f, those before the episode's first frame its first pose (as NavEnv's PoseHistory).
+  frame of f, those before the episode's first frame its first pose (as NavEnv's PoseHistory). Like the
+  RGB history it counts recorded frames: planning steps in stores of `data build` and `data aggregate`,
+  the source's frames in ingested ones (whose spacing in time NavEnv then does not reproduce).
 - `frame` () int64 index of f in the store; `pose` (3,) float64 its world pose,
   `goal_world` (2,) float64 the goal in the world, `scene` () int64 its scene.
 

@@ -289,8 +289,9 @@ def env_config(cfg, ckpt_cfg):
     """The run's config with the checkpoint's observation fields (the model needs the shapes it was trained on)."""
     if ckpt_cfg is None:
         return cfg
-    keep = ("image_height", "image_width", "rgb_history", "history_stride", "odometry")
-    sim = cfg.sim.model_copy(update={k: getattr(ckpt_cfg.sim, k) for k in keep})
+    from navcmpo.config import OBSERVATION_KEYS
+
+    sim = cfg.sim.model_copy(update={k: getattr(ckpt_cfg.sim, k) for k in OBSERVATION_KEYS})
     return cfg.model_copy(update={"sim": sim})
 
 

@@ -6,8 +6,10 @@ A point-goal step is a multipart POST (REFERENCES.md, "NavDP's policy-server pro
     file  depth      the B depth frames stacked the same way, 16-bit PNG, metres x 10000
                      clipped to 65535 (units of 0.1 mm)
     field goal_data  JSON {"goal_x": [B floats], "goal_y": [B floats]}
-    field pose_data  (ours, optional) JSON {"x": [B], "y": [B], "yaw": [B]}: each robot's odometry pose
-                     (metres, radians) in any fixed frame, needed by policies trained with sim.odometry
+    field pose_data  (ours, optional) JSON {"x": [B], "y": [B], "yaw": [B]}: each robot's base pose from
+                     odometry (metres, radians) in any fixed frame, needed by policies trained with
+                     sim.odometry; the server keeps one pose per step, so a client steps once per
+                     planning interval (sim.plan_interval_s) as the policy was trained
     fields depth_time, rgb_time (seconds; read by no server)
 
 and the reply is JSON {"trajectory": (B, W, 3), "all_trajectory": (B, K, W, 3),

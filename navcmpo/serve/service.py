@@ -132,8 +132,8 @@ class PlanningService:
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,
              batch: int | None = None, poses: np.ndarray | None = None) -> dict:
-        """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2), poses (B, 3) odometry (required by a
-        policy with sim.odometry, else ignored) -> the reply document, plus timings_ms
+        """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2), poses (B, 3) the bases' odometry poses
+        (required by a policy with sim.odometry, else unused) -> the reply document, plus timings_ms
         {fit (resizing), wait (for another request's planning), plan} that NavDP's clients ignore.
 
         `batch` is the batch size the request was decoded for: a reset in between is a conflict.

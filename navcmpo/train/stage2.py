@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from navcmpo.config import OBSERVATION_KEYS
 from navcmpo.errors import NavcmpoError
 from navcmpo.models.heads import Condition
 from navcmpo.train import distributed as dist_utils
@@ -70,14 +71,12 @@ def load_init(init, device: str):
     return policy, ckpt_cfg, doc
 
 
-# sim keys that shape the observation: they must be the checkpoint's (the network was trained on them)
-_OBS_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "odometry", "depth_min", "depth_max")
 
 
 def run_config(cfg, ckpt_cfg):
     """The Stage 1 checkpoint's config (network, labels, plan) with this run's stage2 section, seed,
     scene files and episode rules (sim), the observation keys of sim kept from the checkpoint."""
-    sim = cfg.sim.model_copy(update={k: getattr(ckpt_cfg.sim, k) for k in _OBS_KEYS})
+    sim = cfg.sim.model_copy(update={k: getattr(ckpt_cfg.sim, k) for k in OBSERVATION_KEYS})
     return ckpt_cfg.model_copy(update={"stage2": cfg.stage2.model_copy(deep=True), "seed": cfg.seed, "sim": sim,
                                        "scene_files": cfg.scene_files.model_copy(deep=True)}, deep=True)
 

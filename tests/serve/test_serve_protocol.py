@@ -155,7 +155,11 @@ def test_an_odometry_policy_is_served_with_the_poses_it_was_trained_on():
         files, data = step_request(rgb, depth[..., 0], goal, "lossless", seed=3)
         r = requests.post(f"{server.url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT)
         assert r.status_code == 400 and r.json()["error"].startswith("pose_data: missing; this policy reads the last 3")
-        for step in range(4):
+        for step in range(5):
+            if step == 3:  # a new episode: the pose history starts again from its first pose
+                assert requests.post(f"{server.url}/navigator_reset_env", json={"env_id": 0}, timeout=TIMEOUT).ok
+                frames.clear()
+                odometry.clear()
             pose = np.array([[0.2 * step, 0.05 * step, 0.1 * step]])
             files, data = step_request(rgb, depth[..., 0], goal, "lossless", seed=3 + step, poses=pose)
             reply = requests.post(f"{server.url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT).json()

@@ -123,6 +123,9 @@ def test_init_starts_from_a_checkpoint_of_the_same_network_only(labelled_tiny, t
     assert str(first) in [p["path"] for p in read_checkpoint_meta(second)["parents"]]
     with pytest.raises(NavcmpoError, match="cannot start this navdp run"):
         train_stage1(_cfg("navdp", "stage1.iters=1"), labelled_tiny, tmp_path / "c", init=first, progress=False)
+    with pytest.raises(NavcmpoError, match=r"reads other observations \(sim.odometry 0 vs 4\)"):
+        train_stage1(_cfg("navcmp", "stage1.iters=1", "sim.odometry=4"), labelled_tiny, tmp_path / "d", init=first,
+                     progress=False)
 
 
 def test_a_shared_critic_checkpoint_starts_a_forked_critic_run_as_its_copy(labelled_tiny, tmp_path):

@@ -182,7 +182,7 @@ def test_a_forked_critic_keeps_the_actor_and_the_critic_updates_apart(tiny_init,
         assert torch.equal(v, start[f"decoder.{k}"]), k
     assert any(not torch.equal(v, start[f"decoder.{k}"]) for k, v in no_critic.decoder.state_dict().items())
     # the critic loss reaches the critic's decoder only: not the generator's, not the encoders
-    from navcmpo.train.ppo import ChainActor, obs_tensors
+    from navcmpo.train.ppo import ChainActor
     from tests.synthetic import synthetic_batch
 
     policy = load_policy(tiny_init)[0]
@@ -202,3 +202,22 @@ def test_a_forked_init_refuses_to_share_its_critic_back(tiny_init, tmp_path):
     forked = train_stage2(_cfg("stage2.iters=1"), tiny_init, tmp_path / "a", progress=False)
     with pytest.raises(NavcmpoError, match="forked critic"):
         train_stage2(_cfg("stage2.iters=1", "stage2.critic_fork=false"), forked, tmp_path / "b", progress=False)
+
+
+def test_a_policy_that_reads_odometry_fine_tunes_and_evaluates_on_its_poses(tiny_init, tmp_path):
+    """Stage 2 rollouts, value net and PPO update on `odom`; the run and eval keep the checkpoint's sim.odometry
+    whatever their own config says."""
+    from navcmpo.eval.benchmark import env_config
+    from navcmpo.models.checkpoint import load_policy, save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from tests.synthetic import STATS
+
+    cfg = _cfg("sim.odometry=3")
+    torch.manual_seed(0)
+    init = save_checkpoint(tmp_path / "init", build_policy(cfg, STATS).eval(), cfg, STATS)
+    out = train_stage2(_cfg("stage2.train_encoder=false"), init, tmp_path / "s2", progress=False)  # odometry 0 here
+    rows = _curve(out)
+    assert rows[0]["ratio_first_dev"] <= 1e-6 and all(np.isfinite(r["value_loss"]) for r in rows)
+    policy, ck_cfg = load_policy(out)
+    assert ck_cfg.sim.odometry == 3 and policy.goal_embed.odom is not None
+    assert env_config(_cfg(), ck_cfg).sim.odometry == 3
