@@ -39,15 +39,14 @@ def main() -> None:
     steps = {m: resolve_plan(c)["steps"] for m, c in cfgs.items()}
     obs = synthetic_observation(cfg)
     p = pols["navcmp"]
-    inputs = [torch.as_tensor(obs[k]) if k in obs else None for k in ("rgb", "depth", "goal", "odom")]
     with torch.no_grad():
-        cond = p.encode(*inputs)
+        cond = p.encode_obs(obs)
         shared = p.decoder.share(cond, K)
     z = torch.randn(K, cfg.labels.waypoints, p.generator.channels)
     times = torch.tensor([[0.6, 0.2]]).repeat(K, 1)
     mem = p.critic_memory(p.critic_share(cond, K, shared))
     parts = {
-        "encode": lambda: p.encode(*inputs),
+        "encode": lambda: p.encode_obs(obs),
         "decoder pass": lambda: p.decoder.velocity(z, times, shared),
         "critic fwd": lambda: p.critic(z, mem),
         "critic fwd+bwd": lambda: p.cgtr(z, mem, cfg.plan.eta, cfg.plan.delta),

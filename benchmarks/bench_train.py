@@ -114,11 +114,11 @@ def _breakdown(preset: str, method: str, iters: int, data: str | None) -> dict:
 
     cfg, policy, opt, sched, b = _setup(preset, method, [])
     with torch.no_grad():
-        cond = policy.encode(b["rgb"], b["depth"], b["goal"], b.get("odom"))
+        cond = policy.encode_obs(b)
     x0 = policy.normalize(b["traj"])
 
     def encode():
-        c = policy.encode(b["rgb"], b["depth"], b["goal"], b.get("odom"))
+        c = policy.encode_obs(b)
         (c.memory.sum() + c.goal.sum()).backward()
 
     def generator():

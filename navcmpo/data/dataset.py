@@ -227,11 +227,13 @@ class NavDataset(torch.utils.data.Dataset):
         crit_e = critic_from_unsafe(self.unsafe_expert[frames], traj, goal, self.lambda_c, self.lambda_g)
         crit_a = critic_from_unsafe(self.unsafe_aug[frames], aug, goal[:, None], self.lambda_c, self.lambda_g)
         opp = self._rows(h["opp"], frames)
-        odom = poses_to_robot(self.poses[self.odom_frames[items]], poses[:, None]).astype(np.float32)
+        odom = None
+        if self.cfg.sim.odometry:
+            odom = poses_to_robot(self.poses[self.odom_frames[items]], poses[:, None]).astype(np.float32)
         f32 = torch.float32
         return [
             {
-                **({"odom": torch.from_numpy(odom[b])} if self.cfg.sim.odometry else {}),
+                **({"odom": torch.from_numpy(odom[b])} if odom is not None else {}),
                 "rgb": torch.from_numpy(rgb[b]),
                 "depth": torch.from_numpy(depth[b]),
                 "goal": torch.as_tensor(goal[b], dtype=f32),

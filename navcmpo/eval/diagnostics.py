@@ -23,6 +23,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from navcmpo.models.policy import INPUT_KEYS
+
 OBSTACLE_BINS = ((0.0, 0.5), (0.5, 1.0), (1.0, np.inf))  # metres to the nearest obstacle
 TURN_BINS = ((0.0, 15.0), (15.0, 45.0), (45.0, 180.0))  # degrees, heading of expert waypoint 4
 
@@ -59,8 +61,7 @@ def _cgtr_moves(policy, obs: dict, K: int, seed: int) -> np.ndarray:
         return out
 
     with torch.no_grad():
-        cond = policy.encode(*(torch.as_tensor(obs[k]) if k in obs else None
-                               for k in ("rgb", "depth", "goal", "odom"))).repeat(K)
+        cond = policy.encode_obs(obs).repeat(K)
         mem = policy.critic_memory(cond)
         gen = torch.Generator().manual_seed(seed)
         policy.generator.sample(cond, policy.cfg.generator.sample_steps, guide=record, generator=gen)
@@ -82,8 +83,7 @@ def open_loop(policy, store, frames: int = 256, candidates: int = 16, near: int 
                             "true_chosen", "true_best", "cgtr_move")}
     for lo in range(0, len(picked), batch):
         items = ds.__getitems__(picked[lo:lo + batch].tolist())
-        obs = {k: torch.stack([it[k] for it in items]).numpy()
-               for k in ("rgb", "depth", "goal", "odom") if k in items[0]}
+        obs = {k: torch.stack([it[k] for it in items]).numpy() for k in INPUT_KEYS if k in items[0]}
         res = policy.plan(obs, candidates=candidates, seed=seed + lo, cgtr=cgtr)
         label = np.stack([it["traj"].numpy() for it in items])
         err = np.linalg.norm(res.candidates[..., :near, :2] - label[:, None, :near, :2], axis=-1).mean(-1)  # (F,K)

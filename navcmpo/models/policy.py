@@ -36,6 +36,10 @@ from navcmpo.models.heads import (
 )
 
 
+# NavPolicy.encode's arguments, in order, as observation dicts name them (`odom` only with sim.odometry)
+INPUT_KEYS = ("rgb", "depth", "goal", "odom")
+
+
 @dataclass
 class PlanResult:
     trajectory: np.ndarray  # (B, W, 3) the chosen candidate, robot frame
@@ -113,6 +117,10 @@ class NavPolicy(nn.Module):
         -> Condition."""
         return Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal, odom))
 
+    def encode_obs(self, obs: dict) -> Condition:
+        """encode() of a batched observation dict (numpy or torch): its INPUT_KEYS, odom where present."""
+        return self.encode(*(_tensor(obs[k], self.device) if obs.get(k) is not None else None for k in INPUT_KEYS))
+
     def critic_memory(self, cond: Condition) -> torch.Tensor:
         """What the critic attends to: h and, unless an old checkpoint says otherwise, the goal token.
 
@@ -154,7 +162,7 @@ class NavPolicy(nn.Module):
         also learns the true scores of the generator's own samples of this batch.
         """
         s1 = self.cfg.stage1
-        cond = self.encode(batch["rgb"], batch["depth"], batch["goal"], batch.get("odom"))
+        cond = self.encode_obs(batch)
         x0 = self.normalize(batch["traj"].float())
         gen, terms = self.generator.loss(x0, cond)
         total = s1.w_gen * gen
@@ -251,11 +259,9 @@ class NavPolicy(nn.Module):
         timings: dict = {"generate_steps": []}
         clock = _Clock(dev, profile)
 
-        rgb, depth, goal = (_tensor(obs[k], dev) for k in ("rgb", "depth", "goal"))
-        odom = _tensor(obs["odom"], dev) if obs.get("odom") is not None else None
-        cond = self.encode(rgb, depth, goal, odom)
+        cond = self.encode_obs(obs)
         timings["encode"] = clock.lap()
-        B = rgb.shape[0]
+        B = cond.memory.shape[0]
         cond_k = self.decoder.share(cond, K)  # memory K/V projected once for all candidates, steps, CGTR, ranking
         critic_mem = self.critic_memory(self.critic_share(cond, K, cond_k))
         cgtr_ms = [0.0]
@@ -283,7 +289,8 @@ class NavPolicy(nn.Module):
         turn = torch.zeros(B, dtype=torch.bool, device=dev)
         if fallback is not None:
             turn = scores.max(1).values < fallback
-            best = torch.where(turn[:, None, None], turn_in_place(goal.float(), best.shape[1]), best)
+            home = turn_in_place(_tensor(obs["goal"], dev).float(), best.shape[1])
+            best = torch.where(turn[:, None, None], home, best)
         timings["rank"] = clock.lap()
         self.train(was_training)
         return PlanResult(best.cpu().numpy(), cands_np, scores.cpu().numpy(), timings if profile else {},

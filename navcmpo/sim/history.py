@@ -12,6 +12,8 @@ from collections import deque
 
 import numpy as np
 
+from navcmpo.frames import poses_to_robot
+
 
 class FrameHistory:
     def __init__(self, n: int, stride: int = 1):
@@ -54,8 +56,6 @@ class PoseHistory:
 
     def push(self, pose: np.ndarray) -> np.ndarray:
         """Add the current world (or odometry-frame) pose (3,); returns (n, 3) float32."""
-        from navcmpo.frames import poses_to_robot
-
         pose = np.asarray(pose, dtype=np.float64).reshape(3)
         self._poses.append(pose)
         past = list(self._poses)[:-1]

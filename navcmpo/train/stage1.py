@@ -134,8 +134,8 @@ def check_resume(cfg, out: Path) -> dict:
     stored = checkpoint.stored_config(doc, out)
     if stored.model != cfg.model or stored.labels.waypoints != cfg.labels.waypoints:
         raise NavcmpoError(f"{out} was trained with another model config; resume with the same config or use a new --out")
-    if observation_mismatch(stored.sim, cfg.sim):
-        raise NavcmpoError(f"{out} was trained on other observations ({observation_mismatch(stored.sim, cfg.sim)}); "
+    if mismatch := observation_mismatch(stored.sim, cfg.sim):
+        raise NavcmpoError(f"{out} was trained on other observations ({mismatch}); "
                            "resume with the checkpoint's sim settings or use a new --out")
     state = checkpoint.load_trainer_state(out)
     if state is None:
@@ -278,8 +278,8 @@ def _init_from(policy, cfg, init: Path) -> dict:
     if ck_cfg.generator.method != cfg.generator.method or ck_cfg.model != cfg.model:
         raise NavcmpoError(f"--init {init}: a {ck_cfg.generator.method} checkpoint of another model config cannot start "
                            f"this {cfg.generator.method} run; use the same --method and --preset")
-    if observation_mismatch(ck_cfg.sim, cfg.sim):
-        raise NavcmpoError(f"--init {init} reads other observations ({observation_mismatch(ck_cfg.sim, cfg.sim)}): "
+    if mismatch := observation_mismatch(ck_cfg.sim, cfg.sim):
+        raise NavcmpoError(f"--init {init} reads other observations ({mismatch}): "
                            "give this run the checkpoint's sim settings (--set sim.KEY=VALUE) or train without --init")
     policy.load_state_dict(source.state_dict())
     return parent_ref(str(init), doc), dict(doc["stats"])
