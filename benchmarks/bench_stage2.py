@@ -1,9 +1,16 @@
 """Speed of Stage 2 (issue 10). Prints figures only.
 
     python benchmarks/bench_stage2.py [--preset default] [--envs 2] [--steps 32] [--iters 3]
+    python benchmarks/bench_stage2.py --spread CHECKPOINT [--sigma 0.1,0.2,0.3] [--robot go2]
 
-1. environment steps per second of rollout collection (`train.rollout.collect`,
-   the policy called once per step on the batch) with the same `--envs`
+--spread: what exploration sigma does to the executed path. On 32 start states
+of the robot's training scenes, the checkpoint's plan is sampled with the
+same initial noise once deterministically and 8 times with sigma on the chain's
+stochastic steps; it prints the RMS displacement (cm) of the waypoint at the
+end of the executed prefix (ChainActor.waypoints) and of the last waypoint.
+
+1. environment steps per second of rollout collection (`train.rollout.Collector`,
+   the planner called once per step on the batch) with the same `--envs`
    environments in 1 process (SyncVectorEnv) and in one process each
    (AsyncVectorEnv), and the ratio;
 2. the time shares of one PPO iteration: rollout, log-prob (and value)
@@ -44,18 +51,20 @@ def rollout_rate(preset: str, envs: int, steps: int, asynchronous: bool) -> floa
     from navcmpo.models.policy import build_policy
     from navcmpo.train.envs import make_vector_env, training_scenes
     from navcmpo.train.ppo import ChainActor, ReturnScaler
-    from navcmpo.train.rollout import collect
+    from navcmpo.train.rollout import Collector
 
     cfg = load_config(preset)
     torch.manual_seed(0)
     policy = build_policy(cfg, STATS).eval()
     actor = ChainActor(policy, policy, cfg.stage2)
     s2 = cfg.stage2
-    venv = make_vector_env(cfg, s2.robot, training_scenes(s2.families, 0, 1), envs, asynchronous, s2.critic_aug)
+    venv = make_vector_env(cfg, s2.robot, training_scenes(s2.families, 0, 1), envs, asynchronous, actor.candidates)
     try:
-        collect(venv, actor, 2, list(range(envs)), ReturnScaler(envs, s2.gamma))  # start-up, scene caches
+        col = Collector(venv, actor, ReturnScaler(envs, s2.gamma))
+        col.reset(list(range(envs)))
+        col.collect(2)  # start-up, scene caches
         t0 = time.perf_counter()
-        collect(venv, actor, steps, list(range(envs)), ReturnScaler(envs, s2.gamma), torch.Generator().manual_seed(0))
+        col.collect(steps, torch.Generator().manual_seed(0))
         return envs * steps / (time.perf_counter() - t0)
     finally:
         venv.close()
@@ -75,13 +84,63 @@ def iteration_shares(preset: str, iters: int, envs: int, steps: int, train_encod
     return {k: sum(r[k] for r in rows) / len(rows) for k in ("rollout_s", "logprob_s", "update_s", "steps_per_s")}
 
 
+def sigma_spread(checkpoint: str, sigmas: list[float], robot: str, states: int = 32, draws: int = 8) -> dict:
+    """sigma -> (RMS cm at the executed prefix's last waypoint, RMS cm at the last waypoint)."""
+    import numpy as np
+    import torch
+
+    from navcmpo.config import load_config
+    from navcmpo.models.checkpoint import load_policy
+    from navcmpo.train.envs import TrainEnv, training_scenes
+    from navcmpo.train.ppo import ChainActor
+
+    policy, cfg = load_policy(checkpoint)
+    s2 = load_config("default").stage2
+    env = TrainEnv(cfg, robot, training_scenes(s2.families, 0, 2))
+    obs = []
+    try:
+        for i in range(states):
+            o, _ = env.reset(seed=i)
+            obs.append(o)
+    finally:
+        env.close()
+    batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+    out = {}
+    for sigma in sigmas:
+        actor = ChainActor(policy, policy, s2.model_copy(update={"sigma": sigma, "candidates": 1}), robot)
+        P = actor.waypoints
+        d = []
+        for k in range(draws):
+            gen = torch.Generator().manual_seed(0)
+            with torch.no_grad():  # one initial noise; draw k's noise on the stochastic steps against none
+                cond = policy.encode_obs(batch)
+                z0 = torch.randn(states, policy.generator.waypoints, policy.generator.channels, generator=gen)
+                z = policy.generator.sample(cond, actor.steps, noise=z0, generator=torch.Generator().manual_seed(k + 1),
+                                            sigma=actor.sigma, stochastic=actor.k_ft)
+            d.append(policy.denormalize(z).numpy()[..., :2] - policy.denormalize(
+                policy.generator.sample(cond, actor.steps, noise=z0)).numpy()[..., :2])
+        d = np.stack(d)
+        rms = lambda w: float(100 * np.sqrt((d[:, :, w] ** 2).sum(-1).mean()))  # noqa: E731
+        out[sigma] = (P, rms(P - 1), rms(-1))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spread", metavar="CHECKPOINT", help="measure the executed path's spread under sigma instead")
+    ap.add_argument("--sigma", default="0.05,0.1,0.2,0.3,0.5")
+    ap.add_argument("--robot", default="go2")
     ap.add_argument("--preset", default="default")
     ap.add_argument("--envs", type=int, default=2)
     ap.add_argument("--steps", type=int, default=32, help="planning steps per env")
     ap.add_argument("--iters", type=int, default=3)
     args = ap.parse_args()
+    if args.spread:
+        for sigma, (P, near, far) in sigma_spread(args.spread, [float(x) for x in args.sigma.split(",")],
+                                                   args.robot).items():
+            print(f"sigma {sigma:g}: RMS displacement {near:.1f} cm at waypoint {P} (executed prefix), "
+                  f"{far:.1f} cm at the last waypoint")
+        return
     one = rollout_rate(args.preset, args.envs, args.steps, asynchronous=False)
     many = rollout_rate(args.preset, args.envs, args.steps, asynchronous=True)
     print(f"rollout {args.envs} envs in 1 process: {one:.1f} env steps/s; in {args.envs} processes: {many:.1f} "

@@ -212,12 +212,20 @@ class Stage2Config(Section):
     envs: int = Field(4, ge=1, description="environments stepped in parallel")
     async_envs: bool = Field(True, description="one process per environment (gymnasium AsyncVectorEnv); off = in-process")
     steps_per_env: int = Field(64, ge=1, description="planning steps per environment per iteration")
-    ft_steps: int | None = Field(None, ge=0, description="K_ft: the last chain steps that are Gaussian and fine-tuned; None = all")
-    sigma: float = Field(0.1, gt=0, description="std of the stochastic steps in z units (scaled_xy: 0.1 = 1 cm on a 0.1 m waypoint step)")
+    ft_steps: int | None = Field(None, ge=0, description="K_ft: the last chain steps that are Gaussian and scored "
+                                 "(all steps run the fine-tuned network, as eval does); None = all")
+    sigma: float = Field(0.2, gt=0, description="std of the stochastic steps in z units (scaled_xy: 0.1 = 1 cm on a 0.1 m "
+                         "waypoint step); benchmarks/bench_stage2.py prints the spread it gives at the pursuit point")
     sigma_min: float = Field(0.01, ge=0, description="floor of sigma")
     noise_clip: float = Field(3.0, gt=0)
     logprob_min: float = -5.0
     logprob_max: float = 2.0
+    logprob_waypoints: int | None = Field(None, ge=1, description="waypoints whose dimensions the step log-probability "
+                                          "sums: None = the prefix the tracker can reach in one planning interval "
+                                          "(robot v_max x plan interval + the pursuit lookahead); the rest is never "
+                                          "executed and carries no reward")
+    candidates: int | None = Field(None, ge=1, description="candidates a rollout step ranks, as eval plans; None = the "
+                                   "checkpoint's plan.candidates")
     gamma: float = Field(0.99, gt=0, le=1)
     gae_lambda: float = Field(0.95, ge=0, le=1)
     gamma_denoise: float = Field(0.9, gt=0, le=1, description="advantage discount over the chain: gamma_den^(T-1-k)")
@@ -225,26 +233,36 @@ class Stage2Config(Section):
     epochs: int = Field(5, ge=1)
     minibatch: int = Field(64, ge=1, description="environment steps per minibatch")
     target_kl: float | None = Field(0.01, gt=0, description="stop the epochs when approx_kl exceeds it; None = never")
-    lr_actor: float = Field(3e-5, gt=0)
+    lr_actor: float = Field(3e-5, ge=0, description="0 = the exact control: the generator stays Stage 1's")
     lr_value: float = Field(1e-3, gt=0)
     value_warmup_iters: int = Field(2, ge=0, description="first iterations update the value network only")
+    value_warmup_ev: float | None = Field(None, le=1, description="after value_warmup_iters, keep training V only until "
+                                          "its explained variance on the iteration's returns reaches this (at most "
+                                          "value_warmup_max iterations); None = no such gate")
+    value_warmup_max: int = Field(10, ge=0, description="the most value-only iterations the explained-variance gate adds")
     value_coef: float = Field(0.5, ge=0)
     value_hidden: int = Field(256, ge=8)
     grad_clip: float = Field(1.0, gt=0)
     reward_scale: bool = Field(True, description="divide rewards by a running std of the discounted return")
     bc: bool = Field(True, description="BC loss to the frozen Stage 1 policy")
     w_bc: float = Field(0.05, ge=0)
-    critic_update: bool = Field(True, description="keep training the trajectory critic on simulator scores")
+    critic_update: bool = Field(True, description="adapt the trajectory critic to the robot: it learns the true scores "
+                                "(the label function with this robot's radius and d_safe, from the scene's points) of "
+                                "the candidates it ranked at visited states")
     w_critic: float | None = Field(None, ge=0, description="None = stage1.w_critic")
+    critic_replay: int = Field(5, ge=1, description="iterations of ranked candidates the critic update replays (those "
+                               "since the last checkpoint boundary, at most this many)")
     critic_fork: bool = Field(True, description="the critic gets a decoder of its own, a copy of Stage 1's shared one: "
                               "PPO and BC then move the generator only and the critic loss the critic only "
                               "(shared, each update also moves the other); off = NavDP's shared decoder")
     lr_critic: float = Field(1e-4, gt=0, description="learning rate of the forked critic decoder")
-    # the reward NavEnv pays (DESIGN section 3)
-    reward_progress: float = Field(5.0, ge=0, description="beta_p: reward per metre of geodesic progress")
-    reward_safety: float = Field(50.0, ge=0, description="beta_s: penalty per step within d_safe of an obstacle")
-    reward_goal: float = Field(20.0, ge=0, description="beta_g: bonus per step at the goal")
-    critic_aug: int = Field(2, ge=0, description="augmented trajectories scored per rollout step")
+    # the reward NavEnv pays (navcmpo.sim.env): return and success agree (a success pays more than any failure
+    # from the same state; a stuck end costs; safety is shaped by clearance, not a flat fine per step)
+    reward_progress: float = Field(1.0, ge=0, description="reward per metre of geodesic progress")
+    reward_clearance: float = Field(0.2, ge=0, description="penalty per step at contact, falling linearly to 0 at d_safe")
+    reward_collision: float = Field(0.5, ge=0, description="penalty per step in which a control step was blocked")
+    reward_success: float = Field(10.0, ge=0, description="bonus when the episode ends at the goal")
+    reward_stuck: float = Field(5.0, ge=0, description="penalty when the episode ends stuck")
     train_encoder: bool = Field(True, description="fine-tune the observation encoders and goal embeddings (policy and "
                                 "value); off: the Stage 1 features stay frozen, are computed once per stored step, "
                                 "and only the decoder, critic and value head train (the CPU preset)")

@@ -72,10 +72,12 @@ class Chain:
         return Chain(self.states[:, idx], None if self.guided is None else self.guided[idx], self.start, self.steps)
 
 
-def gaussian_log_prob(x: torch.Tensor, mean: torch.Tensor, sigma: float, clamp=(-5.0, 2.0)) -> torch.Tensor:
-    """Log N(x; mean, sigma^2 I) per dimension, clamped (DPPO), averaged over (W, C): (B, W, C) -> (B,)."""
+def gaussian_log_prob(x: torch.Tensor, mean: torch.Tensor, sigma: float, clamp=(-5.0, 2.0),
+                      waypoints: int | None = None) -> torch.Tensor:
+    """Log N(x; mean, sigma^2 I) per dimension, clamped (DPPO), summed over the first `waypoints`
+    waypoints' dimensions (all where None): (B, W, C) -> (B,)."""
     lp = -0.5 * ((x - mean) / sigma).pow(2) - math.log(sigma) - 0.5 * LOG_2PI
-    return lp.clamp(*clamp).flatten(1).mean(1)
+    return lp[:, :waypoints].clamp(*clamp).flatten(1).sum(1)
 
 
 class Generator(abc.ABC):
@@ -96,8 +98,8 @@ class Generator(abc.ABC):
         """z0 (B, W, C) from noise in `steps` steps; with return_chain also the `Chain`."""
 
     @abc.abstractmethod
-    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0)) -> torch.Tensor:
-        """(B, n) log-density of each step of `chain` under the current network."""
+    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0), waypoints: int | None = None) -> torch.Tensor:
+        """(B, n) log-density of each step of `chain` under the current network, over the first `waypoints`."""
 
 
 class IterativeGenerator(Generator):
@@ -137,12 +139,13 @@ class IterativeGenerator(Generator):
             states.append(z)
         return (z, Chain(torch.stack(states), guided, start, steps)) if return_chain else z
 
-    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0)) -> torch.Tensor:
-        """(B, n): log N(states[j+1]; step(input_j), sigma^2), averaged over the W x 3 dimensions."""
+    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0), waypoints: int | None = None) -> torch.Tensor:
+        """(B, n): log N(states[j+1]; step(input_j), sigma^2), summed over the first `waypoints` waypoints'
+        dimensions (the executed prefix; DPPO scores only the executed action)."""
         if len(chain.states) == 1:  # no stochastic step (K_ft = 0)
             return chain.states.new_zeros(chain.states.shape[1], 0)
         out = [gaussian_log_prob(chain.states[j + 1], self.step(chain.step_input(j), chain.start + j, chain.steps, cond),
-                                 sigma, clamp) for j in range(len(chain.states) - 1)]
+                                 sigma, clamp, waypoints) for j in range(len(chain.states) - 1)]
         return torch.stack(out, dim=1)
 
 
@@ -263,7 +266,7 @@ class DDPM(IterativeGenerator):
                                f"asked for {steps}; pass --steps {self.n_train} or fewer")
         return super().sample(cond, steps, **kwargs)
 
-    def log_prob(self, cond, chain, sigma, clamp=(-5.0, 2.0)):
+    def log_prob(self, cond, chain, sigma, clamp=(-5.0, 2.0), waypoints=None):
         # its steps draw their own noise: a fixed-sigma Gaussian around `step` is not its chain's density
         raise NavcmpoError("the DDPM chain (navdp) has no likelihood here; Stage 2 fine-tunes MeanFlow chains (navcmp, mp1)")
 

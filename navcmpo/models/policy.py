@@ -47,6 +47,8 @@ class PlanResult:
     scores: np.ndarray  # (B, K) critic scores
     timings_ms: dict = field(default_factory=dict)  # encode, generate, cgtr, rank, generate_steps
     fallback: np.ndarray | None = None  # (B,) bool: the robot turns in place (best score below plan.fallback)
+    index: np.ndarray | None = None  # (B,) the chosen candidate of each environment
+    chain: object = None  # with return_chain: the generators.Chain of the chosen candidates (Stage 2's action)
 
 
 def turn_in_place(goal: torch.Tensor, waypoints: int, spacing: float = 0.1) -> torch.Tensor:
@@ -236,7 +238,9 @@ class NavPolicy(nn.Module):
     @torch.no_grad()
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None,
              profile: bool = False, seed: int | None = None, fallback: float | None = None,
-             hold_turn: bool | None = None, last_turn=None) -> PlanResult:
+             hold_turn: bool | None = None, last_turn=None, generator: torch.Generator | None = None,
+             sigma: float = 0.0, stochastic: int = 0, noise_clip: float = 3.0, return_chain: bool = False,
+             cond: Condition | None = None) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
 
         CGTR is applied once, to the state entering the last step (the output of
@@ -249,17 +253,21 @@ class NavPolicy(nn.Module):
         candidates that turn in place against it are passed over unless all do: where
         the goal lies behind an obstacle, left and right candidates score alike and
         a fresh choice every step would turn the robot back and forth on the spot.
+        Stage 2 plans through here too: `generator` (instead of `seed`), `sigma` / `stochastic` /
+        `noise_clip` make the chain's last steps Gaussian (IterativeGenerator.sample), `return_chain`
+        keeps the chosen candidates' Chain, `cond` is a Condition already encoded from `obs`.
         """
         dev = self.device
         res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn)
         K, T, use_cgtr, eta, delta = res["candidates"], res["steps"], res["cgtr"], res["eta"], res["delta"]
         was_training = self.training
         self.eval()
-        gen = torch.Generator(device=dev).manual_seed(seed) if seed is not None else None
+        gen = generator if generator is not None else (
+            torch.Generator(device=dev).manual_seed(seed) if seed is not None else None)
         timings: dict = {"generate_steps": []}
         clock = _Clock(dev, profile)
 
-        cond = self.encode_obs(obs)
+        cond = self.encode_obs(obs) if cond is None else cond
         timings["encode"] = clock.lap()
         B = cond.memory.shape[0]
         cond_k = self.decoder.share(cond, K)  # memory K/V projected once for all candidates, steps, CGTR, ranking
@@ -274,7 +282,9 @@ class NavPolicy(nn.Module):
 
         use_cgtr = use_cgtr and eta > 0  # eta = 0 is no refinement: skip it, so it equals CGTR off exactly
         z = self.generator.sample(cond_k, T, guide=guide if use_cgtr else None, generator=gen,
-                                  step_times=timings["generate_steps"] if profile else None)
+                                  step_times=timings["generate_steps"] if profile else None, return_chain=return_chain,
+                                  sigma=sigma, stochastic=stochastic, noise_clip=noise_clip)
+        z, chain = z if return_chain else (z, None)
         total = clock.lap()
         timings["cgtr"] = cgtr_ms[0]
         timings["generate"] = total - cgtr_ms[0]
@@ -284,7 +294,10 @@ class NavPolicy(nn.Module):
         ranked = scores
         if res["hold_turn"] and last_turn is not None:
             ranked = torch.where(_against(cands_np, last_turn, dev), -torch.inf, scores)
-        best = cands[torch.arange(B, device=dev), ranked.argmax(1)]
+        index = ranked.argmax(1)
+        best = cands[torch.arange(B, device=dev), index]
+        if chain is not None:
+            chain = chain.select(torch.arange(B, device=dev) * K + index)
         fallback = res["fallback"]
         turn = torch.zeros(B, dtype=torch.bool, device=dev)
         if fallback is not None:
@@ -294,7 +307,7 @@ class NavPolicy(nn.Module):
         timings["rank"] = clock.lap()
         self.train(was_training)
         return PlanResult(best.cpu().numpy(), cands_np, scores.cpu().numpy(), timings if profile else {},
-                          turn.cpu().numpy())
+                          turn.cpu().numpy(), index.cpu().numpy(), chain)
 
 
 def _against(cands: np.ndarray, turn, device) -> torch.Tensor:

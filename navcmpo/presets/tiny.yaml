@@ -36,7 +36,7 @@ stage2:
   minibatch: 6
   value_warmup_iters: 0
   value_hidden: 16
-  critic_aug: 1
+  candidates: 2
   ckpt_every: 1
   threads: 1
 plan:

@@ -7,11 +7,12 @@ float32 in the robot frame; with cfg.sim.odometry = P > 0 also `odom` (P, 3) flo
 last P planning steps in the robot frame (navcmpo.sim.history.PoseHistory). Action: (W, 3) float32
 robot-frame trajectory (W = cfg.labels.waypoints), followed by the tracker for cfg.sim.plan_interval_s
 at cfg.sim.control_hz.
-Reward (DESIGN section 3): 5 * progress + 50 * safety + 20 * goal (cfg.stage2.reward_*) with progress =
-decrease of the geodesic goal distance, safety = -1 where the ESDF at the robot is
-below d_safe = radius + cfg.labels.safety_margin, goal = 1 within 0.5 m of the goal or where the
-episode ends in success (the paper's 0.5 m bonus would never be paid while success, at 1 m as in
-NavDP's benchmark, ends the episode first).
+Reward (cfg.stage2.reward_*, per planning step): progress * (decrease of the geodesic goal
+distance, m) - clearance * (d_safe - ESDF) / (d_safe - radius) clipped to [0, 1] (d_safe = radius +
+cfg.labels.safety_margin) - collision * (a control step was blocked) + success (once, at the goal)
+- stuck (once, where the episode ends stuck). DESIGN section 3's 5 / 50 / 20 weights made a step near
+a wall cost as much as 10 m of progress and paid success once with 20, so parking beat squeezing
+through a gap; these weights make a success from any state return more than a failure from it.
 `reset(options={"spec": SceneSpec})` runs in a hand-made scene or a scene from a file
 (navcmpo.sim.mesh_scenes) instead of a generated one; a reset without a scene keeps the one loaded.
 Episodes end on success (within cfg.sim.success_radius; terminated), when stuck
@@ -35,7 +36,7 @@ from navcmpo.sim.history import FrameHistory, PoseHistory
 from navcmpo.sim.robots import get_robot
 from navcmpo.sim.scenes import SceneSpec, generate_scene
 
-GOAL_BONUS_RADIUS = 0.5
+REWARD_TERMS = ("progress", "clearance", "collision", "success", "stuck")  # info["reward_terms"], unweighted
 GOAL_LIMIT = 1000.0  # metres; a finite bound for the goal's observation space
 
 
@@ -52,7 +53,8 @@ class NavEnv(gym.Env):
         self.dt = sim.plan_interval_s / self.ctrl_steps
         self.d_safe = self.robot.radius + cfg.labels.safety_margin
         s2 = cfg.stage2
-        self.reward_weights = {"progress": s2.reward_progress, "safety": s2.reward_safety, "goal": s2.reward_goal}
+        self.reward_weights = {"progress": s2.reward_progress, "clearance": -s2.reward_clearance,
+                               "collision": -s2.reward_collision, "success": s2.reward_success, "stuck": -s2.reward_stuck}
         self.observation_space = gym.spaces.Dict({
             "rgb": gym.spaces.Box(0, 255, (sim.rgb_history, self.h, self.w, 3), np.uint8),
             "depth": gym.spaces.Box(0.0, sim.depth_max, (self.h, self.w), np.float32),
@@ -114,7 +116,7 @@ class NavEnv(gym.Env):
         self._history = FrameHistory(self.cfg.sim.rgb_history, self.cfg.sim.history_stride)
         self._odometry = PoseHistory(self.cfg.sim.odometry) if self.cfg.sim.odometry else None
         obs = self._observe()
-        return obs, self._info(False, {"progress": 0.0, "safety": 0.0, "goal": 0.0}, None)
+        return obs, self._info(False, dict.fromkeys(REWARD_TERMS, 0.0), None)
 
     @property
     def path(self) -> np.ndarray:
@@ -157,12 +159,14 @@ class NavEnv(gym.Env):
         self._plan_poses.append(self.pose.copy())
         geo = self._geodesic_to_goal(self.pose)
         dist = float(np.linalg.norm(self.goal - self.pose[:2]))
+        termination = self._termination(dist)
+        esdf, radius = float(self.geometry.esdf_at(self.pose[:2])), self.robot.radius
         terms = {"progress": self._last_geo - geo,
-                 "safety": -1.0 if float(self.geometry.esdf_at(self.pose[:2])) < self.d_safe else 0.0,
-                 "goal": 1.0 if dist < max(GOAL_BONUS_RADIUS, self.cfg.sim.success_radius) else 0.0}
+                 "clearance": float(np.clip((self.d_safe - esdf) / max(self.d_safe - radius, 1e-6), 0.0, 1.0)),
+                 "collision": float(hits > 0), "success": float(termination == "success"),
+                 "stuck": float(termination == "stuck")}
         self._last_geo = geo
         reward = float(sum(self.reward_weights[k] * v for k, v in terms.items()))
-        termination = self._termination(dist)
         obs = self._observe()
         truncated = termination == "timeout"
         return obs, reward, termination in ("success", "stuck"), truncated, self._info(hits > 0, terms, termination)

@@ -6,11 +6,13 @@ Every episode of a `TrainEnv` starts in one of `choices` (NavEnv reset
 options: a generated scene `{"scene": (family, seed)}` where NavEnv samples
 start and goal, or a fixed `{"spec", "start", "goal"}`), drawn by the env's
 own seeded RNG, so a vector env reset with seeds replays the same episodes.
-Each step also labels the executed trajectory and `aug` augmentations of it
-with the critic score from the scene's geometry (`navcmpo.data.labels.critic_scores`,
-the function that made the Stage 1 labels), computed in the env's process:
-info["critic_traj"] (aug+1, W, 3) robot frame at the pose the step started
-from, info["critic_score"] (aug+1,).
+The action is (1+K, W, 3): the executed trajectory, then the K candidates it
+was ranked among (robot frame at the pose the step starts from); the env drives
+the first and labels the K with their true critic scores from the scene's
+geometry (`navcmpo.data.labels.critic_scores`, the function that made the Stage
+1 labels, with this robot's d_safe = its radius + labels.safety_margin, not the
+one the checkpoint was trained for), computed in the env's process:
+info["candidate_scores"] (K,).
 Training scenes come from seeds of their own tag, never the benchmark's
 (`navcmpo.eval.episodes`) nor `data build`'s small consecutive seeds.
 """
@@ -37,14 +39,15 @@ def training_scenes(families: list[str], seed: int, per_family: int) -> list[dic
 
 
 class TrainEnv(gym.Wrapper):
-    def __init__(self, cfg, robot: str, choices: list[dict], aug: int = 0):
+    def __init__(self, cfg, robot: str, choices: list[dict], candidates: int = 1):
         from navcmpo.sim.env import NavEnv
 
         first = choices[0].get("scene", ("cluttered-easy", 0))
         super().__init__(NavEnv(cfg, robot=robot, family=first[0], scene_seed=first[1]))
-        self.choices, self.aug, self.cfg = list(choices), int(aug), cfg
-        lc = cfg.labels
-        self.d_safe = (lc.robot_radius or self.env.robot.radius) + lc.safety_margin
+        self.choices, self.cfg = list(choices), cfg
+        self.d_safe = self.env.d_safe  # the adapted-to robot's, whatever radius the Stage 1 labels used
+        w = self.env.action_space.shape
+        self.action_space = gym.spaces.Box(-10.0, 10.0, (1 + int(candidates), *w), np.float32)
         self._rng = np.random.default_rng(0)
         self._tree = (None, None)  # (geometry, its obstacle KD-tree)
 
@@ -55,9 +58,10 @@ class TrainEnv(gym.Wrapper):
         return self.env.reset(seed=seed, options=choice)
 
     def step(self, action):
+        action = np.asarray(action, np.float64)
         pose, goal = self.env.pose.copy(), self.env.goal.copy()
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        info["critic_traj"], info["critic_score"] = self._critic_labels(np.asarray(action, np.float64), pose, goal)
+        obs, reward, terminated, truncated, info = self.env.step(action[0])
+        info["candidate_scores"] = self.true_scores(action[1:], pose, goal)
         return obs, reward, terminated, truncated, info
 
     def _obstacles(self):
@@ -67,34 +71,24 @@ class TrainEnv(gym.Wrapper):
             self._tree = (self.env.geometry, obstacle_tree(self.env.geometry.points))
         return self._tree[1]
 
-    def _critic_labels(self, traj: np.ndarray, pose: np.ndarray, goal: np.ndarray):
-        """(aug+1, W, 3) the executed trajectory then its augmentations, and their critic scores."""
-        from navcmpo.data.augment import augment_trajectories
+    def true_scores(self, trajs: np.ndarray, pose: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """(K,) critic scores of robot-frame trajectories (K, W, 3) planned at `pose` towards `goal`."""
         from navcmpo.data.labels import critic_scores
-        from navcmpo.frames import poses_to_world, world_to_robot
+        from navcmpo.frames import poses_to_world
 
-        lc, tree = self.cfg.labels, self._obstacles()
-        trajs = traj[None]
-        if self.aug:
-            near = None
-            if tree is not None:
-                idx = tree.query_ball_point(pose[:2], lc.waypoints * lc.spacing)
-                near = world_to_robot(tree.data[idx], pose) if idx else None
-            extra = augment_trajectories(traj, self._rng, self.aug, kinds=lc.aug_kinds, rotate_max=lc.rotate_max,
-                                         lateral_max=lc.lateral_max, spacing=lc.spacing, obstacles=near)
-            trajs = np.concatenate([trajs, extra])
-        scores = critic_scores(poses_to_world(trajs, pose), tree, goal, self.d_safe, lc.lambda_c, lc.lambda_g)
-        return trajs.astype(np.float32), np.asarray(scores, np.float32)
+        lc = self.cfg.labels
+        return np.asarray(critic_scores(poses_to_world(trajs, pose), self._obstacles(), goal, self.d_safe,
+                                        lc.lambda_c, lc.lambda_g), np.float32)
 
 
-def _make(cfg, robot: str, choices: list[dict], aug: int) -> TrainEnv:
-    return TrainEnv(cfg, robot, choices, aug)
+def _make(cfg, robot: str, choices: list[dict], candidates: int) -> TrainEnv:
+    return TrainEnv(cfg, robot, choices, candidates)
 
 
-def make_vector_env(cfg, robot: str, choices: list[dict], n: int, asynchronous: bool, aug: int = 0):
-    """n TrainEnvs, one process each when `asynchronous`; finished episodes reset in the same step
-    (the final observation and info are in info["final_obs"] / info["final_info"])."""
-    fns = [functools.partial(_make, cfg, robot, choices, aug) for _ in range(n)]
+def make_vector_env(cfg, robot: str, choices: list[dict], n: int, asynchronous: bool, candidates: int = 1):
+    """n TrainEnvs (actions of 1 + `candidates` trajectories), one process each when `asynchronous`; finished
+    episodes reset in the same step (the final observation and info are in info["final_obs"] / info["final_info"])."""
+    fns = [functools.partial(_make, cfg, robot, choices, candidates) for _ in range(n)]
     mode = gym.vector.AutoresetMode.SAME_STEP
     if asynchronous and n > 1:
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="spawn")

@@ -6,7 +6,7 @@ W waypoints. One environment step is one action: the chain's last K steps
 are K Gaussian "denoising actions", each with its own ratio; they share the
 environment step's advantage, discounted over the chain by gamma_den^(T-1-k).
 
-    ChainActor.act(obs, generator) -> (waypoints (E, W, 3), Chain of the K steps)
+    ChainActor.act(obs, generator, last_turn) -> PlanResult (the executed plan, the K candidates, the Chain)
     ChainActor.log_prob(cond, chain) -> (B, K)
     gae(rewards, values, next_values, terminated, truncated, gamma, lam) -> (advantages, returns)
     policy_loss(logp, logp_old, adv, disc, clip) -> (loss, diagnostics)
@@ -19,6 +19,7 @@ import math
 import numpy as np
 import torch
 
+from navcmpo.models.generators import Chain
 from navcmpo.models.heads import Condition
 from navcmpo.models.policy import _tensor
 
@@ -30,55 +31,58 @@ def obs_tensors(obs: dict, device) -> tuple:
     return _tensor(obs["rgb"], device), _tensor(obs["depth"], device).float(), _tensor(obs["goal"], device).float(), odom
 
 
-class ChainActor:
-    """The fine-tuned policy's chain as PPO's action process, and the frozen reference.
+def executed_waypoints(cfg, robot) -> int:
+    """The waypoints the tracker can reach in one planning interval: the robot's top speed over the
+    interval plus the pure-pursuit lookahead, in label spacings (go2 and dingo: 7 of 24)."""
+    from navcmpo.sim.control import LOOKAHEAD
 
-    The first T - K steps run deterministically with the frozen reference (so a
-    stored chain keeps its likelihood when the fine-tuned weights move, DPPO);
-    the last K steps are the fine-tuned policy's, Gaussian with std sigma.
-    CGTR, where the policy plans with it, corrects the state entering the last
-    step with the fine-tuned policy's critic; the corrected state is stored in
-    the chain and held constant in the loss (our reading of the paper's z + C).
-    Only the policy's public helpers are used: encode, critic_memory, cgtr,
-    denormalize, critic_loss, and its generator's sample / log_prob.
+    reach = robot.v_max * cfg.sim.plan_interval_s + LOOKAHEAD
+    return min(cfg.labels.waypoints, math.ceil(reach / cfg.labels.spacing - 1e-9))
+
+
+class ChainActor:
+    """The planner eval runs, as PPO's action process.
+
+    A rollout step plans exactly as `eval` does (NavPolicy.plan: K candidates, CGTR, the
+    critic's ranking, the turn hold), with the chain's last K_ft steps Gaussian (std sigma):
+    the action PPO scores is the executed candidate's chain, its log-probability summed over
+    the waypoints the tracker reaches in the interval. The critic's choice among the K is
+    treated as part of the environment (its dependence on the weights is not differentiated):
+    the ratio is that of the chosen chain alone, an approximation that ignores how moving the
+    generator changes which candidate the critic picks. Every chain step runs the fine-tuned
+    network, as eval does; the deterministic steps carry no likelihood. The frozen reference
+    serves BC only.
     """
 
-    def __init__(self, policy, ref, s2cfg):
+    def __init__(self, policy, ref, s2cfg, robot=None):
         from navcmpo.methods import resolve_plan
+        from navcmpo.sim.robots import get_robot
 
-        plan = resolve_plan(policy.cfg)
+        plan = resolve_plan(policy.cfg, candidates=s2cfg.candidates)
         self.policy, self.ref = policy, ref
-        self.steps, self.use_cgtr, self.eta, self.delta = plan["steps"], plan["cgtr"], plan["eta"], plan["delta"]
+        self.steps, self.candidates = plan["steps"], plan["candidates"]
         self.k_ft = self.steps if s2cfg.ft_steps is None else min(s2cfg.ft_steps, self.steps)
         self.start = self.steps - self.k_ft
         self.sigma = max(s2cfg.sigma, s2cfg.sigma_min)
         self.noise_clip = s2cfg.noise_clip
         self.clamp = (s2cfg.logprob_min, s2cfg.logprob_max)
-
-    def _guide(self, cond):
-        if not self.use_cgtr:
-            return None
-        memory = self.policy.critic_memory(cond)
-        return lambda z: self.policy.cgtr(z, memory, self.eta, self.delta)
+        self.waypoints = s2cfg.logprob_waypoints or executed_waypoints(policy.cfg, get_robot(robot or s2cfg.robot))
 
     @torch.no_grad()
-    def act(self, obs: dict, generator: torch.Generator | None = None):
-        """One trajectory per environment: (waypoints (E, W, 3) tensor, Chain of the K stochastic steps)."""
-        obs_t = obs_tensors(obs, self.policy.device)
-        cond = self.policy.encode(*obs_t)
-        guide = self._guide(cond)
-        z = None
-        if self.start > 0:
-            z = self.ref.generator.sample(self.ref.encode(*obs_t), self.steps, guide=guide,
-                                          generator=generator, stop=self.start)
-        z, chain = self.policy.generator.sample(cond, self.steps, return_chain=True, noise=z, guide=guide,
-                                                generator=generator, sigma=self.sigma, stochastic=self.k_ft,
-                                                noise_clip=self.noise_clip, start=self.start)
-        return self.policy.denormalize(z), chain
+    def act(self, obs: dict, generator: torch.Generator | None = None, last_turn=None, cond=None):
+        """Plan for E environments: the PlanResult (trajectory (E, W, 3), candidates, critic scores, index)
+        with `chain` = the chosen candidates' Chain over the K_ft stochastic steps."""
+        res = self.policy.plan(obs, candidates=self.candidates, generator=generator, last_turn=last_turn,
+                               sigma=self.sigma, stochastic=self.k_ft, noise_clip=self.noise_clip,
+                               return_chain=True, cond=cond)
+        c = res.chain
+        res.chain = Chain(c.states[self.start:], c.guided, self.start, c.steps)
+        return res
 
     def log_prob(self, cond, chain) -> torch.Tensor:
-        """(B, K) log-probability of each stored stochastic step under the current weights."""
-        return self.policy.generator.log_prob(cond, chain, self.sigma, self.clamp)
+        """(B, K_ft) log-probability of each stored stochastic step under the current weights, summed over
+        the executed waypoints."""
+        return self.policy.generator.log_prob(cond, chain, self.sigma, self.clamp, self.waypoints)
 
     def bc_loss(self, cond, ref_cond, generator: torch.Generator | None = None) -> torch.Tensor:
         """Mean squared XY waypoint difference (m^2) of deterministic chains of the policy (on `cond`) and the
@@ -92,18 +96,30 @@ class ChainActor:
             ref = self.ref.denormalize(self.ref.generator.sample(ref_cond, self.steps, noise=noise))
         return (mine[..., :2] - ref[..., :2]).pow(2).mean()
 
-    def critic_loss(self, cond, traj: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
-        """The Stage 1 critic loss on rollout trajectories (B, 1+A, W, 3) with simulator scores (B, 1+A).
+    def critic_loss(self, cond, z: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
+        """MSE of the critic on ranked candidates z (B, K, W, C) against their true scores (B, K).
         A forked critic (its own decoder) learns alone: the encoders' features are held constant here."""
         if self.policy.critic_decoder is not None:
             cond = Condition(cond.memory.detach(), cond.goal.detach())
-        batch = {"traj_aug": traj[:, 1:], "critic_expert": score[:, 0], "critic_aug": score[:, 1:]}
-        return self.policy.critic_loss(self.policy.normalize(traj[:, 0]), batch, cond)
+        B, K = score.shape
+        pred = self.policy.critic(z.flatten(0, 1), self.policy.critic_memory(cond).repeat_interleave(K, 0))
+        return (pred.view(B, K) - score).pow(2).mean()
 
     def denoise_discount(self, gamma_denoise: float) -> torch.Tensor:
         """(K,) gamma_den^(T-1-k) for the stochastic steps k = T-K .. T-1."""
         k = torch.arange(self.start, self.steps, dtype=torch.float32)
         return gamma_denoise ** (self.steps - 1 - k)
+
+
+def rank_correlation(pred: np.ndarray, true: np.ndarray) -> float:
+    """Mean over rows of Spearman's rho between pred and true (rows, K); rows where either is constant skip."""
+    from scipy.stats import rankdata
+
+    rp, rt = rankdata(pred, axis=-1), rankdata(true, axis=-1)
+    rp, rt = rp - rp.mean(-1, keepdims=True), rt - rt.mean(-1, keepdims=True)
+    den = np.sqrt((rp ** 2).sum(-1) * (rt ** 2).sum(-1))
+    ok = den > 0
+    return float(np.mean((rp * rt).sum(-1)[ok] / den[ok])) if ok.any() else float("nan")
 
 
 def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float):

@@ -3,20 +3,25 @@
     train_stage2(cfg, init, out, resume=False, overwrite=False, progress=True, device=None) -> out
 
 One iteration (cleanrl / DPPO layout, STYLE.md item 8):
-  1. rollout: E envs x S planning steps, one chain sample per env per step
-     (`ChainActor.act`), rewards of DESIGN section 3 scaled by a running
-     return std; episodes restart every iteration from seeds of
-     (seed, iteration, rank, env), so a resumed run replays the same curve;
-  2. recompute: old log-probs of the stored chains and values V(o), batched;
+  1. rollout: E envs x S planning steps planned as eval plans (`ChainActor.act`:
+     K candidates from the stochastic chain, CGTR, the critic's ranking, the
+     turn hold), the navcmpo.sim.env rewards scaled by a running return std;
+     episodes run on across iterations and the envs are reset from seeds of
+     (seed, iteration, rank, env) at every checkpoint boundary, so a resumed
+     run replays the same curve;
+  2. recompute: old log-probs of the executed chains and values V(o), batched;
   3. GAE(gamma, lambda) with bootstrapping at the time limit and at the
      rollout horizon; advantages normalised;
-  4. update: `epochs` passes of minibatches, the clipped surrogate over the K
-     stochastic chain steps, 0.5 MSE value loss, BC to the frozen Stage 1
-     policy (`--no-bc` drops it), the critic loss on simulator scores
-     (`--no-critic-update` drops it); the first `value_warmup_iters`
-     iterations train V only; early stop on approx_kl. With
-     `stage2.train_encoder` off the Stage 1 encoders stay frozen and each
-     stored step is encoded once, in step 2, for every epoch.
+  4. update: `epochs` passes of minibatches, the clipped surrogate over the
+     stochastic chain steps of the executed candidate (summed over the
+     waypoints executed in one interval), 0.5 MSE value loss, BC to the frozen
+     Stage 1 policy (`--no-bc` drops it), critic adaptation: the critic's MSE
+     on the true scores of the candidates it ranked, over the last
+     `critic_replay` iterations (`--no-critic-update` drops it); V trains alone
+     for `value_warmup_iters` iterations and then until its explained variance
+     reaches `value_warmup_ev` (at most `value_warmup_max` more); early stop on
+     approx_kl. With `stage2.train_encoder` off the Stage 1 encoders stay
+     frozen and each stored step is encoded once, in step 2, for every epoch.
 The policy stays in eval mode throughout (no dropout), so the rollout's and
 the update's log-probs of a chain agree (ratio 1 before the first step).
 `out` is a checkpoint directory that `eval` and `profile` load (method
@@ -40,8 +45,9 @@ from navcmpo.config import OBSERVATION_KEYS
 from navcmpo.errors import NavcmpoError
 from navcmpo.models.heads import Condition
 from navcmpo.train import distributed as dist_utils
-from navcmpo.train.ppo import ChainActor, ReturnScaler, explained_variance, gae, obs_tensors, policy_loss
-from navcmpo.train.rollout import collect, episode_stats
+from navcmpo.train.ppo import (ChainActor, ReturnScaler, explained_variance, gae, obs_tensors, policy_loss,
+                               rank_correlation)
+from navcmpo.train.rollout import Collector, episode_stats
 
 METHOD = "navcmpo"
 # stage2 keys a resumed run may change: how long and how fast, never what is learnt
@@ -152,6 +158,8 @@ class _Stage2Run:
         self.value = ValueNet.from_policy(self.policy, s2.value_hidden)
         dist_utils.broadcast_module(self.value)
         self.actor = ChainActor(self.policy, self.ref, s2)
+        self.actor_on = False  # set once the value-only warm-up is over
+        self.replay: list = []  # (Condition, candidates z, true scores) of the last critic_replay iterations
         if self.actor.k_ft < 1:
             raise NavcmpoError("stage2.ft_steps = 0 leaves no chain step to fine-tune; set it to 1 or more (or null = all)")
         critic = set(self.policy.critic_decoder.parameters()) if self.policy.critic_decoder is not None else set()
@@ -173,8 +181,8 @@ class _Stage2Run:
         choices = scenes or pool + [{"spec": spec} for spec in files]
         if not choices:
             raise NavcmpoError("no training scenes: stage2.families is empty and no --scene-file was given")
-        n_aug = s2.critic_aug if s2.critic_update else 0
-        self.envs = make_vector_env(self.cfg, s2.robot, choices, s2.envs, s2.async_envs, n_aug)
+        self.envs = make_vector_env(self.cfg, s2.robot, choices, s2.envs, s2.async_envs, self.actor.candidates)
+        self.collector = Collector(self.envs, self.actor, self.scaler)
 
     def close(self) -> None:
         self.envs.close()
@@ -210,6 +218,7 @@ class _Stage2Run:
         self.value.load_state_dict({k[len("value/"):]: v for k, v in t.items() if k.startswith("value/")})
         load_optimizer_state(self.opt, {k: v for k, v in t.items() if k.startswith("optim/")}, meta["optimizer"])
         self.scaler = ReturnScaler(self.cfg.stage2.envs, self.cfg.stage2.gamma, meta["scaler"])
+        self.actor_on = bool(meta.get("actor_on", meta["iteration"] >= self.cfg.stage2.value_warmup_iters))
         return int(meta["iteration"])
 
     def save(self, finished: bool) -> None:
@@ -219,7 +228,8 @@ class _Stage2Run:
         if self.info.main:
             tensors, opt_meta = optimizer_state(self.opt)
             tensors.update({f"value/{k}": v for k, v in self.value.state_dict().items()})
-            meta = {"iteration": self.it, "optimizer": opt_meta, "scaler": self.scaler.state(), "world": self.info.world}
+            meta = {"iteration": self.it, "optimizer": opt_meta, "scaler": self.scaler.state(), "world": self.info.world,
+                    "actor_on": self.actor_on}
             save_checkpoint(self.out, self.policy, self.cfg, self.policy.stats, {"tensors": tensors, "meta": meta},
                             iteration=self.it, parents=self.parents, finished=finished, method=METHOD)
             self.last_saved = self.it
@@ -249,24 +259,42 @@ class _Stage2Run:
         s2, seed, rank = self.cfg.stage2, self.cfg.seed, self.info.rank
         t0 = time.perf_counter()
         gen = torch.Generator(device=self.device).manual_seed(seed_of(seed, self.it, rank, 0))
-        self.scaler.reset()
-        ro = collect(self.envs, self.actor, s2.steps_per_env, [seed_of(seed, self.it, rank, 1, e) for e in range(s2.envs)],
-                     self.scaler, gen)
+        if not self.collector.started or self.it % s2.ckpt_every == 0:  # where a resumed run starts too
+            self.collector.reset([seed_of(seed, self.it, rank, 1, e) for e in range(s2.envs)])
+            self.replay = []  # the critic replays the iterations since, so a resumed run replays them alike
+        ro = self.collector.collect(s2.steps_per_env, gen)
         t1 = time.perf_counter()
         if not np.isfinite(ro.reward).all():
             self._stop("reward", {"reward_min": float(np.nanmin(ro.reward))})
         logp_old, values, next_values = self._recompute(ro)
         t2 = time.perf_counter()
         adv, ret = gae(ro.scaled, values, next_values, ro.terminated, ro.truncated, s2.gamma, s2.gae_lambda)
-        terms = self._update(ro, logp_old, adv, ret)
+        ev = explained_variance(values.ravel(), ret.ravel())
+        warm = self._warm(ev)
+        terms = self._update(ro, logp_old, adv, ret, warm)
         t3 = time.perf_counter()
         n = ro.reward.size * self.info.world
+        S, E = ro.shape
+        best = ro.true_score.max(-1)
+        chosen = np.take_along_axis(ro.true_score, ro.chosen[..., None], -1)[..., 0]
         return {"iter": self.it + 1, "env_steps": (self.it + 1) * n, **episode_stats(ro.episodes),
                 "reward": float(ro.reward.mean()), **{k: float(v.mean()) for k, v in ro.terms.items()},
-                **terms, "explained_variance": explained_variance(values.ravel(), ret.ravel()),
+                **terms, "explained_variance": ev, "value_warmup": warm,
+                # the critic on this iteration's states, which it has not trained on yet (held out)
+                "critic_rank_corr": rank_correlation(ro.predicted.reshape(S * E, -1), ro.true_score.reshape(S * E, -1)),
+                "chosen_score_gap": float((best - chosen).mean()),
                 "logp_old_min": float(logp_old.min()), "logp_old_max": float(logp_old.max()),
                 "sigma": self.actor.sigma, "rollout_s": t1 - t0, "logprob_s": t2 - t1, "update_s": t3 - t2,
                 "steps_per_s": n / max(t1 - t0, 1e-9)}
+
+    def _warm(self, ev: float) -> bool:
+        """Whether this iteration trains V only: the first value_warmup_iters, then while the explained
+        variance is below value_warmup_ev (at most value_warmup_max more); once over, over for good."""
+        s2 = self.cfg.stage2
+        if not self.actor_on:
+            gate = s2.value_warmup_ev is not None and not ev >= s2.value_warmup_ev
+            self.actor_on = self.it >= s2.value_warmup_iters and not (gate and self.it < s2.value_warmup_iters + s2.value_warmup_max)
+        return not self.actor_on
 
     # ------------------------------------------------------------ batches of stored steps
     def _obs(self, ro, flat_idx, which=None) -> tuple:
@@ -302,8 +330,13 @@ class _Stage2Run:
             conds.append(cond)
             logp.append(self.actor.log_prob(cond, self._chain(ro, idx)).cpu().numpy())
             values.append(self._value(obs_t, cond).cpu().numpy())
+        cond_all = Condition(torch.cat([c.memory for c in conds]), torch.cat([c.goal for c in conds]))
         if self.frozen:
-            self._conds = Condition(torch.cat([c.memory for c in conds]), torch.cat([c.goal for c in conds]))
+            self._conds = cond_all
+        if self.cfg.stage2.critic_update:
+            cands = torch.from_numpy(ro.candidates.reshape(S * E, *ro.candidates.shape[2:])).to(self.device)
+            score = torch.from_numpy(ro.true_score.reshape(S * E, -1)).to(self.device)
+            self.replay = (self.replay + [(cond_all, self.policy.normalize(cands), score)])[-self.cfg.stage2.critic_replay:]
         values = np.concatenate(values).reshape(S, E)
         last = self._value(obs_tensors({k: v[S] for k, v in ro.obs.items()}, self.device)).cpu().numpy()
         next_values = np.concatenate([values[1:], last[None]])
@@ -311,18 +344,17 @@ class _Stage2Run:
             next_values[s, e] = float(self._value(obs_tensors({k: v[None] for k, v in final.items()}, self.device))[0])
         return np.concatenate(logp).reshape(S, E, -1), values, next_values
 
-    def _update(self, ro, logp_old, adv, ret) -> dict:
+    def _update(self, ro, logp_old, adv, ret, warm: bool) -> dict:
         s2 = self.cfg.stage2
         S, E = ro.shape
-        warm = self.it < s2.value_warmup_iters
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         dev = self.device
         flat = lambda a: torch.as_tensor(a.reshape(S * E, *a.shape[2:]), dtype=torch.float32, device=dev)  # noqa: E731
-        batch = {"logp_old": flat(logp_old), "adv": flat(adv), "ret": flat(ret),
-                 "traj": flat(ro.critic_traj), "score": flat(ro.critic_score)}
+        batch = {"logp_old": flat(logp_old), "adv": flat(adv), "ret": flat(ret)}
         disc = self.actor.denoise_discount(s2.gamma_denoise).to(dev)
         perm_gen = torch.Generator().manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 2))
         noise_gen = torch.Generator(device=dev).manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 3))
+        replay_gen = torch.Generator().manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 4))
         sums: dict = {}
         first_dev = None
         epochs = 0
@@ -330,7 +362,7 @@ class _Stage2Run:
             epochs += 1
             stop = False
             for idx in torch.randperm(S * E, generator=perm_gen).split(s2.minibatch):
-                terms = self._minibatch(ro, idx.numpy(), batch, disc, warm, noise_gen)
+                terms = self._minibatch(ro, idx.numpy(), batch, disc, warm, noise_gen, replay_gen)
                 if first_dev is None and "ratio_max" in terms:
                     first_dev = max(abs(terms["ratio_max"] - 1), abs(terms["ratio_min"] - 1))
                 for k, v in terms.items():
@@ -355,7 +387,7 @@ class _Stage2Run:
         out.update(epochs=epochs, value_warmup=warm, ratio_first_dev=first_dev)
         return out
 
-    def _minibatch(self, ro, idx, batch, disc, warm: bool, noise_gen) -> dict:
+    def _minibatch(self, ro, idx, batch, disc, warm: bool, noise_gen, replay_gen) -> dict:
         s2 = self.cfg.stage2
         b = {k: v[idx] for k, v in batch.items()}
         if self.frozen:  # the Conditions kept by _recompute; no observation is read again
@@ -377,11 +409,11 @@ class _Stage2Run:
                 bc = self.actor.bc_loss(cond, ref_cond, noise_gen)
                 loss = loss + s2.w_bc * bc
                 terms["bc_loss"] = bc.item()
-            if s2.critic_update:
-                critic = self.actor.critic_loss(cond, b["traj"], b["score"])
-                w = s2.w_critic if s2.w_critic is not None else self.cfg.stage1.w_critic
-                loss = loss + w * critic
-                terms["critic_loss"] = critic.item()
+        if s2.critic_update:  # supervised on true scores: it need not wait for the value warm-up
+            critic = self.actor.critic_loss(*self._replayed(len(idx), replay_gen))
+            w = s2.w_critic if s2.w_critic is not None else self.cfg.stage1.w_critic
+            loss = loss + w * critic
+            terms["critic_loss"] = critic.item()
         terms["loss"] = loss.item()
         bad = {k: v for k, v in terms.items() if not math.isfinite(v)}
         if bad:
@@ -393,10 +425,20 @@ class _Stage2Run:
         if not warm:
             terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[0]["params"], s2.grad_clip))
         terms["grad_norm_value"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[1]["params"], s2.grad_clip))
-        if len(self.opt.param_groups) > 2 and s2.critic_update and not warm:
+        if len(self.opt.param_groups) > 2 and s2.critic_update:
             terms["grad_norm_critic"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[2]["params"], s2.grad_clip))
         self.opt.step()
         return terms
+
+    def _replayed(self, n: int, generator) -> tuple:
+        """(Condition, candidates z (n, K, W, C), true scores (n, K)) of n states drawn from the replay."""
+        sizes = torch.tensor([len(r[2]) for r in self.replay])
+        rows = torch.randint(int(sizes.sum()), (n,), generator=generator, device="cpu")
+        which = torch.bucketize(rows, sizes.cumsum(0), right=True)
+        local = rows - torch.cat([sizes.new_zeros(1), sizes.cumsum(0)[:-1]])[which]
+        parts = [(self.replay[i], local[which == i].to(self.device)) for i in range(len(self.replay)) if (which == i).any()]
+        cond = Condition(torch.cat([r[0].memory[j] for r, j in parts]), torch.cat([r[0].goal[j] for r, j in parts]))
+        return cond, torch.cat([r[1][j] for r, j in parts]), torch.cat([r[2][j] for r, j in parts])
 
     def _stop(self, what: str, values: dict) -> None:
         shown = ", ".join(f"{k}={v:.4g}" for k, v in values.items())

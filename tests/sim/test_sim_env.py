@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from navcmpo.sim.env import NavEnv
+from navcmpo.sim.env import REWARD_TERMS, NavEnv
 from navcmpo.sim.expert import straight_trajectory
 from navcmpo.sim.scenes import SceneSpec
 from tests.sim.test_sim_geometry import box
@@ -52,7 +52,7 @@ def test_observation_and_info(env, tiny_cfg):
         obs, _, _, _, info = env.step(env.expert_action())
         progress += info["reward_terms"]["progress"]
     assert obs["rgb"][0].any() and not np.array_equal(obs["rgb"][0], obs["rgb"][-1])  # the previous frame by now
-    assert info["path_length"] > 0 and set(info["reward_terms"]) == {"progress", "safety", "goal"}
+    assert info["path_length"] > 0 and set(info["reward_terms"]) == set(REWARD_TERMS)
     assert progress > 0.3 and info["geodesic_to_goal"] < info["geodesic_length"]
     assert len(env.path) == 1 + 14 * env.ctrl_steps
 
@@ -146,6 +146,37 @@ def test_reward_weights_come_from_the_stage2_config(tiny_cfg):
         _, reward, _, _, info = env.step(traj.astype(np.float32))
         t = info["reward_terms"]
         assert t["progress"] > 0
-        rewards[w] = reward - cfg.stage2.reward_safety * t["safety"] - cfg.stage2.reward_goal * t["goal"]
+        s2 = cfg.stage2
+        rewards[w] = (reward + s2.reward_clearance * t["clearance"] + s2.reward_collision * t["collision"]
+                      - s2.reward_success * t["success"] + s2.reward_stuck * t["stuck"])
         env.close()
     assert rewards[3.0] == pytest.approx(3.0 * rewards[1.0])
+
+
+def test_the_reward_pays_success_and_charges_stuck_and_clearance_by_distance(tiny_cfg):
+    """A success from a state returns more than a failure from it: success pays once, stuck costs once, and the
+    clearance penalty grows from 0 at d_safe to its weight at contact."""
+    from navcmpo.sim.scenes import SceneSpec
+
+    s2 = tiny_cfg.stage2
+    env = NavEnv(tiny_cfg)
+    spec = SceneSpec("cluttered-easy", 0, (0.0, 0.0, 8.0, 4.0), [])
+    obs, _ = env.reset(options={"spec": spec, "start": np.array([2.0, 2.0, 0.0]), "goal": np.array([2.6, 2.0])})
+    _, reward, term, _, info = env.step(straight_trajectory(obs["goal"], 0.1, 24).astype(np.float32))
+    assert term and info["termination"] == "success" and info["reward_terms"]["success"] == 1.0
+    assert reward == pytest.approx(s2.reward_progress * info["reward_terms"]["progress"] + s2.reward_success)
+    # parked beside the room's wall until the stuck window ends: the clearance term, then the stuck penalty
+    d_safe = env.d_safe
+    obs, _ = env.reset(options={"spec": spec, "start": np.array([env.robot.radius + 0.02, 2.0, np.pi]),
+                                "goal": np.array([6.0, 2.0])})
+    total, steps = 0.0, 0
+    while True:
+        _, reward, term, trunc, info = env.step(np.zeros((24, 3), np.float32))
+        total, steps = total + reward, steps + 1
+        if term or trunc:
+            break
+    t = info["reward_terms"]
+    assert info["termination"] == "stuck" and t["stuck"] == 1.0
+    assert 0.5 < t["clearance"] <= 1.0 and d_safe > env.robot.radius
+    assert total == pytest.approx(-steps * s2.reward_clearance * t["clearance"] - s2.reward_stuck, rel=1e-6)
+    env.close()

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from navcmpo.config import load_config
+from navcmpo.models.generators import Chain
 from navcmpo.train.ppo import ChainActor, ReturnScaler, gae, obs_tensors, policy_loss
 
 
@@ -23,12 +24,12 @@ def _gen(seed=5):
     return torch.Generator().manual_seed(seed)
 
 
-def test_log_prob_of_a_stored_step_is_the_closed_form_gaussian(tiny_policy):
+def test_log_prob_of_a_stored_step_is_the_closed_form_gaussian_over_the_executed_prefix(tiny_policy):
     actor = _actor(tiny_policy, "stage2.sigma=0.1")
     obs = _obs()
-    traj, chain = actor.act(obs, _gen())
-    C = actor.policy.generator.channels
-    assert traj.shape == (3, 24, 3) and chain.states.shape == (actor.k_ft + 1, 3, 24, C) and actor.k_ft == 5
+    chain = actor.act(obs, _gen()).chain
+    C, P = actor.policy.generator.channels, actor.waypoints
+    assert chain.states.shape == (actor.k_ft + 1, 3, 24, C) and actor.k_ft == 5 and P == 7  # go2: 0.3 + 0.4 m
     assert chain.guided is not None  # navcmp plans with CGTR: the last step reads the corrected state
     with torch.no_grad():
         cond = tiny_policy.encode(*obs_tensors(obs, "cpu"))
@@ -38,22 +39,34 @@ def test_log_prob_of_a_stored_step_is_the_closed_form_gaussian(tiny_policy):
             mu = gen.step(chain.step_input(j), chain.start + j, chain.steps, cond)
             x = chain.states[j + 1]
             assert ((x - mu).abs() <= 0.1 * 3.0 + 1e-5).all()  # noise clipped at 3 sigma
-            closed = (-0.5 * ((x - mu) / 0.1) ** 2 - np.log(0.1) - 0.5 * np.log(2 * np.pi)).flatten(1).mean(1)
-            assert torch.allclose(logp[:, j], closed, atol=1e-5)
+            closed = (-0.5 * ((x - mu) / 0.1) ** 2 - np.log(0.1) - 0.5 * np.log(2 * np.pi))[:, :P].flatten(1).sum(1)
+            assert torch.allclose(logp[:, j], closed, rtol=1e-5, atol=1e-3)  # a sum of 14 terms of size ~1
         # the CGTR step is scored around the corrected input, not the raw penultimate state
         raw = gen.step(chain.states[-2], chain.steps - 1, chain.steps, cond)
         assert not torch.allclose(raw, gen.step(chain.guided, chain.steps - 1, chain.steps, cond))
+        # waypoints beyond the executed prefix are never driven: moving them leaves the likelihood
+        far = chain.states.clone()
+        far[1:, :, P:] += 0.2
+        assert torch.equal(actor.log_prob(cond, Chain(far, chain.guided, chain.start, chain.steps)), logp)
+        near = chain.states.clone()
+        near[1:, :, :P] += 0.2
+        assert not torch.allclose(actor.log_prob(cond, Chain(near, chain.guided, chain.start, chain.steps)), logp)
 
 
-def test_frozen_chain_and_vanishing_sigma_give_the_stage1_sample(tiny_policy):
+def test_the_rollout_plans_as_eval_does_for_the_same_noise(tiny_policy):
+    """ChainActor.act is NavPolicy.plan (K candidates, CGTR, ranking, turn hold) with Gaussian last steps:
+    with none stochastic, or sigma -> 0, it picks eval's plan; with noise it explores."""
     obs = _obs()
-    expected = tiny_policy.plan(obs, candidates=1, seed=7).trajectory
-    frozen, chain = _actor(tiny_policy, "stage2.ft_steps=0").act(obs, torch.Generator().manual_seed(7))
-    assert np.array_equal(frozen.numpy(), expected) and chain.states.shape[0] == 1
-    tiny, _ = _actor(tiny_policy, "stage2.sigma=1e-9", "stage2.sigma_min=0").act(obs, torch.Generator().manual_seed(7))
-    assert np.allclose(tiny.numpy(), expected, atol=1e-5)
-    noisy, _ = _actor(tiny_policy, "stage2.sigma=0.3").act(obs, torch.Generator().manual_seed(7))
-    assert not np.allclose(noisy.numpy(), expected, atol=1e-3)
+    turn = np.array([1, 0, -1])
+    expected = tiny_policy.plan(obs, candidates=4, seed=7, last_turn=turn)
+    frozen = _actor(tiny_policy, "stage2.ft_steps=0", "stage2.candidates=4").act(obs, _gen(7), last_turn=turn)
+    assert np.array_equal(frozen.trajectory, expected.trajectory) and frozen.chain.states.shape[0] == 1
+    assert np.array_equal(frozen.index, expected.index) and frozen.candidates.shape == (3, 4, 24, 3)
+    tiny = _actor(tiny_policy, "stage2.sigma=1e-9", "stage2.sigma_min=0", "stage2.candidates=4").act(
+        obs, _gen(7), last_turn=turn)
+    assert np.allclose(tiny.trajectory, expected.trajectory, atol=1e-4)
+    noisy = _actor(tiny_policy, "stage2.sigma=0.3", "stage2.candidates=4").act(obs, _gen(7), last_turn=turn)
+    assert not np.allclose(noisy.trajectory, expected.trajectory, atol=1e-3)
 
 
 def test_bc_loss_is_zero_at_initialisation(tiny_policy):
@@ -107,3 +120,60 @@ def test_ddpm_chain_has_no_likelihood(tiny_policy):
     gen = make_generator(load_config("tiny", overrides=["generator.method=navdp"]).generator, tiny_policy._velocity, 24)
     with pytest.raises(NavcmpoError, match="navcmp, mp1"):
         gen.log_prob(None, None, 0.1)
+
+
+def test_episodes_run_on_across_collections_and_the_horizon_is_bootstrapped(tiny_cfg):
+    """A second collect continues the first's episodes (obs, lengths), and GAE at the rollout horizon
+    bootstraps from V(obs[S]) as a hand computation says."""
+    from navcmpo.models.policy import build_policy
+    from navcmpo.train.envs import make_vector_env, training_scenes
+    from navcmpo.train.rollout import Collector
+    from tests.synthetic import STATS
+
+    torch.manual_seed(0)
+    policy = build_policy(tiny_cfg, STATS).eval()
+    actor = ChainActor(policy, policy, tiny_cfg.stage2)
+    envs = make_vector_env(tiny_cfg, "go2", training_scenes(["cluttered-easy"], 0, 1), 2, False, actor.candidates)
+    try:
+        col = Collector(envs, actor, ReturnScaler(2, 0.99))
+        col.reset([3, 4])
+        a = col.collect(3, _gen(1))
+        b = col.collect(3, _gen(2))
+    finally:
+        envs.close()
+    assert not (a.terminated | a.truncated).any()  # 1.5 s: nobody arrives or sticks yet
+    for k in a.obs:
+        assert np.array_equal(a.obs[k][3], b.obs[k][0]), k  # the same state: the episode went on
+    assert np.array_equal(col.ep_len, [6, 6])
+    # one env, the horizon cuts a running episode after 2 steps: no done, bootstrap from V(obs[S]) = 2.0
+    r, v, nv = np.array([[1.0], [0.5]]), np.array([[0.3], [0.6]]), np.array([[0.6], [2.0]])
+    none = np.zeros((2, 1), bool)
+    g, lam = 0.9, 0.5
+    d1 = 0.5 + g * 2.0 - 0.6
+    d0 = 1.0 + g * 0.6 - 0.3
+    adv, _ = gae(r, v, nv, none, none, g, lam)
+    assert adv[:, 0] == pytest.approx([d0 + g * lam * d1, d1])
+
+
+def test_critic_targets_use_the_adapted_robots_d_safe(tiny_cfg):
+    """Stage 1 labels may have used another radius (labels.robot_radius); adaptation scores with go2's."""
+    from navcmpo.data.labels import critic_scores
+    from navcmpo.frames import poses_to_world
+    from navcmpo.sim.robots import get_robot
+    from navcmpo.train.envs import TrainEnv, training_scenes
+
+    cfg = tiny_cfg.model_copy(update={"labels": tiny_cfg.labels.model_copy(update={"robot_radius": 0.3})})
+    env = TrainEnv(cfg, "go2", training_scenes(["cluttered-easy"], 0, 1), candidates=3)
+    try:
+        env.reset(seed=0)
+        d_safe = get_robot("go2").radius + cfg.labels.safety_margin
+        assert env.d_safe == pytest.approx(d_safe) and env.action_space.shape == (4, 24, 3)
+        pose, goal = env.env.pose.copy(), env.env.goal.copy()
+        rng = np.random.default_rng(0)
+        trajs = np.cumsum(rng.normal(0.1, 0.1, (3, 24, 3)), axis=1)
+        _, _, _, _, info = env.step(np.concatenate([trajs[:1], trajs]))
+        world = poses_to_world(trajs, pose)
+        want = critic_scores(world, env._obstacles(), goal, d_safe, cfg.labels.lambda_c, cfg.labels.lambda_g)
+        assert info["candidate_scores"] == pytest.approx(want, abs=1e-5)
+    finally:
+        env.close()

@@ -25,9 +25,10 @@ def test_a_run_logs_the_diagnostics_and_writes_a_navcmpo_checkpoint(tiny_init, t
     out = train_stage2(_cfg(), tiny_init, tmp_path / "s2", progress=False)
     rows = _curve(out)
     assert [r["iter"] for r in rows] == [1, 2] and rows[-1]["env_steps"] == 24
-    for key in ("progress", "safety", "goal", "reward", "policy_loss", "value_loss", "bc_loss", "critic_loss", "approx_kl",
-                "clipfrac", "explained_variance", "ratio_min", "ratio_mean", "ratio_max", "logp_old_min", "logp_new_max",
-                "sigma", "grad_norm", "rollout_s", "logprob_s", "update_s", "steps_per_s", "success_rate"):
+    for key in ("progress", "clearance", "collision", "success", "stuck", "reward", "policy_loss", "value_loss",
+                "bc_loss", "critic_loss", "approx_kl", "clipfrac", "explained_variance", "ratio_min", "ratio_mean",
+                "ratio_max", "logp_old_min", "logp_new_max", "sigma", "grad_norm", "rollout_s", "logprob_s", "update_s",
+                "steps_per_s", "success_rate", "return_auc", "critic_rank_corr", "chosen_score_gap", "value_warmup"):
         assert key in rows[0], key
     assert rows[0]["ratio_first_dev"] <= 1e-6  # before the first step the update's log-probs are the rollout's
     doc = json.loads((out / "config.json").read_text())
@@ -115,7 +116,7 @@ def test_bad_input_fails_before_training(tiny_init, tmp_path):
     with pytest.raises(NavcmpoError, match="already at iteration 1 of 1"):
         train_stage2(_cfg("stage2.iters=1"), tiny_init, out, resume=True, progress=False)
     with pytest.raises(NavcmpoError, match="other stage2 settings"):
-        train_stage2(_cfg("stage2.iters=2", "stage2.sigma=0.2"), tiny_init, out, resume=True, progress=False)
+        train_stage2(_cfg("stage2.iters=2", "stage2.sigma=0.3"), tiny_init, out, resume=True, progress=False)
     with pytest.raises(NavcmpoError, match="already holds a checkpoint; pass --resume"):
         train_stage2(_cfg("stage2.iters=2"), tiny_init, out, progress=False)
 
@@ -128,8 +129,8 @@ def test_a_short_run_on_an_open_scene_with_a_near_goal_raises_the_return(tmp_pat
 
     torch.manual_seed(0)
     # pooled_deltas with wide stats: a random-weight policy then drives far enough to hit the room's edge
-    # (the -50 safety term), so there is something to learn in 5 iterations; the PPO code is the same for
-    # every trajectory representation
+    # (a clearance penalty of 50 here), so there is something to learn in 5 iterations; the PPO code is the
+    # same for every trajectory representation
     legacy = "model.trajectory=pooled_deltas"
     stats = {"delta_mean": [0.1, 0.0, 0.0], "delta_std": [0.05, 0.1, 0.1]}  # wide enough that sigma explores
     init = save_checkpoint(tmp_path / "init", build_policy(_cfg(legacy), stats).eval(), _cfg(legacy), stats)
@@ -137,13 +138,13 @@ def test_a_short_run_on_an_open_scene_with_a_near_goal_raises_the_return(tmp_pat
                "goal": np.array([3.5, 4.0])}]  # 3.2 m, off to the left, near the room's edge
     sets = ["stage2.iters=5", "stage2.envs=4", "stage2.steps_per_env=20", "stage2.minibatch=20", "stage2.epochs=4",
             "stage2.sigma=0.5", "stage2.target_kl=null", "stage2.bc=false", "stage2.critic_update=false",
-            "sim.max_episode_s=5", legacy]
+            "stage2.reward_clearance=50", "stage2.clip=0.2", "sim.max_episode_s=5", legacy]
     curves = {}
-    for lr in (1e-3, 1e-12):
+    for lr in (3e-4, 1e-12):  # the log-probability sums 21 dimensions: 1e-3 clipped 80% of the ratios
         out = train_stage2(_cfg(*sets, f"stage2.lr_actor={lr}"), init, tmp_path / f"lr{lr}", progress=False,
                            scenes=scenes)
         curves[lr] = [r["episode_return"] for r in _curve(out)]
-    tuned, frozen = curves[1e-3], curves[1e-12]
+    tuned, frozen = curves[3e-4], curves[1e-12]
     assert tuned[0] == pytest.approx(frozen[0])  # the same first iteration: nothing has been learnt yet
     assert np.mean(tuned[1:]) > tuned[0] and np.mean(tuned[1:]) > np.mean(frozen[1:]) + 5.0
 
@@ -190,8 +191,8 @@ def test_a_forked_critic_keeps_the_actor_and_the_critic_updates_apart(tiny_init,
     actor = ChainActor(policy, policy, policy.cfg.stage2)
     b = synthetic_batch(policy.cfg, 2, seed=2)
     cond = policy.encode(b["rgb"], b["depth"], b["goal"])
-    traj = torch.stack([b["traj"], b["traj"] + 0.05], 1).float()
-    actor.critic_loss(cond, traj, torch.tensor([[-1.0, -2.0], [0.0, -0.5]])).backward()
+    z = policy.normalize(torch.stack([b["traj"], b["traj"] + 0.05], 1).float())
+    actor.critic_loss(cond, z, torch.tensor([[-1.0, -2.0], [0.0, -0.5]])).backward()
     grads = {n: p.grad for n, p in policy.named_parameters()}
     assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("critic_decoder."))
     assert all(g is None for n, g in grads.items() if not n.startswith("critic_decoder.")), \
@@ -221,3 +222,20 @@ def test_a_policy_that_reads_odometry_fine_tunes_and_evaluates_on_its_poses(tiny
     policy, ck_cfg = load_policy(out)
     assert ck_cfg.sim.odometry == 3 and policy.goal_embed.odom is not None
     assert env_config(_cfg(), ck_cfg).sim.odometry == 3
+
+
+def test_a_zero_actor_learning_rate_is_an_exact_control(tiny_init, tmp_path):
+    """The baseline of every Stage 2 comparison: lr_actor = 0 and no critic update leave the planner exactly
+    Stage 1's, so eval gives the same outcomes episode for episode (the value net still trains)."""
+    from navcmpo.eval.benchmark import run_benchmark
+    from navcmpo.models.checkpoint import load_policy
+
+    out = train_stage2(_cfg("stage2.lr_actor=0", "stage2.critic_update=false"), tiny_init, tmp_path / "s2",
+                       progress=False)
+    start, tuned = load_policy(tiny_init)[0].state_dict(), load_policy(out)[0].state_dict()
+    assert all(torch.equal(tuned[k], start[k]) for k in start)
+    assert all(torch.equal(v, start[f"decoder.{k[len('critic_decoder.'):]}"])
+               for k, v in tuned.items() if k.startswith("critic_decoder."))
+    a, b = (run_benchmark(_cfg(), str(p), families=["cluttered-easy"], episodes=2, robot="go2", workers=1).records
+            for p in (tiny_init, out))
+    assert [(x["termination"], x["path_length"]) for x in a] == [(x["termination"], x["path_length"]) for x in b]
