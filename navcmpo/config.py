@@ -268,11 +268,21 @@ class Stage2Config(Section):
                                 "and only the decoder, critic and value head train (the CPU preset)")
     ckpt_every: int = Field(5, ge=1)
     threads: int | None = Field(None, ge=1, description="torch intra-op threads")
+    val_every: int | None = Field(None, ge=1, description="iterations between validations (a multiple of ckpt_every): "
+                                  "closed-loop SR of the checkpoint on val_episodes episodes in the training scenes, "
+                                  "planned as eval plans; also before the first iteration and at the end; the best "
+                                  "checkpoint is kept in OUT/best; None = off")
+    val_episodes: int = Field(24, ge=1, description="validation episodes (fixed for the run, never the benchmark's)")
+    val_seed: int = Field(0, ge=0, description="seed of the validation episodes")
+    val_workers: int = Field(2, ge=1, description="processes that run the validation episodes")
 
     @model_validator(mode="after")
     def _check(self) -> "Stage2Config":
         _check_names("family", self.families, FAMILIES)
         _check_names("robot", [self.robot], ROBOTS)
+        if self.val_every is not None and self.val_every % self.ckpt_every:
+            raise ValueError(f"val_every {self.val_every} must be a multiple of ckpt_every {self.ckpt_every} "
+                             "(a validation runs a saved checkpoint)")
         return self
 
 

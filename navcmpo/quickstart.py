@@ -162,6 +162,8 @@ def _stage2(cfg, init: Path, ckpt: Path, log) -> None:
 
 def _adapt(cfg, navcmp: Path, out: Path, log, progress) -> list[tuple[str, dict]]:
     """Stage 1 navcmp on cfg.stage2.robot, its Stage 2 fine-tune there, and that checkpoint on the same episodes."""
+    from navcmpo.train.stage2 import BEST
+
     robot = cfg.stage2.robot
     qs = cfg.quickstart
     ecfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={
@@ -169,7 +171,8 @@ def _adapt(cfg, navcmp: Path, out: Path, log, progress) -> list[tuple[str, dict]
     before = _evaluate(ecfg, str(navcmp), f"navcmp-{robot}", out, log, progress)
     ckpt = out / f"ckpt_navcmpo_{robot}"
     _stage2(cfg, navcmp, ckpt, log)
-    after = _evaluate(ecfg, str(ckpt), f"navcmpo-{robot}", out, log, progress)
+    best = ckpt / BEST  # the run's best-validating checkpoint (stage2.val_every), else its last
+    after = _evaluate(ecfg, str(best if best.is_dir() else ckpt), f"navcmpo-{robot}", out, log, progress)
     return [(f"navcmp-{robot}", before), (f"navcmpo-{robot}", after)]
 
 

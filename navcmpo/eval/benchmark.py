@@ -237,6 +237,7 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     plan = {k: v for k, v in (plan or {}).items() if v is not None}
     workers = workers or ev.workers
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
+    warn_other_robot(agent, ckpt_cfg, robot)
     env_cfg = env_config(cfg, ckpt_cfg)
     files = prepare_scene_files(env_cfg, scene_cache or Path.cwd() / CACHE_DIR, get_robot(robot))
     if not families and not files:
@@ -251,6 +252,18 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     if is_http_spec(policy):  # the latency recorded per step is the client's whole request
         meta["settings"].update(latency="http_round_trip", threads=None, served_checkpoint=(agent.health or {}).get("id"))
     return BenchmarkResult(records, meta, env_cfg, checkpoint_parents(policy) + scene_parents(files))
+
+
+def warn_other_robot(agent, ckpt_cfg, robot: str) -> None:
+    """A Stage 2 checkpoint whose critic was adapted to one robot (its trajectories scored with that robot's
+    d_safe) ranks plans for that body: say so, once, when it is evaluated on another."""
+    import warnings
+
+    s2 = getattr(ckpt_cfg, "stage2", None)
+    if agent.method == "navcmpo" and s2 is not None and s2.critic_update and s2.robot != robot:
+        warnings.warn(f"this navcmpo checkpoint's critic was adapted to {s2.robot}; evaluating it on {robot} ranks "
+                      f"plans with {s2.robot}'s clearance (fine-tune it on {robot} with `navcmpo train stage2 "
+                      f"--robot {robot}`)", stacklevel=2)
 
 
 def evaluate(cfg, policy: str, plan: dict | None = None, out: str | Path = "eval.h5", json_path: str | Path | None = None,

@@ -45,10 +45,9 @@ stage1:
   ema_decay: 0.995
   near_repeat: 4
 stage2:
-  # 4 envs x 64 steps = 256 planning steps per iteration; envs in-process: on 2 cores one process per
-  # env measured 0.88x (0.34x when busy) the steps/s (benchmarks/bench_stage2.py, README). Frozen Stage 1
-  # encoders: the update 1.15 s instead of 1.63 s per 32 steps (same benchmark); 30 iterations ~5.5 min at 5 steps,
-  # 3.5 min at the preset's 2 (quickstart)
+  # 4 envs x 64 steps = 256 planning steps per iteration, planned as eval plans (16 candidates, CGTR, the
+  # critic's ranking); envs in-process: on 2 cores one process per env measured 0.88x (0.34x when busy) the
+  # steps/s (benchmarks/bench_stage2.py). Frozen Stage 1 encoders: each stored step is encoded once.
   async_envs: false
   train_encoder: false
   iters: 30
@@ -56,10 +55,15 @@ stage2:
   steps_per_env: 64
   minibatch: 64
   threads: 1
-  # the critic stays Stage 1's: on go2 from the quickstart's checkpoint (which reads odometry) the critic
-  # update took the ranked plan from 52.5% to 12.5% SR (40 episodes; 55.0% without it), and before odometry
-  # it changed nothing (50.0% either way, 100 episodes; README "Embodiment adaptation")
-  critic_update: false
+  # V alone for 2 iterations, then until it explains 30% of the returns (at most 6 more)
+  value_warmup_iters: 2
+  value_warmup_ev: 0.3
+  value_warmup_max: 6
+  # the learning curve: 24 validation episodes in the training scenes at 0, 15 and 30 iterations; the
+  # quickstart evaluates OUT/best
+  val_every: 15
+  val_episodes: 24
+  ckpt_every: 5
 plan:
   candidates: 16
 aggregate:

@@ -102,7 +102,9 @@ class ChainActor:
         if self.policy.critic_decoder is not None:
             cond = Condition(cond.memory.detach(), cond.goal.detach())
         B, K = score.shape
-        pred = self.policy.critic(z.flatten(0, 1), self.policy.critic_memory(cond).repeat_interleave(K, 0))
+        # the memory's keys and values projected once per state for its K candidates (as plan ranks them)
+        memory = self.policy.critic_memory(self.policy.critic_share(cond, K))
+        pred = self.policy.critic(z.flatten(0, 1), memory)
         return (pred.view(B, K) - score).pow(2).mean()
 
     def denoise_discount(self, gamma_denoise: float) -> torch.Tensor:

@@ -48,10 +48,12 @@ from navcmpo.train import distributed as dist_utils
 from navcmpo.train.ppo import (ChainActor, ReturnScaler, explained_variance, gae, obs_tensors, policy_loss,
                                rank_correlation)
 from navcmpo.train.rollout import Collector, episode_stats
+from navcmpo.train.validation import success_rate, validation_episodes
 
 METHOD = "navcmpo"
+BEST = "best"  # OUT/best: the checkpoint of the run that validated best (stage2.val_every)
 # stage2 keys a resumed run may change: how long and how fast, never what is learnt
-_RESUMABLE = ("iters", "threads", "async_envs", "ckpt_every")
+_RESUMABLE = ("iters", "threads", "async_envs", "ckpt_every", "val_workers")
 
 
 def fine_tunable_methods() -> list[str]:
@@ -137,6 +139,10 @@ class _Stage2Run:
         self.parents += scene_parents(files)
         if info.main:
             prepare_out(out, resume, overwrite)
+            if not resume:
+                import shutil
+
+                shutil.rmtree(out / BEST, ignore_errors=True)  # an overwritten run's best is not this run's
         state = self._check_resume() if resume else None
         for p in self.ref.parameters():
             p.requires_grad_(False)
@@ -181,6 +187,10 @@ class _Stage2Run:
         choices = scenes or pool + [{"spec": spec} for spec in files]
         if not choices:
             raise NavcmpoError("no training scenes: stage2.families is empty and no --scene-file was given")
+        self.init = init
+        self.val_specs = (validation_episodes(self.cfg, s2.robot, choices, s2.val_episodes, s2.val_seed)
+                          if s2.val_every else [])
+        self.best = state["meta"].get("best") if state is not None else None  # {"iter", "val_success_rate"}
         self.envs = make_vector_env(self.cfg, s2.robot, choices, s2.envs, s2.async_envs, self.actor.candidates)
         self.collector = Collector(self.envs, self.actor, self.scaler)
 
@@ -229,7 +239,7 @@ class _Stage2Run:
             tensors, opt_meta = optimizer_state(self.opt)
             tensors.update({f"value/{k}": v for k, v in self.value.state_dict().items()})
             meta = {"iteration": self.it, "optimizer": opt_meta, "scaler": self.scaler.state(), "world": self.info.world,
-                    "actor_on": self.actor_on}
+                    "actor_on": self.actor_on, "best": self.best}
             save_checkpoint(self.out, self.policy, self.cfg, self.policy.stats, {"tensors": tensors, "meta": meta},
                             iteration=self.it, parents=self.parents, finished=finished, method=METHOD)
             self.last_saved = self.it
@@ -241,19 +251,52 @@ class _Stage2Run:
 
         s2 = self.cfg.stage2
         bar = tqdm(total=s2.iters, initial=self.it, disable=not (progress and self.info.main), desc="stage2", unit="it")
+        if self.val_specs and self.it == 0 and self.info.main:  # the Stage 1 policy's point of the curve
+            sr = self.validate(str(self.init))
+            with self.metrics.open("a") as fh:
+                fh.write(json.dumps({"iter": 0, "env_steps": 0, "val_success_rate": sr}) + "\n")
         while self.it < s2.iters:
             row = self.iteration()
             self.it += 1
+            if self.it % s2.ckpt_every == 0 or self.it == s2.iters:
+                self.save(finished=self.it == s2.iters)
+                if self.val_specs and (self.it % s2.val_every == 0 or self.it == s2.iters) and self.info.main:
+                    row["val_success_rate"] = self.validate(str(self.out))
+                    self._keep_best(row["val_success_rate"])
             if self.info.main:
                 with self.metrics.open("a") as fh:
                     fh.write(json.dumps(row) + "\n")
             bar.set_postfix({"return": _fmt(row["episode_return"]), "SR": _fmt(row["success_rate"]),
                              "kl": _fmt(row.get("approx_kl")), "clip": _fmt(row.get("clipfrac")),
-                             "sps": f"{row['steps_per_s']:.1f}"}, refresh=False)
+                             "val": _fmt(row.get("val_success_rate")), "sps": f"{row['steps_per_s']:.1f}"},
+                            refresh=False)
             bar.update(1)
-            if self.it % s2.ckpt_every == 0 or self.it == s2.iters:
-                self.save(finished=self.it == s2.iters)
         bar.close()
+
+    def validate(self, checkpoint: str) -> float:
+        """Closed-loop SR of `checkpoint` on the run's validation episodes, planned as eval plans."""
+        from navcmpo.eval.benchmark import run_specs
+
+        records = run_specs(self.cfg, self.val_specs, checkpoint, {}, self.cfg.stage2.robot,
+                            self.cfg.stage2.val_workers)
+        return success_rate(records)
+
+    def _keep_best(self, sr: float) -> None:
+        """OUT/best: a copy of the checkpoint that validated best so far (ties keep the earlier one)."""
+        import shutil
+
+        if self.best is not None and not sr > self.best["val_success_rate"]:
+            return
+        self.best = {"iter": self.it, "val_success_rate": sr}
+        best = self.out / BEST
+        tmp = best.with_name(best.name + ".partial")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        for name in ("model.safetensors", "config.json"):
+            shutil.copy2(self.out / name, tmp / name)
+        shutil.rmtree(best, ignore_errors=True)
+        tmp.rename(best)
+        self.save(finished=self.it == self.cfg.stage2.iters)  # the trainer state records the best
 
     def iteration(self) -> dict:
         s2, seed, rank = self.cfg.stage2, self.cfg.seed, self.info.rank

@@ -239,3 +239,30 @@ def test_a_zero_actor_learning_rate_is_an_exact_control(tiny_init, tmp_path):
     a, b = (run_benchmark(_cfg(), str(p), families=["cluttered-easy"], episodes=2, robot="go2", workers=1).records
             for p in (tiny_init, out))
     assert [(x["termination"], x["path_length"]) for x in a] == [(x["termination"], x["path_length"]) for x in b]
+
+
+def test_validation_draws_a_learning_curve_and_keeps_the_best_checkpoint(tiny_init, tmp_path):
+    from navcmpo.eval.policy_spec import load_agent
+    from navcmpo.train.stage2 import BEST
+
+    cfg = _cfg("stage2.val_every=1", "stage2.val_episodes=2", "stage2.val_workers=1", "sim.max_episode_s=5")
+    out = train_stage2(cfg, tiny_init, tmp_path / "s2", progress=False)
+    rows = _curve(out)
+    assert [r["iter"] for r in rows] == [0, 1, 2]  # iteration 0: the Stage 1 policy on the same episodes
+    assert all(0.0 <= r["val_success_rate"] <= 1.0 for r in rows)
+    agent, _ = load_agent(str(out / BEST))
+    assert agent.method == "navcmpo"
+    state = json.loads((out / "trainer_state.json").read_text())
+    assert state["best"]["iter"] in (1, 2)
+
+
+def test_validation_refuses_benchmark_scenes(tiny_init, tmp_path):
+    from navcmpo.eval.episodes import scene_seeds
+
+    cfg = _cfg("stage2.val_every=1", "stage2.val_episodes=2")
+    bench = [{"scene": ("cluttered-easy", scene_seeds("cluttered-easy", cfg.eval.seed, 1)[0])}]
+    with pytest.raises(NavcmpoError, match="validation scenes include benchmark scenes"):
+        train_stage2(cfg, tiny_init, tmp_path / "s2", progress=False, scenes=bench)
+    assert not (tmp_path / "s2" / "config.json").exists()
+    with pytest.raises(NavcmpoError, match="must be a multiple of ckpt_every"):
+        _cfg("stage2.val_every=3", "stage2.ckpt_every=2")
