@@ -1,9 +1,30 @@
 import os
+import sys
 
 import pytest
 
 # Keep the suite fast and deterministic on 2 shared cores.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+@pytest.fixture(autouse=True)
+def _suite_threads():
+    """Every test runs at OMP_NUM_THREADS torch threads: training and eval call torch.set_num_threads, which
+    would otherwise carry into the tests after them and make a result depend on the order tests ran in."""
+    yield
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+@pytest.fixture
+def deterministic():
+    """torch.use_deterministic_algorithms(True) for a test that two runs are bit-identical (restored after)."""
+    import torch
+
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    yield
+    torch.use_deterministic_algorithms(before)
 
 
 @pytest.fixture

@@ -54,7 +54,7 @@ def test_eval_expert_writes_both_files_and_prints_the_table(tmp_path):
     assert len(list((tmp_path / "maps").glob("episode_*.png"))) == 2
 
 
-def test_eval_checkpoint_twice_gives_the_same_summary(tmp_path, tiny_checkpoint):
+def test_eval_checkpoint_twice_gives_the_same_summary(tmp_path, tiny_checkpoint, deterministic):
     from navcmpo.eval.results import read_results
 
     docs = []

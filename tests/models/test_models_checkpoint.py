@@ -25,7 +25,7 @@ def _obs(cfg, seed=0):
 
 
 @pytest.mark.parametrize("method", list(METHODS))
-def test_round_trip_gives_identical_plans(tmp_path, method):
+def test_round_trip_gives_identical_plans(tmp_path, method, deterministic):
     torch.manual_seed(0)
     cfg = load_config("tiny", overrides=[f"generator.method={method}"])
     policy = build_policy(cfg, STATS)
@@ -46,6 +46,7 @@ def test_a_checkpoint_saved_earlier_still_loads_and_plans_the_same():
     policy, cfg = load_policy(FIXTURE)
     expected = json.loads((FIXTURE / "expected_plan.json").read_text())
     res = policy.plan(_obs(cfg, seed=1), seed=7)
+    # numbers recorded on one CPU: other kernels (ATEN_CPU_CAPABILITY, MKL_CBWR, ONEDNN_MAX_CPU_ISA) moved them 2.4e-7
     np.testing.assert_allclose(res.candidates, np.array(expected["candidates"]), atol=1e-5)
     np.testing.assert_allclose(res.scores, np.array(expected["scores"]), atol=1e-5)
 

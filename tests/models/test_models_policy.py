@@ -101,7 +101,7 @@ def test_plan_applies_cgtr_once_and_returns_the_best(steps, monkeypatch):
     assert len(calls) == 1 and off.timings_ms == {}
 
 
-def test_plan_is_reproducible_with_a_seed_and_waypoints_follow_the_stats():
+def test_plan_is_reproducible_with_a_seed_and_waypoints_follow_the_stats(deterministic):
     policy, cfg = _policy("navdp")
     b = synthetic_batch(cfg, 2, seed=6)
     obs = {k: b[k] for k in ("rgb", "depth", "goal")}

@@ -1,12 +1,12 @@
 """Planning over a SharedMemory (memory K/V projected once) computes what the repeated-memory path computes."""
 
-import numpy as np
 import pytest
 import torch
 
 from navcmpo.config import load_config
 from navcmpo.eval.profile import synthetic_observation
 from navcmpo.models.policy import build_policy
+from tests.compare import assert_same_plan
 from tests.synthetic import STATS
 
 
@@ -32,9 +32,7 @@ def test_plan_matches_the_repeated_memory_path(method, overrides):
     obs = synthetic_observation(cfg, batch=2, seed=3)
     fast = policy.plan(obs, seed=5, candidates=6)
     ref = _repeated_plan(policy, obs, seed=5, candidates=6)
-    np.testing.assert_allclose(fast.candidates, ref.candidates, atol=1e-5)
-    np.testing.assert_allclose(fast.scores, ref.scores, atol=1e-5)
-    np.testing.assert_allclose(fast.trajectory, ref.trajectory, atol=1e-5)
+    assert_same_plan(fast, ref)  # positions in metres; yaw only where the path's tangent defines it
 
 
 def test_velocity_critic_and_cgtr_match_per_call():

@@ -52,7 +52,7 @@ def test_aggregate_appends_policy_episodes_labelled_by_the_expert(labelled_tiny,
     assert kinds == {"navcmpo.episodes", "navcmpo.checkpoint"}
 
 
-def test_aggregate_is_deterministic_and_resumes_to_the_same_arrays(labelled_tiny, tiny_ckpt, tmp_path):
+def test_aggregate_is_deterministic_and_resumes_to_the_same_arrays(labelled_tiny, tiny_ckpt, tmp_path, deterministic):
     from navcmpo.artifacts import partial_path
     from navcmpo.data.episode_store import EpisodeWriter
     from navcmpo.train.aggregate import aggregate_store

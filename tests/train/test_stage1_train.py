@@ -37,7 +37,7 @@ class _Killed(Exception):
     pass
 
 
-def test_resume_reproduces_the_uninterrupted_loss_curve(labelled_tiny, tmp_path, monkeypatch):
+def test_resume_reproduces_the_uninterrupted_loss_curve(labelled_tiny, tmp_path, monkeypatch, deterministic):
     from navcmpo.train import stage1
 
     cfg = _cfg("navcmp", "stage1.iters=6", "stage1.ckpt_every=3", "stage1.log_every=1", "stage1.ema_decay=0.9")
@@ -56,9 +56,10 @@ def test_resume_reproduces_the_uninterrupted_loss_curve(labelled_tiny, tmp_path,
     part = train_stage1(cfg, labelled_tiny, tmp_path / "part", resume=True, progress=False)
     a, b = _curve(full), _curve(part)
     assert [r["iter"] for r in b] == [1, 2, 3, 4, 5, 6]
-    assert [r["loss"] for r in a] == pytest.approx([r["loss"] for r in b], rel=1e-6)
+    # both runs in this process round alike on any CPU: resume is bit-exact, not merely close
+    assert [r["loss"] for r in a] == [r["loss"] for r in b]
     wa, wb = load_policy(full)[0].state_dict(), load_policy(part)[0].state_dict()
-    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 def test_nan_loss_stops_with_the_iteration_and_keeps_the_last_checkpoint(labelled_tiny, tmp_path, monkeypatch):

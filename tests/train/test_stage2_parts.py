@@ -6,6 +6,7 @@ import torch
 
 from navcmpo.config import load_config
 from navcmpo.train.ppo import ChainActor, ReturnScaler, gae, obs_tensors, policy_loss
+from tests.compare import assert_same_waypoints
 
 
 def _obs(n=3, seed=0):
@@ -49,9 +50,11 @@ def test_frozen_chain_and_vanishing_sigma_give_the_stage1_sample(tiny_policy):
     obs = _obs()
     expected = tiny_policy.plan(obs, candidates=1, seed=7).trajectory
     frozen, chain = _actor(tiny_policy, "stage2.ft_steps=0").act(obs, torch.Generator().manual_seed(7))
-    assert np.array_equal(frozen.numpy(), expected) and chain.states.shape[0] == 1
+    # the actor samples without plan's shared K/V projection: the same function, other float32 rounding
+    assert_same_waypoints(frozen.numpy(), expected)
+    assert chain.states.shape[0] == 1
     tiny, _ = _actor(tiny_policy, "stage2.sigma=1e-9", "stage2.sigma_min=0").act(obs, torch.Generator().manual_seed(7))
-    assert np.allclose(tiny.numpy(), expected, atol=1e-5)
+    assert_same_waypoints(tiny.numpy(), expected)
     noisy, _ = _actor(tiny_policy, "stage2.sigma=0.3").act(obs, torch.Generator().manual_seed(7))
     assert not np.allclose(noisy.numpy(), expected, atol=1e-3)
 

@@ -55,7 +55,7 @@ class _Killed(Exception):
     pass
 
 
-def test_resume_after_a_kill_reproduces_the_curve(tiny_init, tmp_path, monkeypatch):
+def test_resume_after_a_kill_reproduces_the_curve(tiny_init, tmp_path, monkeypatch, deterministic):
     from navcmpo.models.checkpoint import load_policy
     from navcmpo.train import stage2
 
@@ -75,10 +75,11 @@ def test_resume_after_a_kill_reproduces_the_curve(tiny_init, tmp_path, monkeypat
     part = train_stage2(cfg, tiny_init, tmp_path / "part", resume=True, progress=False)
     a, b = _curve(full), _curve(part)
     assert [r["iter"] for r in b] == [1, 2, 3]
+    # both runs in this process round alike on any CPU: resume is bit-exact, not merely close
     for key in ("reward", "policy_loss", "value_loss", "bc_loss", "critic_loss", "approx_kl"):
-        assert [r[key] for r in a] == pytest.approx([r[key] for r in b], rel=1e-5, abs=1e-9), key
+        assert [r[key] for r in a] == [r[key] for r in b], key
     wa, wb = load_policy(full)[0].state_dict(), load_policy(part)[0].state_dict()
-    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 def test_a_non_finite_loss_stops_with_the_iteration_and_keeps_the_last_checkpoint(tiny_init, tmp_path, monkeypatch):
