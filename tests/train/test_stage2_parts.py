@@ -7,6 +7,7 @@ import torch
 from navcmpo.config import load_config
 from navcmpo.models.generators import Chain
 from navcmpo.train.ppo import ChainActor, ReturnScaler, gae, obs_tensors, policy_loss
+from tests.compare import assert_same_waypoints
 
 
 def _obs(n=3, seed=0):
@@ -64,7 +65,7 @@ def test_the_rollout_plans_as_eval_does_for_the_same_noise(tiny_policy):
     assert np.array_equal(frozen.index, expected.index) and frozen.candidates.shape == (3, 4, 24, 3)
     tiny = _actor(tiny_policy, "stage2.sigma=1e-9", "stage2.sigma_min=0", "stage2.candidates=4").act(
         obs, _gen(7), last_turn=turn)
-    assert np.allclose(tiny.trajectory, expected.trajectory, atol=1e-4)
+    assert_same_waypoints(tiny.trajectory, expected.trajectory)
     noisy = _actor(tiny_policy, "stage2.sigma=0.3", "stage2.candidates=4").act(obs, _gen(7), last_turn=turn)
     assert not np.allclose(noisy.trajectory, expected.trajectory, atol=1e-3)
 
