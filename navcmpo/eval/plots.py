@@ -164,6 +164,7 @@ def plot_stage2_curves(out_dir: str | Path, checkpoint: str | Path) -> Path | No
 
     metrics = Path(checkpoint) / "metrics.jsonl"
     rows = [json.loads(ln) for ln in metrics.read_text().splitlines() if ln.strip()] if metrics.is_file() else []
+    checks = [r for r in rows if "val_success_rate" in r]  # validation rows (stage2.val_every)
     rows = [r for r in rows if "episode_return" in r]
     if not rows:
         return None
@@ -178,9 +179,13 @@ def plot_stage2_curves(out_dir: str | Path, checkpoint: str | Path) -> Path | No
     a.set_ylabel("reward")
     a.grid(alpha=0.3)
     a.legend(fontsize=8)
-    b.plot(it, 100 * val("success_rate"), "o-", color=COLOURS[2])
+    b.plot(it, 100 * val("success_rate"), "o-", color=COLOURS[2], label="finished training episodes")
+    if checks:
+        b.plot([r["iter"] for r in checks], [100 * r["val_success_rate"] for r in checks], "s-", color=COLOURS[3],
+               label="validation episodes (as eval plans)")
+        b.legend(fontsize=8)
     b.set_xlabel("PPO iteration")
-    b.set_ylabel("SR of finished episodes (%)")
+    b.set_ylabel("SR (%)")
     b.set_ylim(-2, 102)
     b.grid(alpha=0.3)
     fig.suptitle(f"Stage 2: {Path(checkpoint).name}", fontsize=9)

@@ -255,21 +255,24 @@ class _Stage2Run:
             sr = self.validate(str(self.init))
             with self.metrics.open("a") as fh:
                 fh.write(json.dumps({"iter": 0, "env_steps": 0, "val_success_rate": sr}) + "\n")
+        val = None
         while self.it < s2.iters:
             row = self.iteration()
             self.it += 1
+            if self.info.main:  # written before the checkpoint: a run killed after it resumes with the row
+                with self.metrics.open("a") as fh:
+                    fh.write(json.dumps(row) + "\n")
             if self.it % s2.ckpt_every == 0 or self.it == s2.iters:
                 self.save(finished=self.it == s2.iters)
                 if self.val_specs and (self.it % s2.val_every == 0 or self.it == s2.iters) and self.info.main:
-                    row["val_success_rate"] = self.validate(str(self.out))
-                    self._keep_best(row["val_success_rate"])
-            if self.info.main:
-                with self.metrics.open("a") as fh:
-                    fh.write(json.dumps(row) + "\n")
+                    val = self.validate(str(self.out))
+                    with self.metrics.open("a") as fh:  # a row of its own: iter, env_steps, val_success_rate
+                        fh.write(json.dumps({"iter": self.it, "env_steps": row["env_steps"],
+                                             "val_success_rate": val}) + "\n")
+                    self._keep_best(val)
             bar.set_postfix({"return": _fmt(row["episode_return"]), "SR": _fmt(row["success_rate"]),
                              "kl": _fmt(row.get("approx_kl")), "clip": _fmt(row.get("clipfrac")),
-                             "val": _fmt(row.get("val_success_rate")), "sps": f"{row['steps_per_s']:.1f}"},
-                            refresh=False)
+                             "val": _fmt(val), "sps": f"{row['steps_per_s']:.1f}"}, refresh=False)
             bar.update(1)
         bar.close()
 

@@ -248,9 +248,12 @@ def test_validation_draws_a_learning_curve_and_keeps_the_best_checkpoint(tiny_in
 
     cfg = _cfg("stage2.val_every=1", "stage2.val_episodes=2", "stage2.val_workers=1", "sim.max_episode_s=5")
     out = train_stage2(cfg, tiny_init, tmp_path / "s2", progress=False)
-    rows = _curve(out)
+    rows = [r for r in _curve(out) if "val_success_rate" in r]
     assert [r["iter"] for r in rows] == [0, 1, 2]  # iteration 0: the Stage 1 policy on the same episodes
     assert all(0.0 <= r["val_success_rate"] <= 1.0 for r in rows)
+    from navcmpo.eval.plots import plot_stage2_curves
+
+    assert plot_stage2_curves(tmp_path, out).is_file()
     agent, _ = load_agent(str(out / BEST))
     assert agent.method == "navcmpo"
     state = json.loads((out / "trainer_state.json").read_text())
