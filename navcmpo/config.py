@@ -263,9 +263,9 @@ class PlanConfig(Section):
 
     candidates: int = Field(16, ge=1)
     cgtr: bool | None = Field(None, description="critic-guided refinement; None = the method's default (navcmpo.methods: on for navcmp only)")
-    eta: float = Field(0.4, ge=0, description="CGTR step; with model.trajectory=scaled_xy eta*delta bounds the move in metres")
-    delta: float = Field(1.0, gt=0)
-    fallback: float | None = Field(None, description="NavDP's rule: turn in place when the best critic score is below this (None = off)")
+    eta: float = Field(0.4, ge=0, allow_inf_nan=False, description="CGTR step; with model.trajectory=scaled_xy eta*delta bounds the move in metres")
+    delta: float = Field(1.0, gt=0, allow_inf_nan=False)
+    fallback: float | None = Field(None, allow_inf_nan=False, description="NavDP's rule: turn in place when the best critic score is below this (None = off)")
     hold_turn: bool = Field(True, description="hysteresis: while the last executed plan turns the robot in place one "
                             "way, candidates that turn it in place the other way are not chosen (unless all do)")
 
@@ -304,6 +304,10 @@ class EvalConfig(Section):
     robot: str = "dingo"
     workers: int = Field(1, ge=1)
     seed: int = Field(0, ge=0, description="seed of the episode sets and of the policy's sampling noise")
+    odometry: Literal["true", "estimated", "none"] = Field(
+        "true", description="what a checkpoint with sim.odometry reads: the simulator's poses (true), poses "
+        "estimated from its own executed plans as `navcmpo serve` estimates them for clients that send no "
+        "pose_data (estimated), or none (the robot seen as standing still)")
 
     @model_validator(mode="after")
     def _check(self) -> "EvalConfig":

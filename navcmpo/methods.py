@@ -1,7 +1,7 @@
 """The methods of the paper's table as data: what differs between them is one row of `METHODS`.
 
     METHODS[name] -> Method(generator, steps, flow_ratio, dispersive, opp, cgtr)
-    resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None) -> dict
+    resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None, ...) -> dict (range-checked)
 
 Config (`generator.method`, its defaults), the policy (OPP, planning), eval and
 profile read these rows; none of them branches on a method's name. A new
@@ -36,14 +36,39 @@ METHODS = {
 def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None, fallback=None,
                  hold_turn=None) -> dict:
     """steps, candidates, cgtr, eta, delta, fallback, hold_turn a policy of config `cfg` plans with: each given
-    value (None, or 0 for steps and candidates, = not given), else cfg.plan's, else the method's default
-    (fallback None = off)."""
+    value (None = not given), else cfg.plan's, else the method's default (fallback None = off).
+
+    The one place plan settings are resolved, so the one place they are range-checked: eval, serve, profile,
+    aggregate and Stage 2 refuse steps or candidates below 1, a negative or non-finite eta, delta <= 0 and a
+    non-finite fallback alike (NavcmpoError, one line)."""
     pc = cfg.plan
     if cgtr is None:
         cgtr = pc.cgtr if pc.cgtr is not None else METHODS[cfg.generator.method].cgtr
     fallback = pc.fallback if fallback is None else fallback
-    return {"steps": int(steps or cfg.generator.sample_steps), "candidates": int(candidates or pc.candidates),
-            "cgtr": bool(cgtr), "eta": float(pc.eta if eta is None else eta),
-            "delta": float(pc.delta if delta is None else delta),
-            "fallback": None if fallback is None else float(fallback),
-            "hold_turn": bool(pc.hold_turn if hold_turn is None else hold_turn)}
+    return {"steps": _whole(cfg.generator.sample_steps if steps is None else steps, "steps"),
+           "candidates": _whole(pc.candidates if candidates is None else candidates, "candidates"),
+           "cgtr": bool(cgtr), "eta": _real(pc.eta if eta is None else eta, "eta", 0.0, True),
+           "delta": _real(pc.delta if delta is None else delta, "delta", 0.0, False),
+           "fallback": None if fallback is None else _real(fallback, "fallback"),
+           "hold_turn": bool(pc.hold_turn if hold_turn is None else hold_turn)}
+
+
+def _whole(value, name: str) -> int:
+    from navcmpo.errors import NavcmpoError
+
+    if isinstance(value, bool) or not float(value).is_integer() or value < 1:
+        raise NavcmpoError(f"--{name} {value}: must be a whole number of at least 1")
+    return int(value)
+
+
+def _real(value, name: str, low: float | None = None, inclusive: bool = True) -> float:
+    import math
+
+    from navcmpo.errors import NavcmpoError
+
+    x = float(value)
+    if not math.isfinite(x):
+        raise NavcmpoError(f"--{name} {value}: must be a finite number")
+    if low is not None and (x < low or (x == low and not inclusive)):
+        raise NavcmpoError(f"--{name} {value}: must be {'at least' if inclusive else 'above'} {low:g}")
+    return x

@@ -46,6 +46,7 @@ def eval_command(
     eta: Optional[float] = typer.Option(None, "--eta", help="CGTR step size."),
     fallback: Optional[float] = typer.Option(None, "--fallback", help="NavDP's rule: turn in place when the best critic score is below this (e.g. -3)."),
     hold_turn: Optional[bool] = typer.Option(None, "--hold-turn/--no-hold-turn", help="Hysteresis: keep turning in place the way the last plan turned (default: the checkpoint's plan.hold_turn)."),
+    odometry: Optional[str] = typer.Option(None, "--odometry", help="What a checkpoint that reads odometry gets: true (the simulator's poses, default), estimated (dead reckoning along its own plans, what `navcmpo serve` gives a client that sends no pose_data) or none."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (one simulator each)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Results HDF5 (navcmpo.eval v1)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Summary JSON (default: next to --out)."),
@@ -74,7 +75,7 @@ def eval_command(
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")
     families = check_families(scene.split(",")) if scene else ([] if scene_file else None)
     cfg = resolve_config(preset, config, sets, {"eval": {"families": families, "episodes": episodes, "seed": seed,
-                                                         "robot": robot, "workers": workers},
+                                                         "robot": robot, "workers": workers, "odometry": odometry},
                                                 "scene_files": scene_file_values(scene_file, up, scale, floor,
                                                                                  obstacle_band)})
     dry_run_exit(cfg, dry_run)

@@ -20,3 +20,20 @@ def tiny_store(tmp_path_factory):
     from navcmpo.data.build import build_dataset
 
     return build_dataset(load_config("tiny"), tmp_path_factory.mktemp("tiny_store") / "tiny.zarr", progress=False)
+
+
+@pytest.fixture(scope="session")
+def odometry_ckpt(tmp_path_factory):
+    """A random-weight tiny navcmp checkpoint that reads 3 odometry poses (with weights that make them matter)."""
+    import torch
+
+    from navcmpo.config import load_config
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["sim.odometry=3"])
+    torch.manual_seed(0)
+    policy = build_policy(cfg, STATS).eval()
+    torch.nn.init.normal_(policy.goal_embed.odom[-1].weight)
+    return save_checkpoint(tmp_path_factory.mktemp("odometry") / "ckpt", policy, cfg, STATS)

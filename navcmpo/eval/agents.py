@@ -60,20 +60,47 @@ class StraightAgent(Agent):
         return straight_trajectory(np.asarray(obs["goal"], dtype=np.float64).reshape(2), lc.spacing, lc.waypoints)
 
 
-class PolicyAgent(Agent):
-    """A NavPolicy (any method): plans on a batch of one; `plan` = keyword overrides for NavPolicy.plan."""
+ODOMETRY_MODES = ("true", "estimated", "none")
 
-    def __init__(self, policy, plan: dict | None = None, name: str = "policy", method: str | None = None) -> None:
+
+class PolicyAgent(Agent):
+    """A NavPolicy (any method): plans on a batch of one; `plan` = keyword overrides for NavPolicy.plan.
+
+    `odometry` (cfg.eval.odometry), for a policy that reads odometry: "true" plans on the env's poses,
+    "estimated" on poses dead-reckoned along its own executed plans (PlanOdometry, as `navcmpo serve` does
+    for a client that sends no pose_data), "none" on a robot that seems to stand still (zeros)."""
+
+    def __init__(self, policy, plan: dict | None = None, name: str = "policy", method: str | None = None,
+                 odometry: str = "true") -> None:
         super().__init__()
+        from navcmpo.methods import resolve_plan
+
         self.policy = policy
         self.plan = {k: v for k, v in (plan or {}).items() if v is not None}
+        resolve_plan(policy.cfg, **self.plan)  # out-of-range settings: one line now, not an error per episode
+        if odometry not in ODOMETRY_MODES:
+            raise ValueError(f"odometry {odometry!r}; valid: {', '.join(ODOMETRY_MODES)}")
         self.name = name
         self.method = method
+        self.odometry = odometry
         self.seed, self.step, self.turn = None, 0, 0
+        self.odo = None  # PlanOdometry of the episode (odometry "estimated")
         self.last_result = None  # the latest PlanResult (candidates and scores), for diagnostics
 
     def reset(self, seed: int | None = None) -> None:
-        self.seed, self.step, self.turn = seed, 0, 0
+        self.seed, self.step, self.turn, self.odo = seed, 0, 0, None
+
+    def _odom(self, obs: dict, env) -> dict:
+        """obs with `odom` as this agent's odometry mode sees it."""
+        if "odom" not in obs or self.odometry == "true":
+            return obs
+        if self.odometry == "none":
+            return {**obs, "odom": np.zeros_like(obs["odom"])}
+        if self.odo is None:
+            from navcmpo.sim.history import PlanOdometry
+
+            self.odo = PlanOdometry(len(obs["odom"]), env.robot, env.cfg.sim)
+        return {**obs, "odom": self.odo.observe()}
 
     def _plan(self, obs: dict, env) -> np.ndarray:
         import torch
@@ -84,9 +111,12 @@ class PolicyAgent(Agent):
         seed = step_seed(self.seed, self.step)
         self.step += 1
         with torch.no_grad():
-            self.last_result = self.policy.plan(batch_of_one(obs), seed=seed, last_turn=[self.turn], **self.plan)
+            self.last_result = self.policy.plan(batch_of_one(self._odom(obs, env)), seed=seed, last_turn=[self.turn],
+                                                **self.plan)
         traj = self._pick(self.last_result, env)
         self.turn = int(turn_side(traj))  # the plan's hysteresis (plan.hold_turn) reads it next step
+        if self.odo is not None:
+            self.odo.executed(traj)
         return traj
 
     def _pick(self, result, env) -> np.ndarray:

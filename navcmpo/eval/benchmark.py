@@ -246,7 +246,7 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     records = run_specs(env_cfg, specs, policy, plan, robot, workers, progress)
     meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed),
             "families": families + ([CUSTOM] if files else []),
-            "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers),
+            "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry),
             "scene_specs": {(CUSTOM, s.seed): s.to_json() for s in files}}  # for the maps
     if is_http_spec(policy):  # the latency recorded per step is the client's whole request
         meta["settings"].update(latency="http_round_trip", threads=None, served_checkpoint=(agent.health or {}).get("id"))
@@ -295,14 +295,16 @@ def env_config(cfg, ckpt_cfg):
     return cfg.model_copy(update={"sim": sim})
 
 
-def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int) -> dict:
-    """The planner settings the run used (None where the agent has none) and the torch threads per worker."""
+def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int, odometry: str = "true") -> dict:
+    """The planner settings the run used (None where the agent has none), the odometry a checkpoint that reads
+    it was given (eval.odometry) and the torch threads per worker."""
     out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
            "steps": None, "candidates": None, "cgtr": None, "eta": None, "fallback": None, "hold_turn": None,
-           "threads": None}
+           "odometry": None, "threads": None}
     if ckpt_cfg is not None:
         res = resolve_plan(ckpt_cfg, **plan)
         out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "fallback", "hold_turn")})
+        out["odometry"] = odometry if ckpt_cfg.sim.odometry else None
         if workers > 1:
             out["threads"] = worker_threads(workers)
         else:

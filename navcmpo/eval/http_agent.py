@@ -4,7 +4,9 @@ It talks to the server as NavDP's benchmark client does (navcmpo.serve.protocol)
 one environment (batch_size 1), the current RGB frame only (the server keeps
 the history), the camera intrinsics of the eval robot, the goal in the robot
 frame, and ours beside it: the robot's pose as odometry (pose_data, which NavDP's
-servers ignore and ours read for policies trained with sim.odometry); the reply's
+servers ignore and ours read for policies trained with sim.odometry; with
+`--odometry estimated` it is not sent, as NavDP's clients do not, and our
+server estimates the motion from its own replies); the reply's
 trajectory starts at the camera and is moved back to the base. `last_ms` is then
 the whole round trip (encode, HTTP, plan, decode).
 
@@ -54,7 +56,8 @@ def parse_spec(spec: str) -> tuple[str, str]:
 
 
 class HttpAgent(Agent):
-    def __init__(self, spec: str, robot: str, image_hw: tuple[int, int], timeout: float = 60.0) -> None:
+    def __init__(self, spec: str, robot: str, image_hw: tuple[int, int], timeout: float = 60.0,
+                 send_poses: bool = True) -> None:
         super().__init__()
         from navcmpo.sim.robots import get_robot
 
@@ -62,7 +65,7 @@ class HttpAgent(Agent):
         self.name = spec
         self.robot = get_robot(robot)
         self.intrinsic = self.robot.intrinsics(*image_hw)
-        self.timeout = timeout
+        self.timeout, self.send_poses = timeout, send_poses
         self.session = _session()
         self.health = self._health()
         self.method = (self.health or {}).get("method")
@@ -108,7 +111,8 @@ class HttpAgent(Agent):
         seed = step_seed(self.seed, self.step)
         self.step += 1
         files, data = step_request(obs["rgb"][-1][None], obs["depth"][None], np.asarray(obs["goal"])[None],
-                                   self.codec, seed=seed, now=time.time(), poses=np.asarray(env.pose)[None])
+                                   self.codec, seed=seed, now=time.time(),
+                                   poses=np.asarray(env.pose)[None] if self.send_poses else None)
         doc = self._post("pointgoal_step", files=files, data=data)
         try:
             traj = np.asarray(doc["trajectory"], dtype=np.float64).reshape(-1, 24, 3)[0].copy()
@@ -150,7 +154,11 @@ def load_http_agent(spec: str, cfg, plan: dict | None = None) -> tuple[HttpAgent
     given = [k for k, v in (plan or {}).items() if v is not None]
     if given:
         raise NavcmpoError(f"--{given[0]} is decided by the server for --policy {spec}; pass it to `navcmpo serve`")
-    probe = HttpAgent(spec, cfg.eval.robot, (cfg.sim.image_height, cfg.sim.image_width))
+    if cfg.eval.odometry == "none":
+        raise NavcmpoError(f"--odometry none: a server is sent poses (true) or estimates them from its replies "
+                           f"(estimated); for --policy {spec} choose one of those")
+    probe = HttpAgent(spec, cfg.eval.robot, (cfg.sim.image_height, cfg.sim.image_width),
+                      send_poses=cfg.eval.odometry == "true")
     if probe.health is None or "config" not in probe.health:
         return probe, None
     served = config_from_dict(probe.health["config"])

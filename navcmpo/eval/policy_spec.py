@@ -42,4 +42,5 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
     policy.eval()
     # the checkpoint's row of the table: a Stage 2 fine-tune of navcmp reports navcmpo
     method = read_checkpoint_meta(path).get("method") or ckpt_cfg.generator.method
-    return PolicyAgent(policy, plan, name=str(path), method=method), ckpt_cfg
+    odometry = cfg.eval.odometry if cfg is not None else "true"
+    return PolicyAgent(policy, plan, name=str(path), method=method, odometry=odometry), ckpt_cfg

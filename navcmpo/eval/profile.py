@@ -65,7 +65,10 @@ def build_entries(cfg, checkpoints: list[str], methods: list[str], plan: dict) -
     if methods:
         from navcmpo.models.policy import build_policy
     for method in methods:
+        from navcmpo.methods import resolve_plan
+
         mcfg = cfg.model_copy(update={"generator": cfg.generator.model_copy(update={"method": method})})
+        resolve_plan(mcfg, **plan)  # out-of-range settings refused before a model is built
         entries.append(ProfileEntry(method, build_policy(mcfg, RANDOM_STATS), mcfg, dict(plan)))
     return entries
 

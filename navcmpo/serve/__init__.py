@@ -3,8 +3,9 @@
     service = load_service("runs/ckpt", plan={"steps": 5})     # PlanningService
     server = BackgroundServer(create_app(service, token), "127.0.0.1", 8888)
 
-protocol.py holds the encodings (client and server side), service.py the
-state and planning, app.py the Flask endpoints. `navcmpo eval --policy
+protocol.py holds the encodings and the request limits (client and server
+side), service.py the sessions and planning, app.py the Flask endpoints and
+the waitress server. `navcmpo eval --policy
 http://HOST:PORT` drives any server of this protocol (navcmpo.eval.http_agent).
 """
 
@@ -15,8 +16,12 @@ import ipaddress
 from navcmpo.errors import NavcmpoError
 
 
-def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", camera_forward: float | None = None):
-    """A PlanningService over the checkpoint `policy_dir`; camera_forward None = that of the robot it was trained on."""
+def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", camera_forward: float | None = None,
+                 robot: str | None = None, **sessions):
+    """A PlanningService over the checkpoint `policy_dir` for clients driving `robot` (None = the robot it was
+    trained on): its kinematics estimate the motion of clients that send no poses, its camera offset
+    (unless camera_forward is given) moves the trajectories to the camera. `sessions`: max_sessions,
+    session_idle_s, max_envs of PlanningService."""
     from navcmpo.artifacts import read_json
     from navcmpo.eval.policy_spec import load_agent
     from navcmpo.serve.service import PlanningService
@@ -26,11 +31,12 @@ def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", c
     if cfg is None:
         raise NavcmpoError(f"--policy {policy_dir}: serve a checkpoint directory (expert and straight need the simulator)")
     policy = agent.policy.to(device).eval()
+    body = get_robot(robot or cfg.data.robot)
     if camera_forward is None:
-        camera_forward = get_robot(cfg.data.robot).camera_forward
+        camera_forward = body.camera_forward
     ckpt_id = read_json(f"{policy_dir}/config.json", "navcmpo.checkpoint").get("id")
     return PlanningService(policy, cfg, plan, name=f"navcmpo-{cfg.generator.method}", ckpt_id=ckpt_id,
-                           camera_forward=camera_forward)
+                           camera_forward=camera_forward, robot=body, **sessions)
 
 
 def is_loopback(host: str) -> bool:
@@ -46,8 +52,12 @@ def start_line(server, service, token: bool) -> str:
     """The one line `navcmpo serve` prints when it listens."""
     h = service.health()
     where = "loopback only" if is_loopback(server.host) else "reachable from other machines"
+    odo = h["input"]["odometry"]
+    poses = (f"; reads {odo} odometry poses (estimated from its own plans for clients that send no pose_data)"
+             if odo else "")
     guard = "a token guards every request" if token else "no token: anyone who reaches it can use it"
     p = h["plan"]
     return (f"navcmpo serve: {h['method']} checkpoint {h['id']} on {server.url} ({where}; {guard}); "
             f"input {h['input']['height']}x{h['input']['width']}, {p['steps']} steps, K={p['candidates']}, "
-            f"CGTR {'on' if p['cgtr'] else 'off'}, camera {service.camera_forward:.2f} m ahead of the base")
+            f"CGTR {'on' if p['cgtr'] else 'off'}, camera {service.camera_forward:.2f} m ahead of the base{poses}; "
+            f"{server.workers} workers, {server.connection_limit} connections, {server.timeout} s timeout")

@@ -1,64 +1,174 @@
-"""The HTTP server: NavDP's endpoints over a PlanningService (Flask, as NavDP's servers).
+"""The HTTP server: NavDP's endpoints over a PlanningService (a Flask app, as NavDP's servers, run by waitress).
 
     POST /navigator_reset      JSON {intrinsic, stop_threshold, batch_size} -> {"algo"}
     POST /navigator_reset_env  JSON {env_id} -> {"algo"}
-    POST /pointgoal_step       multipart image, depth, goal_data [, pose_data, seed] -> {trajectory, all_trajectory, all_values}
+    POST /pointgoal_step       multipart image, depth, goal_data [, pose_data, seed, session]
+                               -> {trajectory, all_trajectory, all_values}
     POST /nogoal_step, /imagegoal_step, /pixelgoal_step  -> 501: this policy plans to point goals only
-    GET  /health               checkpoint id, method, input size, plan settings, served config
+    GET  /health               checkpoint id, method, input size, plan settings, sessions, served config
 
-Every error is a JSON reply {"error": one line} with a 4xx code for a bad
-request (400 malformed, 401 token, 409 state, 413 too large) and the next
-good request is served; an unexpected exception inside planning is a 500
-with its one-line reason, never a dead server. With a token, every request
-must carry `Authorization: Bearer TOKEN` (compared in constant time).
+Every error is a JSON reply {"error": one line}: a 4xx for a request at fault
+(400 malformed, 401 token, 403 Host or Origin, 404/405 route, 409 state, 413
+too large, 429 too many sessions, 431 headers too large) after which the next
+good request is served; a 500 only for a fault of the server, whose traceback
+goes to the server's log, never to the client. With a token, every request
+must carry `Authorization: Bearer TOKEN` (compared in constant time). The
+Host header must name the bound address (or an allowed host) and a request
+from a web page (an Origin header) is refused unless its origin is allowed:
+a page in the user's browser can neither post steps nor read /health of a
+loopback server. A session is named by the header X-Navcmpo-Session or the
+field `session` (navcmpo.serve.service).
+
+BackgroundServer runs the app in waitress: `workers` threads plan and decode,
+idle and half-open connections hold no thread and are dropped after
+`timeout` seconds, at most `connection_limit` are open, a body over the limit
+is refused from its Content-Length before it is read, and a refused request
+(401/403/413/429) closes its connection.
 """
 
 from __future__ import annotations
 
 import hmac
 import json
+import logging
 import threading
 import time
 
 from navcmpo.errors import NavcmpoError
-from navcmpo.serve.protocol import ProtocolError, decode_depth, decode_rgb, parse_goal, parse_pose, parse_seed
+from navcmpo.serve.protocol import (
+    MAX_JSON_CHARS,
+    MAX_PIXELS,
+    ProtocolError,
+    decode_frames,
+    finite_json,
+    load_json,
+    parse_goal,
+    parse_pose,
+    parse_seed,
+)
+from navcmpo.serve.service import session_name
 
 TOKEN_ENV = "NAVCMPO_SERVE_TOKEN"
+SESSION_HEADER = "X-Navcmpo-Session"
 UNSUPPORTED = {"nogoal_step": "no-goal exploration", "imagegoal_step": "image goals", "pixelgoal_step": "pixel goals"}
+MAX_BYTES = 32 * 2**20
+MAX_HEADER_BYTES = 16 * 1024  # a half-open request's headers buffered per connection at most
+INBUF_BYTES = 64 * 1024  # a body beyond this is spooled to a temporary file, not held in memory
+WORKERS, CONNECTION_LIMIT, TIMEOUT_S = 4, 1000, 30
+CLOSE_KEY = "navcmpo.close"  # set in the WSGI environ: waitress closes the connection after the reply
+REFUSED = (401, 403, 413, 429)
+log = logging.getLogger("navcmpo.serve")
 
 
 def _flask():
     try:
         import flask
     except ImportError as exc:
-        raise NavcmpoError("serving needs Flask: pip install -e '.[serve]'") from exc
+        raise NavcmpoError("serving needs Flask and waitress: pip install -e '.[serve]'") from exc
     return flask
 
 
-def create_app(service, token: str | None = None, max_bytes: int = 32 * 2**20):
+def body_limit(max_bytes: int) -> str:
+    return f"request body over the limit of {max_bytes} bytes; send smaller images or restart with a larger --max-mb"
+
+
+def split_host(value: str) -> tuple[str, int | None] | None:
+    """A Host header -> (lower-case name, port or None); None where it is malformed."""
+    value = value.strip().lower()
+    if value.startswith("["):  # [v6]:port
+        end = value.find("]")
+        if end < 0:
+            return None
+        name, rest = value[1:end], value[end + 1:]
+        if rest and not rest.startswith(":"):
+            return None
+        port = rest[1:] or None
+    else:
+        name, _, port = value.partition(":")
+        port = port or None
+    if port is not None and not (port.isascii() and port.isdigit() and len(port) <= 5):
+        return None
+    return (name, None if port is None else int(port)) if name else None
+
+
+class HostRules:
+    """Which Host headers and Origins a server answers (DNS rebinding, pages in a browser)."""
+
+    WILDCARD = ("0.0.0.0", "::", "")
+
+    def __init__(self, allowed_hosts=(), allowed_origins=()):
+        self.extra = {h.strip().lower() for h in allowed_hosts if h.strip()}
+        self.origins = {o.strip().rstrip("/").lower() for o in allowed_origins if o.strip()}
+        self.names: set[str] | None = None  # None: any (not bound yet, or bound to every address)
+        self.port: int | None = None
+
+    def bind(self, host: str, port: int) -> None:
+        from navcmpo.serve import is_loopback
+
+        self.port = int(port)
+        if host in self.WILDCARD:
+            self.names = set() if self.extra else None  # a wildcard bind: every Host, unless --allowed-host narrows it
+        elif is_loopback(host):
+            self.names = {"localhost", "127.0.0.1", "::1", host.lower()}
+        else:
+            self.names = {host.lower()}
+
+    def host_ok(self, header: str | None) -> bool:
+        if self.names is None:
+            return True
+        parts = split_host(header or "")
+        if parts is None:
+            return False
+        name, port = parts
+        return (port is None or port == self.port) and (name in self.names or name in self.extra)
+
+    def origin_ok(self, origin: str | None) -> bool:
+        return origin is None or origin.rstrip("/").lower() in self.origins
+
+
+def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *, max_pixels: int = MAX_PIXELS,
+               allowed_hosts=(), allowed_origins=()):
     """The Flask app of `service`; requests over `max_bytes` get 413 before they are read."""
     flask = _flask()
     from werkzeug.exceptions import HTTPException
 
     app = flask.Flask("navcmpo.serve")
     app.config["MAX_CONTENT_LENGTH"] = int(max_bytes)
-    app.config["MAX_FORM_MEMORY_SIZE"] = int(max_bytes)
+    app.config["MAX_FORM_MEMORY_SIZE"] = 4 * MAX_JSON_CHARS  # the form fields of a step (files are apart)
+    app.config["MAX_FORM_PARTS"] = 16
+    rules = HostRules(allowed_hosts, allowed_origins)
+    app.extensions["navcmpo.hosts"] = rules  # BackgroundServer binds it to the address it listens on
 
-    def reply(doc: dict, status: int = 200):
-        return app.response_class(json.dumps(doc), status=status, mimetype="application/json")
+    def reply(text: str, status: int = 200):
+        if status in REFUSED:
+            flask.request.environ[CLOSE_KEY] = True
+        return app.response_class(text, status=status, mimetype="application/json")
 
     def error(message: str, status: int):
-        return reply({"error": message.splitlines()[0][:500] if message else "error"}, status)
+        line = message.splitlines()[0][:500] if message else "error"
+        return reply(json.dumps({"error": line}), status)
 
     @app.before_request
-    def check_token():
-        if token is None:
-            return None
-        given = flask.request.headers.get("Authorization", "")
-        expected = f"Bearer {token}"
-        if not hmac.compare_digest(given.encode(), expected.encode()):
-            return error("missing or wrong token: send the header Authorization: Bearer TOKEN", 401)
+    def check_request():
+        req = flask.request
+        if not rules.host_ok(req.headers.get("Host")):
+            return error(f"Host {str(req.headers.get('Host'))[:80]!r} is not this server's address; connect to the "
+                         "address it listens on (or restart it with --allowed-host NAME)", 403)
+        if not rules.origin_ok(req.headers.get("Origin")):
+            return error(f"requests from web pages are refused (Origin {req.headers.get('Origin')[:80]!r}); "
+                         "restart the server with --allowed-origin to allow one", 403)
+        if token is not None:
+            given = req.headers.get("Authorization", "")
+            if not hmac.compare_digest(given.encode(), f"Bearer {token}".encode()):
+                return error("missing or wrong token: send the header Authorization: Bearer TOKEN", 401)
         return None
+
+    @app.after_request
+    def log_failures(response):
+        if response.status_code >= 400:  # one line per failed request; the stream of good ones is not logged
+            req = flask.request
+            log.warning("%s %s %s -> %d", req.remote_addr, req.method, req.path[:100], response.status_code)
+        return response
 
     @app.errorhandler(ProtocolError)
     def protocol_error(exc: ProtocolError):
@@ -66,47 +176,56 @@ def create_app(service, token: str | None = None, max_bytes: int = 32 * 2**20):
 
     @app.errorhandler(HTTPException)
     def http_error(exc: HTTPException):
-        text = {413: f"request body over the limit of {max_bytes} bytes; send smaller images or restart with a larger --max-mb"}
-        return error(text.get(exc.code, exc.description or exc.name), exc.code or 400)
+        req = flask.request
+        if exc.code == 413 and (req.content_length or 0) > max_bytes:
+            return error(body_limit(max_bytes), 413)
+        return error(exc.description or exc.name, exc.code or 400)
 
     @app.errorhandler(Exception)
     def unexpected(exc: Exception):
-        return error(f"internal error: {type(exc).__name__}: {exc}", 500)
+        log.error("internal error in %s %s", flask.request.method, flask.request.path[:100], exc_info=exc)
+        return error(f"internal error ({type(exc).__name__}); the server logged its traceback", 500)
 
     def json_body() -> dict:
-        doc = flask.request.get_json(silent=True)
+        req = flask.request
+        if (req.content_length or 0) > MAX_JSON_CHARS:
+            raise ProtocolError(f"{req.path}: a JSON body of {req.content_length} bytes, over the limit of "
+                                f"{MAX_JSON_CHARS}", 413)
+        doc = load_json(req.get_data(cache=False), req.path.lstrip("/"))
         if not isinstance(doc, dict):
-            raise ProtocolError(f"{flask.request.path}: the body must be a JSON object (Content-Type: application/json)")
+            raise ProtocolError(f"{req.path}: the body must be a JSON object (Content-Type: application/json)")
         return doc
+
+    def session_of(field) -> str:
+        return session_name(flask.request.headers.get(SESSION_HEADER) or field)
 
     @app.post("/navigator_reset")
     def navigator_reset():
-        return reply(service.reset(json_body()))
+        doc = json_body()
+        return reply(json.dumps(service.reset(doc, session_of(doc.get("session")))))
 
     @app.post("/navigator_reset_env")
     def navigator_reset_env():
-        return reply(service.reset_env(json_body()))
+        doc = json_body()
+        return reply(json.dumps(service.reset_env(doc, session_of(doc.get("session")))))
 
     @app.post("/pointgoal_step")
     def pointgoal_step():
         t0 = time.perf_counter()
         req = flask.request
-        batch = service.require_reset()
+        session = session_of(req.form.get("session"))
+        batch, generation = service.require_reset(session)
         for part in ("image", "depth"):
             if part not in req.files:
                 raise ProtocolError(f"{part}: missing; send multipart files image (RGB) and depth")
-        rgb = decode_rgb(req.files["image"].read(), batch)
-        depth = decode_depth(req.files["depth"].read(), batch)
-        if rgb.shape[:3] != depth.shape[:3]:
-            raise ProtocolError(f"image {rgb.shape[1]}x{rgb.shape[2]} and depth {depth.shape[1]}x{depth.shape[2]} "
-                                "frames differ in size; send registered RGB and depth of one camera")
+        rgb, depth = decode_frames(req.files["image"].read(), req.files["depth"].read(), batch, max_pixels)
         goals = parse_goal(req.form.get("goal_data"), batch)
         poses = parse_pose(req.form.get("pose_data"), batch)
         seed = parse_seed(req.form.get("seed"))
         decode_ms = 1e3 * (time.perf_counter() - t0)
-        doc = service.step(rgb, depth, goals, seed=seed, batch=batch, poses=poses)
+        doc = service.step(rgb, depth, goals, seed=seed, poses=poses, session=session, generation=generation)
         doc["timings_ms"]["decode"] = decode_ms
-        return reply(doc)
+        return reply(finite_json(doc))
 
     for route, what in UNSUPPORTED.items():
         def unsupported(route=route, what=what):
@@ -117,47 +236,93 @@ def create_app(service, token: str | None = None, max_bytes: int = 32 * 2**20):
 
     @app.get("/health")
     def health():
-        return reply(service.health())
+        return reply(finite_json(service.health()))
 
     return app
 
 
-def _handler():
-    from werkzeug.serving import WSGIRequestHandler
+def _channel_class():
+    """waitress's connection, with its own errors (bad request line, headers or body too large) as our
+    one-line JSON and the connection closed after a reply the app marked (CLOSE_KEY)."""
+    from waitress.channel import HTTPChannel
+    from waitress.task import ErrorTask, WSGITask
 
-    class ErrorsOnly(WSGIRequestHandler):
-        """Logs the requests that failed (one line each on stderr), not the 10 Hz stream of good ones."""
+    class JsonErrorTask(ErrorTask):
+        def execute(self):
+            e = self.request.error
+            text = f"{e.reason}: {e.body}"
+            if e.code == 413:
+                text = body_limit(self.channel.adj.max_request_body_size)
+            body = json.dumps({"error": text.splitlines()[0][:500]}).encode()
+            self.status = f"{e.code} {e.reason}"
+            self.response_headers.append(("Content-Type", "application/json"))
+            self.set_close_on_finish()
+            self.content_length = len(body)
+            self.write(body)
 
-        def log_request(self, code="-", size="-"):
-            if str(code).isdigit() and int(code) >= 400:
-                super().log_request(code, size)
+    class ClosingTask(WSGITask):
+        def build_response_header(self):
+            if self.environ is not None and self.environ.get(CLOSE_KEY):
+                self.set_close_on_finish()
+            return super().build_response_header()
 
-    return ErrorsOnly
+    class Channel(HTTPChannel):
+        error_task_class = JsonErrorTask
+        task_class = ClosingTask
+
+    return Channel
 
 
 class BackgroundServer:
-    """A threaded WSGI server on (host, port) in a daemon thread; port 0 picks a free one (`.port`)."""
+    """The app in waitress on (host, port); port 0 picks a free one (`.port`). `start()` serves from a daemon
+    thread, `serve_forever()` from the calling one. The body limit is the app's MAX_CONTENT_LENGTH."""
 
-    def __init__(self, app, host: str = "127.0.0.1", port: int = 0):
-        from werkzeug.serving import make_server
+    def __init__(self, app, host: str = "127.0.0.1", port: int = 0, *, workers: int = WORKERS,
+                 connection_limit: int = CONNECTION_LIMIT, timeout: int = TIMEOUT_S):
+        try:
+            from waitress.server import create_server
+        except ImportError as exc:
+            raise NavcmpoError("serving needs waitress: pip install -e '.[serve]'") from exc
 
-        self.server = make_server(host, port, app, threaded=True, request_handler=_handler())
-        self.host, self.port = host, self.server.server_port
-        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        max_bytes = int(app.config.get("MAX_CONTENT_LENGTH") or MAX_BYTES)
+        self.server = create_server(
+            app, host=host, port=port, threads=int(workers), connection_limit=int(connection_limit),
+            channel_timeout=int(timeout), cleanup_interval=max(1, int(timeout) // 2), max_request_body_size=max_bytes,
+            max_request_header_size=MAX_HEADER_BYTES, inbuf_overflow=INBUF_BYTES, expose_tracebacks=False,
+            asyncore_use_poll=True, ident="navcmpo")
+        listen = getattr(self.server, "effective_listen", None)  # several sockets where a name resolves to several
+        self.host, self.port = listen[0] if listen else (self.server.effective_host, self.server.effective_port)
+        self.host = host if host in HostRules.WILDCARD or host == "localhost" else self.host
+        self._map = getattr(self.server, "map", None) or self.server._map
+        channel = _channel_class()
+        for disp in list(self._map.values()):
+            if hasattr(disp, "channel_class"):
+                disp.channel_class = channel
+        rules = app.extensions.get("navcmpo.hosts")
+        if rules is not None:
+            rules.bind(host, self.port)
+        self.workers, self.connection_limit, self.timeout = int(workers), int(connection_limit), int(timeout)
+        self.thread = threading.Thread(target=self.serve_forever, daemon=True)
 
     @property
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"http://{host}:{self.port}"
 
+    def serve_forever(self) -> None:
+        self.server.run()
+
     def start(self) -> "BackgroundServer":
         self.thread.start()
         return self
 
     def stop(self) -> None:
-        self.server.shutdown()
-        self.server.server_close()
-        self.thread.join(timeout=5)
+        from waitress import wasyncore
+
+        wasyncore.close_all(self._map)  # the loop ends when its map is empty
+        self.server.task_dispatcher.shutdown(timeout=5)
+        if self.thread.is_alive():
+            self.thread.join(timeout=5)
 
     def __enter__(self) -> "BackgroundServer":
         return self.start()

@@ -114,27 +114,44 @@ def step_request(rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, codec: s
 
 
 # ---- server side ----------------------------------------------------------
-def _open(data: bytes, what: str):
+# Limits that keep one request's cost bounded (README "Serving", docs/serving.md).
+MAX_PIXELS = 4_000_000  # per image file (all B frames): 17 of NavDP's 640x360 frames, 4 at 1280x720
+MAX_JSON_CHARS = 256 * 1024  # a JSON body or field; 256 goals take about 13 KB
+MAX_JSON_DEPTH = 4  # the protocol's deepest document is 3 ({"intrinsic": [[...]]})
+MAX_DIGITS = 18  # an integer literal with more digits is refused before it becomes a Python int
+COORD_LIMIT = 1.0e6  # metres (and radians): a goal or pose beyond it is a 400, not a NaN plan
+FORMATS = {"image": ("JPEG", "PNG"), "depth": ("PNG", "TIFF")}  # NavDP's encodings and our lossless ones
+DEPTH_MODES = {"PNG": ("I;16", "I;16B", "I;16L", "I"), "TIFF": ("F",)}
+_WANT = {"image": "a JPEG or PNG of the RGB frames stacked vertically",
+         "depth": "a 16-bit PNG (0.1 mm units) or a float32 TIFF (metres) of the depth frames stacked vertically"}
+
+
+def _open(data: bytes, what: str, max_pixels: int):
+    """The image's header only (Image.open reads no pixels): format and size are checked before decoding."""
     from PIL import Image, UnidentifiedImageError
 
     if not data:
         raise ProtocolError(f"{what}: the file is empty; send the {what} image as a multipart file")
     try:
-        img = Image.open(io.BytesIO(data))
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise ProtocolError(f"{what}: not a decodable image ({type(exc).__name__}); send {_WANT[what]}") from exc
+        img = Image.open(io.BytesIO(data), formats=FORMATS[what])
+    except Image.DecompressionBombError as exc:
+        raise ProtocolError(f"{what}: the header claims over {Image.MAX_IMAGE_PIXELS} pixels; the limit is "
+                            f"{max_pixels}", 413) from exc
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise ProtocolError(f"{what}: not a {' or '.join(FORMATS[what])} image ({type(exc).__name__}); "
+                            f"send {_WANT[what]}") from exc
     w, h = img.size
-    if w * h > MAX_PIXELS:
-        raise ProtocolError(f"{what}: {w}x{h} pixels is over the limit of {MAX_PIXELS}; send smaller images", 413)
+    if w * h > max_pixels:
+        raise ProtocolError(f"{what}: {w}x{h} pixels is over the limit of {max_pixels} per request; send smaller "
+                            "images (or restart the server with a larger --max-pixels)", 413)
+    return img
+
+
+def _load(img, what: str) -> None:
     try:
         img.load()
     except Exception as exc:  # truncated or corrupt data inside a valid header
         raise ProtocolError(f"{what}: the image data is damaged ({type(exc).__name__}); send {_WANT[what]}") from exc
-    return img
-
-
-_WANT = {"image": "a JPEG or PNG of the RGB frames stacked vertically",
-         "depth": "a 16-bit PNG (0.1 mm units) or a float32 TIFF (metres) of the depth frames stacked vertically"}
 
 
 def _unstack(a: np.ndarray, batch: int, what: str) -> np.ndarray:
@@ -144,78 +161,148 @@ def _unstack(a: np.ndarray, batch: int, what: str) -> np.ndarray:
     return a.reshape(batch, a.shape[0] // batch, *a.shape[1:])
 
 
-def decode_rgb(data: bytes, batch: int) -> np.ndarray:
-    """An image file -> (B, H, W, 3) uint8 in the client's array order (the file's channels swapped back)."""
-    img = _open(data, "image")
+def _rgb_array(img, batch: int) -> np.ndarray:
+    _load(img, "image")
     rgb = np.asarray(img.convert("RGB"))[..., ::-1]
     return np.ascontiguousarray(_unstack(rgb, batch, "image"))
 
 
-def decode_depth(data: bytes, batch: int) -> np.ndarray:
-    """A depth file -> (B, H, W) float32 metres: 16-bit integers / 10000, or float32 values as they are."""
-    img = _open(data, "depth")
+def _depth_array(img, batch: int) -> np.ndarray:
+    if img.mode not in DEPTH_MODES[img.format]:
+        raise ProtocolError(f"depth: a {img.format} of mode {img.mode} holds no depth; send {_WANT['depth']}")
+    _load(img, "depth")
     if img.mode == "F":
         d = np.asarray(img, dtype=np.float32)
-    elif img.mode in ("I;16", "I;16B", "I;16L", "I"):
-        d = np.asarray(img).astype(np.float32) / DEPTH_SCALE
     else:
-        raise ProtocolError(f"depth: image mode {img.mode} holds no depth; send {_WANT['depth']}")
+        d = np.asarray(img).astype(np.float32) / DEPTH_SCALE
     d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)  # NavDP's agent zeroes inf; NaN likewise
     return _unstack(d, batch, "depth")
+
+
+def decode_rgb(data: bytes, batch: int, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """A JPEG or PNG -> (B, H, W, 3) uint8 in the client's array order (the file's channels swapped back)."""
+    return _rgb_array(_open(data, "image", max_pixels), batch)
+
+
+def decode_depth(data: bytes, batch: int, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """A depth file -> (B, H, W) float32 metres: 16-bit PNG integers / 10000, or float32 TIFF values as they are."""
+    return _depth_array(_open(data, "depth", max_pixels), batch)
+
+
+def decode_frames(image: bytes, depth: bytes, batch: int, max_pixels: int = MAX_PIXELS) -> tuple[np.ndarray, np.ndarray]:
+    """Both files of a step -> (rgb (B, H, W, 3) uint8, depth (B, H, W) float32): both headers are read and
+    their sizes compared before either is decoded, so a mismatched pair costs no decoding."""
+    rgb_img, depth_img = _open(image, "image", max_pixels), _open(depth, "depth", max_pixels)
+    if rgb_img.size != depth_img.size:
+        (w1, h1), (w2, h2) = rgb_img.size, depth_img.size
+        raise ProtocolError(f"image {w1}x{h1} and depth {w2}x{h2} differ in size; send registered RGB and depth "
+                            "frames of one camera, stacked the same way")
+    return _rgb_array(rgb_img, batch), _depth_array(depth_img, batch)
+
+
+def _no_constant(name: str):
+    raise ProtocolError(f"{name} is not a number JSON allows; send finite numbers")
+
+
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_DIGITS:
+        raise ProtocolError(f"an integer of {len(text.lstrip('-'))} digits; numbers of this protocol have at most "
+                            f"{MAX_DIGITS}")
+    return int(text)
+
+
+def load_json(text, what: str):
+    """A JSON text (str or UTF-8 bytes) of at most MAX_JSON_CHARS characters and MAX_JSON_DEPTH levels ->
+    its value; NaN, Infinity and over-long integers are refused while parsing."""
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ProtocolError(f"{what}: not UTF-8 text") from exc
+    if len(text) > MAX_JSON_CHARS:
+        raise ProtocolError(f"{what}: {len(text)} characters of JSON, over the limit of {MAX_JSON_CHARS}", 413)
+    # brackets counted (in strings too: no document of this protocol holds strings with brackets)
+    b = np.frombuffer(text.encode("utf-8"), np.uint8)
+    depth = np.cumsum((b == 91) | (b == 123), dtype=np.int64) - np.cumsum((b == 93) | (b == 125), dtype=np.int64)
+    if len(depth) and depth.max() > MAX_JSON_DEPTH:
+        raise ProtocolError(f"{what}: JSON nested {int(depth.max())} levels deep; this protocol uses at most "
+                            f"{MAX_JSON_DEPTH}")
+    try:
+        return json.loads(text, parse_constant=_no_constant, parse_int=_bounded_int)
+    except ProtocolError as exc:
+        raise ProtocolError(f"{what}: {exc}") from exc
+    except (ValueError, RecursionError) as exc:
+        raise ProtocolError(f"{what}: not valid JSON ({type(exc).__name__})") from exc
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def number(value, what: str, limit: float = COORD_LIMIT) -> float:
+    """A JSON number -> float, finite and within [-limit, limit]."""
+    if not _is_number(value):
+        raise ProtocolError(f"{what}: {str(value)[:40]!r} is not a number")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ProtocolError(f"{what}: {value!r} is NaN or infinite; send finite numbers")
+    if abs(x) > limit:
+        raise ProtocolError(f"{what}: {x:g} is outside [-{limit:g}, {limit:g}]")
+    return x
+
+
+def integer(value, what: str, lo: int, hi: int) -> int:
+    """A JSON integer (an integral float too, as some clients write 1.0) -> int in [lo, hi]."""
+    if isinstance(value, float) and math.isfinite(value) and value.is_integer() and abs(value) < 2**62:
+        value = int(value)
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise ProtocolError(f"{what}: {str(value)[:40]!r} is not an integer")
+    if not lo <= value <= hi:
+        raise ProtocolError(f"{what}: {value} is outside {lo}..{hi}")
+    return value
+
+
+def numbers(value, what: str, n: int, limit: float = COORD_LIMIT) -> np.ndarray:
+    """A number or a flat JSON list of n numbers -> (n,) float64, each checked by `number`."""
+    items = value if isinstance(value, list) else [value]
+    if len(items) != n:
+        raise ProtocolError(f"{what}: {len(items)} values for batch_size {n}; send one per environment")
+    return np.array([number(x, what, limit) for x in items], dtype=np.float64)
 
 
 def parse_goal(text: str | None, batch: int) -> np.ndarray:
     """The goal_data field -> (B, 2) float64; missing keys, wrong lengths and non-finite values are errors."""
     if text is None:
         raise ProtocolError('goal_data: missing; send the form field goal_data = {"goal_x": [...], "goal_y": [...]}')
-    try:
-        doc = json.loads(text)
-        xs, ys = doc["goal_x"], doc["goal_y"]
-        goals = np.stack([np.asarray(xs, dtype=np.float64).reshape(-1), np.asarray(ys, dtype=np.float64).reshape(-1)], 1)
-    except (ValueError, TypeError, KeyError) as exc:
-        raise ProtocolError('goal_data: not JSON {"goal_x": [B numbers], "goal_y": [B numbers]} '
-                            f"({type(exc).__name__})") from exc
-    if goals.shape[0] != batch:
-        raise ProtocolError(f"goal_data: {goals.shape[0]} goals for batch_size {batch}; send one goal per environment")
-    if not np.isfinite(goals).all():
-        raise ProtocolError("goal_data: a goal coordinate is NaN or infinite; send finite metres in the robot frame")
-    return goals
+    doc = load_json(text, "goal_data")
+    if not isinstance(doc, dict) or "goal_x" not in doc or "goal_y" not in doc:
+        raise ProtocolError('goal_data: not JSON {"goal_x": [B numbers], "goal_y": [B numbers]}')
+    return np.stack([numbers(doc["goal_x"], "goal_data: goal_x", batch),
+                     numbers(doc["goal_y"], "goal_data: goal_y", batch)], 1)
 
 
 def parse_pose(text: str | None, batch: int) -> np.ndarray | None:
-    """The pose_data field -> (B, 3) float64, None where it is not sent; malformed or non-finite is an error."""
+    """The pose_data field -> (B, 3) float64, None where it is not sent; malformed or out of range is an error."""
     if text is None:
         return None
-    try:
-        doc = json.loads(text)
-        poses = np.stack([np.asarray(doc[k], dtype=np.float64).reshape(-1) for k in ("x", "y", "yaw")], 1)
-    except (ValueError, TypeError, KeyError) as exc:
+    doc = load_json(text, "pose_data")
+    if not isinstance(doc, dict) or any(k not in doc for k in ("x", "y", "yaw")):
         raise ProtocolError('pose_data: not JSON {"x": [B numbers], "y": [B numbers], "yaw": [B numbers]} '
-                            "(each robot's odometry pose)") from exc
-    if poses.shape[0] != batch:
-        raise ProtocolError(f"pose_data: {poses.shape[0]} poses for batch_size {batch}; send one pose per environment")
-    if not np.isfinite(poses).all():
-        raise ProtocolError("pose_data: a pose is NaN or infinite; send finite metres and radians")
-    return poses
+                            "(each robot's odometry pose)")
+    return np.stack([numbers(doc[k], f"pose_data: {k}", batch) for k in ("x", "y", "yaw")], 1)
 
 
 def parse_seed(text: str | None) -> int | None:
     if text is None or text == "":
         return None
-    try:
-        seed = int(text)
-    except ValueError as exc:
-        raise ProtocolError(f"seed: {text[:40]!r} is not an integer") from exc
-    if not 0 <= seed < 2**63:
+    if len(text) > 20 or not (text.isascii() and text.isdigit()):
+        raise ProtocolError(f"seed: {text[:40]!r} is not an integer in [0, 2^63)")
+    seed = int(text)
+    if seed >= 2**63:
         raise ProtocolError(f"seed: {seed} is outside [0, 2^63)")
     return seed
 
 
-def finite_number(value, what: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ProtocolError(f"{what}: {value!r} is not a number") from exc
-    if not math.isfinite(x):
-        raise ProtocolError(f"{what}: {value!r} is not finite")
-    return x
+def finite_json(doc) -> str:
+    """The reply's JSON text; a NaN or infinity anywhere is a server fault (ValueError), never sent."""
+    return json.dumps(doc, allow_nan=False)

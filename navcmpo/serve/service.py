@@ -1,11 +1,22 @@
-"""The planning service behind the HTTP endpoints: one policy, B client environments.
+"""The planning service behind the HTTP endpoints: one policy, client sessions of B environments each.
 
 It does what NavDP's agent does for its server: keeps each environment's RGB
 history (the client sends the current frame only) and, for a policy trained with
-sim.odometry, its pose history (from the request's pose_data), resets it on
-navigator_reset / navigator_reset_env, fits camera images to the policy's
-input size, plans all environments in one batch and turns in place where the
-best critic value is below the client's stop threshold.
+sim.odometry, its pose history, resets it on navigator_reset /
+navigator_reset_env, fits camera images to the policy's input size, plans all
+environments of a request in one batch and turns in place where the best
+critic value is below the client's stop threshold.
+
+Sessions: a client may name its session (README "Serving"); NavDP's clients,
+which do not, share the default session "" as they share NavDP's server. A
+session's reset and histories touch that session only. Named sessions idle
+for `session_idle_s` are dropped, at most `max_sessions` are held and their
+environments total at most `max_envs`, so memory stays bounded.
+
+Odometry: a client that sends no pose_data gets poses estimated from the
+plans this server returned to it (sim.history.PlanOdometry: the robot's
+tracker followed in free space for one planning interval); a client that
+sends poses gets them used as they are.
 
 Frames (README "Serving"): the goal arrives in the robot base frame (+x
 forward, +y left, metres), as NavDP's benchmark sends it, which is ours. The
@@ -19,16 +30,23 @@ Shapes: B environments, N history frames, H x W pixels, K candidates, W = 24 way
 
 from __future__ import annotations
 
+import re
 import threading
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from navcmpo.serve.protocol import ProtocolError, finite_number
+from navcmpo.serve.protocol import ProtocolError, integer, number
 from navcmpo.sim.control import turn_side
-from navcmpo.sim.history import FrameHistory, PoseHistory
+from navcmpo.sim.history import FrameHistory, PlanOdometry
 
 MAX_BATCH = 256
+MAX_ENVS = 256  # environments of all sessions together
+MAX_SESSIONS = 16
+SESSION_IDLE_S = 600.0
+DEFAULT_SESSION = ""
+SESSION_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
 
 
 def fit_image(img: np.ndarray, h: int, w: int, nearest: bool = False) -> np.ndarray:
@@ -61,86 +79,129 @@ def turn_in_place(traj: np.ndarray) -> np.ndarray:
     return out
 
 
+def session_name(value) -> str:
+    """A client's session name (header or field) -> the name; None or "" = the default session."""
+    if value is None or value == "":
+        return DEFAULT_SESSION
+    if not isinstance(value, str) or not SESSION_NAME.fullmatch(value):
+        raise ProtocolError(f"session: {str(value)[:70]!r} is not 1-64 characters of A-Z a-z 0-9 . _ -")
+    return value
+
+
+@dataclass
+class Session:
+    """One client's environments: their histories, stop threshold, last turns."""
+
+    batch: int
+    stop_threshold: float
+    intrinsic: np.ndarray | None
+    histories: list[FrameHistory]
+    odometry: list[PlanOdometry]  # empty for a policy without sim.odometry
+    turns: np.ndarray  # per env: turn_side of the last reply, for the plan's hold_turn
+    generation: int  # a step decoded for an earlier reset of this session is a conflict
+    used: float = field(default_factory=time.monotonic)
+    estimated_steps: int = 0  # steps planned on estimated odometry (the client sent no pose_data)
+
+
 class PlanningService:
     """Thread-safe: requests are decoded outside, then planned one at a time under `lock`."""
 
     def __init__(self, policy, cfg, plan: dict | None = None, *, name: str = "navcmpo", ckpt_id: str | None = None,
-                 camera_forward: float = 0.0):
+                 camera_forward: float = 0.0, robot=None, max_sessions: int = MAX_SESSIONS,
+                 session_idle_s: float = SESSION_IDLE_S, max_envs: int = MAX_ENVS):
+        from navcmpo.methods import resolve_plan
+        from navcmpo.sim.robots import get_robot
+
         self.policy, self.cfg, self.name, self.ckpt_id = policy, cfg, name, ckpt_id
         self.plan_kwargs = {k: v for k, v in (plan or {}).items() if v is not None}
+        self.plan = resolve_plan(cfg, **self.plan_kwargs)  # refuses out-of-range settings before serving
         self.camera_forward = float(camera_forward)
+        self.robot = robot or get_robot(cfg.data.robot)  # kinematics of the motion estimate
+        self.max_sessions, self.session_idle_s, self.max_envs = int(max_sessions), float(session_idle_s), int(max_envs)
         s = cfg.sim
         self.input_hw = (s.image_height, s.image_width)
         self.lock = threading.Lock()
-        self.batch_size: int | None = None
-        self.stop_threshold: float | None = None
-        self.intrinsic: np.ndarray | None = None
-        self.histories: list[FrameHistory] = []
-        self.odometry: list[PoseHistory] = []
-        self.turns = np.zeros(0, np.int8)  # per env: turn_side of the last reply, for the plan's hold_turn
+        self.sessions: dict[str, Session] = {}
         self.steps_served = 0
+        self._generation = 0
 
-    # ---- session ---------------------------------------------------------
-    def reset(self, doc: dict) -> dict:
-        """/navigator_reset {intrinsic 3x3, stop_threshold, batch_size} -> {"algo": name}."""
+    # ---- sessions --------------------------------------------------------
+    def _expire(self, now: float) -> None:
+        """Drops named sessions idle for session_idle_s (the default session is NavDP's one state: it stays)."""
+        for key in [k for k, s in self.sessions.items() if k != DEFAULT_SESSION and now - s.used > self.session_idle_s]:
+            del self.sessions[key]
+
+    def _get(self, session: str) -> Session:
+        s = self.sessions.get(session)
+        if s is None:
+            which = "" if session == DEFAULT_SESSION else f" of session {session!r} (sessions idle for " \
+                f"{self.session_idle_s:g} s are dropped)"
+            raise ProtocolError(f"call /navigator_reset (intrinsic, stop_threshold, batch_size){which} before stepping", 409)
+        return s
+
+    def reset(self, doc: dict, session: str = DEFAULT_SESSION) -> dict:
+        """/navigator_reset {intrinsic 3x3, stop_threshold, batch_size} -> {"algo": name}: (re)starts `session`."""
         if not isinstance(doc, dict):
             raise ProtocolError("navigator_reset: the body must be a JSON object with intrinsic, stop_threshold, batch_size")
-        try:
-            batch = int(doc.get("batch_size", 1))
-        except (TypeError, ValueError) as exc:
-            raise ProtocolError(f"batch_size: {doc.get('batch_size')!r} is not an integer") from exc
-        if not 1 <= batch <= MAX_BATCH:
-            raise ProtocolError(f"batch_size: {batch} is outside 1..{MAX_BATCH}")
+        batch = integer(doc.get("batch_size", 1), "batch_size", 1, MAX_BATCH)
         raw = doc.get("stop_threshold")
-        threshold = -np.inf if raw is None else finite_number(raw, "stop_threshold")  # none sent: never turn in place
+        # none sent: never turn in place; NavDP's clients send -0.5 or -3.0, ours -1e9 for "never"
+        threshold = -np.inf if raw is None else number(raw, "stop_threshold", np.inf)
         intrinsic = None
         if doc.get("intrinsic") is not None:
-            try:
-                intrinsic = np.asarray(doc["intrinsic"], dtype=np.float64).reshape(3, 3)
-            except (TypeError, ValueError) as exc:
-                raise ProtocolError("intrinsic: expected a 3x3 list of numbers (the camera matrix K)") from exc
-            if not np.isfinite(intrinsic).all():
-                raise ProtocolError("intrinsic: not finite")
-        n, stride = self.cfg.sim.rgb_history, self.cfg.sim.history_stride
+            rows = doc["intrinsic"]
+            if not (isinstance(rows, list) and len(rows) == 3 and all(isinstance(r, list) and len(r) == 3 for r in rows)):
+                raise ProtocolError("intrinsic: expected a 3x3 list of numbers (the camera matrix K)")
+            intrinsic = np.array([[number(x, "intrinsic") for x in r] for r in rows])
+        n, stride, sim = self.cfg.sim.rgb_history, self.cfg.sim.history_stride, self.cfg.sim
         with self.lock:
-            self.batch_size, self.stop_threshold, self.intrinsic = batch, threshold, intrinsic
-            self.histories = [FrameHistory(n, stride) for _ in range(batch)]
-            self.odometry = [PoseHistory(self.cfg.sim.odometry) for _ in range(batch)]
-            self.turns = np.zeros(batch, np.int8)
+            now = time.monotonic()
+            self._expire(now)
+            others = {k: s for k, s in self.sessions.items() if k != session}
+            if len(others) >= self.max_sessions:
+                raise ProtocolError(f"the server holds its limit of {self.max_sessions} sessions; retry later or "
+                                    "reuse a session name", 429)
+            envs = sum(s.batch for s in others.values())
+            if envs + batch > self.max_envs:
+                raise ProtocolError(f"batch_size {batch}: the other sessions hold {envs} of the server's "
+                                    f"{self.max_envs} environments", 429)
+            self._generation += 1
+            self.sessions[session] = Session(
+                batch, threshold, intrinsic, [FrameHistory(n, stride) for _ in range(batch)],
+                [PlanOdometry(sim.odometry, self.robot, sim) for _ in range(batch)] if sim.odometry else [],
+                np.zeros(batch, np.int8), self._generation, now)
         return {"algo": self.name}
 
-    def reset_env(self, doc: dict) -> dict:
-        """/navigator_reset_env {env_id}: clears that environment's history."""
-        self.require_reset()
-        try:
-            i = int(doc["env_id"])
-        except (TypeError, KeyError, ValueError) as exc:
-            raise ProtocolError("navigator_reset_env: the body must be JSON {\"env_id\": integer}") from exc
+    def reset_env(self, doc: dict, session: str = DEFAULT_SESSION) -> dict:
+        """/navigator_reset_env {env_id}: clears that environment's histories in `session`."""
+        if not isinstance(doc, dict) or "env_id" not in doc:
+            raise ProtocolError("navigator_reset_env: the body must be JSON {\"env_id\": integer}")
         with self.lock:
-            if not 0 <= i < len(self.histories):
-                raise ProtocolError(f"env_id {i} is outside 0..{len(self.histories) - 1} (batch_size {len(self.histories)})")
-            self.histories[i].clear()
-            self.odometry[i].clear()
-            self.turns[i] = 0
+            s = self._get(session)
+            i = integer(doc["env_id"], "env_id", 0, s.batch - 1)
+            s.histories[i].clear()
+            if s.odometry:
+                s.odometry[i].clear()
+            s.turns[i] = 0
+            s.used = time.monotonic()
         return {"algo": self.name}
 
-    def require_reset(self) -> int:
-        if self.batch_size is None:
-            raise ProtocolError("call /navigator_reset (intrinsic, stop_threshold, batch_size) before stepping", 409)
-        return self.batch_size
+    def require_reset(self, session: str = DEFAULT_SESSION) -> tuple[int, int]:
+        """(batch size, generation) of `session`, for decoding a step request before planning it."""
+        with self.lock:
+            s = self._get(session)
+            return s.batch, s.generation
 
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,
-             batch: int | None = None, poses: np.ndarray | None = None) -> dict:
+             poses: np.ndarray | None = None, session: str = DEFAULT_SESSION,
+             generation: int | None = None) -> dict:
         """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2), poses (B, 3) the bases' odometry poses
-        (required by a policy with sim.odometry, else unused) -> the reply document, plus timings_ms
-        {fit (resizing), wait (for another request's planning), plan} that NavDP's clients ignore.
+        (None: estimated from this session's replies; unused without sim.odometry) -> the reply document,
+        plus timings_ms {fit (resizing), wait (for another request's planning), plan} that NavDP's clients ignore.
 
-        `batch` is the batch size the request was decoded for: a reset in between is a conflict.
+        `generation` is that of the reset the request was decoded for: a reset in between is a conflict.
         """
-        if self.cfg.sim.odometry and poses is None:
-            raise ProtocolError(f"pose_data: missing; this policy reads the last {self.cfg.sim.odometry} odometry poses: "
-                                'send the form field pose_data = {"x": [...], "y": [...], "yaw": [...]}')
         h, w = self.input_hw
         t_fit = time.perf_counter()
         rgb = np.stack([fit_image(f, h, w) for f in rgb])
@@ -149,45 +210,56 @@ class PlanningService:
         fit_ms = 1e3 * (t_wait - t_fit)
         with self.lock:
             wait_ms = 1e3 * (time.perf_counter() - t_wait)
-            B = self.require_reset()
-            if (batch is not None and batch != B) or rgb.shape[0] != B:
-                raise ProtocolError(f"the request holds {rgb.shape[0]} environments but batch_size is now {B}", 409)
-            history = np.stack([hist.push(frame) for hist, frame in zip(self.histories, rgb)])
+            s = self._get(session)
+            B = s.batch
+            if (generation is not None and generation != s.generation) or rgb.shape[0] != B:
+                raise ProtocolError(f"the request holds {rgb.shape[0]} environments but the session was reset "
+                                    f"(batch_size {B}) while it was decoded", 409)
+            history = np.stack([hist.push(frame) for hist, frame in zip(s.histories, rgb)])
             obs = {"rgb": history, "depth": depth, "goal": goals.astype(np.float32)}
-            if self.cfg.sim.odometry:
-                obs["odom"] = np.stack([odo.push(p) for odo, p in zip(self.odometry, poses)])
+            if s.odometry:
+                given = [None] * B if poses is None else poses
+                obs["odom"] = np.stack([odo.observe(p) for odo, p in zip(s.odometry, given)])
+                s.estimated_steps += poses is None
             t0 = time.perf_counter()
-            result = self.policy.plan(obs, seed=seed, last_turn=self.turns, **self.plan_kwargs)
+            result = self.policy.plan(obs, seed=seed, last_turn=s.turns, **self.plan_kwargs)
             plan_ms = 1e3 * (time.perf_counter() - t0)
-            self.steps_served += 1
             best = result.trajectory.astype(np.float64)
             for i in range(B):
-                if result.scores[i].max() < self.stop_threshold:
+                if result.scores[i].max() < s.stop_threshold:
                     best[i] = turn_in_place(best[i])
-            self.turns = turn_side(best)
-        cands = result.candidates.astype(np.float64)
+            cands, scores = result.candidates.astype(np.float64), result.scores.astype(np.float64)
+            if not (np.isfinite(best).all() and np.isfinite(cands).all() and np.isfinite(scores).all()):
+                raise FloatingPointError("the plan holds NaN or infinite values")  # a server fault: logged, 500
+            s.turns = turn_side(best)
+            for odo, traj in zip(s.odometry, best):
+                odo.executed(traj)
+            s.used = time.monotonic()
+            self.steps_served += 1
         best[..., 0] -= self.camera_forward
         cands[..., 0] -= self.camera_forward
-        return {"trajectory": best.tolist(), "all_trajectory": cands.tolist(),
-                "all_values": result.scores.astype(np.float64).tolist(), "timings_ms": {"fit": fit_ms, "wait": wait_ms, "plan": plan_ms}}
+        return {"trajectory": best.tolist(), "all_trajectory": cands.tolist(), "all_values": scores.tolist(),
+                "timings_ms": {"fit": fit_ms, "wait": wait_ms, "plan": plan_ms}}
 
     # ---- description -----------------------------------------------------
     def health(self) -> dict:
-        from navcmpo.methods import resolve_plan
-
         h, w = self.input_hw
-        served = self.served_config()
+        with self.lock:
+            self._expire(time.monotonic())
+            default = self.sessions.get(DEFAULT_SESSION)
+            sessions, envs = len(self.sessions), sum(s.batch for s in self.sessions.values())
         return {"status": "ok", "algo": self.name, "id": self.ckpt_id, "method": self.cfg.generator.method,
                 "input": {"height": h, "width": w, "rgb_history": self.cfg.sim.rgb_history,
                           "history_stride": self.cfg.sim.history_stride, "odometry": self.cfg.sim.odometry},
-                "plan": resolve_plan(self.cfg, **self.plan_kwargs), "camera_forward": self.camera_forward,
-                "batch_size": self.batch_size, "steps_served": self.steps_served, "config": served.to_dict()}
+                "plan": self.plan, "camera_forward": self.camera_forward, "robot": self.robot.name,
+                "batch_size": default.batch if default else None, "steps_served": self.steps_served,
+                "sessions": {"open": sessions, "environments": envs, "max_sessions": self.max_sessions,
+                             "max_environments": self.max_envs, "idle_s": self.session_idle_s},
+                "config": self.served_config().to_dict()}
 
     def served_config(self):
         """The checkpoint's config with the plan this server runs (steps, candidates, CGTR, eta) written in."""
-        from navcmpo.methods import resolve_plan
-
-        res = resolve_plan(self.cfg, **self.plan_kwargs)
+        res = self.plan
         cfg = self.cfg.model_copy(deep=True)
         cfg.generator.steps = res["steps"]
         cfg.plan.candidates, cfg.plan.cgtr, cfg.plan.eta = res["candidates"], res["cgtr"], res["eta"]

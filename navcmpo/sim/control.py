@@ -23,14 +23,14 @@ TURN_GAIN = 2.0
 STOP_GAIN = 1.0  # v <= STOP_GAIN * remaining distance, so the robot stops at a trajectory's end
 
 
-def step_unicycle(geometry: SceneGeometry, robot: Embodiment, pose: np.ndarray, v: float, w: float, dt: float):
-    """One kinematic step; returns (new pose (3,), collided bool)."""
+def step_unicycle(geometry: SceneGeometry | None, robot: Embodiment, pose: np.ndarray, v: float, w: float, dt: float):
+    """One kinematic step; returns (new pose (3,), collided bool). geometry None = free space (nothing blocks)."""
     v = min(max(float(v), 0.0), robot.v_max)
     w = min(max(float(w), -robot.w_max), robot.w_max)
     yaw_mid = pose[2] + 0.5 * w * dt
     new = np.array([pose[0] + v * dt * math.cos(yaw_mid), pose[1] + v * dt * math.sin(yaw_mid),
                     (pose[2] + w * dt + math.pi) % (2 * math.pi) - math.pi])
-    if v > 0:
+    if v > 0 and geometry is not None:
         e_new, e_old = geometry.esdf_point(new[0], new[1]), geometry.esdf_point(pose[0], pose[1])
         if e_new < robot.radius and e_new < e_old:
             return np.array([pose[0], pose[1], new[2]]), True
@@ -86,8 +86,14 @@ class Tracker:
         return v, kappa * v
 
 
-def follow(geometry: SceneGeometry, robot: Embodiment, traj_robot, pose, steps: int, dt: float):
-    """Follow a (W, 3) robot-frame trajectory for `steps` control steps.
+def control_steps(sim) -> tuple[int, float]:
+    """(control steps, their dt) of one planning interval of the config's sim section."""
+    steps = max(1, int(round(sim.plan_interval_s * sim.control_hz)))
+    return steps, sim.plan_interval_s / steps
+
+
+def follow(geometry: SceneGeometry | None, robot: Embodiment, traj_robot, pose, steps: int, dt: float):
+    """Follow a (W, 3) robot-frame trajectory for `steps` control steps (geometry None: in free space).
 
     Returns (poses (steps, 3) after each step, collisions int).
     """

@@ -26,7 +26,7 @@ import numpy as np
 from navcmpo.config import check_families
 from navcmpo.frames import path_length, world_to_robot
 from navcmpo.sim.camera import Renderer
-from navcmpo.sim.control import follow
+from navcmpo.sim.control import control_steps, follow
 from navcmpo.sim.episodes import sample_start_goal, scene_distance_range
 from navcmpo.sim.expert import expert_trajectory, plan_path, straight_trajectory
 from navcmpo.sim.geometry import SceneGeometry
@@ -48,8 +48,7 @@ class NavEnv(gym.Env):
         self.cfg, self.robot, self.render_mode = cfg, get_robot(robot), render_mode
         sim = cfg.sim
         self.h, self.w = sim.image_height, sim.image_width
-        self.ctrl_steps = max(1, int(round(sim.plan_interval_s * sim.control_hz)))
-        self.dt = sim.plan_interval_s / self.ctrl_steps
+        self.ctrl_steps, self.dt = control_steps(sim)
         self.d_safe = self.robot.radius + cfg.labels.safety_margin
         s2 = cfg.stage2
         self.reward_weights = {"progress": s2.reward_progress, "safety": s2.reward_safety, "goal": s2.reward_goal}

@@ -1,9 +1,11 @@
-"""The RGB history of an observation: the last n frames at a stride, oldest -> newest.
+"""The histories of an observation: the last n RGB frames at a stride (oldest -> newest), the last n poses.
 
 One implementation for `NavEnv` and for the planning server (which keeps each
 client environment's history itself, as NavDP's agent does), so that a policy
 served over HTTP sees the frames it sees in process. Slots before the first
-frame are zeros (as NavDP's loader and NavDataset).
+frame are zeros (as NavDP's loader and NavDataset). `PlanOdometry` is the
+odometry of a client that sends no poses: dead reckoning along the plans
+it was given (the server and `navcmpo eval --odometry estimated` alike).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from collections import deque
 import numpy as np
 
 from navcmpo.frames import poses_to_robot
+from navcmpo.sim.control import control_steps, follow
 
 
 class FrameHistory:
@@ -61,3 +64,32 @@ class PoseHistory:
         past = list(self._poses)[:-1]
         past = [past[0] if past else pose] * (self.n - len(past)) + past
         return poses_to_robot(np.asarray(past).reshape(self.n, 3), pose).astype(np.float32)
+
+
+class PlanOdometry:
+    """The pose history of one robot from its poses where they are given, else estimated: each executed plan
+    is followed by the robot's tracker in free space for one planning interval (dead reckoning; obstacles
+    that block the robot, wheel slip and a tracker other than ours make the estimate drift).
+
+        odo.observe(pose or None) -> (n, 3)   # before planning: the given pose, else the estimate
+        odo.executed(traj)                    # after: the (W, 3) robot-frame plan the robot follows
+    """
+
+    def __init__(self, n: int, robot, sim):
+        self.history, self.robot = PoseHistory(n), robot
+        self.ctrl_steps, self.dt = control_steps(sim)
+        self.clear()
+
+    def clear(self) -> None:
+        self.history.clear()
+        self.pose = np.zeros(3)  # the estimate's frame: the episode's first pose (or the last given pose)
+
+    def observe(self, pose: np.ndarray | None = None) -> np.ndarray:
+        if pose is not None:
+            self.pose = np.asarray(pose, dtype=np.float64).reshape(3).copy()
+        return self.history.push(self.pose)
+
+    def executed(self, traj_robot: np.ndarray) -> None:
+        poses, _ = follow(None, self.robot, np.asarray(traj_robot, dtype=np.float64), self.pose, self.ctrl_steps,
+                          self.dt)
+        self.pose = poses[-1].copy()

@@ -130,8 +130,8 @@ def test_health_names_the_checkpoint(server, service):
 
 
 def test_an_odometry_policy_is_served_with_the_poses_it_was_trained_on():
-    """A policy with sim.odometry: pose_data is required (a one-line 400 without it), and the reply is the
-    in-process plan on the pose history the server kept."""
+    """A policy with sim.odometry and a client that sends pose_data: the reply is the in-process plan on the
+    pose history the server kept."""
     import torch
 
     from navcmpo.config import load_config
@@ -152,9 +152,6 @@ def test_an_odometry_policy_is_served_with_the_poses_it_was_trained_on():
         requests.post(f"{server.url}/navigator_reset", json={"batch_size": 1, "stop_threshold": -1e9}, timeout=TIMEOUT)
         rgb, depth = _frames(rng, 1, h, w)
         goal = np.array([[2.0, 1.0]])
-        files, data = step_request(rgb, depth[..., 0], goal, "lossless", seed=3)
-        r = requests.post(f"{server.url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT)
-        assert r.status_code == 400 and r.json()["error"].startswith("pose_data: missing; this policy reads the last 3")
         for step in range(5):
             if step == 3:  # a new episode: the pose history starts again from its first pose
                 assert requests.post(f"{server.url}/navigator_reset_env", json={"env_id": 0}, timeout=TIMEOUT).ok
@@ -168,4 +165,4 @@ def test_an_odometry_policy_is_served_with_the_poses_it_was_trained_on():
             np.testing.assert_allclose(np.array(reply["trajectory"]), want.trajectory, atol=1e-6)
         files, data = step_request(rgb, depth[..., 0], goal, "lossless", poses=np.array([[0.0, np.nan, 0.0]]))
         r = requests.post(f"{server.url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT)
-        assert r.status_code == 400 and "pose_data: a pose is NaN" in r.json()["error"]
+        assert r.status_code == 400 and "pose_data" in r.json()["error"] and "NaN" in r.json()["error"]

@@ -1,0 +1,155 @@
+"""Per-client sessions (named by a header or a field; NavDP's clients share the default one) and the motion
+estimate a client that sends no pose_data gets from an odometry checkpoint."""
+
+import time
+
+import numpy as np
+import pytest
+import requests
+
+from navcmpo.serve.app import SESSION_HEADER, BackgroundServer, create_app
+from navcmpo.serve.protocol import ProtocolError, step_request
+from navcmpo.sim.history import FrameHistory, PlanOdometry
+
+from .test_serve_protocol import _frames, navdp_pointgoal_step, navdp_reset
+
+TIMEOUT = 30
+
+
+def _step(url, rgb, depth, goal, seed, session=None, header=False):
+    files, data = step_request(rgb, depth, goal, "lossless", seed=seed)
+    headers = {}
+    if session and header:
+        headers[SESSION_HEADER] = session
+    elif session:
+        data["session"] = session
+    r = requests.post(f"{url}/pointgoal_step", files=files, data=data, headers=headers, timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    return np.array(r.json()["trajectory"])
+
+
+def _reset(url, session=None, batch=1, header=False):
+    doc = {"batch_size": batch, "stop_threshold": -1e9}
+    headers = {SESSION_HEADER: session} if session and header else {}
+    if session and not header:
+        doc["session"] = session
+    assert requests.post(f"{url}/navigator_reset", json=doc, headers=headers, timeout=TIMEOUT).ok
+
+
+def test_two_sessions_stepping_env_0_get_the_plans_each_would_get_alone(server, service):
+    h, w = service.input_hw
+    rng = np.random.default_rng(5)
+    shift = np.array([service.camera_forward, 0.0, 0.0])
+    clients = {"robot": (True, FrameHistory(service.cfg.sim.rgb_history)), "eval": (False, FrameHistory(service.cfg.sim.rgb_history))}
+    for name, (header, _) in clients.items():
+        _reset(server.url, name, header=header)
+    for step in range(3):
+        for k, (name, (header, history)) in enumerate(clients.items()):
+            rgb, depth = _frames(rng, 1, h, w)
+            goal = np.array([[2.0 + k, -0.5]])
+            got = _step(server.url, rgb, depth[..., 0], goal, 20 + step, name, header)
+            want = service.policy.plan({"rgb": history.push(rgb[0])[None], "depth": depth[..., 0],
+                                        "goal": goal.astype(np.float32)}, seed=20 + step)
+            np.testing.assert_allclose(got, want.trajectory - shift, atol=1e-6, err_msg=f"{name} step {step}")
+
+
+def test_a_session_reset_leaves_the_other_sessions_history(server, service):
+    h, w = service.input_hw
+    rng = np.random.default_rng(6)
+    shift = np.array([service.camera_forward, 0.0, 0.0])
+    history = FrameHistory(service.cfg.sim.rgb_history)
+    _reset(server.url, "a")
+    goal = np.array([[3.0, 0.5]])
+    for step in range(3):
+        if step == 2:  # everything another client can reset: its own session, its env 0, the default session
+            _reset(server.url, "b", batch=2)
+            assert requests.post(f"{server.url}/navigator_reset_env", json={"env_id": 0, "session": "b"}, timeout=TIMEOUT).ok
+            _reset(server.url)
+        rgb, depth = _frames(rng, 1, h, w)
+        got = _step(server.url, rgb, depth[..., 0], goal, 40 + step, "a")
+        want = service.policy.plan({"rgb": history.push(rgb[0])[None], "depth": depth[..., 0],
+                                    "goal": goal.astype(np.float32)}, seed=40 + step)
+        np.testing.assert_allclose(got, want.trajectory - shift, atol=1e-6)
+    blank = FrameHistory(service.cfg.sim.rgb_history).push(rgb[0])[None]  # what a cleared history would give
+    cleared = service.policy.plan({"rgb": blank, "depth": depth[..., 0], "goal": goal.astype(np.float32)}, seed=42)
+    assert np.abs(cleared.trajectory - shift - got).max() > 1e-4  # the check above can tell the two apart
+    doc = requests.get(f"{server.url}/health", timeout=TIMEOUT).json()
+    assert doc["batch_size"] == 1 and doc["sessions"]["open"] >= 3
+
+
+def test_sessions_are_capped_and_idle_ones_expire():
+    from navcmpo.config import load_config
+    from navcmpo.models.policy import build_policy
+    from navcmpo.serve.service import PlanningService
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny")
+    service = PlanningService(build_policy(cfg, STATS).eval(), cfg, max_sessions=2, session_idle_s=0.3, max_envs=10)
+    service.reset({"batch_size": 4}, "s1")
+    service.reset({"batch_size": 4}, "s2")
+    with pytest.raises(ProtocolError, match="limit of 2 sessions") as exc:
+        service.reset({"batch_size": 1}, "s3")
+    assert exc.value.status == 429
+    service.reset({"batch_size": 6}, "s2")  # a session's own reset replaces it: 4 + 6 environments
+    with pytest.raises(ProtocolError, match="batch_size 7: the other sessions hold 6 of the server's 10 environments"):
+        service.reset({"batch_size": 7}, "s1")
+    time.sleep(0.4)
+    service.reset({"batch_size": 1}, "s3")  # s1 and s2 idled out
+    assert sorted(service.sessions) == ["s3"]
+    with pytest.raises(ProtocolError, match="session 's1'") as exc:
+        service.require_reset("s1")
+    assert exc.value.status == 409
+
+
+def test_a_navdp_client_without_poses_is_served_by_an_odometry_checkpoint(odometry_ckpt):
+    """NavDP's client sends no pose_data: the server estimates the motion from the trajectories it returned
+    (PlanOdometry), so the replies are the in-process plans on that estimate."""
+    from navcmpo.serve import load_service
+
+    service = load_service(odometry_ckpt)
+    B, K = 2, service.plan["candidates"]
+    with BackgroundServer(create_app(service), "127.0.0.1", 0) as srv:
+        assert navdp_reset(srv.url, np.array([[400.0, 0, 320], [0, 400.0, 180], [0, 0, 1]]), -3.0, B) == "navcmpo-navcmp"
+        rng = np.random.default_rng(0)
+        goals = np.array([[3.0, 1.0], [5.0, -2.0]])
+        for _ in range(3):  # NavDP's encodings, a camera of another size than the checkpoint's
+            traj, all_traj, values = navdp_pointgoal_step(srv.url, goals, *_frames(rng, B, 36, 64))
+            assert traj.shape == (B, 24, 3) and all_traj.shape == (B, K, 24, 3) and values.shape == (B, K)
+            assert np.isfinite(traj).all() and np.isfinite(values).all()
+
+        _reset(srv.url, "exact")
+        h, w = service.input_hw
+        odo = PlanOdometry(3, service.robot, service.cfg.sim)
+        frames = FrameHistory(service.cfg.sim.rgb_history)
+        goal = np.array([[2.5, 1.0]])
+        shift = np.array([service.camera_forward, 0.0, 0.0])
+        odoms = []
+        for step in range(4):
+            rgb, depth = _frames(rng, 1, h, w)
+            got = _step(srv.url, rgb, depth[..., 0], goal, 7 + step, "exact")
+            odoms.append(odo.observe())
+            want = service.policy.plan({"rgb": frames.push(rgb[0])[None], "depth": depth[..., 0],
+                                        "goal": goal.astype(np.float32), "odom": odoms[-1][None]}, seed=7 + step)
+            np.testing.assert_allclose(got, want.trajectory - shift, atol=1e-5)
+            odo.executed(want.trajectory[0])
+        assert np.abs(odoms[-1]).max() > 0.05  # the estimate moved: the robot was seen driving its plans
+
+
+def test_the_motion_estimate_follows_a_plan_as_the_simulator_does_in_free_space():
+    from navcmpo.config import load_config
+    from navcmpo.sim.control import control_steps, follow
+    from navcmpo.sim.robots import get_robot
+
+    cfg, robot = load_config("tiny"), get_robot("dingo")
+    odo = PlanOdometry(2, robot, cfg.sim)
+    np.testing.assert_array_equal(odo.observe(), np.zeros((2, 3)))  # at the start: standing still
+    arc = np.stack([np.linspace(0.1, 2.4, 24), 0.02 * np.arange(1, 25) ** 1.5, np.zeros(24)], 1)
+    odo.executed(arc)
+    steps, dt = control_steps(cfg.sim)
+    poses, _ = follow(None, robot, arc, np.zeros(3), steps, dt)
+    np.testing.assert_allclose(odo.pose, poses[-1])
+    assert 0.5 * robot.v_max * cfg.sim.plan_interval_s < np.hypot(*odo.pose[:2]) <= robot.v_max * cfg.sim.plan_interval_s
+    past = odo.observe()
+    assert past[-1, 0] < -0.1  # the start lies behind the robot now
+    odo.observe(np.array([5.0, 5.0, 1.0]))  # a given pose replaces the estimate
+    assert odo.pose.tolist() == [5.0, 5.0, 1.0]
