@@ -123,11 +123,18 @@ class HttpAgent(Agent):
 
 
 def _session():
+    """A requests session with the token and a session name of its own: eval workers sharing one server (or a
+    robot beside them) keep their histories apart; NavDP's servers ignore the header."""
     try:
         import requests
     except ImportError as exc:
         raise NavcmpoError("evaluating over HTTP needs requests: pip install -e '.[serve]'") from exc
+    import secrets
+
+    from navcmpo.serve.protocol import SESSION_HEADER
+
     s = requests.Session()
+    s.headers[SESSION_HEADER] = f"eval-{secrets.token_hex(6)}"
     token = os.environ.get("NAVCMPO_SERVE_TOKEN")
     if token:
         s.headers["Authorization"] = f"Bearer {token}"

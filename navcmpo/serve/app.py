@@ -38,6 +38,7 @@ from navcmpo.errors import NavcmpoError
 from navcmpo.serve.protocol import (
     MAX_JSON_CHARS,
     MAX_PIXELS,
+    SESSION_HEADER,
     ProtocolError,
     decode_frames,
     finite_json,
@@ -49,7 +50,6 @@ from navcmpo.serve.protocol import (
 from navcmpo.serve.service import session_name
 
 TOKEN_ENV = "NAVCMPO_SERVE_TOKEN"
-SESSION_HEADER = "X-Navcmpo-Session"
 UNSUPPORTED = {"nogoal_step": "no-goal exploration", "imagegoal_step": "image goals", "pixelgoal_step": "pixel goals"}
 MAX_BYTES = 32 * 2**20
 MAX_HEADER_BYTES = 16 * 1024  # a half-open request's headers buffered per connection at most

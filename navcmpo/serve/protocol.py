@@ -7,10 +7,13 @@ A point-goal step is a multipart POST (REFERENCES.md, "NavDP's policy-server pro
                      clipped to 65535 (units of 0.1 mm)
     field goal_data  JSON {"goal_x": [B floats], "goal_y": [B floats]}
     field pose_data  (ours, optional) JSON {"x": [B], "y": [B], "yaw": [B]}: each robot's base pose from
-                     odometry (metres, radians) in any fixed frame, needed by policies trained with
-                     sim.odometry; the server keeps one pose per step, so a client steps once per
-                     planning interval (sim.plan_interval_s) as the policy was trained
+                     odometry (metres, radians, within +-1e6) in any fixed frame, read by policies trained
+                     with sim.odometry (without it the server estimates the motion from its own replies);
+                     the server keeps one pose per step, so a client steps once per planning interval
+                     (sim.plan_interval_s) as the policy was trained
     fields depth_time, rgb_time (seconds; read by no server)
+    field session    (ours, optional; or the header X-Navcmpo-Session) the client's session name, 1-64 of
+                     A-Z a-z 0-9 . _ -; none = the default session NavDP's clients share
 
 and the reply is JSON {"trajectory": (B, W, 3), "all_trajectory": (B, K, W, 3),
 "all_values": (B, K)}. NavDP's clients write the image with OpenCV's
@@ -37,6 +40,7 @@ import numpy as np
 
 DEPTH_SCALE = 10000.0  # 16-bit depth units per metre (0.1 mm)
 CODECS = ("navdp", "lossless")
+SESSION_HEADER = "X-Navcmpo-Session"
 MAX_PIXELS = 64_000_000  # a decoded image larger than this is refused before it is decoded
 
 

@@ -74,3 +74,24 @@ def test_bad_server_urls_are_one_line_errors(tmp_path):
     result = CliRunner().invoke(app, ["eval", "--policy", "http://127.0.0.1:9", "--preset", "tiny",
                                       "--out", str(tmp_path / "x.h5")])
     assert result.exit_code == 2 and "cannot connect" in result.output
+
+
+def test_a_server_given_no_poses_plans_as_eval_odometry_estimated(odometry_ckpt):
+    """--odometry estimated is what the server does for a client that sends no pose_data: over HTTP
+    without poses the records equal the in-process run on the estimate; none (zeros) differs from it. (Where
+    nothing blocks the robot the estimate is the true odometry: the same tracker in free space.)"""
+    from navcmpo.serve import load_service
+    from navcmpo.serve.app import BackgroundServer, create_app
+
+    runs = {mode: run_benchmark(load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": mode}}),
+                                str(odometry_ckpt)) for mode in ("estimated", "none")}
+    cfg = load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": "estimated"}})
+    with BackgroundServer(create_app(load_service(odometry_ckpt)), "127.0.0.1", 0) as srv:
+        http = run_benchmark(cfg, f"{srv.url}/?codec=lossless")
+    est = [_comparable(r) for r in runs["estimated"].records]
+    assert [_comparable(r) for r in http.records] == est
+    assert runs["estimated"].meta["settings"]["odometry"] == "estimated"
+    assert [_comparable(r) for r in runs["none"].records] != est
+    none_cfg = load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": "none"}})
+    with pytest.raises(NavcmpoError, match="--odometry none"):
+        run_benchmark(none_cfg, "http://127.0.0.1:9")
