@@ -132,6 +132,7 @@ class PlanningService:
             del self.sessions[key]
 
     def _get(self, session: str) -> Session:
+        self._expire(time.monotonic())
         s = self.sessions.get(session)
         if s is None:
             which = "" if session == DEFAULT_SESSION else f" of session {session!r} (sessions idle for " \
