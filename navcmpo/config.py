@@ -322,6 +322,8 @@ class SceneFileConfig(Section):
     obstacle_min: float = Field(0.1, ge=0, description="parts lower than this above the floor are drivable")
     obstacle_max: float = Field(1.0, gt=0, description="parts higher than this above the floor overhang the robot")
     distance_range: tuple[float, float] = Field((4.0, 10.0), description="start-goal geodesic range, metres")
+    episodes: int | None = Field(None, ge=1, description="data build: expert episodes per file; None = "
+                                 "data.episodes_per_scene")
 
     @model_validator(mode="after")
     def _check(self) -> "SceneFileConfig":

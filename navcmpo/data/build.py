@@ -1,37 +1,40 @@
 """`navcmpo data build`: drive the privileged expert in procedural scenes and record an episodes store.
 
-One task per scene, in the order of cfg.data.families x cfg.data.num_scenes
-(scene index k), then one per scene file (cfg.scene_files.paths, family `custom`; prepared and checked
-before the store is created, their geometry cached next to it; see navcmpo.sim.mesh_scenes). Each scene is built by one process (a PyBullet client per
-process); episodes are appended in scene order as they finish (workers spool
-them to PATH.spool next to the store), so any worker count gives the
-same arrays and memory holds about one episode per process. Seeds derive from
-(cfg.seed, family, scene number) only.
+Scenes in the order of cfg.data.families x cfg.data.num_scenes (scene index k), then one per scene
+file (cfg.scene_files.paths, family `custom`; prepared and checked before the store is created,
+their geometry cached next to it; see navcmpo.sim.mesh_scenes), with cfg.data.episodes_per_scene
+episodes each (a file: cfg.scene_files.episodes, default the same). The unit of work is the episode
+(navcmpo.data.parallel), so one big building uses every worker; each process keeps one PyBullet
+client and its scene loaded. Episodes are written in scene order as they finish, so any worker
+count gives the same arrays and memory holds about one episode per process. Episode j of a scene
+draws from its own seed (cfg.seed, family, scene number, j) only.
 
 A recorded frame is one planning interval: the observation the policy would
 see (newest RGB, depth), the pose at that instant and the expert's planned
 trajectory from it. A fraction of episodes (cfg.data.recovery_fraction) starts
 off the expert path with a perturbed heading, so the expert must recover.
 
-The store is written by `navcmpo.data.episode_store.EpisodeWriter`, flushed
-after each scene's last episode, so `--resume` truncates to the last complete
-scene and continues with the next one.
+The store is written by `navcmpo.data.episode_store.EpisodeWriter`, flushed at
+each scene's end and every FLUSH_EVERY episodes, so `--resume` truncates to the
+last flush and continues with the next episode.
 Shapes: N frames, E episodes, M trace poses, W = 24 waypoints.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import shutil
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from navcmpo.data.episode_store import LAYOUT, SIM, TERMINATIONS, EpisodeWriter
+from navcmpo.data.parallel import ordered_episodes
 from navcmpo.errors import NavcmpoError
 from navcmpo.sim.scenes import FAMILY_CODES
+
+FLUSH_EVERY = 8  # episodes between resume points inside a scene
+PRELOAD = ["navcmpo.data.build", "navcmpo.sim.env"]  # what the worker processes import once
 
 
 @dataclass(frozen=True)
@@ -40,7 +43,14 @@ class SceneTask:
     family: str
     number: int  # scene number within its family
     seed: int  # scene seed for generate_scene
+    episodes: int  # expert episodes recorded in it
     spec: str = ""  # the SceneSpec JSON of a scene from a file ("" for generated scenes)
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    scene: SceneTask
+    episode: int  # j, the episode's number within its scene
 
 
 def scene_tasks(cfg, files: list = ()) -> list[SceneTask]:
@@ -49,17 +59,26 @@ def scene_tasks(cfg, files: list = ()) -> list[SceneTask]:
     for family in cfg.data.families:
         for i in range(cfg.data.num_scenes):
             state = np.random.SeedSequence([cfg.seed, FAMILY_CODES[family], i]).generate_state(1)[0]
-            tasks.append(SceneTask(len(tasks), family, i, int(state & 0x7FFFFFFF)))
+            tasks.append(SceneTask(len(tasks), family, i, int(state & 0x7FFFFFFF), cfg.data.episodes_per_scene))
+    per_file = cfg.scene_files.episodes or cfg.data.episodes_per_scene
     for i, spec in enumerate(files):
-        tasks.append(SceneTask(len(tasks), spec.family, i, spec.seed, spec.to_json()))
+        tasks.append(SceneTask(len(tasks), spec.family, i, spec.seed, per_file, spec.to_json()))
     return tasks
 
 
-class SceneBuilder:
-    """Builds the episodes of one scene after another with one reusable NavEnv (one PyBullet client)."""
+def episode_tasks(scenes: list[SceneTask]) -> list[EpisodeTask]:
+    """Every episode of every scene, in store order (scene by scene)."""
+    return [EpisodeTask(s, j) for s in scenes for j in range(s.episodes)]
 
-    def __init__(self, cfg):
-        self.cfg = cfg
+
+class SceneBuilder:
+    """Records episode tasks with one reusable NavEnv (one PyBullet client), keeping the last scene loaded
+    (a runner of navcmpo.data.parallel)."""
+
+    def __init__(self, cfg_dict: dict):
+        from navcmpo.config import config_from_dict
+
+        self.cfg = config_from_dict(cfg_dict)
         self.env = None
 
     def close(self) -> None:
@@ -67,10 +86,15 @@ class SceneBuilder:
             self.env.close()
             self.env = None
 
-    def open(self, task: SceneTask) -> dict:
-        """Load the task's scene; returns what the store keeps of it (index, family, seed, spec JSON, points)."""
-        from navcmpo.sim.env import NavEnv
+    def run(self, task: EpisodeTask) -> tuple[dict | None, list[dict]]:
+        """(the scene's record for the store before its first episode, else None; [the episode])."""
+        scene = self.open(task.scene)
+        return (scene if task.episode == 0 else None), [self._episode(task)]
 
+    def open(self, task: SceneTask) -> dict:
+        """Load the task's scene (kept when loaded); returns what the store keeps of it (index, family, seed,
+        spec JSON, points)."""
+        from navcmpo.sim.env import NavEnv
         from navcmpo.sim.scenes import SceneSpec
 
         if self.env is None:
@@ -83,20 +107,16 @@ class SceneBuilder:
         return {"index": task.index, "family": task.family, "seed": task.seed, "spec": geom.spec.to_json(),
                 "points": geom.points, "source": geom.spec.source}
 
-    def episodes(self, task: SceneTask):
-        """Yield the scene's episodes one by one (call `open` first), so only one is held in memory."""
-        rng = np.random.default_rng([self.cfg.seed, FAMILY_CODES[task.family], task.number, 1])
-        for _ in range(self.cfg.data.episodes_per_scene):
-            yield self._episode(task, rng)
-
-    def _episode(self, task: SceneTask, rng) -> dict:
+    def _episode(self, task: EpisodeTask) -> dict:
         from navcmpo.sim.episodes import perturb_start, sample_start_goal, scene_distance_range
         from navcmpo.sim.expert import plan_path
 
         env, cfg = self.env, self.cfg
+        rng = np.random.default_rng([cfg.seed, FAMILY_CODES[task.scene.family], task.scene.number, 1, task.episode])
+        family = task.scene.family
         radius = env.robot.radius
         horizon = min(cfg.sim.max_episode_s, cfg.data.max_frames_per_episode * cfg.sim.plan_interval_s)
-        start, goal, _ = sample_start_goal(env.geometry, task.family, rng, radius,
+        start, goal, _ = sample_start_goal(env.geometry, family, rng, radius,
                                            scene_distance_range(env.geometry.spec, 0.5 * env.robot.v_max * horizon))
         recovery = False
         if rng.random() < cfg.data.recovery_fraction:
@@ -137,62 +157,6 @@ def drive_episode(env, options: dict, max_frames: int, choose) -> dict:
 # Per-frame arrays of an episode (trace_index: row of the episode's trace/pose at each frame).
 FRAME_DTYPES = {k: LAYOUT[f"frames/{k}"].dtype for k in ("rgb", "depth", "pose", "expert", "time", "trace_index")}
 
-# ---------------------------------------------------------------- worker processes
-_WORKER: SceneBuilder | None = None
-
-
-def _init_worker(cfg_dict: dict) -> None:
-    global _WORKER
-    from navcmpo.config import config_from_dict
-
-    _WORKER = SceneBuilder(config_from_dict(cfg_dict))
-
-
-def _spool_scene(task: SceneTask, spool: str) -> tuple[dict, list[str]]:
-    """Build a scene in a worker, saving each episode to `spool` as it finishes; returns (scene, episode files)."""
-    info = _WORKER.open(task)
-    files = []
-    for j, ep in enumerate(_WORKER.episodes(task)):
-        path = Path(spool) / f"scene{task.index}-ep{j}.npz"
-        np.savez(path, **ep)
-        files.append(str(path))
-    return info, files
-
-
-def _read_spooled(files: list[str]):
-    for name in files:
-        with np.load(name) as data:
-            ep = {key: data[key] for key in data.files}
-        Path(name).unlink()
-        yield ep
-
-
-def _scene_streams(cfg, tasks: list[SceneTask], spool: Path):
-    """Yield (scene, episode iterator) in task order.
-
-    With workers, each scene's episodes are spooled to disk by the worker and read back one at a time;
-    at most 2 x workers scenes are in flight, so memory holds one episode per process at most.
-    """
-    if cfg.data.workers == 1 or len(tasks) <= 1:
-        builder = SceneBuilder(cfg)
-        try:
-            for task in tasks:
-                yield builder.open(task), builder.episodes(task)
-        finally:
-            builder.close()
-        return
-    # A forkserver is a fresh interpreter (no inherited PyBullet client or zarr threads) that imports the
-    # simulator once; workers fork from it instead of each importing numpy/scipy/pybullet again.
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["navcmpo.data.build", "navcmpo.sim.env"])
-    with ctx.Pool(min(cfg.data.workers, len(tasks)), _init_worker, (cfg.to_dict(),)) as pool:
-        todo, pending = deque(tasks), deque()
-        while todo or pending:
-            while todo and len(pending) < 2 * cfg.data.workers:
-                pending.append(pool.apply_async(_spool_scene, (todo.popleft(), str(spool))))
-            info, files = pending.popleft().get()
-            yield info, _read_spooled(files)
-
 
 def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
     """Build the episodes store `out` (navcmpo.episodes v1); returns its path."""
@@ -209,22 +173,29 @@ def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, pr
     if not writer.resumed:
         writer.add_robot(robot.name, robot.intrinsics(cfg.sim.image_height, cfg.sim.image_width),
                          robot.base_to_camera(), attrs=robot.to_dict())
-    done = writer.progress["scenes"]
-    tasks = scene_tasks(cfg, files)[done:]
-    bar = _progress_bar(len(tasks) + done, done, progress)
     spool = Path(out).with_name(Path(out).name + ".spool")  # a killed build's leftovers go on the next run
     shutil.rmtree(spool, ignore_errors=True)
     spool.mkdir()
+    tasks = episode_tasks(scene_tasks(cfg, files))
+    done = writer.progress["episodes"]
+    bar = episode_bar("data build", len(tasks), done, progress)
     try:
-        for scene, episodes in _scene_streams(cfg, tasks, spool):
-            attrs = {"spec": str(scene["spec"]), "family": str(scene["family"]), "seed": int(scene["seed"])}
-            if scene.get("source"):  # a scene from a file: its name, content hash and options
-                attrs["source"] = scene["source"]
-            k = writer.add_scene(scene["points"], attrs)  # k = scene["index"]
+        todo = tasks[done:]
+        since = 0  # episodes since the last flush
+        for (scene, episodes), task in zip(ordered_episodes(SceneBuilder, (cfg.to_dict(),), todo, cfg.data.workers,
+                                                            spool, PRELOAD), todo):
+            if scene is not None:
+                attrs = {"spec": str(scene["spec"]), "family": str(scene["family"]), "seed": int(scene["seed"])}
+                if scene.get("source"):  # a scene from a file: its name, content hash and options
+                    attrs["source"] = scene["source"]
+                writer.add_scene(scene["points"], attrs)  # index scene["index"]: scenes come in order
             for ep in episodes:
-                writer.append_episode(*episode_columns(ep, k))
-            writer.flush()  # a build killed before this line redoes the whole scene
-            bar.set_postfix(frames=writer.progress["frames"], episodes=writer.progress["episodes"], refresh=False)
+                writer.append_episode(*episode_columns(ep, task.scene.index))
+            since += 1
+            if task.episode == task.scene.episodes - 1 or since >= FLUSH_EVERY:
+                writer.flush()  # a build killed before this line redoes the episodes since the last one
+                since = 0
+            bar.set_postfix(frames=writer.progress["frames"], scenes=writer.progress["scenes"], refresh=False)
             bar.update(1)
     finally:
         bar.close()
@@ -240,7 +211,8 @@ def episode_columns(ep: dict, scene: int) -> tuple[dict, dict, np.ndarray]:
     return frames, episode, ep["trace_pose"]
 
 
-def _progress_bar(total: int, initial: int, enabled: bool):
+def episode_bar(desc: str, total: int, initial: int, enabled: bool):
+    """The progress bar of a long step, counting episodes."""
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, unit="scene", desc="data build", disable=not enabled)
+    return tqdm(total=total, initial=initial, unit="episode", desc=desc, disable=not enabled)

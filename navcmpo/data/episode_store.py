@@ -233,6 +233,10 @@ class EpisodeWriter:
         self._scenes += 1
         return k
 
+    def set_scene_attrs(self, k: int, attrs: dict) -> None:
+        """Update the attributes of scene k (e.g. where a scene file is now)."""
+        self.group["scenes"][str(k)].attrs.update(attrs)
+
     def append_episode(self, frames: dict, episode: dict, trace=None) -> int:
         """Append one episode's frames (and trace) now; its episode row waits for `flush`. Returns its index."""
         self._check_keys("frames", frames, {"episode"})

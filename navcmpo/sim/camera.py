@@ -54,6 +54,7 @@ class Renderer:
         self.depth_min, self.depth_max = float(depth_min), float(depth_max)
         self._tmp = Path(tempfile.mkdtemp(prefix="navcmpo-tex-"))
         self.spec: SceneSpec | None = None
+        self._culler: ViewCuller | None = None
 
     def close(self) -> None:
         if self.client is not None and self.p.isConnected(self.client):
@@ -75,10 +76,11 @@ class Renderer:
     def set_scene(self, spec: SceneSpec) -> None:
         p, cid = self.p, self.client
         p.resetSimulation(physicsClientId=cid)
-        if spec.source is not None:  # a scene from a file: its own mesh, colours and textures
+        self._culler = None
+        if spec.source is not None:  # a scene from a file: its own mesh, colours and textures, in tiles
             from navcmpo.sim.mesh_scenes import add_render_mesh
 
-            add_render_mesh(p, cid, spec, self._tmp)
+            self._culler = ViewCuller(add_render_mesh(p, cid, spec, self._tmp))
             self.spec = spec
             return
         tex = {kind: self._load_texture(spec.texture_seed, kind) for kind in TEXTURE_KINDS}
@@ -118,9 +120,11 @@ class Renderer:
         target = eye + world_cam[:3, 2]
         up = -world_cam[:3, 1]
         p = self.p
+        vfov = robot.vfov_deg(self.h, self.w)
+        if self._culler is not None:
+            self._culler.show_in_view(p, self.client, world_cam, vfov, self.w / self.h)
         view = p.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist(), physicsClientId=self.client)
-        proj = p.computeProjectionMatrixFOV(robot.vfov_deg(self.h, self.w), self.w / self.h, NEAR, FAR,
-                                            physicsClientId=self.client)
+        proj = p.computeProjectionMatrixFOV(vfov, self.w / self.h, NEAR, FAR, physicsClientId=self.client)
         _, _, rgba, zbuf, _ = p.getCameraImage(
             self.w, self.h, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
             lightDirection=[0.4, 0.3, 1.0], flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
@@ -129,6 +133,43 @@ class Renderer:
         depth = FAR * NEAR / (FAR - (FAR - NEAR) * zbuf)
         depth[(depth < self.depth_min) | (depth > self.depth_max)] = 0.0
         return rgb, depth.astype(np.float32)
+
+
+class ViewCuller:
+    """Hides the bodies whose bounding boxes lie wholly outside the camera's view frustum (NEAR to FAR).
+
+    TinyRenderer transforms and clips every triangle of every visible body, but skips a body whose
+    colour has alpha 0; a body out of view draws no pixel, so hiding it leaves the image as it was and
+    a frame of a big mesh costs the faces in view. Boxes are tested by their 8 corners against each
+    plane of the frustum, widened by MARGIN so that rounding never hides a body that touches the image.
+    """
+
+    MARGIN = 0.05
+
+    def __init__(self, bodies: list[tuple[int, np.ndarray, np.ndarray, list]]):
+        self.ids = [b[0] for b in bodies]
+        self.rgba = [list(b[3]) for b in bodies]
+        lo, hi = np.array([b[1] for b in bodies]).reshape(-1, 3), np.array([b[2] for b in bodies]).reshape(-1, 3)
+        pick = np.array([[i >> k & 1 for k in range(3)] for i in range(8)], bool)  # (8, 3): corner from lo or hi
+        self.corners = np.where(pick[None], hi[:, None], lo[:, None])  # (B, 8, 3)
+        self.shown = np.ones(len(bodies), bool)
+
+    def in_view(self, world_cam: np.ndarray, vfov_deg: float, aspect: float) -> np.ndarray:
+        """(B,) bool: the boxes that may reach the image of the camera at `world_cam` (x right, y down, z ahead)."""
+        c = (self.corners - world_cam[:3, 3]) @ world_cam[:3, :3]  # (B, 8, 3) in the camera frame
+        ty = math.tan(math.radians(vfov_deg) / 2) * (1 + self.MARGIN)
+        tx = ty * aspect
+        x, y, z = c[..., 0], c[..., 1], c[..., 2]
+        m = self.MARGIN
+        outside = [z < NEAR - m, z > FAR + m, x > tx * z + m, x < -tx * z - m, y > ty * z + m, y < -ty * z - m]
+        return ~np.any([o.all(axis=1) for o in outside], axis=0)
+
+    def show_in_view(self, p, client: int, world_cam: np.ndarray, vfov_deg: float, aspect: float) -> None:
+        visible = self.in_view(world_cam, vfov_deg, aspect)
+        for i in np.flatnonzero(visible != self.shown):
+            colour = self.rgba[i] if visible[i] else [*self.rgba[i][:3], 0.0]
+            p.changeVisualShape(self.ids[i], -1, rgbaColor=colour, physicsClientId=client)
+        self.shown = visible
 
 
 def _pose_matrix(pose) -> np.ndarray:

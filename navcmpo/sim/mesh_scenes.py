@@ -43,6 +43,7 @@ CACHE_DIR = "navcmpo-scene-cache"
 CACHE_VERSION = 1
 RENDER_FACES = 200_000  # faces the renderer gets at most (TinyRenderer time grows with them)
 RENDER_CHUNK = 20_000  # faces per PyBullet visual shape: 6 vertices each, its limit is 131072
+RENDER_TILE = 2.0  # metres: the render mesh is cut into squares of this side, each hidden while out of view
 COLOUR_LEVELS = 6  # per channel, when per-face colours are grouped into single-colour shapes
 FLOOR_RGBA = (0.55, 0.55, 0.55, 1.0)
 PAD = 2  # occupied cells around the floor
@@ -284,15 +285,18 @@ def load_geometry(spec: SceneSpec, resolution: float) -> MeshSceneGeometry:
     return MeshSceneGeometry(spec, occupancy, meta["origin"], meta["resolution"], points)
 
 
-def add_render_mesh(p, client: int, spec: SceneSpec, tmp_dir: Path) -> None:
-    """Create the spec's render mesh as visual bodies in a PyBullet client.
+def add_render_mesh(p, client: int, spec: SceneSpec, tmp_dir: Path) -> list[tuple[int, np.ndarray, np.ndarray, list]]:
+    """Create the spec's render mesh as visual bodies in a PyBullet client, cut into RENDER_TILE squares.
 
     Faces get their own vertices with the face normal (TinyRenderer shades by the given normals), and
     both sides: TinyRenderer culls back faces, and scanned or modelled walls are often single surfaces.
+    Returns (body, lo (3,), hi (3,), rgba) per body: its bounding box and colour, for view culling
+    (navcmpo.sim.camera: a body out of view is hidden, so a frame costs the faces in view).
     """
     from PIL import Image
 
     folder = Path(spec.source["cache"])
+    out = []
     with np.load(folder / "render.npz") as data:
         for g, rgba in enumerate(data["rgba"]):
             v, f = data[f"v{g}"], data[f"f{g}"]
@@ -302,22 +306,41 @@ def add_render_mesh(p, client: int, spec: SceneSpec, tmp_dir: Path) -> None:
                 file = tmp_dir / f"{folder.name}-{g}.png"
                 Image.fromarray(data[f"tex{g}"]).save(file)
                 texture = p.loadTexture(str(file), physicsClientId=client)
-            for a in range(0, len(f), RENDER_CHUNK):
-                faces = f[a:a + RENDER_CHUNK]
+            rgba = [float(c) for c in rgba]
+            for faces in _tiles(v, f):
                 tri = v[faces]  # (k, 3, 3)
-                normal, _ = mr.face_normals_areas(tri.astype(np.float64))
-                k = len(faces)
-                verts = np.concatenate([tri, tri[:, ::-1]]).reshape(-1, 3)
-                normals = np.repeat(np.concatenate([normal, -normal]), 3, axis=0)
-                kwargs = {"vertices": verts.tolist(), "normals": normals.tolist(),
-                          "indices": list(range(6 * k)), "rgbaColor": [float(c) for c in rgba]}
-                if uv is not None:
-                    t = uv[faces]
-                    kwargs["uvs"] = np.concatenate([t, t[:, ::-1]]).reshape(-1, 2).tolist()
-                shape = p.createVisualShape(p.GEOM_MESH, physicsClientId=client, **kwargs)
-                body = p.createMultiBody(0, -1, shape, [0, 0, 0], physicsClientId=client)
-                if texture is not None:
-                    p.changeVisualShape(body, -1, textureUniqueId=texture, physicsClientId=client)
+                body = _visual_body(p, client, tri, None if uv is None else uv[faces], rgba, texture)
+                out.append((body, tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0), rgba))
+    return out
+
+
+def _tiles(v: np.ndarray, f: np.ndarray) -> list[np.ndarray]:
+    """The faces `f` cut by the RENDER_TILE square their centroid lies in, then into RENDER_CHUNK pieces."""
+    key = np.floor(v[f][:, :, :2].mean(axis=1) / RENDER_TILE).astype(np.int64)
+    _, inverse = np.unique(key, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(inverse, kind="stable")
+    out = []
+    for idx in np.split(order, np.cumsum(np.bincount(inverse))[:-1]):
+        out += [f[idx[a:a + RENDER_CHUNK]] for a in range(0, len(idx), RENDER_CHUNK)]
+    return out
+
+
+def _visual_body(p, client: int, tri: np.ndarray, uv, rgba: list, texture) -> int:
+    """One two-sided visual body of triangles `tri` (k, 3, 3) with face normals, UVs (k, 3, 2) and a texture."""
+    normal, _ = mr.face_normals_areas(tri.astype(np.float64))
+    k = len(tri)
+    verts = np.concatenate([tri, tri[:, ::-1]]).reshape(-1, 3)
+    normals = np.repeat(np.concatenate([normal, -normal]), 3, axis=0)
+    kwargs = {"vertices": verts.tolist(), "normals": normals.tolist(), "indices": list(range(6 * k)),
+              "rgbaColor": rgba}
+    if uv is not None:
+        kwargs["uvs"] = np.concatenate([uv, uv[:, ::-1]]).reshape(-1, 2).tolist()
+    shape = p.createVisualShape(p.GEOM_MESH, physicsClientId=client, **kwargs)
+    body = p.createMultiBody(0, -1, shape, [0, 0, 0], physicsClientId=client)
+    if texture is not None:
+        p.changeVisualShape(body, -1, textureUniqueId=texture, physicsClientId=client)
+    return body
 
 
 # ---------------------------------------------------------------- lists of files
@@ -372,6 +395,38 @@ def prepare_scene_files(cfg, root, robot=None) -> list[SceneSpec]:
         for spec in specs:
             check_free_space(load_geometry(spec, cfg.sim.grid_resolution), robot)
     return specs
+
+
+def find_scene_files(specs: list[SceneSpec], paths, resolution: float, root) -> list[SceneSpec]:
+    """Recorded scene specs (a store's) with every file scene's file found and its preparation at hand.
+
+    A file scene's file is the recorded one while its content hash is the recorded one, else the file
+    with that hash among `paths` (`--scene-file` values: files, folders, .txt lists); its cache is the
+    recorded one where it still exists, else it is prepared again under `root`. Generated scenes pass
+    unchanged. A file that has moved or changed, with no given file of its content, is a one-line error.
+    """
+    found: dict[str, Path] | None = None
+    out = []
+    for spec in specs:
+        src = spec.source
+        if src is None:
+            out.append(spec)
+            continue
+        path = Path(src["path"])
+        if not (path.is_file() and content_hash(path) == src["sha256"]):
+            if found is None:  # hashed once, only when a recorded file is not where it was
+                found = {content_hash(f): f for f in expand_paths(paths)} if paths else {}
+            if src["sha256"] not in found:
+                state = "was changed" if path.is_file() else "is missing"
+                given = "no --scene-file given has its content" if paths else "no --scene-file was given"
+                raise NavcmpoError(f"scene file {path} {state} since the store was built (sha256 "
+                                   f"{src['sha256'][:12]}...) and {given}; pass the file as it was built with "
+                                   "--scene-file PATH (a file, folder or .txt list; matched by content)")
+            path = found[src["sha256"]]
+        cache = Path(src.get("cache", ""))
+        where = cache.parent if (cache / "meta.json").is_file() else Path(root)
+        out.append(prepare_scene(path, SceneFileOptions.from_dict(src["options"]), resolution, where))
+    return out
 
 
 def scene_parents(specs: list[SceneSpec]) -> list[dict]:

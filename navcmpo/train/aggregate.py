@@ -14,16 +14,21 @@ beta = 0 is the pure policy). New episodes record their beta in
 path is not the expert's and draws no goal from it.
 
 Episode e (numbered after the source's episodes) runs in scene e mod S with a
-start/goal pair and policy noise from (cfg.seed, e): the same arrays for any
-worker count, and a resumed run (after a kill) continues with the scene
-group it stopped in. Parents: the source store and the checkpoint.
+start/goal pair and policy noise from (cfg.seed, e); episodes are written scene
+by scene (e ascending within a scene), one episode per task over the workers
+(navcmpo.data.parallel): the same arrays for any worker count, and a resumed
+run (after a kill) continues after the last flush. Scenes from files are used
+as `eval` uses them: the file recorded by the store, checked by its content
+hash, or found by that hash among cfg.scene_files.paths (`--scene-file`) when
+it has moved; the new store records where it was found. Parents: the source
+store and the checkpoint.
 Shapes: N frames, W = 24 waypoints.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,27 +37,26 @@ import numpy as np
 from navcmpo.errors import NavcmpoError
 
 _TAG = 0x6461_6767  # "dagg": keeps aggregation seeds apart from build and benchmark seeds
+FLUSH_EVERY = 8  # episodes between resume points
+PRELOAD = ["navcmpo.train.aggregate", "navcmpo.sim.env", "torch"]
 
 
 @dataclass(frozen=True)
 class _Task:
     scene: int  # scene index in the store
-    episodes: tuple[int, ...]  # store episode numbers to drive there, in order
+    episode: int  # e, the store episode number that seeds it
 
 
 def _tasks(n_scenes: int, first: int, count: int) -> list[_Task]:
-    by_scene: dict[int, list[int]] = {}
-    for e in range(first, first + count):
-        by_scene.setdefault(e % n_scenes, []).append(e)
-    return [_Task(k, tuple(v)) for k, v in sorted(by_scene.items())]
+    """Episodes first .. first + count - 1, episode e in scene e mod n_scenes, in write order (by scene)."""
+    return sorted((_Task(e % n_scenes, e) for e in range(first, first + count)), key=lambda t: (t.scene, t.episode))
 
 
 class _Roller:
-    """One process's env and policy; drives the episodes of one scene after another."""
+    """One process's env and policy (a runner of navcmpo.data.parallel): drives one episode per task."""
 
-    def __init__(self, cfg_dict: dict, store: str, policy_dir: str, robot: str, plan: dict, threads: int):
+    def __init__(self, cfg_dict: dict, specs: list[str], policy_dir: str, robot: str, plan: dict, threads: int):
         import torch
-        import zarr
 
         from navcmpo.config import config_from_dict
         from navcmpo.models.checkpoint import load_policy
@@ -62,26 +66,26 @@ class _Roller:
         self.cfg = config_from_dict(cfg_dict)
         self.policy, _ = load_policy(policy_dir, device="cpu")
         self.plan = {k: v for k, v in plan.items() if v is not None}
-        self.root = zarr.open_group(store, mode="r")
+        self.specs = specs  # SceneSpec JSON per store scene (file scenes where their files are now)
         self.env = NavEnv(self.cfg, robot=robot)
 
-    def run(self, task: _Task) -> list[dict]:
+    def run(self, task: _Task) -> tuple[None, list[dict]]:
         from navcmpo.sim.scenes import SceneSpec
 
-        spec = SceneSpec.from_json(str(dict(self.root[f"scenes/{task.scene}"].attrs)["spec"]))
-        self.env.load_spec(spec)  # resets then keep it (the env rebuilds nothing for an identical spec)
-        return [self._episode(spec, e) for e in task.episodes]
+        spec = SceneSpec.from_json(self.specs[task.scene])
+        self.env.load_spec(spec)  # the env rebuilds nothing for the spec it has loaded
+        return None, [self._episode(spec, task.episode)]
 
     def _episode(self, spec, e: int) -> dict:
         from navcmpo.data.build import drive_episode
-        from navcmpo.sim.episodes import distance_range, sample_start_goal
+        from navcmpo.sim.episodes import sample_start_goal, scene_distance_range
 
         env, cfg, agg = self.env, self.cfg, self.cfg.aggregate
         rng = np.random.default_rng([cfg.seed, _TAG, e])
         max_frames = agg.max_frames_per_episode
         horizon = min(cfg.sim.max_episode_s, max_frames * cfg.sim.plan_interval_s)
         start, goal, _ = sample_start_goal(env.geometry, spec.family, rng, env.robot.radius,
-                                           distance_range(spec.family, 0.5 * env.robot.v_max * horizon))
+                                           scene_distance_range(spec, 0.5 * env.robot.v_max * horizon))
         noise_seed = int(rng.integers(2**31))
         turn = [0]  # turn_side of the executed plan, for the policy's hysteresis (plan.hold_turn)
 
@@ -103,36 +107,6 @@ class _Roller:
 
     def close(self) -> None:
         self.env.close()
-
-
-_ROLLER: _Roller | None = None
-
-
-def _init_worker(*args) -> None:
-    global _ROLLER
-    _ROLLER = _Roller(*args)
-
-
-def _run_task(task: _Task) -> list[dict]:
-    return _ROLLER.run(task)
-
-
-def _stream(args: tuple, tasks: list[_Task], workers: int):
-    """Yield each task's episodes in task order, from `workers` processes (inline for one)."""
-    if workers <= 1 or len(tasks) <= 1:
-        roller = _Roller(*args)
-        try:
-            for task in tasks:
-                yield roller.run(task)
-        finally:
-            roller.close()
-        return
-    from concurrent.futures import ProcessPoolExecutor
-
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["navcmpo.train.aggregate", "navcmpo.sim.env", "torch"])
-    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=args) as pool:
-        yield from pool.map(_run_task, tasks)
 
 
 def check_inputs(cfg, data: Path, policy: Path) -> tuple[dict, dict]:
@@ -165,24 +139,38 @@ def check_inputs(cfg, data: Path, policy: Path) -> tuple[dict, dict]:
     return dict(root.attrs), doc
 
 
+def store_scene_specs(root, paths, resolution: float, cache) -> list:
+    """The store's scenes as SceneSpecs, file scenes where their files are now (navcmpo.sim.mesh_scenes.find_scene_files)."""
+    from navcmpo.sim.mesh_scenes import find_scene_files
+    from navcmpo.sim.scenes import SceneSpec
+
+    scenes = root["scenes"]
+    specs = [SceneSpec.from_json(str(dict(scenes[str(k)].attrs)["spec"])) for k in range(len(list(scenes.group_keys())))]
+    return find_scene_files(specs, paths, resolution, cache)
+
+
 def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: bool = False,
                     progress: bool = True) -> Path:
     """Write `out`: the store `data` plus cfg.aggregate.episodes episodes driven by `policy` (see module doc).
 
-    `cfg` gives the aggregation settings and seed; the simulator settings are the checkpoint's.
+    `cfg` gives the aggregation settings, the seed and where moved scene files are (scene_files.paths);
+    the simulator settings are the checkpoint's.
     """
-    from tqdm import tqdm
-
-    from navcmpo.artifacts import parent_ref
+    from navcmpo.artifacts import open_zarr, parent_ref
     from navcmpo.config import config_from_dict
-    from navcmpo.data.build import episode_columns
+    from navcmpo.data.build import episode_bar, episode_columns
     from navcmpo.data.episode_store import EpisodeWriter
+    from navcmpo.data.parallel import ordered_episodes
     from navcmpo.models.checkpoint import stored_config
+    from navcmpo.sim.mesh_scenes import cache_root
 
     data, policy, out = Path(data), Path(policy), Path(out)
     attrs, doc = check_inputs(cfg, data, policy)
     ck_cfg = stored_config(doc, policy)
     robot = attrs.get("robot") or ck_cfg.data.robot
+    # the scenes, file scenes checked (moved or edited files are errors here, before anything is written)
+    specs = store_scene_specs(open_zarr(data, "navcmpo.episodes"), cfg.scene_files.paths, ck_cfg.sim.grid_resolution,
+                              cache_root(out))
     # the env runs the checkpoint's simulator settings; aggregation settings and seed are this run's
     run_cfg = ck_cfg.model_copy(update={"aggregate": cfg.aggregate, "seed": cfg.seed})
     # the new store's config: the source's, plus what this run added
@@ -191,20 +179,29 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
     source = attrs["build_progress"]
     writer = EpisodeWriter.extend(data, out, store_cfg, parents=parents, attrs={"robot": robot},
                                   overwrite=overwrite, resume=resume)
+    for k, spec in enumerate(specs):  # where each file scene's file was found (the next round starts there)
+        if spec.source is not None:
+            writer.set_scene_attrs(k, {"spec": spec.to_json(), "source": spec.source})
     done = writer.progress["episodes"] - int(source["episodes"])
-    tasks = [t for t in _tasks(int(source["scenes"]), int(source["episodes"]), cfg.aggregate.episodes)
-             if t.episodes[0] >= writer.progress["episodes"]]
+    tasks = _tasks(int(source["scenes"]), int(source["episodes"]), cfg.aggregate.episodes)[done:]
     workers = max(1, cfg.aggregate.workers)
     plan = {"candidates": cfg.aggregate.candidates, "cgtr": cfg.aggregate.cgtr}
-    args = (run_cfg.to_dict(), str(data), str(policy), robot, plan, max(1, (os.cpu_count() or 1) // workers))
-    bar = tqdm(total=cfg.aggregate.episodes, initial=done, unit="episode", desc="data aggregate", disable=not progress)
+    args = (run_cfg.to_dict(), [s.to_json() for s in specs], str(policy), robot, plan,
+            max(1, (os.cpu_count() or 1) // workers))
+    spool = out.with_name(out.name + ".spool")
+    shutil.rmtree(spool, ignore_errors=True)
+    spool.mkdir(parents=True)
+    bar = episode_bar("data aggregate", cfg.aggregate.episodes, done, progress)
     try:
-        for episodes, task in zip(_stream(args, tasks, workers), tasks):
+        for k, ((_, episodes), task) in enumerate(zip(ordered_episodes(_Roller, args, tasks, workers, spool, PRELOAD),
+                                                      tasks)):
             for ep in episodes:
                 writer.append_episode(*episode_columns(ep, task.scene))
-            writer.flush()  # a run killed after this line resumes with the next scene's episodes
-            bar.update(len(episodes))
+            if k + 1 == len(tasks) or tasks[k + 1].scene != task.scene or (k + 1) % FLUSH_EVERY == 0:
+                writer.flush()  # a run killed after this line resumes with the next episode
+            bar.update(1)
             bar.set_postfix(frames=writer.progress["frames"], refresh=False)
     finally:
         bar.close()
+        shutil.rmtree(spool, ignore_errors=True)
     return writer.commit()
