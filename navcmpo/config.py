@@ -274,25 +274,40 @@ class AggregateConfig(Section):
     """`navcmpo data aggregate`: DAgger (navcmpo.train.aggregate); `rounds` and after are the quickstart's."""
 
     episodes: int = Field(64, ge=1, description="new episodes, spread over the store's scenes")
+    families: list[str] | None = Field(None, description="drive only in the store's scenes of these families "
+                                       "(custom: the scene files); None = in all of them")
     beta: float = Field(0.5, description="chance that a step executes the expert's plan instead of the policy's")
     candidates: int | None = Field(None, ge=1, description="policy candidates per plan; None = the checkpoint's")
     cgtr: bool | None = Field(None, description="CGTR while rolling out; None = the checkpoint's")
     max_frames_per_episode: int = Field(240, ge=2)
     workers: int = Field(1, ge=1)
+    threads: int = Field(1, ge=1, description="torch threads per process, whatever the worker count (thread counts "
+                         "change the float rounding of plans, so any --workers gives the same arrays)")
     rounds: int = Field(0, ge=0, description="quickstart: aggregate-label-train rounds after the first training")
     beta_decay: float = Field(0.5, ge=0, le=1, description="quickstart: round r uses beta * beta_decay^(r-1) (0: beta, then the pure policy)")
     round_iters: int | None = Field(None, ge=1, description="quickstart: iterations of each round's fine-tune (None = stage1.iters)")
     round_critic_samples: int | None = Field(None, ge=0, description="quickstart: stage1.critic_samples of each round's "
                                              "fine-tune (None = stage1's)")
 
+    @model_validator(mode="after")
+    def _check(self) -> "AggregateConfig":
+        _check_names("scene family", self.families or [], (*FAMILIES, CUSTOM))
+        return self
+
 
 class QuickstartConfig(Section):
-    """`navcmpo quickstart`: the embodiment adaptation after the Stage 1 rounds (issue 10)."""
+    """`navcmpo quickstart`: the embodiment adaptation after the Stage 1 rounds (issue 10); the chain on scene
+    files (issue 26)."""
 
     stage2: bool = Field(True, description="fine-tune the last navcmp checkpoint on stage2.robot (Stage 2) and "
                          "evaluate it there before and after (summaries navcmp-ROBOT and navcmpo-ROBOT)")
     adapt_episodes: int | None = Field(None, ge=1, description="episodes per family of those two evaluations; "
                                        "None = eval.episodes")
+    route_episodes: int = Field(40, ge=1, description="with scene files: held-out routes evaluated per training "
+                                "file (start-goal pairs from seeds training never used), and episodes per held-out file")
+    held_out_files: int | None = Field(None, ge=0, description="with scene files: the last N listed are held out of "
+                                       "training and evaluated as unseen buildings; None = a quarter (at least 1) "
+                                       "of two or more files, none of one")
 
 
 class EvalConfig(Section):

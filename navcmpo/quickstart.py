@@ -1,5 +1,5 @@
 """The whole chain on one preset: build -> label -> train -> [aggregate -> label -> train]* -> eval ->
-[Stage 2 on another robot -> eval] -> profile.
+[Stage 2 on another robot -> eval] -> profile; or, with scene files, the same chain in the user's buildings.
 
 Every step writes its artifact under one output directory and is skipped when
 that artifact is already complete, so an interrupted quickstart resumes where
@@ -7,6 +7,17 @@ it stopped (a partial episodes store or checkpoint is continued, not redone).
 The rounds (cfg.aggregate.rounds) are DAgger: the last checkpoint drives in
 the training scenes, the expert labels what it visited, and the next
 checkpoint starts from the last one's weights on the grown store.
+
+With scene files (cfg.scene_files.paths) the expert data is built in the
+files (and in cfg.data.families' scenes, if any: `--mix-families`), the last
+quickstart.held_out_files files are held out as unseen buildings, the rounds
+drive in the files' scenes only (cfg.aggregate.families, unless set), and
+round 0 fine-tunes `init` when given (a checkpoint, e.g. the procedural
+quickstart's) like a round. Evaluated: each trained checkpoint (and `init`)
+on held-out routes of the training files (quickstart.route_episodes per
+file, start-goal pairs from the benchmark's seeds, which training never
+uses), on the held-out files, and on the procedural benchmark (cfg.eval);
+expert and straight on the routes and held-out files. No Stage 2, no profile.
 
 Layout of `out`:
   episodes.zarr            data build (+ labels group from data label)
@@ -17,7 +28,9 @@ Layout of `out`:
   ckpt_navcmpo_<robot>/    Stage 2 of the last navcmp checkpoint on cfg.stage2.robot (cfg.quickstart.stage2)
   eval_navcmp-<robot>.*    the navcmp checkpoint on that robot, before Stage 2; eval_navcmpo-<robot>.* after
   profile.h5/.json         latency of the trained checkpoints and of navdp's 10 steps
-  results.json             navcmpo.quickstart: preset, minutes, every summary, the profile
+  eval_<policy>-routes.*   with scene files: held-out routes of the training files (policy: a method, init,
+  eval_<policy>-buildings.* expert, straight); the held-out files; eval_<method>.*, eval_init.*: the benchmark
+  results.json             navcmpo.quickstart: preset, minutes, every summary, the profile, the scene files
 """
 
 from __future__ import annotations
@@ -57,7 +70,7 @@ def _check_same_recipe(cfg, episodes: Path) -> None:
     # read as a checkpoint's config is: a key added since takes its default, the behaviour when the store was built
     stored = stored_config({"config": dict(zarr.open_group(str(episodes), mode="r").attrs).get("config") or {}},
                            episodes).to_dict()
-    keys = ("seed", "sim", "data")
+    keys = ("seed", "sim", "data", "scene_files")
     if {k: recipe_config({k: stored[k]}) for k in keys} != {k: recipe_config({k: cfg.to_dict()[k]}) for k in keys}:
         raise NavcmpoError(f"{episodes} was built with another preset or data config; "
                            "rerun with the same options or choose a new --out")
@@ -118,21 +131,30 @@ def _train(cfg, episodes: Path, ckpt: Path, log, init: Path | None = None) -> No
     train_stage1(cfg, episodes, ckpt, resume=resume, init=init)
 
 
-def _rounds(cfg, episodes: Path, out: Path, log) -> Path:
-    """Train round 0 and the aggregation rounds of cfg.generator.method; returns the last checkpoint."""
+def _round_config(cfg):
+    """The Stage 1 settings of a fine-tune round (aggregate.round_iters, round_critic_samples)."""
+    agg = cfg.aggregate
+    s1 = {"iters": agg.round_iters or cfg.stage1.iters}
+    if agg.round_critic_samples is not None:
+        s1["critic_samples"] = agg.round_critic_samples
+    return cfg.model_copy(update={"stage1": cfg.stage1.model_copy(update=s1)})
+
+
+def _rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None) -> Path:
+    """Train round 0 (from scratch, or a fine-tune of `init` like a round) and the aggregation rounds of
+    cfg.generator.method; returns the last checkpoint."""
     agg, method = cfg.aggregate, cfg.generator.method
     ckpt = out / f"ckpt_{method}_r0"
-    _train(cfg, episodes, ckpt, log)
+    if init is None:
+        _train(cfg, episodes, ckpt, log)
+    else:
+        _train(_round_config(cfg), episodes, ckpt, log, init=init)
     store = episodes
     for k in range(1, agg.rounds + 1):
         nxt = out / f"agg_{method}_r{k}.zarr"
         _aggregate(cfg, store, ckpt, nxt, agg.beta * agg.beta_decay ** (k - 1), log)
-        s1 = {"iters": agg.round_iters or cfg.stage1.iters}
-        if agg.round_critic_samples is not None:
-            s1["critic_samples"] = agg.round_critic_samples
-        rcfg = cfg.model_copy(update={"stage1": cfg.stage1.model_copy(update=s1)})
         store, prev, ckpt = nxt, ckpt, out / f"ckpt_{method}_r{k}"
-        _train(rcfg, store, ckpt, log, init=prev)
+        _train(_round_config(cfg), store, ckpt, log, init=prev)
     return ckpt
 
 
@@ -145,8 +167,26 @@ def _evaluate(cfg, policy: str, name: str, out: Path, log, progress) -> dict:
         _say(log, f"[eval] {name}: {js} exists, kept")
         return read_json(js, "navcmpo.eval_summary")
     _say(log, f"[eval] {name} -> {h5}")
-    summary, _ = evaluate(cfg, policy, out=h5, json_path=js, overwrite=True, progress=progress)
+    summary, _ = evaluate(cfg, policy, out=h5, json_path=js, overwrite=True,
+                          progress=progress or _episode_progress(f"eval {name}"))
     return summary
+
+
+def _episode_progress(desc: str):
+    """An eval progress callback that draws a bar counting episodes."""
+    from navcmpo.data.build import episode_bar
+
+    bar = None
+
+    def update(record: dict, done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = episode_bar(desc, total, 0, True)
+        bar.update(1)
+        if done == total:
+            bar.close()
+
+    return update
 
 
 def _stage2(cfg, init: Path, ckpt: Path, log) -> None:
@@ -185,9 +225,68 @@ def _profile(cfg, checkpoints: list[str], out: Path, log) -> dict:
     return run_profile(cfg, checkpoints, ["navdp"], out=h5, json_path=js, overwrite=True)
 
 
-def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp",),
+def split_scene_files(cfg) -> tuple[list[str], list[str]]:
+    """(training files, held-out files) of cfg.scene_files.paths, expanded: the last quickstart.held_out_files
+    are held out (None: a quarter, at least one, of two or more files; none of one)."""
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.sim.mesh_scenes import expand_paths
+
+    files = [str(p) for p in expand_paths(cfg.scene_files.paths)]
+    n = cfg.quickstart.held_out_files
+    if n is None:
+        n = max(1, len(files) // 4) if len(files) >= 2 else 0
+    if n >= len(files):
+        raise NavcmpoError(f"quickstart.held_out_files {n} leaves none of the {len(files)} scene files to train on; "
+                           "hold out fewer or give more files")
+    return files[:len(files) - n], files[len(files) - n:]
+
+
+def _with_files(cfg, files: list[str], **eval_update):
+    """`cfg` with scene_files.paths = `files` (and eval settings `eval_update`)."""
+    return cfg.model_copy(update={"scene_files": cfg.scene_files.model_copy(update={"paths": list(files)}),
+                                  "eval": cfg.eval.model_copy(update=eval_update)})
+
+
+def _scene_chain_config(cfg, train: list[str]):
+    """The build and rounds' config of the scene chain: the training files; rounds drive in them only."""
+    from navcmpo.config import CUSTOM
+
+    cfg = _with_files(cfg, train)
+    if cfg.aggregate.families is None:
+        cfg = cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update={"families": [CUSTOM]})})
+    return cfg
+
+
+def _check_init(init: Path, methods: tuple[str, ...]) -> None:
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.models.checkpoint import read_checkpoint_meta
+
+    method = read_checkpoint_meta(init)["config"]["generator"]["method"]
+    if methods != (method,):
+        raise NavcmpoError(f"--init {init} is a {method} checkpoint; it fine-tunes that method only: "
+                           f"pass --methods {method}")
+
+
+def _scene_evals(cfg, report: QuickstartReport, trained: list[tuple[str, str]], train: list[str], held: list[str],
+                 out: Path, log, progress) -> None:
+    """Held-out routes of the training files, the held-out files, and the benchmark (see the module doc)."""
+    sets = [("routes", train)] + ([("buildings", held)] if held else [])
+    for suffix, files in sets:
+        ecfg = _with_files(cfg, files, families=[], episodes=cfg.quickstart.route_episodes)
+        for policy, name in [*trained, ("expert", "expert"), ("straight", "straight")]:
+            report.names.append(f"{name}-{suffix}")
+            report.summaries.append(_evaluate(ecfg, policy, f"{name}-{suffix}", out, log, progress))
+    bench = _with_files(cfg, [])
+    for policy, name in trained:
+        report.names.append(name)
+        report.summaries.append(_evaluate(bench, policy, name, out, log, progress))
+
+
+def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp",), init: str | Path | None = None,
                    log: Callable[[str], None] | None = None, progress=None) -> QuickstartReport:
-    """Run (or resume) the chain on `cfg`; returns the eval summaries and the profile, written to results.json."""
+    """Run (or resume) the chain on `cfg`; returns the eval summaries and the profile, written to results.json.
+
+    `init`: a checkpoint whose weights round 0 fine-tunes (one method, the checkpoint's)."""
     from navcmpo.artifacts import write_json
 
     t0 = time.perf_counter()
@@ -197,26 +296,41 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
         def log(text: str) -> None:
             elapsed = time.perf_counter() - t0
             plain(f"{int(elapsed // 60):02d}:{int(elapsed % 60):02d} {text}")
+    init = Path(init) if init is not None else None
+    if init is not None:
+        _check_init(init, methods)
+    train, held = split_scene_files(cfg) if cfg.scene_files.paths else ([], [])
+    chain = _scene_chain_config(cfg, train) if train else cfg
     out = Path(out)
+    if train:  # every file, held-out ones too, is checked before the chain starts (one-line errors)
+        from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files
+        from navcmpo.sim.robots import get_robot
+
+        prepare_scene_files(_with_files(cfg, train + held), cache_root(out / "episodes.zarr"), get_robot(cfg.data.robot))
     out.mkdir(parents=True, exist_ok=True)
     episodes = out / "episodes.zarr"
-    _build_and_label(cfg, episodes, log)
+    _build_and_label(chain, episodes, log)
     checkpoints = []
     for method in methods:
-        mcfg = cfg.model_copy(update={"generator": cfg.generator.model_copy(update={"method": method})})
-        checkpoints.append(str(_rounds(mcfg, episodes, out, log)))
+        mcfg = chain.model_copy(update={"generator": chain.generator.model_copy(update={"method": method})})
+        checkpoints.append(str(_rounds(mcfg, episodes, out, log, init)))
     report = QuickstartReport(out)
-    for policy, name in [*zip(checkpoints, methods), ("expert", "expert"), ("straight", "straight")]:
-        report.summaries.append(_evaluate(cfg, policy, name, out, log, progress))
-        report.names.append(name)
-    if cfg.quickstart.stage2 and "navcmp" in methods:
-        for name, summary in _adapt(cfg, Path(checkpoints[methods.index("navcmp")]), out, log, progress):
+    if train:
+        trained = [*zip(checkpoints, methods), *([(str(init), "init")] if init is not None else [])]
+        _scene_evals(cfg, report, trained, train, held, out, log, progress)
+    else:
+        for policy, name in [*zip(checkpoints, methods), ("expert", "expert"), ("straight", "straight")]:
+            report.summaries.append(_evaluate(cfg, policy, name, out, log, progress))
             report.names.append(name)
-            report.summaries.append(summary)
-    report.profile = _profile(cfg, checkpoints, out, log)
-    write_json(out / "results.json", {
-        "schema": RESULTS_KIND, "schema_version": 1, "preset": cfg.preset,
-        "minutes": (time.perf_counter() - t0) / 60.0,  # this run's wall time (a resumed run counts its part)
-        "summaries": dict(zip(report.names, report.summaries)), "profile": report.profile,
-    }, overwrite=True)
+        if cfg.quickstart.stage2 and "navcmp" in methods:
+            for name, summary in _adapt(cfg, Path(checkpoints[methods.index("navcmp")]), out, log, progress):
+                report.names.append(name)
+                report.summaries.append(summary)
+        report.profile = _profile(cfg, checkpoints, out, log)
+    doc = {"schema": RESULTS_KIND, "schema_version": 1, "preset": cfg.preset,
+           "minutes": (time.perf_counter() - t0) / 60.0,  # this run's wall time (a resumed run counts its part)
+           "summaries": dict(zip(report.names, report.summaries)), "profile": report.profile}
+    if train:
+        doc["scene_files"] = {"train": train, "held_out": held, "init": str(init) if init is not None else None}
+    write_json(out / "results.json", doc, overwrite=True)
     return report

@@ -94,17 +94,21 @@ def aggregate_command(
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes, one simulator and policy each."),
     resume: bool = typer.Option(False, "--resume", help="Finish a partial store left by an interrupted run."),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+    scene_file: Optional[list[Path]] = typer.Option(None, "--scene-file", help="Where the store's scene files are now, if they moved: files, folders or .txt lists of them (repeatable), matched to the store's scenes by content."),
     preset: Optional[str] = PresetOpt,
     config: Optional[Path] = ConfigOpt,
     sets: Optional[list[str]] = SetOpt,
     dry_run: bool = DryRunOpt,
     overwrite: bool = OverwriteOpt,
 ) -> None:
-    """DAgger: roll out a checkpoint in the store's scenes, label every visited state with the expert's plan."""
+    """DAgger: roll out a checkpoint in the store's scenes, label every visited state with the expert's plan.
+
+    Scenes from files are driven in the files the store recorded (checked by content hash)."""
     import time
 
     values = {"seed": seed, "aggregate": {"episodes": episodes, "beta": beta, "candidates": candidates,
-                                          "workers": workers}}
+                                          "workers": workers},
+              "scene_files": {"paths": [str(p) for p in scene_file] if scene_file else None}}
     cfg = resolve_config(preset, config, sets, values)
     dry_run_exit(cfg, dry_run)
     from navcmpo.artifacts import describe

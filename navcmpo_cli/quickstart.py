@@ -8,14 +8,20 @@ from typing import Optional
 import typer
 
 from navcmpo_cli.common import (
+    BandOpt,
     ConfigOpt,
     DryRunOpt,
+    FloorOpt,
     PresetOpt,
+    ScaleOpt,
+    SceneFileOpt,
     SetOpt,
+    UpOpt,
     dry_run_exit,
     echo_table,
     handle_errors,
     resolve_config,
+    scene_file_values,
 )
 
 
@@ -23,6 +29,13 @@ from navcmpo_cli.common import (
 def quickstart_command(
     out: Path = typer.Option(Path("runs/quickstart"), "--out", help="Directory for every artifact of the chain."),
     methods: str = typer.Option("navcmp", "--methods", help="Comma list of methods to train: navcmp, navdp, flownav, mp1."),
+    scene_file: Optional[list[Path]] = SceneFileOpt,
+    mix_families: bool = typer.Option(False, "--mix-families", help="With --scene-file: build expert data in the preset's procedural families too."),
+    init: Optional[Path] = typer.Option(None, "--init", help="A checkpoint that round 0 fine-tunes instead of training from scratch (e.g. runs/quickstart/ckpt_navcmp_r4)."),
+    up: Optional[str] = UpOpt,
+    scale: Optional[float] = ScaleOpt,
+    floor: Optional[float] = FloorOpt,
+    obstacle_band: Optional[str] = BandOpt,
     preset: Optional[str] = PresetOpt,
     config: Optional[Path] = ConfigOpt,
     sets: Optional[list[str]] = SetOpt,
@@ -30,6 +43,8 @@ def quickstart_command(
 ) -> None:
     """Build data, label it, train navcmp and its DAgger rounds, evaluate it against expert and straight, profile it.
 
+    With --scene-file: the chain in your buildings (files only, unless --mix-families), evaluated on held-out
+    routes, held-out files (with several) and the procedural benchmark; --init fine-tunes a checkpoint.
     Rerunning the same command resumes: finished steps are kept, an interrupted one continues.
     """
     from navcmpo.config import METHODS
@@ -39,13 +54,18 @@ def quickstart_command(
     bad = [m for m in names if m not in METHODS]
     if bad or not names:
         raise NavcmpoError(f"--methods {methods!r}: unknown {', '.join(bad) or 'empty list'}; valid: {', '.join(METHODS)}")
-    cfg = resolve_config(preset, config, sets)
+    if mix_families and not scene_file:
+        raise NavcmpoError("--mix-families mixes the procedural families into a chain on scene files; "
+                           "pass --scene-file PATH too")
+    files = scene_file_values(scene_file, up, scale, floor, obstacle_band)
+    cfg = resolve_config(preset, config, sets, {"scene_files": files,
+                                                "data": {"families": [] if scene_file and not mix_families else None}})
     dry_run_exit(cfg, dry_run)
 
     from navcmpo.eval.results import table_rows
     from navcmpo.quickstart import run_quickstart
 
-    report = run_quickstart(cfg, out, methods=names, log=lambda s: typer.echo(s, err=True))
+    report = run_quickstart(cfg, out, methods=names, init=init, log=lambda s: typer.echo(s, err=True))
     header, rows = table_rows([{**s, "label": name} for s, name in zip(report.summaries, report.names)])
     echo_table(rows, header)
     if report.profile:

@@ -55,3 +55,64 @@ def test_a_store_from_before_a_new_sim_key_is_kept_only_where_the_key_has_its_ol
     _check_same_recipe(cfg, tmp_path / "e.zarr")  # built with the margin that is still the default: kept
     with pytest.raises(NavcmpoError, match="another preset or data config"):
         _check_same_recipe(load_config("tiny", overrides=["sim.expert_margin=0.2"]), tmp_path / "e.zarr")
+
+
+def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path):
+    import numpy as np
+    import zarr
+
+    from navcmpo.config import load_config
+    from navcmpo.eval.results import read_results
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from tests.sim.rooms import write_room
+    from tests.train.conftest import STATS
+
+    runner = CliRunner()
+    cfg = load_config("tiny")
+    init = save_checkpoint(tmp_path / "init", build_policy(cfg, STATS), cfg, STATS)  # random weights will do
+    a, b = write_room(tmp_path / "a.ply"), write_room(tmp_path / "b.ply", offset=(3.0, -2.0, 0.0))
+    out = tmp_path / "qs"
+    args = ["quickstart", "--out", str(out), *FAST, "--set", "quickstart.route_episodes=2", "--init", str(init),
+            "--scene-file", str(a), "--scene-file", str(b), "--mix-families"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    results = read_json(out / "results.json", "navcmpo.quickstart")
+    assert results["scene_files"] == {"train": [str(a)], "held_out": [str(b)], "init": str(init)}
+    assert set(results["summaries"]) == {f"{p}-{s}" for p in ("navcmp", "init", "expert", "straight")
+                                         for s in ("routes", "buildings")} | {"navcmp", "init"}
+    assert results["summaries"]["navcmp"]["families"].keys() == {"cluttered-easy"}  # the benchmark, no files
+    assert results["summaries"]["init-routes"]["policy"] == str(init)  # what the fine-tune started from
+    r0 = read_json(out / "ckpt_navcmp_r0" / "config.json", "navcmpo.checkpoint")
+    assert any(p["path"] == str(init) for p in r0["parents"]) and r0["config"]["stage1"]["iters"] == 2  # a round
+    store = zarr.open_group(str(out / "agg_navcmp_r1.zarr"), mode="r")
+    families = [dict(store[f"scenes/{k}"].attrs)["family"] for k in range(2)]
+    assert families == ["cluttered-easy", "custom"]  # --mix-families: the preset's family, then the training file
+    beta = store["episodes/beta"][:]
+    assert (store["episodes/scene"][:][beta < 1] == 1).all()  # the rounds drove in the file only
+    routes, _ = read_results(out / "eval_navcmp-routes.h5")
+    buildings, _ = read_results(out / "eval_expert-buildings.h5")
+    assert {r["scene_name"] for r in routes} == {"a.ply"} and {r["scene_name"] for r in buildings} == {"b.ply"}
+    # held-out routes: no start-goal pair of the evaluation is one that training drove (within 0.25 m)
+    custom = store["episodes/scene"][:] == 1
+    trained = np.c_[store["episodes/start"][:][custom][:, :2], store["episodes/goal"][:][custom]]
+    for r in routes:
+        pair = np.r_[r["start"][:2], r["goal"]]
+        assert np.abs(trained - pair).max(axis=1).min() > 0.25
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0 and again.output.count("kept") == 16, again.output
+    other = runner.invoke(app, [*args, "--methods", "navdp"])
+    assert other.exit_code == 2 and "pass --methods navcmp" in other.output
+
+
+def test_quickstart_on_a_scene_file_without_free_floor_stops_before_building(tmp_path):
+    from tests.sim.rooms import write_room
+
+    room = write_room(tmp_path / "room.ply")
+    out = tmp_path / "qs"
+    result = CliRunner().invoke(app, ["quickstart", "--out", str(out), *FAST, "--scene-file", str(room),
+                                      "--scale", "0.05"])
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and ("no free floor" in lines[0] or "largest free region" in lines[0]), result.output
+    assert not (out / "episodes.zarr").exists() and not (out / "episodes.zarr.partial").exists()

@@ -76,12 +76,13 @@ def load_parts(path) -> list[Part]:
     return parts
 
 
-def content_hash(path) -> str:
-    """sha256 (hex) over the file and the files it references (materials, textures, meshes)."""
+def content_hash(path, name: str | None = None) -> str:
+    """sha256 (hex) over the file and the files it references (materials, textures, meshes), with their names;
+    `name` stands for the file's own name (the hash it had under that name, for a renamed file)."""
     path = check_path(path)
     h = hashlib.sha256()
     for file in [path, *references(path)]:
-        h.update(file.name.encode())
+        h.update((name if file == path and name is not None else file.name).encode())
         with open(file, "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)

@@ -401,11 +401,11 @@ def find_scene_files(specs: list[SceneSpec], paths, resolution: float, root) -> 
     """Recorded scene specs (a store's) with every file scene's file found and its preparation at hand.
 
     A file scene's file is the recorded one while its content hash is the recorded one, else the file
-    with that hash among `paths` (`--scene-file` values: files, folders, .txt lists); its cache is the
-    recorded one where it still exists, else it is prepared again under `root`. Generated scenes pass
-    unchanged. A file that has moved or changed, with no given file of its content, is a one-line error.
+    with that hash (taken under the recorded name, so it may be renamed too) among `paths` (`--scene-file`
+    values: files, folders, .txt lists); its cache is the recorded one where it still exists, else it
+    is prepared again under `root`. Generated scenes pass unchanged. A file that has moved or changed,
+    with no given file of its content, is a one-line error.
     """
-    found: dict[str, Path] | None = None
     out = []
     for spec in specs:
         src = spec.source
@@ -414,15 +414,15 @@ def find_scene_files(specs: list[SceneSpec], paths, resolution: float, root) -> 
             continue
         path = Path(src["path"])
         if not (path.is_file() and content_hash(path) == src["sha256"]):
-            if found is None:  # hashed once, only when a recorded file is not where it was
-                found = {content_hash(f): f for f in expand_paths(paths)} if paths else {}
-            if src["sha256"] not in found:
+            files = expand_paths(paths) if paths else []
+            found = next((f for f in files if content_hash(f, src["file"]) == src["sha256"]), None)
+            if found is None:
                 state = "was changed" if path.is_file() else "is missing"
                 given = "no --scene-file given has its content" if paths else "no --scene-file was given"
                 raise NavcmpoError(f"scene file {path} {state} since the store was built (sha256 "
                                    f"{src['sha256'][:12]}...) and {given}; pass the file as it was built with "
                                    "--scene-file PATH (a file, folder or .txt list; matched by content)")
-            path = found[src["sha256"]]
+            path = found
         cache = Path(src.get("cache", ""))
         where = cache.parent if (cache / "meta.json").is_file() else Path(root)
         out.append(prepare_scene(path, SceneFileOptions.from_dict(src["options"]), resolution, where))

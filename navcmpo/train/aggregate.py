@@ -13,7 +13,8 @@ beta = 0 is the pure policy). New episodes record their beta in
 `episodes/beta` (1.0 for expert episodes), so the loader knows the driven
 path is not the expert's and draws no goal from it.
 
-Episode e (numbered after the source's episodes) runs in scene e mod S with a
+Episode e (numbered after the source's episodes) runs in scene e mod S of the
+S scenes it drives in (all, or those of cfg.aggregate.families), with a
 start/goal pair and policy noise from (cfg.seed, e); episodes are written scene
 by scene (e ascending within a scene), one episode per task over the workers
 (navcmpo.data.parallel): the same arrays for any worker count, and a resumed
@@ -27,7 +28,6 @@ Shapes: N frames, W = 24 waypoints.
 
 from __future__ import annotations
 
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,9 +47,10 @@ class _Task:
     episode: int  # e, the store episode number that seeds it
 
 
-def _tasks(n_scenes: int, first: int, count: int) -> list[_Task]:
-    """Episodes first .. first + count - 1, episode e in scene e mod n_scenes, in write order (by scene)."""
-    return sorted((_Task(e % n_scenes, e) for e in range(first, first + count)), key=lambda t: (t.scene, t.episode))
+def _tasks(scenes: list[int], first: int, count: int) -> list[_Task]:
+    """Episodes first .. first + count - 1, episode e in scenes[e mod len(scenes)], in write order (by scene)."""
+    return sorted((_Task(scenes[e % len(scenes)], e) for e in range(first, first + count)),
+                  key=lambda t: (t.scene, t.episode))
 
 
 class _Roller:
@@ -149,6 +150,18 @@ def store_scene_specs(root, paths, resolution: float, cache) -> list:
     return find_scene_files(specs, paths, resolution, cache)
 
 
+def driven_scenes(specs: list, families: list[str] | None, data) -> list[int]:
+    """The store scenes that aggregation drives in: all, or those of `families`."""
+    if families is None:
+        return list(range(len(specs)))
+    scenes = [k for k, s in enumerate(specs) if s.family in families]
+    if not scenes:
+        held = sorted({s.family for s in specs})
+        raise NavcmpoError(f"{data} has no scene of aggregate.families {', '.join(families)} (it holds "
+                           f"{', '.join(held)}); name families the store has")
+    return scenes
+
+
 def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: bool = False,
                     progress: bool = True) -> Path:
     """Write `out`: the store `data` plus cfg.aggregate.episodes episodes driven by `policy` (see module doc).
@@ -171,6 +184,7 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
     # the scenes, file scenes checked (moved or edited files are errors here, before anything is written)
     specs = store_scene_specs(open_zarr(data, "navcmpo.episodes"), cfg.scene_files.paths, ck_cfg.sim.grid_resolution,
                               cache_root(out))
+    scenes = driven_scenes(specs, cfg.aggregate.families, data)
     # the env runs the checkpoint's simulator settings; aggregation settings and seed are this run's
     run_cfg = ck_cfg.model_copy(update={"aggregate": cfg.aggregate, "seed": cfg.seed})
     # the new store's config: the source's, plus what this run added
@@ -183,11 +197,10 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
         if spec.source is not None:
             writer.set_scene_attrs(k, {"spec": spec.to_json(), "source": spec.source})
     done = writer.progress["episodes"] - int(source["episodes"])
-    tasks = _tasks(int(source["scenes"]), int(source["episodes"]), cfg.aggregate.episodes)[done:]
+    tasks = _tasks(scenes, int(source["episodes"]), cfg.aggregate.episodes)[done:]
     workers = max(1, cfg.aggregate.workers)
     plan = {"candidates": cfg.aggregate.candidates, "cgtr": cfg.aggregate.cgtr}
-    args = (run_cfg.to_dict(), [s.to_json() for s in specs], str(policy), robot, plan,
-            max(1, (os.cpu_count() or 1) // workers))
+    args = (run_cfg.to_dict(), [s.to_json() for s in specs], str(policy), robot, plan, cfg.aggregate.threads)
     spool = out.with_name(out.name + ".spool")
     shutil.rmtree(spool, ignore_errors=True)
     spool.mkdir(parents=True)

@@ -65,3 +65,58 @@ def test_bad_scene_files_leave_nothing(tmp_path):
         lines = result.output.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and fragment in lines[0], result.output
         assert not (tmp_path / "o.zarr").exists() and not (tmp_path / "o.zarr.partial").exists()
+
+
+def test_one_scene_file_uses_every_worker_and_gives_the_same_arrays(tmp_path):
+    from tests.data.test_data_build import arrays, assert_same
+
+    room = write_room(tmp_path / "room.ply")
+    # one file, no families: the episodes of the one scene are the unit of work, spread over both workers
+    sets = {"data": {"families": [], "episodes_per_scene": 1, "max_frames_per_episode": 8},
+            "scene_files": {"paths": [str(room)], "episodes": 5}}
+    one = build_dataset(load_config("tiny", values=sets), tmp_path / "one.zarr", progress=False)
+    two = build_dataset(load_config("tiny", values={**sets, "data": {**sets["data"], "workers": 2}}),
+                        tmp_path / "two.zarr", progress=False)
+    assert_same(arrays(one), arrays(two))
+    g = zarr.open_group(str(two), mode="r")
+    assert g["episodes/scene"][:].tolist() == [0] * 5  # scene_files.episodes, not data.episodes_per_scene
+    assert len({tuple(s) for s in g["episodes/start"][:].round(2).tolist()}) == 5  # each episode its own seed
+
+
+KILL_MID_SCENE = """
+import os, sys
+from navcmpo.config import load_config
+from navcmpo.data import build, episode_store
+
+build.FLUSH_EVERY = 2
+original = episode_store.EpisodeWriter._set_progress
+
+def dying(self, progress):
+    if progress["episodes"] == 4:  # the second flush inside the scene: its episodes are written, not counted
+        os._exit(9)
+    original(self, progress)
+
+episode_store.EpisodeWriter._set_progress = dying
+build.build_dataset(load_config("tiny", values={"data": {"families": [], "max_frames_per_episode": 6},
+                                                "scene_files": {"paths": [sys.argv[2]], "episodes": 5}}),
+                    sys.argv[1], progress=False)
+"""
+
+
+def test_a_build_killed_inside_a_scene_resumes_to_the_same_arrays(tmp_path):
+    import subprocess
+    import sys
+
+    from navcmpo import artifacts as A
+    from tests.data.test_data_build import arrays, assert_same
+
+    room = write_room(tmp_path / "room.ply")
+    path = tmp_path / "killed.zarr"
+    proc = subprocess.run([sys.executable, "-c", KILL_MID_SCENE, str(path), str(room)], capture_output=True, text=True)
+    assert proc.returncode == 9, proc.stderr
+    progress = zarr.open_group(str(A.partial_path(path)), mode="r").attrs["build_progress"]
+    assert (progress["scenes"], progress["episodes"]) == (1, 2)  # the scene is recorded, 2 of its 5 episodes
+    cfg = load_config("tiny", values={"data": {"families": [], "max_frames_per_episode": 6},
+                                      "scene_files": {"paths": [str(room)], "episodes": 5}})
+    resumed = build_dataset(cfg, path, resume=True, progress=False)
+    assert_same(arrays(resumed), arrays(build_dataset(cfg, tmp_path / "full.zarr", progress=False)))
