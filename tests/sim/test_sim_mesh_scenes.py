@@ -86,6 +86,31 @@ def test_rendered_depth_matches_the_wall_distance(room):
         r.close()
 
 
+def test_bodies_out_of_view_are_hidden_and_the_images_stay_the_same(room):
+    spec, geom = room
+    robot = get_robot("go2")  # body sway: the culling follows the swaying camera
+    culled, full = Renderer(24, 32, 0.1, 5.0), Renderer(24, 32, 0.1, 5.0)
+    try:
+        culled.set_scene(spec)
+        full.set_scene(spec)
+        full._culler = None  # every body drawn every frame
+        assert len(culled._culler.ids) > 10  # the 10 x 6 m room in 2 m tiles
+        rng = np.random.default_rng(0)
+        rows, cols = geom.start_cells(robot.radius, 0.2)
+        hidden = []
+        for k in range(12):
+            i = rng.integers(len(rows))
+            x, y = geom.cell_to_world(np.array([rows[i], cols[i]]))
+            pose = np.array([x, y, rng.uniform(-math.pi, math.pi)])
+            a, b = culled.render(pose, robot, 0.3 * k), full.render(pose, robot, 0.3 * k)
+            assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]), pose
+            hidden.append(1 - culled._culler.shown.mean())
+        assert min(hidden) > 0.1  # every view leaves tiles out (behind the camera at least)
+    finally:
+        culled.close()
+        full.close()
+
+
 def test_up_axis_and_scale(tmp_path, room):
     _, geom = room
     _, y_up = prepared(tmp_path, "room_y.ply", SceneFileOptions(up="y"), up="y")
