@@ -1,6 +1,7 @@
-"""Speed and memory of `data build` (issue 3). Prints figures, writes only to a temporary folder.
+"""Speed and memory of `data build` (issues 3 and 26). Prints figures, writes only to a temporary folder.
 
     python benchmarks/bench_build.py [--preset default] [--memory-episodes 2]
+    python benchmarks/bench_build.py --scenes-only [--scene-faces 0,500000] [--scene-episodes 24]
 
 1. frames/s of the default preset with 1 worker and with 2 workers, run one
    after the other in this process (same machine state), and the speed-up; the
@@ -8,6 +9,12 @@
 2. peak resident memory of a build of 4 and of 16 scenes (1 worker), each in
    a fresh subprocess that reports its own ru_maxrss and tracemalloc peak:
    arrays are appended scene by scene, so the peak must not grow with scenes.
+3. one big building: frames/s of a build of `--scene-episodes` episodes in one
+   procedural scene (commercial, 1 worker), then in the shelf-and-aisle building
+   of benchmarks/shelves.py (seed 0) at each `--scene-faces` count (0 = as
+   generated, about 25k faces; else subdivided and jittered to that many), with
+   1 worker and with 2 (the episode is the unit of work, so one scene uses both).
+   Each building is prepared once before its builds (its time printed apart).
 """
 
 from __future__ import annotations
@@ -37,13 +44,13 @@ MEMORY_CHILD = textwrap.dedent("""
 """)
 
 
-def timed_build(preset: str, out: Path, workers: int) -> tuple[int, float]:
-    """Returns (frames, wall seconds) of one build."""
+def timed_build(preset: str, out: Path, workers: int, values: dict | None = None) -> tuple[int, float]:
+    """Returns (frames, wall seconds) of one build (config `values` over the preset)."""
     from navcmpo.artifacts import describe
     from navcmpo.config import load_config
     from navcmpo.data.build import build_dataset
 
-    cfg = load_config(preset, overrides=[f"data.workers={workers}"])
+    cfg = load_config(preset, overrides=[f"data.workers={workers}"], values=values)
     t0 = time.perf_counter()
     path = build_dataset(cfg, out, progress=False)
     return describe(path)["counts"]["frames"], time.perf_counter() - t0
@@ -57,13 +64,49 @@ def memory_run(preset: str, out: Path, scenes_per_family: int, episodes: int) ->
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def building_runs(preset: str, tmp: Path, faces: list[int], episodes: int) -> None:
+    """Section 3 of the module doc."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from shelves import write_shelves
+
+    from navcmpo.config import load_config
+    from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files
+
+    one = {"data": {"families": ["commercial"], "num_scenes": 1, "episodes_per_scene": episodes}}
+    n, s = timed_build(preset, tmp / "proc.zarr", 1, one)
+    print(f"one procedural scene (commercial), workers=1: {n} frames in {s:.1f} s = {n / s:.1f} frames/s")
+    for count in faces:
+        path = write_shelves(tmp / f"shelves-{count}.obj", seed=0, faces=count or None)
+        files = {"data": {"families": [], "episodes_per_scene": episodes}, "scene_files": {"paths": [str(path)]}}
+        t0 = time.perf_counter()
+        spec = prepare_scene_files(load_config(preset, values=files), cache_root(tmp / "b.zarr"))[0]
+        meta = json.loads((Path(spec.source["cache"]) / "meta.json").read_text())
+        print(f"building {path.name}: {meta['faces']:,} faces, rendered with {meta['render_faces']:,} (clusters "
+              f"{meta['render_cluster_m']:g} m), prepared once in {time.perf_counter() - t0:.1f} s")
+        speed = {}
+        for workers in (1, 2):
+            n, s = timed_build(preset, tmp / f"b{count}-{workers}.zarr", workers, files)
+            speed[workers] = n / s
+            print(f"  workers={workers}: {n} frames in {s:.1f} s = {n / s:.1f} frames/s "
+                  f"(load average {os.getloadavg()[0]:.2f})")
+        print(f"  speed-up {speed[2] / speed[1]:.2f}x from 1 to 2 workers")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="default")
     ap.add_argument("--memory-episodes", type=int, default=2, help="episodes per scene in the memory runs")
+    ap.add_argument("--scenes-only", action="store_true", help="only section 3 (one big building)")
+    ap.add_argument("--no-scenes", action="store_true", help="without section 3")
+    ap.add_argument("--scene-faces", default="0,500000", help="face counts of the building, 0 = as generated")
+    ap.add_argument("--scene-episodes", type=int, default=24, help="episodes of each build in section 3")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-build-") as tmp:
         tmp = Path(tmp)
+        if args.scenes_only:
+            print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+            building_runs(args.preset, tmp, [int(v) for v in args.scene_faces.split(",")], args.scene_episodes)
+            return
         print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
         n1, s1 = timed_build(args.preset, tmp / "w1.zarr", 1)
         print(f"build  workers=1: {n1} frames in {s1:.1f} s = {n1 / s1:.1f} frames/s ({args.preset} preset)")
@@ -74,6 +117,8 @@ def main() -> None:
             m = memory_run(args.preset, tmp / f"mem{per_family}.zarr", per_family, args.memory_episodes)
             print(f"memory {4 * per_family:2d} scenes: {m['frames']} frames, peak RSS {m['rss_mib']:.0f} MiB, "
                   f"peak Python allocations {m['traced_mib']:.1f} MiB")
+        if not args.no_scenes:
+            building_runs(args.preset, tmp, [int(v) for v in args.scene_faces.split(",")], args.scene_episodes)
 
 
 if __name__ == "__main__":

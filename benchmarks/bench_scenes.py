@@ -41,25 +41,13 @@ CHILD = textwrap.dedent("""
 
 
 def room_file(out: Path, faces: int, seed: int = 0) -> Path:
-    import numpy as np
-    import trimesh
-
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from shelves import subdivided
+
     from tests.sim.rooms import room_mesh
 
-    mesh = room_mesh()
-    edge = (4 * mesh.area / faces) ** 0.5
-    for _ in range(2):  # the face count grows about as 1 / edge^2: calibrate the edge on it twice
-        v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=edge)
-        edge *= (len(f) / faces) ** 0.5
-    while True:  # then shrink it until there are at least `faces`
-        v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=edge)
-        if len(f) >= faces:
-            break
-        edge *= 0.97
-    rng = np.random.default_rng(seed)
-    v = v + rng.normal(0, 0.005, v.shape)
-    trimesh.Trimesh(v, f, process=False).export(out)
+    subdivided(room_mesh(), faces, seed).export(out)
     return out
 
 

@@ -181,3 +181,44 @@ def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cell: float):
     idx = np.nonzero(ok)[0]
     _, first = np.unique(np.sort(f[idx], axis=1), axis=0, return_index=True)
     return vmap, merged, np.sort(idx[first])
+
+
+WELD = 1e-5  # metres: vertices closer than this are one vertex when testing whether a surface is closed
+
+
+def closed_solids(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The closed, outward-facing surfaces of a triangle soup (T, 3, 3), whose inner side only their inside sees.
+
+    Faces are joined across edges where each directed edge has exactly one opposite edge (a manifold,
+    consistently wound surface). Returns (T,) component of each face, (C,) whether the component is
+    closed (every edge so joined) with positive signed volume (wound outward), and (C, 2) lo, hi of its
+    xy extent.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    t = len(tri)
+    _, vid = np.unique(np.round(tri.reshape(-1, 3) / WELD).astype(np.int64), axis=0, return_inverse=True)
+    a = vid.reshape(t, 3)
+    b = np.roll(a, -1, axis=1)
+    nv = int(a.max()) + 1 if t else 1
+    key, rev = (a * nv + b).ravel(), (b * nv + a).ravel()
+    face = np.repeat(np.arange(t), 3)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    uniq, counts = np.unique(sorted_key, return_counts=True)
+    own = counts[np.searchsorted(uniq, key)]
+    at = np.minimum(np.searchsorted(uniq, rev), max(len(uniq) - 1, 0))
+    rev_count = np.where(uniq[at] == rev, counts[at], 0) if len(uniq) else np.zeros_like(key)
+    joined = (own == 1) & (rev_count == 1) & (a != b).ravel()
+    partner = face[order[np.searchsorted(sorted_key, rev[joined])]]
+    graph = coo_matrix((np.ones(len(partner)), (face[joined], partner)), shape=(t, t))
+    n, comp = connected_components(graph, directed=False)
+    open_faces = ~joined.reshape(t, 3).all(axis=1)
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+    closed = (np.bincount(comp, weights=open_faces, minlength=n) == 0) & \
+        (np.bincount(comp, weights=volume, minlength=n) > 0)
+    lo, hi = np.full((n, 2), np.inf), np.full((n, 2), -np.inf)
+    np.minimum.at(lo, comp, tri[:, :, :2].min(axis=1))
+    np.maximum.at(hi, comp, tri[:, :, :2].max(axis=1))
+    return comp, closed, lo, hi

@@ -12,7 +12,9 @@ Preparing a file (once per file content, options and grid resolution; cached):
 4. obstacle points: the slab's surfaces sampled at POINT_SPACING (one per 0.05 x 0.05 x 0.25 m voxel, as the
    generated scenes) plus the edges of floor-less cells, for the labels' OPP distances and critic scores;
 5. the render mesh: the parts with their textures or colours, decimated by vertex clustering above
-   RENDER_FACES faces (rendering only; the occupancy came from the full mesh).
+   RENDER_FACES faces (rendering only; the occupancy came from the full mesh); faces of closed solids
+   the camera cannot be inside are marked to be drawn one-sided (the rest from both sides). The
+   renderer cuts it into RENDER_TILE squares and draws only those in the camera's view.
 
 The cache lives in `<cache_root>/<file stem>-<key>/` (`cache_root(out)` puts it next to an output); the key
 hashes the file's content (with the files it references), the options and the resolution. A folder is
@@ -40,7 +42,7 @@ from navcmpo.sim.mesh_files import SUFFIXES, Part, check_path, content_hash, loa
 from navcmpo.sim.scenes import CUSTOM, SceneSpec
 
 CACHE_DIR = "navcmpo-scene-cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: render faces that are drawn one-sided (s<g>)
 RENDER_FACES = 200_000  # faces the renderer gets at most (TinyRenderer time grows with them)
 RENDER_CHUNK = 20_000  # faces per PyBullet visual shape: 6 vertices each, its limit is 131072
 RENDER_TILE = 2.0  # metres: the render mesh is cut into squares of this side, each hidden while out of view
@@ -137,7 +139,7 @@ def _prepare(path: Path, options: SceneFileOptions, res: float) -> tuple[dict, d
         occupancy = labels != 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
     bounds = [float(origin[0] - res / 2), float(origin[1] - res / 2),
               float(origin[0] + res * (floor_mask.shape[1] - 0.5)), float(origin[1] + res * (floor_mask.shape[0] - 0.5))]
-    render, cell = _render_arrays(parts, bounds if added_floor else None)
+    render, cell = _render_arrays(parts, bounds if added_floor else None, ~occupancy, origin, res)
     meta = {"file": path.name, "options": options.to_dict(), "resolution": res, "floor_height": floor,
             "added_floor": bool(added_floor), "origin": [float(v) for v in origin], "shape": list(occupancy.shape),
             "bounds": bounds, "faces": int(len(tri)), "render_faces": int(sum(len(render[k]) for k in render if k[0] == "f")),
@@ -204,8 +206,8 @@ def _decimated(group: dict, cell: float) -> dict:
     return out
 
 
-def _render_arrays(parts: list[Part], floor_bounds) -> tuple[dict, float]:
-    """npz arrays of the render mesh (v<g>, f<g>, uv<g>, tex<g>, rgba) and the clustering cell used (0 = none)."""
+def _render_arrays(parts: list[Part], floor_bounds, free: np.ndarray, origin, res: float) -> tuple[dict, float]:
+    """npz arrays of the render mesh (v<g>, f<g>, s<g>, uv<g>, tex<g>, rgba) and the clustering cell used (0 = none)."""
     groups = _render_groups(parts)
     cell = 0.0
     if sum(len(g["f"]) for g in groups) > RENDER_FACES:
@@ -220,12 +222,34 @@ def _render_arrays(parts: list[Part], floor_bounds) -> tuple[dict, float]:
         x0, y0, x1, y1 = floor_bounds
         groups.append({"v": np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float),
                        "f": np.array([[0, 1, 2], [0, 2, 3]]), "rgba": np.asarray(FLOOR_RGBA)})
+    single = np.split(_one_sided(np.concatenate([g["v"][g["f"]] for g in groups]), free, origin, res),
+                      np.cumsum([len(g["f"]) for g in groups])[:-1])
     arrays = {"rgba": np.stack([np.asarray(g["rgba"], np.float32) for g in groups])}
     for i, g in enumerate(groups):
-        arrays[f"v{i}"], arrays[f"f{i}"] = g["v"].astype(np.float32), g["f"].astype(np.int32)
+        arrays[f"v{i}"], arrays[f"f{i}"], arrays[f"s{i}"] = g["v"].astype(np.float32), g["f"].astype(np.int32), single[i]
         if g.get("tex") is not None:
             arrays[f"uv{i}"], arrays[f"tex{i}"] = g["uv"].astype(np.float32), g["tex"]
     return arrays, cell
+
+
+def _one_sided(tri: np.ndarray, free: np.ndarray, origin, res: float) -> np.ndarray:
+    """(T,) bool: faces whose back the camera never sees, so they are drawn one-sided (half the renderer's work).
+
+    Those of closed, outward-wound surfaces (navcmpo.sim.mesh_raster.closed_solids) whose xy extent holds no
+    free cell: the camera is always above a free cell (its base keeps the robot's radius from obstacles, the
+    camera sits less than that ahead of it), so it is outside such a solid. Everything else (open
+    surfaces, a closed shell around the free floor, inside-out or broken ones) is drawn from both sides.
+    """
+    comp, closed, lo, hi = mr.closed_solids(tri)
+    h, w = free.shape
+    table = np.zeros((h + 1, w + 1), np.int64)  # summed-area table of free cells
+    table[1:, 1:] = np.cumsum(np.cumsum(free, axis=0), axis=1)
+    # the cells whose square overlaps the extent: k from ceil(x / res - 1/2) to floor(x / res + 1/2)
+    first = np.clip(np.ceil((lo - origin) / res - 0.5).astype(np.int64), 0, [w, h])  # (C, 2) column, row
+    stop = np.clip(np.floor((hi - origin) / res + 0.5).astype(np.int64) + 1, 0, [w, h])
+    (c0, r0), (c1, r1) = first.T, stop.T
+    inside = table[r1, c1] - table[r0, c1] - table[r1, c0] + table[r0, c0]
+    return (closed & (inside == 0))[comp]
 
 
 def _write_cache(folder: Path, meta: dict, geometry: dict, render: dict) -> None:
@@ -289,7 +313,8 @@ def add_render_mesh(p, client: int, spec: SceneSpec, tmp_dir: Path) -> list[tupl
     """Create the spec's render mesh as visual bodies in a PyBullet client, cut into RENDER_TILE squares.
 
     Faces get their own vertices with the face normal (TinyRenderer shades by the given normals), and
-    both sides: TinyRenderer culls back faces, and scanned or modelled walls are often single surfaces.
+    both sides (TinyRenderer culls back faces, and scanned or modelled walls are often single surfaces)
+    unless they are faces of a closed solid the camera is always outside of (s<g>, see _one_sided).
     Returns (body, lo (3,), hi (3,), rgba) per body: its bounding box and colour, for view culling
     (navcmpo.sim.camera: a body out of view is hidden, so a frame costs the faces in view).
     """
@@ -307,35 +332,37 @@ def add_render_mesh(p, client: int, spec: SceneSpec, tmp_dir: Path) -> list[tupl
                 Image.fromarray(data[f"tex{g}"]).save(file)
                 texture = p.loadTexture(str(file), physicsClientId=client)
             rgba = [float(c) for c in rgba]
-            for faces in _tiles(v, f):
-                tri = v[faces]  # (k, 3, 3)
-                body = _visual_body(p, client, tri, None if uv is None else uv[faces], rgba, texture)
+            single = data[f"s{g}"] if f"s{g}" in data else np.zeros(len(f), bool)  # caches of version 1: none
+            for idx in _tiles(v, f):
+                tri = v[f[idx]]  # (k, 3, 3)
+                body = _visual_body(p, client, tri, single[idx], None if uv is None else uv[f[idx]], rgba, texture)
                 out.append((body, tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0), rgba))
     return out
 
 
 def _tiles(v: np.ndarray, f: np.ndarray) -> list[np.ndarray]:
-    """The faces `f` cut by the RENDER_TILE square their centroid lies in, then into RENDER_CHUNK pieces."""
+    """Indices of the faces `f` by the RENDER_TILE square their centroid lies in, cut into RENDER_CHUNK pieces."""
     key = np.floor(v[f][:, :, :2].mean(axis=1) / RENDER_TILE).astype(np.int64)
     _, inverse = np.unique(key, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
     order = np.argsort(inverse, kind="stable")
     out = []
     for idx in np.split(order, np.cumsum(np.bincount(inverse))[:-1]):
-        out += [f[idx[a:a + RENDER_CHUNK]] for a in range(0, len(idx), RENDER_CHUNK)]
+        out += [idx[a:a + RENDER_CHUNK] for a in range(0, len(idx), RENDER_CHUNK)]
     return out
 
 
-def _visual_body(p, client: int, tri: np.ndarray, uv, rgba: list, texture) -> int:
-    """One two-sided visual body of triangles `tri` (k, 3, 3) with face normals, UVs (k, 3, 2) and a texture."""
+def _visual_body(p, client: int, tri: np.ndarray, single: np.ndarray, uv, rgba: list, texture) -> int:
+    """One visual body of triangles `tri` (k, 3, 3) with face normals, UVs (k, 3, 2) and a texture; faces
+    not `single` (k,) also get their reverse side (TinyRenderer culls back faces)."""
     normal, _ = mr.face_normals_areas(tri.astype(np.float64))
-    k = len(tri)
-    verts = np.concatenate([tri, tri[:, ::-1]]).reshape(-1, 3)
-    normals = np.repeat(np.concatenate([normal, -normal]), 3, axis=0)
-    kwargs = {"vertices": verts.tolist(), "normals": normals.tolist(), "indices": list(range(6 * k)),
+    both = ~single
+    verts = np.concatenate([tri, tri[both][:, ::-1]]).reshape(-1, 3)
+    normals = np.repeat(np.concatenate([normal, -normal[both]]), 3, axis=0)
+    kwargs = {"vertices": verts.tolist(), "normals": normals.tolist(), "indices": list(range(len(verts))),
               "rgbaColor": rgba}
     if uv is not None:
-        kwargs["uvs"] = np.concatenate([uv, uv[:, ::-1]]).reshape(-1, 2).tolist()
+        kwargs["uvs"] = np.concatenate([uv, uv[both][:, ::-1]]).reshape(-1, 2).tolist()
     shape = p.createVisualShape(p.GEOM_MESH, physicsClientId=client, **kwargs)
     body = p.createMultiBody(0, -1, shape, [0, 0, 0], physicsClientId=client)
     if texture is not None:

@@ -111,6 +111,38 @@ def test_bodies_out_of_view_are_hidden_and_the_images_stay_the_same(room):
         full.close()
 
 
+def test_closed_solids_outside_the_free_floor_are_drawn_one_sided(tmp_path, room, monkeypatch):
+    from navcmpo.sim.mesh_raster import closed_solids
+
+    box = trimesh.creation.box(extents=[1, 1, 1])
+    sheet = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0]], [[0, 1, 2]], process=False)
+    tri = np.concatenate([box.triangles, box.triangles[:, ::-1] + 3, sheet.triangles + 6])  # outward, inside-out, open
+    comp, closed, lo, hi = closed_solids(tri)
+    assert closed[comp].tolist() == [True] * 12 + [False] * 13
+    np.testing.assert_allclose([lo[comp[0]], hi[comp[0]]], [[-0.5, -0.5], [0.5, 0.5]])
+    spec, geom = room
+    with np.load(f"{spec.source['cache']}/render.npz") as data:
+        one = {tuple(np.round(data[f"v{g}"][data[f"f{g}"]].reshape(-1, 3).mean(axis=0), 1)): bool(data[f"s{g}"].all())
+               for g in range(len(data["rgba"]))}
+    pillar = next(v for k, v in one.items() if abs(k[0] - 7.5) < 0.2 and abs(k[1] - 3.0) < 0.2)
+    assert pillar and not all(one.values())  # the pillar one-sided; the floor slab (free floor above it) is not
+    # the same images as with every face drawn from both sides
+    monkeypatch.setattr(mesh_scenes, "_one_sided", lambda tri, *args: np.zeros(len(tri), bool))
+    monkeypatch.setattr(mesh_scenes, "CACHE_VERSION", -1)  # a cache of its own
+    both = prepare_scene(spec.source["path"], SceneFileOptions(), RES, tmp_path / "cache")
+    robot = get_robot("dingo")
+    a, b = Renderer(24, 32), Renderer(24, 32)
+    try:
+        a.set_scene(spec)
+        b.set_scene(both)
+        for pose in ([2.5, 2.0, math.pi], [5.5, 3.0, 0.0], [8.8, 1.0, 2.0], [3.0, 4.8, -0.7]):
+            ra, rb = a.render(np.array(pose), robot), b.render(np.array(pose), robot)
+            assert np.array_equal(ra[0], rb[0]) and np.array_equal(ra[1], rb[1]), pose
+    finally:
+        a.close()
+        b.close()
+
+
 def test_up_axis_and_scale(tmp_path, room):
     _, geom = room
     _, y_up = prepared(tmp_path, "room_y.ply", SceneFileOptions(up="y"), up="y")
