@@ -34,7 +34,7 @@ def build_command(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="The episodes store to write (PATH.zarr)."),
     scenes: Optional[str] = typer.Option(None, "--scenes", help="Comma list of families or `all`: cluttered-easy, cluttered-hard, home, commercial."),
     num_scenes: Optional[int] = typer.Option(None, "--num-scenes", help="Scenes per family."),
-    episodes_per_scene: Optional[int] = typer.Option(None, "--episodes-per-scene", help="Expert episodes per scene."),
+    episodes_per_scene: Optional[int] = typer.Option(None, "--episodes-per-scene", help="Expert episodes per scene, scene files included (default: the preset's data.episodes_per_scene; files: scene_files.episodes)."),
     robot: Optional[str] = typer.Option(None, "--robot", help="dingo or go2."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of scenes and episodes (same seed + config = same arrays)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes, one PyBullet client each."),
@@ -64,7 +64,8 @@ def build_command(
         families = []
     values = {"seed": seed, "data": {"families": families, "num_scenes": num_scenes, "robot": robot,
                                      "episodes_per_scene": episodes_per_scene, "workers": workers},
-              "scene_files": scene_file_values(scene_file, up, scale, floor, obstacle_band)}
+              "scene_files": {**scene_file_values(scene_file, up, scale, floor, obstacle_band),
+                              "episodes": episodes_per_scene}}
     cfg = resolve_config(preset, config, sets, values)
     dry_run_exit(cfg, dry_run)
     if out is None:

@@ -75,6 +75,10 @@ quickstart:
   # the go2 pair (before / after Stage 2) on 10 episodes per family keeps the quickstart under 30 minutes (5 measured);
   # the README's go2 table uses 25 per family
   adapt_episodes: 10
+scene_files:
+  # a building from a file gets 96 expert episodes (a procedural scene 8): the quickstart on scene files
+  # starts from them, and its rounds aggregate aggregate.episodes more there (docs/scenes.md)
+  episodes: 96
 eval:
   episodes: 25
   scenes_per_family: 3
