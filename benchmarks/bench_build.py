@@ -1,7 +1,7 @@
 """Speed and memory of `data build` (issues 3 and 26). Prints figures, writes only to a temporary folder.
 
     python benchmarks/bench_build.py [--preset default] [--memory-episodes 2]
-    python benchmarks/bench_build.py --scenes-only [--scene-faces 0,500000] [--scene-episodes 24]
+    python benchmarks/bench_build.py --scenes-only [--scene-faces 0,500000] [--scene-episodes 48]
 
 1. frames/s of the default preset with 1 worker and with 2 workers, run one
    after the other in this process (same machine state), and the speed-up; the
@@ -74,10 +74,11 @@ def building_runs(preset: str, tmp: Path, faces: list[int], episodes: int) -> No
 
     one = {"data": {"families": ["commercial"], "num_scenes": 1, "episodes_per_scene": episodes}}
     n, s = timed_build(preset, tmp / "proc.zarr", 1, one)
-    print(f"one procedural scene (commercial), workers=1: {n} frames in {s:.1f} s = {n / s:.1f} frames/s")
+    procedural = n / s
+    print(f"one procedural scene (commercial), workers=1: {n} frames in {s:.1f} s = {procedural:.1f} frames/s")
     for count in faces:
         path = write_shelves(tmp / f"shelves-{count}.obj", seed=0, faces=count or None)
-        files = {"data": {"families": [], "episodes_per_scene": episodes}, "scene_files": {"paths": [str(path)]}}
+        files = {"data": {"families": []}, "scene_files": {"paths": [str(path)], "episodes": episodes}}
         t0 = time.perf_counter()
         spec = prepare_scene_files(load_config(preset, values=files), cache_root(tmp / "b.zarr"))[0]
         meta = json.loads((Path(spec.source["cache"]) / "meta.json").read_text())
@@ -89,7 +90,8 @@ def building_runs(preset: str, tmp: Path, faces: list[int], episodes: int) -> No
             speed[workers] = n / s
             print(f"  workers={workers}: {n} frames in {s:.1f} s = {n / s:.1f} frames/s "
                   f"(load average {os.getloadavg()[0]:.2f})")
-        print(f"  speed-up {speed[2] / speed[1]:.2f}x from 1 to 2 workers")
+        print(f"  procedural / building with 1 worker {procedural / speed[1]:.2f}x; speed-up {speed[2] / speed[1]:.2f}x "
+              "from 1 to 2 workers")
 
 
 def main() -> None:
@@ -99,7 +101,7 @@ def main() -> None:
     ap.add_argument("--scenes-only", action="store_true", help="only section 3 (one big building)")
     ap.add_argument("--no-scenes", action="store_true", help="without section 3")
     ap.add_argument("--scene-faces", default="0,500000", help="face counts of the building, 0 = as generated")
-    ap.add_argument("--scene-episodes", type=int, default=24, help="episodes of each build in section 3")
+    ap.add_argument("--scene-episodes", type=int, default=48, help="episodes of each build in section 3")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-build-") as tmp:
         tmp = Path(tmp)
