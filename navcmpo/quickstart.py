@@ -306,7 +306,8 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
         from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files
         from navcmpo.sim.robots import get_robot
 
-        prepare_scene_files(_with_files(cfg, train + held), cache_root(out / "episodes.zarr"), get_robot(cfg.data.robot))
+        prepare_scene_files(_with_files(cfg, train + held), cache_root(out / "episodes.zarr"),
+                            get_robot(cfg.data.robot))
     out.mkdir(parents=True, exist_ok=True)
     episodes = out / "episodes.zarr"
     _build_and_label(chain, episodes, log)

@@ -226,7 +226,8 @@ def _render_arrays(parts: list[Part], floor_bounds, free: np.ndarray, origin, re
                       np.cumsum([len(g["f"]) for g in groups])[:-1])
     arrays = {"rgba": np.stack([np.asarray(g["rgba"], np.float32) for g in groups])}
     for i, g in enumerate(groups):
-        arrays[f"v{i}"], arrays[f"f{i}"], arrays[f"s{i}"] = g["v"].astype(np.float32), g["f"].astype(np.int32), single[i]
+        arrays[f"v{i}"], arrays[f"f{i}"] = g["v"].astype(np.float32), g["f"].astype(np.int32)
+        arrays[f"s{i}"] = single[i]
         if g.get("tex") is not None:
             arrays[f"uv{i}"], arrays[f"tex{i}"] = g["uv"].astype(np.float32), g["tex"]
     return arrays, cell

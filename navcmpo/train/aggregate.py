@@ -141,12 +141,14 @@ def check_inputs(cfg, data: Path, policy: Path) -> tuple[dict, dict]:
 
 
 def store_scene_specs(root, paths, resolution: float, cache) -> list:
-    """The store's scenes as SceneSpecs, file scenes where their files are now (navcmpo.sim.mesh_scenes.find_scene_files)."""
+    """The store's scenes as SceneSpecs, file scenes where their files are now
+    (navcmpo.sim.mesh_scenes.find_scene_files)."""
     from navcmpo.sim.mesh_scenes import find_scene_files
     from navcmpo.sim.scenes import SceneSpec
 
     scenes = root["scenes"]
-    specs = [SceneSpec.from_json(str(dict(scenes[str(k)].attrs)["spec"])) for k in range(len(list(scenes.group_keys())))]
+    count = len(list(scenes.group_keys()))
+    specs = [SceneSpec.from_json(str(dict(scenes[str(k)].attrs)["spec"])) for k in range(count)]
     return find_scene_files(specs, paths, resolution, cache)
 
 
