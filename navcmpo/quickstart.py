@@ -70,7 +70,8 @@ def _check_same_recipe(cfg, episodes: Path) -> None:
     # read as a checkpoint's config is: a key added since takes its default, the behaviour when the store was built
     stored = stored_config({"config": dict(zarr.open_group(str(episodes), mode="r").attrs).get("config") or {}},
                            episodes).to_dict()
-    keys = ("seed", "sim", "data", "scene_files")
+    # scene_files shape the store only where it has files (a procedural store predates scene_files.episodes)
+    keys = ("seed", "sim", "data", *(("scene_files",) if cfg.scene_files.paths else ()))
     if {k: recipe_config({k: stored[k]}) for k in keys} != {k: recipe_config({k: cfg.to_dict()[k]}) for k in keys}:
         raise NavcmpoError(f"{episodes} was built with another preset or data config; "
                            "rerun with the same options or choose a new --out")

@@ -48,6 +48,11 @@ def test_a_store_from_before_a_new_sim_key_is_kept_only_where_the_key_has_its_ol
     from navcmpo.errors import NavcmpoError
     from navcmpo.quickstart import _check_same_recipe
 
+    procedural = load_config("default")
+    stored = procedural.to_dict()
+    del stored["scene_files"]["episodes"]  # the default preset's 96 now; the store has no files, so it is kept
+    zarr.open_group(str(tmp_path / "p.zarr"), mode="w").attrs["config"] = stored
+    _check_same_recipe(procedural, tmp_path / "p.zarr")
     cfg = load_config("tiny")
     stored = cfg.to_dict()
     del stored["sim"]["expert_margin"]  # as written by a version before the key
