@@ -77,7 +77,7 @@ def iteration_shares(preset: str, iters: int, envs: int, steps: int, train_encod
     with tempfile.TemporaryDirectory() as tmp:
         init = random_checkpoint(preset, Path(tmp) / "init")
         cfg = load_config(preset, overrides=[f"stage2.iters={iters}", f"stage2.envs={envs}",
-                                             f"stage2.steps_per_env={steps}", "stage2.value_warmup_iters=0",
+                                             f"stage2.steps_per_env={steps}", "stage2.value_warmup_iters=0", "stage2.val_every=null",
                                              f"stage2.train_encoder={str(train_encoder).lower()}"])
         out = train_stage2(cfg, init, Path(tmp) / "s2", progress=False)
         rows = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()][1:]

@@ -191,6 +191,7 @@ def _episode_progress(desc: str):
 
 
 def _stage2(cfg, init: Path, ckpt: Path, log) -> None:
+    from navcmpo.eval.validation import make_validator
     from navcmpo.train.stage2 import train_stage2
 
     resume = _resume(ckpt, cfg.stage2.iters)
@@ -198,7 +199,7 @@ def _stage2(cfg, init: Path, ckpt: Path, log) -> None:
         _say(log, f"[train stage2] {ckpt} has {cfg.stage2.iters} iterations, kept")
         return
     _say(log, f"[train stage2] {init} on {cfg.stage2.robot} -> {ckpt}{' (resuming)' if resume else ''}")
-    train_stage2(cfg, init, ckpt, resume=resume, overwrite=not resume)
+    train_stage2(cfg, init, ckpt, resume=resume, overwrite=not resume, validator=make_validator)
 
 
 def _adapt(cfg, navcmp: Path, out: Path, log, progress) -> list[tuple[str, dict]]:

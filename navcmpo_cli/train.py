@@ -103,7 +103,10 @@ def stage2_command(
     dry_run_exit(cfg, dry_run)
     from navcmpo.train.stage2 import train_stage2
 
-    path = train_stage2(cfg, init, out, resume=resume, overwrite=overwrite, progress=True, device=device)
+    from navcmpo.eval.validation import make_validator
+
+    path = train_stage2(cfg, init, out, resume=resume, overwrite=overwrite, progress=True, device=device,
+                        validator=make_validator)
     if os.environ.get("RANK", "0") != "0":
         return
     typer.echo(f"wrote {path} (navcmpo on {cfg.stage2.robot}, {cfg.stage2.iters} iterations; "

@@ -48,7 +48,6 @@ from navcmpo.train import distributed as dist_utils
 from navcmpo.train.ppo import (ChainActor, ReturnScaler, explained_variance, gae, obs_tensors, policy_loss,
                                rank_correlation)
 from navcmpo.train.rollout import Collector, episode_stats
-from navcmpo.train.validation import success_rate, validation_episodes
 
 METHOD = "navcmpo"
 BEST = "best"  # OUT/best: the checkpoint of the run that validated best (stage2.val_every)
@@ -94,10 +93,12 @@ def seed_of(*keys: int) -> int:
 
 
 def train_stage2(cfg, init, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True,
-                 device: str | None = None, scenes: list[dict] | None = None) -> Path:
+                 device: str | None = None, scenes: list[dict] | None = None, validator=None) -> Path:
     """Fine-tune the checkpoint `init` with cfg.stage2 on cfg.stage2.robot; returns the checkpoint dir `out`.
 
     `scenes`: reset options of the training episodes (default: `envs.training_scenes` of cfg.stage2).
+    `validator(cfg, robot, scenes) -> validate(checkpoint_dir) -> SR`: what stage2.val_every runs
+    (navcmpo.eval.validation.make_validator; training does not import evaluation).
     """
     from navcmpo.train.stage1 import _device
 
@@ -108,7 +109,7 @@ def train_stage2(cfg, init, out, *, resume: bool = False, overwrite: bool = Fals
         device = f"cuda:{info.local_rank}"
     run = None
     try:
-        run = _Stage2Run(cfg, Path(init), out, info, device, resume, overwrite, scenes)
+        run = _Stage2Run(cfg, Path(init), out, info, device, resume, overwrite, scenes, validator)
         run.loop(progress)
         return out
     finally:
@@ -119,7 +120,8 @@ def train_stage2(cfg, init, out, *, resume: bool = False, overwrite: bool = Fals
 
 
 class _Stage2Run:
-    def __init__(self, cfg, init: Path, out: Path, info, device: str, resume: bool, overwrite: bool, scenes):
+    def __init__(self, cfg, init: Path, out: Path, info, device: str, resume: bool, overwrite: bool, scenes,
+                 validator):
         from navcmpo.artifacts import parent_ref
         from navcmpo.models.value import ValueNet
         from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files, scene_parents
@@ -188,8 +190,12 @@ class _Stage2Run:
         if not choices:
             raise NavcmpoError("no training scenes: stage2.families is empty and no --scene-file was given")
         self.init = init
-        self.val_specs = (validation_episodes(self.cfg, s2.robot, choices, s2.val_episodes, s2.val_seed)
-                          if s2.val_every else [])
+        self.validate = None
+        if s2.val_every:
+            if validator is None:
+                raise NavcmpoError("stage2.val_every needs a validator: pass validator=navcmpo.eval.validation."
+                                   "make_validator to train_stage2 (the CLI does), or set stage2.val_every=null")
+            self.validate = validator(self.cfg, s2.robot, choices)
         self.best = state["meta"].get("best") if state is not None else None  # {"iter", "val_success_rate"}
         self.envs = make_vector_env(self.cfg, s2.robot, choices, s2.envs, s2.async_envs, self.actor.candidates)
         self.collector = Collector(self.envs, self.actor, self.scaler)
@@ -251,7 +257,7 @@ class _Stage2Run:
 
         s2 = self.cfg.stage2
         bar = tqdm(total=s2.iters, initial=self.it, disable=not (progress and self.info.main), desc="stage2", unit="it")
-        if self.val_specs and self.it == 0 and self.info.main:  # the Stage 1 policy's point of the curve
+        if self.validate is not None and self.it == 0 and self.info.main:  # the Stage 1 policy's point of the curve
             sr = self.validate(str(self.init))
             with self.metrics.open("a") as fh:
                 fh.write(json.dumps({"iter": 0, "env_steps": 0, "val_success_rate": sr}) + "\n")
@@ -264,7 +270,7 @@ class _Stage2Run:
                     fh.write(json.dumps(row) + "\n")
             if self.it % s2.ckpt_every == 0 or self.it == s2.iters:
                 self.save(finished=self.it == s2.iters)
-                if self.val_specs and (self.it % s2.val_every == 0 or self.it == s2.iters) and self.info.main:
+                if self.validate is not None and (self.it % s2.val_every == 0 or self.it == s2.iters) and self.info.main:
                     val = self.validate(str(self.out))
                     with self.metrics.open("a") as fh:  # a row of its own: iter, env_steps, val_success_rate
                         fh.write(json.dumps({"iter": self.it, "env_steps": row["env_steps"],
@@ -275,14 +281,6 @@ class _Stage2Run:
                              "val": _fmt(val), "sps": f"{row['steps_per_s']:.1f}"}, refresh=False)
             bar.update(1)
         bar.close()
-
-    def validate(self, checkpoint: str) -> float:
-        """Closed-loop SR of `checkpoint` on the run's validation episodes, planned as eval plans."""
-        from navcmpo.eval.benchmark import run_specs
-
-        records = run_specs(self.cfg, self.val_specs, checkpoint, {}, self.cfg.stage2.robot,
-                            self.cfg.stage2.val_workers)
-        return success_rate(records)
 
     def _keep_best(self, sr: float) -> None:
         """OUT/best: a copy of the checkpoint that validated best so far (ties keep the earlier one)."""

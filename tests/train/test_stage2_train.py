@@ -246,8 +246,10 @@ def test_validation_draws_a_learning_curve_and_keeps_the_best_checkpoint(tiny_in
     from navcmpo.eval.policy_spec import load_agent
     from navcmpo.train.stage2 import BEST
 
+    from navcmpo.eval.validation import make_validator
+
     cfg = _cfg("stage2.val_every=1", "stage2.val_episodes=2", "stage2.val_workers=1", "sim.max_episode_s=5")
-    out = train_stage2(cfg, tiny_init, tmp_path / "s2", progress=False)
+    out = train_stage2(cfg, tiny_init, tmp_path / "s2", progress=False, validator=make_validator)
     rows = [r for r in _curve(out) if "val_success_rate" in r]
     assert [r["iter"] for r in rows] == [0, 1, 2]  # iteration 0: the Stage 1 policy on the same episodes
     assert all(0.0 <= r["val_success_rate"] <= 1.0 for r in rows)
@@ -263,10 +265,14 @@ def test_validation_draws_a_learning_curve_and_keeps_the_best_checkpoint(tiny_in
 def test_validation_refuses_benchmark_scenes(tiny_init, tmp_path):
     from navcmpo.eval.episodes import scene_seeds
 
+    from navcmpo.eval.validation import make_validator
+
     cfg = _cfg("stage2.val_every=1", "stage2.val_episodes=2")
     bench = [{"scene": ("cluttered-easy", scene_seeds("cluttered-easy", cfg.eval.seed, 1)[0])}]
     with pytest.raises(NavcmpoError, match="validation scenes include benchmark scenes"):
-        train_stage2(cfg, tiny_init, tmp_path / "s2", progress=False, scenes=bench)
+        train_stage2(cfg, tiny_init, tmp_path / "s2", progress=False, scenes=bench, validator=make_validator)
+    with pytest.raises(NavcmpoError, match="needs a validator"):
+        train_stage2(cfg, tiny_init, tmp_path / "s3", progress=False)
     assert not (tmp_path / "s2" / "config.json").exists()
     with pytest.raises(NavcmpoError, match="must be a multiple of ckpt_every"):
         _cfg("stage2.val_every=3", "stage2.ckpt_every=2")

@@ -1,7 +1,11 @@
 """Stage 2's learning curve: closed-loop success on a fixed validation episode set, planned as eval plans.
 
+    make_validator(cfg, robot, scenes) -> validate(checkpoint_dir) -> SR   what train_stage2 calls (validator=)
     validation_episodes(cfg, robot, scenes, n, seed) -> [EpisodeSpec]   start/goal pairs in the training scenes
     check_disjoint(cfg, scenes)                                          refuses scenes of the benchmark's sets
+
+Training sits below evaluation (tests/test_imports.py), so Stage 2 does not import this: its callers
+(the CLI, the quickstart, a Python user) hand `make_validator` to `train_stage2`.
 
 The episodes are drawn in Stage 2's own training scenes (generated ones, by
 NavEnv's sampler) from seeds of a validation tag, so no setting is ever chosen
@@ -56,3 +60,17 @@ def validation_episodes(cfg, robot: str, scenes: list[dict], n: int, seed: int):
 
 def success_rate(records: list[dict]) -> float:
     return float(np.mean([r["termination"] == "success" for r in records])) if records else float("nan")
+
+
+def make_validator(cfg, robot: str, scenes: list[dict]):
+    """validate(checkpoint_dir) -> SR on cfg.stage2.val_episodes fixed episodes in `scenes`, run by
+    cfg.stage2.val_workers processes; the episodes are drawn (and checked) here, once."""
+    from navcmpo.eval.benchmark import run_specs
+
+    s2 = cfg.stage2
+    specs = validation_episodes(cfg, robot, scenes, s2.val_episodes, s2.val_seed)
+
+    def validate(checkpoint: str) -> float:
+        return success_rate(run_specs(cfg, specs, str(checkpoint), {}, robot, s2.val_workers))
+
+    return validate
