@@ -109,17 +109,14 @@ def sigma_spread(checkpoint: str, sigmas: list[float], robot: str, states: int =
     for sigma in sigmas:
         actor = ChainActor(policy, policy, s2.model_copy(update={"sigma": sigma, "candidates": 1}), robot)
         P = actor.waypoints
-        d = []
-        for k in range(draws):
-            gen = torch.Generator().manual_seed(0)
-            with torch.no_grad():  # one initial noise; draw k's noise on the stochastic steps against none
-                cond = policy.encode_obs(batch)
-                z0 = torch.randn(states, policy.generator.waypoints, policy.generator.channels, generator=gen)
-                z = policy.generator.sample(cond, actor.steps, noise=z0, generator=torch.Generator().manual_seed(k + 1),
-                                            sigma=actor.sigma, stochastic=actor.k_ft)
-            d.append(policy.denormalize(z).numpy()[..., :2] - policy.denormalize(
-                policy.generator.sample(cond, actor.steps, noise=z0)).numpy()[..., :2])
-        d = np.stack(d)
+        with torch.no_grad():  # one initial noise; each draw's noise on the stochastic steps against none
+            cond = policy.encode_obs(batch)
+            z0 = torch.randn(states, policy.generator.waypoints, policy.generator.channels,
+                             generator=torch.Generator().manual_seed(0))
+            plain = policy.denormalize(policy.generator.sample(cond, actor.steps, noise=z0)).numpy()[..., :2]
+            d = np.stack([policy.denormalize(policy.generator.sample(
+                cond, actor.steps, noise=z0, generator=torch.Generator().manual_seed(k + 1), sigma=actor.sigma,
+                stochastic=actor.k_ft)).numpy()[..., :2] - plain for k in range(draws)])
         rms = lambda w: float(100 * np.sqrt((d[:, :, w] ** 2).sum(-1).mean()))  # noqa: E731
         out[sigma] = (P, rms(P - 1), rms(-1))
     return out
