@@ -45,7 +45,8 @@ def test_log_prob_of_a_stored_step_is_the_closed_form_gaussian_over_the_executed
         # the CGTR step is scored around the corrected input, not the raw penultimate state
         raw = gen.step(chain.states[-2], chain.steps - 1, chain.steps, cond)
         assert not torch.allclose(raw, gen.step(chain.guided, chain.steps - 1, chain.steps, cond))
-        # waypoints beyond the executed prefix are never driven: moving them leaves the likelihood
+        # waypoints beyond the executed prefix are never driven: moving them leaves the likelihood (exactly: the
+        # decoder is causal over waypoints, so the prefix's means never read them; masked terms add exact zeros)
         far = chain.states.clone()
         far[1:, :, P:] += 0.2
         assert torch.equal(actor.log_prob(cond, Chain(far, chain.guided, chain.start, chain.steps)), logp)
