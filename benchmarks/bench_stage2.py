@@ -1,6 +1,7 @@
 """Speed of Stage 2 (issue 10). Prints figures only.
 
     python benchmarks/bench_stage2.py [--preset default] [--envs 2] [--steps 32] [--iters 3]
+    python benchmarks/bench_stage2.py --set stage2.critic_candidates=4 [--set ...]
     python benchmarks/bench_stage2.py --spread CHECKPOINT [--sigma 0.1,0.2,0.3] [--robot go2]
 
 --spread: what exploration sigma does to the executed path. On 32 start states
@@ -19,6 +20,8 @@ end of the executed prefix (ChainActor.waypoints) and of the last waypoint.
    pays for warm-up, is left out), with the Stage 1 encoders frozen
    (`stage2.train_encoder=false`) and fine-tuned, one after the other.
 The weights are random: speed does not depend on them.
+--set KEY=VALUE (repeatable): instead of 1 and 2, the iteration with the preset's
+Stage 2 and with the overrides, side by side in one run, and the ratio.
 """
 
 from __future__ import annotations
@@ -70,18 +73,25 @@ def rollout_rate(preset: str, envs: int, steps: int, asynchronous: bool) -> floa
         venv.close()
 
 
-def iteration_shares(preset: str, iters: int, envs: int, steps: int, train_encoder: bool) -> dict:
+def iteration_shares(preset: str, iters: int, envs: int, steps: int, train_encoder: bool | None,
+                     overrides: tuple = ()) -> dict:
     from navcmpo.config import load_config
     from navcmpo.train.stage2 import train_stage2
 
     with tempfile.TemporaryDirectory() as tmp:
         init = random_checkpoint(preset, Path(tmp) / "init")
         cfg = load_config(preset, overrides=[f"stage2.iters={iters}", f"stage2.envs={envs}",
-                                             f"stage2.steps_per_env={steps}", "stage2.value_warmup_iters=0", "stage2.val_every=null",
-                                             f"stage2.train_encoder={str(train_encoder).lower()}"])
+                                             f"stage2.steps_per_env={steps}", "stage2.value_warmup_iters=0",
+                                             "stage2.value_warmup_ev=null", "stage2.val_every=null",
+                                             *([] if train_encoder is None else [f"stage2.train_encoder={str(train_encoder).lower()}"]),
+                                             *overrides])
         out = train_stage2(cfg, init, Path(tmp) / "s2", progress=False)
         rows = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()][1:]
     return {k: sum(r[k] for r in rows) / len(rows) for k in ("rollout_s", "logprob_s", "update_s", "steps_per_s")}
+
+
+def _total(t: dict) -> float:
+    return t["rollout_s"] + t["logprob_s"] + t["update_s"]
 
 
 def sigma_spread(checkpoint: str, sigmas: list[float], robot: str, states: int = 32, draws: int = 8) -> dict:
@@ -131,6 +141,8 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=2)
     ap.add_argument("--steps", type=int, default=32, help="planning steps per env")
     ap.add_argument("--iters", type=int, default=3)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="compare the preset's iteration with these overrides instead")
     args = ap.parse_args()
     if args.spread:
         for sigma, (P, near, far) in sigma_spread(args.spread, [float(x) for x in args.sigma.split(",")],
@@ -138,13 +150,23 @@ def main() -> None:
             print(f"sigma {sigma:g}: RMS displacement {near:.1f} cm at waypoint {P} (executed prefix), "
                   f"{far:.1f} cm at the last waypoint")
         return
+    if args.set:
+        rows = {"preset": iteration_shares(args.preset, args.iters, args.envs, args.steps, None),
+                " ".join(args.set): iteration_shares(args.preset, args.iters, args.envs, args.steps, None, tuple(args.set))}
+        for name, t in rows.items():
+            print(f"{args.preset} {name} ({args.envs} envs x {args.steps} steps, mean of {args.iters - 1}): "
+                  f"{_total(t):.2f} s = rollout {t['rollout_s']:.2f} + log-prob/value {t['logprob_s']:.2f} + update "
+                  f"{t['update_s']:.2f} s")
+        base, new = rows.values()
+        print(f"speed-up of the iteration: {_total(base) / _total(new):.2f}x (update {base['update_s'] / new['update_s']:.2f}x)")
+        return
     one = rollout_rate(args.preset, args.envs, args.steps, asynchronous=False)
     many = rollout_rate(args.preset, args.envs, args.steps, asynchronous=True)
     print(f"rollout {args.envs} envs in 1 process: {one:.1f} env steps/s; in {args.envs} processes: {many:.1f} "
           f"env steps/s ({many / one:.2f}x)")
     for train_encoder in (False, True):
         t = iteration_shares(args.preset, args.iters, args.envs, args.steps, train_encoder)
-        total = t["rollout_s"] + t["logprob_s"] + t["update_s"]
+        total = _total(t)
         print(f"iteration, encoders {'fine-tuned' if train_encoder else 'frozen'} ({args.envs} envs x {args.steps} "
               f"steps, mean of {args.iters - 1}): {total:.2f} s = rollout {t['rollout_s']:.2f} s "
               f"({100 * t['rollout_s'] / total:.0f}%) + log-prob/value recomputation {t['logprob_s']:.2f} s "

@@ -250,6 +250,9 @@ class Stage2Config(Section):
                                 "(the label function with this robot's radius and d_safe, from the scene's points) of "
                                 "the candidates it ranked at visited states")
     w_critic: float | None = Field(None, ge=0, description="None = stage1.w_critic")
+    critic_candidates: int | None = Field(None, ge=1, description="of each replayed state's ranked candidates, the "
+                                          "critic loss of a minibatch reads this many, drawn afresh (the critic's "
+                                          "forward and backward grow with it); None = all")
     critic_replay: int = Field(5, ge=1, description="iterations of ranked candidates the critic update replays (those "
                                "since the last checkpoint boundary, at most this many)")
     critic_fork: bool = Field(True, description="the critic gets a decoder of its own, a copy of Stage 1's shared one: "

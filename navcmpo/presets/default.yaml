@@ -64,6 +64,10 @@ stage2:
   val_every: 15
   val_episodes: 24
   ckpt_every: 5
+  # the critic adaptation reads 4 of each replayed state's 16 ranked candidates per minibatch: an iteration
+  # 21.0 -> 12.0 s (update 14.9 -> 6.3 s) on 2 idle cores (benchmarks/bench_stage2.py --envs 4 --steps 64
+  # --set stage2.critic_candidates=4); what it does to success: docs/results.md
+  critic_candidates: 4
 plan:
   candidates: 16
 aggregate:

@@ -113,6 +113,15 @@ class ChainActor:
         return gamma_denoise ** (self.steps - 1 - k)
 
 
+def candidate_subset(z: torch.Tensor, score: torch.Tensor, k: int | None, generator: torch.Generator | None = None):
+    """k of each state's candidates, drawn without replacement: z (B, K, W, C), score (B, K) -> (B, k, W, C), (B, k);
+    all of them where k is None or >= K. The critic's cost grows with the candidates it reads (stage2.critic_candidates)."""
+    if k is None or k >= score.shape[1]:
+        return z, score
+    pick = torch.rand(score.shape, generator=generator).argsort(-1)[:, :k].to(score.device)
+    return torch.take_along_dim(z, pick[:, :, None, None], 1), torch.take_along_dim(score, pick, 1)
+
+
 def rank_correlation(pred: np.ndarray, true: np.ndarray) -> float:
     """Mean over rows of Spearman's rho between pred and true (rows, K); rows where either is constant skip."""
     from scipy.stats import rankdata

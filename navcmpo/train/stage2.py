@@ -45,8 +45,8 @@ from navcmpo.config import OBSERVATION_KEYS
 from navcmpo.errors import NavcmpoError
 from navcmpo.models.heads import Condition
 from navcmpo.train import distributed as dist_utils
-from navcmpo.train.ppo import (ChainActor, ReturnScaler, explained_variance, gae, obs_tensors, policy_loss,
-                               rank_correlation)
+from navcmpo.train.ppo import (ChainActor, ReturnScaler, candidate_subset, explained_variance, gae, obs_tensors,
+                               policy_loss, rank_correlation)
 from navcmpo.train.rollout import Collector, episode_stats
 
 METHOD = "navcmpo"
@@ -475,14 +475,16 @@ class _Stage2Run:
         return terms
 
     def _replayed(self, n: int, generator) -> tuple:
-        """(Condition, candidates z (n, K, W, C), true scores (n, K)) of n states drawn from the replay."""
+        """(Condition, candidates z (n, K, W, C), true scores (n, K)) of n states drawn from the replay, K at most
+        stage2.critic_candidates."""
         sizes = torch.tensor([len(r[2]) for r in self.replay])
         rows = torch.randint(int(sizes.sum()), (n,), generator=generator, device="cpu")
         which = torch.bucketize(rows, sizes.cumsum(0), right=True)
         local = rows - torch.cat([sizes.new_zeros(1), sizes.cumsum(0)[:-1]])[which]
         parts = [(self.replay[i], local[which == i].to(self.device)) for i in range(len(self.replay)) if (which == i).any()]
         cond = Condition(torch.cat([r[0].memory[j] for r, j in parts]), torch.cat([r[0].goal[j] for r, j in parts]))
-        return cond, torch.cat([r[1][j] for r, j in parts]), torch.cat([r[2][j] for r, j in parts])
+        z, score = torch.cat([r[1][j] for r, j in parts]), torch.cat([r[2][j] for r, j in parts])
+        return (cond, *candidate_subset(z, score, self.cfg.stage2.critic_candidates, generator))
 
     def _stop(self, what: str, values: dict) -> None:
         shown = ", ".join(f"{k}={v:.4g}" for k, v in values.items())

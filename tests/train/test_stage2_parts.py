@@ -6,7 +6,7 @@ import torch
 
 from navcmpo.config import load_config
 from navcmpo.models.generators import Chain
-from navcmpo.train.ppo import ChainActor, ReturnScaler, gae, obs_tensors, policy_loss
+from navcmpo.train.ppo import ChainActor, ReturnScaler, candidate_subset, gae, obs_tensors, policy_loss
 from tests.compare import assert_same_waypoints
 
 
@@ -113,6 +113,19 @@ def test_return_scaler_and_clipped_surrogate():
     # ratio 1.5 with A = 1 is clipped to 1.2; ratio 0.5 with A = -1 is clipped to 0.8
     assert float(loss) == pytest.approx(-(1.2 + 1 + 1 - 0.8 - 1 - 1) / 6)
     assert diag["clipfrac"] == pytest.approx(2 / 6) and diag["ratio_max"] == pytest.approx(1.5)
+
+
+def test_the_critic_reads_a_subset_of_distinct_candidates_each_with_its_own_score():
+    z = torch.arange(3 * 6, dtype=torch.float32).view(3, 6, 1, 1).expand(3, 6, 4, 2).clone()
+    score = 10 * torch.arange(3 * 6, dtype=torch.float32).view(3, 6)
+    sub_z, sub_score = candidate_subset(z, score, 4, torch.Generator().manual_seed(0))
+    assert sub_z.shape == (3, 4, 4, 2) and sub_score.shape == (3, 4)
+    torch.testing.assert_close(sub_score, 10 * sub_z[:, :, 0, 0])  # the pairing survives the draw
+    for row in range(3):  # distinct candidates of that state's own K
+        picked = sub_z[row, :, 0, 0].tolist()
+        assert len(set(picked)) == 4 and all(6 * row <= v < 6 * row + 6 for v in picked)
+    same_z, same_score = candidate_subset(z, score, None)
+    assert same_z is z and same_score is score
 
 
 def test_ddpm_chain_has_no_likelihood(tiny_policy):
