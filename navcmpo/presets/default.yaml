@@ -80,9 +80,9 @@ aggregate:
   round_iters: 900
   workers: 2
 quickstart:
-  # the go2 pair (before / after Stage 2) on 10 episodes per family keeps the quickstart under 30 minutes (5 measured);
-  # the README's go2 table uses 25 per family
-  adapt_episodes: 10
+  # the go2 pair (before / after Stage 2) on the benchmark's 100 episodes (eval.episodes per family), paired as the
+  # README's go2 table: 10 per family saved about 5 minutes but left intervals too wide to tell the two apart
+  adapt_episodes: null
 scene_files:
   # a building from a file gets 96 expert episodes (a procedural scene 8): the quickstart on scene files
   # starts from them, and its rounds aggregate aggregate.episodes more there (docs/scenes.md)
