@@ -64,10 +64,11 @@ stage2:
   val_every: 15
   val_episodes: 24
   ckpt_every: 5
-  # the critic adaptation reads 4 of each replayed state's 16 ranked candidates per minibatch: an iteration
-  # 21.0 -> 12.0 s (update 14.9 -> 6.3 s) on 2 idle cores (benchmarks/bench_stage2.py --envs 4 --steps 64
-  # --set stage2.critic_candidates=4); what it does to success: docs/results.md
-  critic_candidates: 4
+  # the critic adaptation reads all 16 ranked candidates of each replayed state: with 4 (stage2.critic_candidates=4)
+  # an iteration took 12.0 s instead of 21.0 on 2 idle cores (benchmarks/bench_stage2.py --envs 4 --steps 64 --set
+  # stage2.critic_candidates=4), but the same seed-0 run reached 55% on the 100 go2 episodes against 79% with all
+  # 16 (Stage 1: 47%; docs/results.md): the speed is not worth what it may cost
+  critic_candidates: null
 plan:
   candidates: 16
 aggregate:
