@@ -6,6 +6,7 @@
     DIR/trainer_state.safetensors  optimizer moments, raw weights, RNG states (for --resume)
     DIR/trainer_state.json         the JSON part of the trainer state
     DIR/metrics.jsonl              the trainer's log, one JSON object per logged iteration
+    DIR/events.out.tfevents.*      the same rows as TensorBoard curves (navcmpo.train.tb, with tensorboard)
 
     save_checkpoint(dir, policy, cfg, stats, trainer_state=None, *, weights=None, iteration=None,
                     parents=None, finished=True) -> dir
@@ -44,6 +45,7 @@ STATE_TENSORS = "trainer_state.safetensors"
 STATE_META = "trainer_state.json"
 METRICS = "metrics.jsonl"
 FILES = (CONFIG, WEIGHTS, STATE_TENSORS, STATE_META, METRICS)
+EVENTS = "events.out.tfevents.*"  # SummaryWriter's file names
 WEIGHTS_FORMAT = 1
 _MIGRATIONS: dict[int, callable] = {}  # format v -> fn(state_dict) -> state_dict of format v + 1
 
@@ -101,7 +103,8 @@ def read_checkpoint_meta(directory) -> dict:
 
 def existing_files(directory) -> list[Path]:
     """The checkpoint files present in `directory` (to refuse or clear an old checkpoint there)."""
-    return [Path(directory) / name for name in FILES if (Path(directory) / name).exists()]
+    directory = Path(directory)
+    return [directory / name for name in FILES if (directory / name).exists()] + sorted(directory.glob(EVENTS))
 
 
 def metrics_path(directory) -> Path:

@@ -3,7 +3,8 @@
     train_stage1(cfg, data, out, resume=False, overwrite=False, progress=True) -> out
 
 `out` becomes a checkpoint directory (navcmpo.models.checkpoint) plus
-`metrics.jsonl` (one JSON object per logged iteration). AdamW, linear warmup
+`metrics.jsonl` (one JSON object per logged iteration; with tensorboard installed
+the same rows as event files, navcmpo.train.tb). AdamW, linear warmup
 then linear decay to lr_end_factor, gradient clipping, optional EMA (its
 weights are the saved model). Checkpoints every ckpt_every iterations and at
 the end. `resume` continues from `out` and reproduces the uninterrupted loss
@@ -28,6 +29,7 @@ from navcmpo.config import observation_mismatch
 from navcmpo.errors import NavcmpoError
 from navcmpo.models import checkpoint
 from navcmpo.train import distributed as dist_utils
+from navcmpo.train.tb import Curves
 from navcmpo.train.state import EMA, load_optimizer_state, optimizer_state, rng_state, set_rng_state
 
 
@@ -317,6 +319,7 @@ class _Run:
         if info.main:
             out.mkdir(parents=True, exist_ok=True)
             truncate_metrics(self.metrics, start)
+        self.curves = Curves(out if info.main else None, start)
 
     def loop(self, loader, device: str, progress: bool) -> None:
         from tqdm import tqdm
@@ -341,12 +344,14 @@ class _Run:
             if self.it % s1.ckpt_every == 0 or self.it == s1.iters:
                 self.save(finished=self.it == s1.iters)
         bar.close()
+        self.curves.close()
 
     def _log(self, terms: dict, samples_per_s: float) -> None:
         if self.info.main:
             row = {"iter": self.it, "lr": self.sched.get_last_lr()[0], "samples_per_s": samples_per_s, **terms}
             with self.metrics.open("a") as fh:
                 fh.write(json.dumps(row) + "\n")
+            self.curves.row(row)
 
     def _nan_stop(self, terms: dict) -> None:
         shown = ", ".join(f"{k}={v:.4g}" for k, v in terms.items())

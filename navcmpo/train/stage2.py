@@ -26,7 +26,7 @@ The policy stays in eval mode throughout (no dropout), so the rollout's and
 the update's log-probs of a chain agree (ratio 1 before the first step).
 `out` is a checkpoint directory that `eval` and `profile` load (method
 `navcmpo`, config = the Stage 1 checkpoint's with this run's `stage2`
-section, lineage to the Stage 1 checkpoint) plus `metrics.jsonl`.
+section, lineage to the Stage 1 checkpoint) plus `metrics.jsonl` (and its TensorBoard events, navcmpo.train.tb).
 Under torchrun each rank collects its own rollouts and gradients are
 averaged as in Stage 1.
 """
@@ -48,6 +48,7 @@ from navcmpo.train import distributed as dist_utils
 from navcmpo.train.ppo import (ChainActor, ReturnScaler, candidate_subset, explained_variance, gae, obs_tensors,
                                policy_loss, rank_correlation)
 from navcmpo.train.rollout import Collector, episode_stats
+from navcmpo.train.tb import Curves
 
 METHOD = "navcmpo"
 BEST = "best"  # OUT/best: the checkpoint of the run that validated best (stage2.val_every)
@@ -185,6 +186,7 @@ class _Stage2Run:
 
             out.mkdir(parents=True, exist_ok=True)
             truncate_metrics(self.metrics, self.it)
+        self.curves = Curves(out if info.main else None, self.it)
         pool = training_scenes(s2.families, self.cfg.seed, s2.scenes_per_family) if s2.families else []
         choices = scenes or pool + [{"spec": spec} for spec in files]
         if not choices:
@@ -202,6 +204,7 @@ class _Stage2Run:
 
     def close(self) -> None:
         self.envs.close()
+        self.curves.close()
 
     # ------------------------------------------------------------ resume
     def _check_resume(self) -> dict:
@@ -261,6 +264,7 @@ class _Stage2Run:
             sr = self.validate(str(self.init))
             with self.metrics.open("a") as fh:
                 fh.write(json.dumps({"iter": 0, "env_steps": 0, "val_success_rate": sr}) + "\n")
+            self.curves.row({"iter": 0, "val_success_rate": sr})
         val = None
         while self.it < s2.iters:
             row = self.iteration()
@@ -268,6 +272,7 @@ class _Stage2Run:
             if self.info.main:  # written before the checkpoint: a run killed after it resumes with the row
                 with self.metrics.open("a") as fh:
                     fh.write(json.dumps(row) + "\n")
+                self.curves.row(row)
             if self.it % s2.ckpt_every == 0 or self.it == s2.iters:
                 self.save(finished=self.it == s2.iters)
                 if self.validate is not None and (self.it % s2.val_every == 0 or self.it == s2.iters) and self.info.main:
@@ -275,6 +280,7 @@ class _Stage2Run:
                     with self.metrics.open("a") as fh:  # a row of its own: iter, env_steps, val_success_rate
                         fh.write(json.dumps({"iter": self.it, "env_steps": row["env_steps"],
                                              "val_success_rate": val}) + "\n")
+                    self.curves.row({"iter": self.it, "val_success_rate": val})
                     self._keep_best(val)
             bar.set_postfix({"return": _fmt(row["episode_return"]), "SR": _fmt(row["success_rate"]),
                              "kl": _fmt(row.get("approx_kl")), "clip": _fmt(row.get("clipfrac")),
