@@ -31,6 +31,7 @@ Layout of `out`:
   eval_<policy>-routes.*   with scene files: held-out routes of the training files (policy: a method, init,
   eval_<policy>-buildings.* expert, straight); the held-out files; eval_<method>.*, eval_init.*: the benchmark
   results.json             navcmpo.quickstart: preset, minutes, every summary, the profile, the scene files
+  report.md, report/*.png  the report of all of it (navcmpo.eval.report), rewritten by every run
 """
 
 from __future__ import annotations
@@ -339,4 +340,7 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
     if train:
         doc["scene_files"] = {"train": train, "held_out": held, "init": str(init) if init is not None else None}
     write_json(out / "results.json", doc, overwrite=True)
+    from navcmpo.eval.report import write_report
+
+    _say(log, f"[report] -> {write_report(out)}")
     return report

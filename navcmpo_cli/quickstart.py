@@ -74,3 +74,17 @@ def quickstart_command(
                      f"{p['ratio_to_first']:.2f}"] for p in report.profile["policies"]],
                    ["policy", "steps", "K", "CGTR", "median ms", "ratio"])
     typer.echo(f"artifacts in {out}; results in {out / 'results.json'}", err=True)
+
+
+@handle_errors
+def report_command(
+    directory: Path = typer.Argument(..., help="A directory written by `navcmpo quickstart`, e.g. runs/quickstart."),
+) -> None:
+    """(Re)write DIR/report.md and its figures DIR/report/*.png from the quickstart's artifacts in DIR.
+
+    The results table, the DAgger rounds' learning curve, maps of a success and a failure per family,
+    the go2 pair before and after Stage 2, and the planning latency breakdown.
+    """
+    from navcmpo.eval.report import write_report
+
+    typer.echo(f"wrote {write_report(directory)}", err=True)

@@ -59,6 +59,22 @@ def difference_interval(s1: int, n1: int, s2: int, n2: int) -> tuple[float, floa
     return d, float(d - np.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2)), float(d + np.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2))
 
 
+def paired_difference(a: Sequence[dict], b: Sequence[dict]) -> dict | None:
+    """SR of run a minus run b over the same episodes: {n, sr_a, sr_b, diff, lo, hi, only_a, only_b, both,
+    neither}; [lo, hi] is Newcombe's interval (the runs treated as independent, which is conservative for
+    paired episodes), the counts are the pairing. None when a and b are not the same episodes."""
+    key = lambda r: (r["family"], tuple(np.round(r["start"], 4)), tuple(np.round(r["goal"], 4)))  # noqa: E731
+    if [key(r) for r in a] != [key(r) for r in b]:
+        return None
+    sa, sb = np.array([bool(r["success"]) for r in a]), np.array([bool(r["success"]) for r in b])
+    n = len(sa)
+    d, lo, hi = difference_interval(int(sa.sum()), n, int(sb.sum()), n)
+    return {"n": n, "sr_a": float(sa.mean()) if n else 0.0, "sr_b": float(sb.mean()) if n else 0.0,
+            "successes_a": int(sa.sum()), "successes_b": int(sb.sum()), "diff": d, "lo": lo, "hi": hi,
+            "only_a": int((sa & ~sb).sum()), "only_b": int((~sa & sb).sum()), "both": int((sa & sb).sum()),
+            "neither": int((~sa & ~sb).sum())}
+
+
 def summarize(records: Iterable[dict]) -> dict:
     """Rates over a set of episodes -> {sr, sr_ci95, spl, spl_straight, collisions_per_episode, episodes,
     latency_ms, errors, terminations}.

@@ -6,7 +6,9 @@
 - sweep: SR (and SPL) versus a planner setting, one curve per variant
   (the paper's steps-with/without-CGTR and eta figures);
 - Stage 2 curves: reward and success rate per PPO iteration from a
-  checkpoint's metrics.jsonl (the paper's reward figure).
+  checkpoint's metrics.jsonl (the paper's reward figure);
+- the quickstart report's figures: the DAgger rounds' learning curve and the
+  planning latency breakdown (navcmpo.eval.report).
 """
 
 from __future__ import annotations
@@ -190,3 +192,61 @@ def plot_stage2_curves(out_dir: str | Path, checkpoint: str | Path) -> Path | No
     b.grid(alpha=0.3)
     fig.suptitle(f"Stage 2: {Path(checkpoint).name}", fontsize=9)
     return _save(fig, plt, Path(out_dir) / "stage2_curves.png")
+
+
+def plot_rounds(out: str | Path, rounds: list[dict], benchmark: tuple[int, float] | None = None) -> Path:
+    """The DAgger rounds' learning curve: SR of the episodes each checkpoint drove in the training scenes
+    (round k's on-policy episodes, driven by checkpoint k-1) and, with `benchmark` = (round, SR), the last
+    checkpoint's benchmark SR; beside it the Stage 1 loss over the iterations of the whole chain.
+
+    rounds = [{"round", "driven_sr" (None for none), "beta", "loss": [(iteration of the chain, loss)]}]."""
+    plt = _pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110)
+    driven = [(r["round"] - 1, r["driven_sr"], r["beta"]) for r in rounds if r.get("driven_sr") is not None]
+    if driven:
+        a.plot([d[0] for d in driven], [100 * d[1] for d in driven], "o-", color=COLOURS[1],
+               label="episodes it drove in training scenes")
+        for x, sr, beta in driven:
+            if beta:
+                a.annotate(f"expert drives {100 * beta:.0f}% of steps", (x, 100 * sr), fontsize=7,
+                           textcoords="offset points", xytext=(4, -12))
+    if benchmark is not None:
+        a.plot([benchmark[0]], [100 * benchmark[1]], "s", color=COLOURS[0], ms=8, label="benchmark (test scenes)")
+    a.set_xlabel("checkpoint (DAgger round)")
+    a.set_ylabel("SR (%)")
+    a.set_xticks([r["round"] for r in rounds])
+    a.set_ylim(-2, 102)
+    a.grid(alpha=0.3)
+    a.legend(fontsize=8)
+    for r, colour in zip(rounds, COLOURS * 4):
+        if r["loss"]:
+            its, loss = zip(*r["loss"])
+            b.plot(its, loss, "-", color=colour, lw=1.2, label=f"round {r['round']}")
+    b.set_xlabel("Stage 1 iteration (the chain's)")
+    b.set_ylabel("training loss")
+    b.grid(alpha=0.3)
+    b.legend(fontsize=7)
+    fig.suptitle("DAgger rounds", fontsize=9)
+    return _save(fig, plt, out)
+
+
+LATENCY_PARTS = ("encode", "generate", "cgtr", "rank")
+
+
+def plot_latency(out: str | Path, policies: list[dict]) -> Path:
+    """Stacked bars of the planning step's parts (profile.json's breakdown_ms), one bar per policy."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 1.2 + 0.6 * len(policies)), dpi=110)
+    names = [f"{Path(p['name']).name} ({p['steps']} steps)" for p in policies]
+    left = np.zeros(len(policies))
+    for part, colour in zip(LATENCY_PARTS, COLOURS):
+        ms = np.array([p["breakdown_ms"].get(part, 0.0) for p in policies], dtype=float)
+        ax.barh(names, ms, left=left, color=colour, label=part)
+        left += ms
+    for y, p in enumerate(policies):
+        ax.text(left[y], y, f"  median {p['median_ms']:.1f} ms", va="center", fontsize=8)
+    ax.set_xlim(0, left.max() * 1.35 if len(left) else 1)
+    ax.invert_yaxis()
+    ax.set_xlabel("ms per planning step (medians of the parts)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the bars, never over them
+    return _save(fig, plt, out)
