@@ -33,11 +33,33 @@ def test_quickstart_runs_and_resumes(tmp_path):
     assert summaries["navcmp-go2"]["policy"] == str(out / "ckpt_navcmp_r1") and summaries["navcmp-go2"]["robot"] == "go2"
     assert summaries["navcmpo-go2"]["method"] == "navcmpo" and summaries["navcmpo-go2"]["robot"] == "go2"
     assert summaries["navcmpo-go2"]["parents"][0]["path"] == str(out / "ckpt_navcmpo_go2")
+    _check_report(out, runner)
     again = runner.invoke(app, ["quickstart", "--out", str(out), *FAST])
     assert again.exit_code == 0, again.output
     assert again.output.count("kept") == 13
     changed = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "seed=5"])
     assert changed.exit_code == 2 and "another preset or data config" in changed.output
+
+
+def _check_report(out, runner):
+    """report.md: every section, every image a PNG beside it under a relative link; `navcmpo report` rewrites it."""
+    from tests.markdown import link_errors, links
+
+    text = (out / "report.md").read_text()
+    for heading in ("## Results", "## Learning curve of the navcmp DAgger rounds", "## Episodes: a success and a",
+                    "## go2: Stage 1 against its Stage 2 fine-tune", "## Planning latency"):
+        assert heading in text, heading
+    images = [t for t in links(text) if t.endswith(".png")]
+    assert {"report/rounds_navcmp.png", "report/latency.png", "report/stage2_go2.png"} <= set(images)
+    assert any(t.startswith("report/episode_") for t in images) and link_errors(out / "report.md") == []
+    assert all((out / t).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for t in images)
+    assert "| navcmp | " in text and "| navcmpo-go2 | " in text and "Paired over the same 1 episodes" in text
+    (out / "report.md").unlink()
+    rewritten = runner.invoke(app, ["report", str(out)])
+    assert rewritten.exit_code == 0, rewritten.output
+    assert (out / "report.md").read_text() == text
+    missing = runner.invoke(app, ["report", str(out / "ckpt_navcmp_r0")])
+    assert missing.exit_code == 2 and "has no results.json" in missing.output
 
 
 def test_a_store_from_before_a_new_sim_key_is_kept_only_where_the_key_has_its_old_default(tmp_path):

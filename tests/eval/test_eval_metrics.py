@@ -71,3 +71,17 @@ def test_difference_interval_contains_the_difference_and_shrinks_with_more_episo
     assert d == pytest.approx(0.15) and lo < 0.15 < hi and lo > 0.0  # 15 points over 100 episodes: significant
     d2, lo2, hi2 = difference_interval(6, 10, 4, 10)
     assert lo2 < 0 < hi2 and (hi2 - lo2) > (hi - lo)
+
+
+def test_paired_difference_counts_the_pairs_and_refuses_other_episodes():
+    from navcmpo.eval.metrics import difference_interval, paired_difference
+
+    def rec(i, ok):
+        return {"family": "home", "start": np.array([i, 0.0, 0.0]), "goal": np.array([i, 5.0]), "success": ok}
+
+    a = [rec(i, ok) for i, ok in enumerate([1, 1, 1, 0, 0, 1])]
+    b = [rec(i, ok) for i, ok in enumerate([1, 0, 0, 0, 1, 1])]
+    p = paired_difference(a, b)
+    assert (p["n"], p["only_a"], p["only_b"], p["both"], p["neither"]) == (6, 2, 1, 2, 1)
+    assert (p["diff"], p["lo"], p["hi"]) == difference_interval(4, 6, 3, 6)
+    assert paired_difference(a, b[::-1]) is None  # not the same episodes in the same order
