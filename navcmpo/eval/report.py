@@ -128,7 +128,7 @@ def _rounds_section(d: Path, method: str, summary: dict | None) -> list[str]:
     png = plot_rounds(d / FIGURES / f"rounds_{method}.png", rounds, bench)
     rows = []
     for r in rounds:
-        driven = (f"{r['driven']} episodes, SR {100 * r['driven_sr']:.1f}%"
+        driven = (f"{r['driven']} episode{'s' if r['driven'] != 1 else ''}, SR {100 * r['driven_sr']:.1f}%"
                   + (f" (the expert drives {100 * r['beta']:.0f}% of steps)" if r["beta"] else "")
                   if r["driven_sr"] is not None else "-")
         last = f"{r['loss'][-1][1]:.3f}" if r["loss"] else "-"
