@@ -54,6 +54,8 @@ def eval_command(
     plot_with: Optional[list[Path]] = typer.Option(None, "--plot-with", help="Other results files of the same episodes to overlay on the maps (repeatable)."),
     sweep: Optional[str] = typer.Option(None, "--sweep", help="steps=1,2,5,10 (with and without CGTR) or eta=0,0.2,0.4."),
     table_with: Optional[list[Path]] = typer.Option(None, "--table-with", help="Other summary JSONs to add as rows of the printed table (repeatable)."),
+    record: int = typer.Option(0, "--record", help="Rerun recordings (.rrd) of the first N episodes, every planning step (the `view` extra)."),
+    record_dir: Optional[Path] = typer.Option(None, "--record-dir", help="Folder of the --record files (default: OUT_rrd beside --out)."),
     scene_file: Optional[list[Path]] = SceneFileOpt,
     up: Optional[str] = UpOpt,
     scale: Optional[float] = ScaleOpt,
@@ -92,6 +94,8 @@ def eval_command(
         typer.echo(f"note: {', '.join(given)} ignored: `{policy}` is not a learned policy", err=True)
     others = [read_json(path, "navcmpo.eval_summary") for path in table_with or []]
     if sweep:
+        if record:
+            raise NavcmpoError("--record records one evaluation; run it without --sweep")
         from navcmpo.eval.sweep import run_sweep
 
         res = run_sweep(cfg, policy, sweep, plan, out, json_path, plot, overwrite=overwrite, progress=_progress,
@@ -102,8 +106,15 @@ def eval_command(
         return
     from navcmpo.eval.benchmark import evaluate
 
-    summary, result = evaluate(cfg, policy, plan, out, json_path, overwrite=overwrite, progress=_progress)
+    summary, result = evaluate(cfg, policy, plan, out, json_path, overwrite=overwrite, progress=_progress,
+                               record=record, record_dir=record_dir)
     typer.echo(f"wrote {out} and {json_path or out.with_suffix('.json')}", err=True)
+    if record:
+        from navcmpo.eval.benchmark import default_record_dir
+
+        written = sum("recording" in r for r in result.records)
+        typer.echo(f"wrote {written} recordings to {record_dir or default_record_dir(out)} "
+                   "(open one with: rerun FILE.rrd)", err=True)
     header, rows = table_rows([*others, summary])
     echo_table(rows, header)
     if plot is not None:

@@ -1,4 +1,4 @@
-"""Root of the command tree: `navcmpo data|train|eval|profile|quickstart|serve`."""
+"""Root of the command tree: `navcmpo data|train|eval|profile|quickstart|serve|view`."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from navcmpo_cli.evaluate import eval_command, profile_command
 from navcmpo_cli.quickstart import quickstart_command
 from navcmpo_cli.serve import serve_command
 from navcmpo_cli.train import app as train_app
+from navcmpo_cli.view import view_command
 
 app = typer.Typer(
     name="navcmpo",
@@ -41,6 +42,7 @@ app.command("eval")(eval_command)
 app.command("profile")(profile_command)
 app.command("quickstart")(quickstart_command)
 app.command("serve")(serve_command)
+app.command("view")(view_command)
 
 if __name__ == "__main__":
     app()

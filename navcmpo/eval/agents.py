@@ -86,6 +86,7 @@ class PolicyAgent(Agent):
         self.seed, self.step, self.turn = None, 0, 0
         self.odo = None  # PlanOdometry of the episode (odometry "estimated")
         self.last_result = None  # the latest PlanResult (candidates and scores), for diagnostics
+        self.details = False  # PlanResult.details (OPP, CGTR) too: set while an episode is recorded
 
     def reset(self, seed: int | None = None) -> None:
         self.seed, self.step, self.turn, self.odo = seed, 0, 0, None
@@ -112,7 +113,7 @@ class PolicyAgent(Agent):
         self.step += 1
         with torch.no_grad():
             self.last_result = self.policy.plan(batch_of_one(self._odom(obs, env)), seed=seed, last_turn=[self.turn],
-                                                **self.plan)
+                                                details=self.details, **self.plan)
         traj = self._pick(self.last_result, env)
         self.turn = int(turn_side(traj))  # the plan's hysteresis (plan.hold_turn) reads it next step
         if self.odo is not None:

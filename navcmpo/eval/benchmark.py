@@ -68,10 +68,11 @@ class EpisodeError(Exception):
         self.record = record
 
 
-def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None) -> dict:
+def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None, recorder=None) -> dict:
     """Drive one episode to its end; returns its record (see navcmpo.eval.results).
 
     scene_spec: a hand-made SceneSpec to run in instead of the generated scene (spec.family, spec.scene).
+    recorder: a navcmpo.eval.recording.EvalRecorder, told every planning step and the end (it changes nothing).
     Raises EpisodeError with the steps, path and counts so far when anything inside raises.
     """
     options = {"scene": (spec.family, spec.scene), "start": np.asarray(spec.start), "goal": np.asarray(spec.goal)}
@@ -88,20 +89,35 @@ def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None) 
         for _ in range(max_steps):
             action = agent.act(obs, env)
             step_ms.append(agent.last_ms)
+            if recorder is not None:
+                recorder.step(obs, env, agent, action)
             obs, _reward, terminated, truncated, info = env.step(action)
             if terminated or truncated:
                 termination = info.get("termination") or ("timeout" if truncated else "stuck")
                 break
     except Exception as exc:  # an episode that raises is a result, not the end of the run
         path = env.path if started else None
-        raise EpisodeError(_record(spec, info, len(step_ms), step_ms, path, "error", _reason(exc))) from exc
-    return _record(spec, info, len(step_ms), step_ms, env.path, termination or "timeout", "")
+        record = _record(spec, info, len(step_ms), step_ms, path, "error", _reason(exc))
+        _finish(recorder, env, record)
+        raise EpisodeError(record) from exc
+    record = _record(spec, info, len(step_ms), step_ms, env.path, termination or "timeout", "")
+    _finish(recorder, env, record)
+    return record
+
+
+def _finish(recorder, env, record: dict) -> None:
+    """Close the episode's recording; the record names the file it wrote (not written to the results file)."""
+    written = recorder.finish(env, record["termination"], record["reason"]) if recorder is not None else None
+    if written is not None:
+        record["recording"] = str(written)
 
 
 class _Worker:
-    """One process's env + agent; rebuilds the env after an episode raised."""
+    """One process's env + agent; rebuilds the env after an episode raised. `record` = {spec index: .rrd path}
+    of the episodes to record."""
 
-    def __init__(self, cfg, robot: str, policy: str, plan: dict, threads: int | None) -> None:
+    def __init__(self, cfg, robot: str, policy: str, plan: dict, threads: int | None,
+                 record: dict | None = None) -> None:
         if threads and is_checkpoint_spec(policy):  # expert/straight never import torch
             import torch
 
@@ -110,6 +126,7 @@ class _Worker:
         self.agent, _ = load_agent(policy, cfg, plan)
         self.env = None
         self.max_steps = _max_steps(cfg)
+        self.record = record or {}
 
     def run(self, spec: EpisodeSpec) -> dict:
         try:
@@ -122,13 +139,24 @@ class _Worker:
                 from navcmpo.sim.scenes import SceneSpec
 
                 scene = SceneSpec.from_json(spec.scene_spec)
-            return run_episode(self.env, self.agent, spec, self.max_steps, scene)
+            return run_episode(self.env, self.agent, spec, self.max_steps, scene, self._recorder(spec))
         except EpisodeError as exc:
             self.close()  # the env may be half-way through a step: start the next episode in a fresh one
             return exc.record
         except Exception as exc:  # the env could not even be built
             self.close()
             return _record(spec, {}, 0, [], None, "error", _reason(exc))
+
+    def _recorder(self, spec: EpisodeSpec):
+        """An EvalRecorder where `spec` is to be recorded (the agent then keeps its plan's details), else None."""
+        recorder = None
+        if spec.index in self.record:
+            from navcmpo.eval.recording import EvalRecorder
+
+            recorder = EvalRecorder(self.record[spec.index], spec, self.cfg)
+        if hasattr(self.agent, "details"):
+            self.agent.details = recorder is not None
+        return recorder
 
     def close(self) -> None:
         if self.env is not None:
@@ -161,8 +189,9 @@ def _chunks(specs: list[EpisodeSpec], workers: int) -> list[list[EpisodeSpec]]:
 
 
 def run_specs(cfg, specs: list[EpisodeSpec], policy: str, plan: dict, robot: str, workers: int = 1,
-              progress: Callable[[dict, int, int], None] | None = None) -> list[dict]:
-    """Run `specs` with `workers` processes; returns records ordered by spec index."""
+              progress: Callable[[dict, int, int], None] | None = None, record: dict | None = None) -> list[dict]:
+    """Run `specs` with `workers` processes; returns records ordered by spec index. `record`: {spec index:
+    .rrd path} of episodes to record as they run (navcmpo.eval.recording)."""
     records: list[dict] = []
 
     def done(record: dict) -> None:
@@ -171,14 +200,14 @@ def run_specs(cfg, specs: list[EpisodeSpec], policy: str, plan: dict, robot: str
             progress(record, len(records), len(specs))
 
     if workers <= 1 or len(specs) <= 1:
-        worker = _Worker(cfg, robot, policy, plan, None)  # in-process: the caller's torch threads
+        worker = _Worker(cfg, robot, policy, plan, None, record)  # in-process: the caller's torch threads
         try:
             for spec in specs:
                 done(worker.run(spec))
         finally:
             worker.close()
     else:
-        init = (cfg, robot, policy, plan, worker_threads(workers))
+        init = (cfg, robot, policy, plan, worker_threads(workers), record)
         map_chunks(_run_chunk, _chunks(specs, workers), workers, init, done)
     return sorted(records, key=lambda r: r["index"])
 
@@ -214,14 +243,16 @@ def map_chunks(fn, chunks: list[list[EpisodeSpec]], workers: int, init_args: tup
 
 def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
                   seed: int | None = None, robot: str | None = None, plan: dict | None = None,
-                  workers: int | None = None, progress=None, scene_cache: str | Path | None = None) -> BenchmarkResult:
+                  workers: int | None = None, progress=None, scene_cache: str | Path | None = None,
+                  record: tuple[Path, int] | None = None) -> BenchmarkResult:
     """Evaluate `policy` (expert | straight | checkpoint dir) on the benchmark sets.
 
     None arguments take cfg.eval's values; `plan` = NavPolicy.plan overrides
     (steps, candidates, cgtr, eta). For a checkpoint the envs use the
     checkpoint's observation settings (image size, RGB history). The scene
     files of cfg.scene_files (family `custom`) are prepared under `scene_cache`
-    (default: navcmpo-scene-cache in the working directory).
+    (default: navcmpo-scene-cache in the working directory). `record` = (dir, n): Rerun recordings of the
+    first n episodes in dir (navcmpo.eval.recording).
     """
     from navcmpo.errors import NavcmpoError
     from navcmpo.sim.mesh_scenes import CACHE_DIR, prepare_scene_files, scene_parents
@@ -244,7 +275,7 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
         raise NavcmpoError("nothing to evaluate: no scene families (eval.families) and no scene files; "
                            "pass --scene or --scene-file")
     specs = benchmark_episodes(env_cfg, families, seed, episodes, robot, files)
-    records = run_specs(env_cfg, specs, policy, plan, robot, workers, progress)
+    records = run_specs(env_cfg, specs, policy, plan, robot, workers, progress, record_paths(specs, record))
     meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed),
             "families": families + ([CUSTOM] if files else []),
             "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry),
@@ -252,6 +283,16 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     if is_http_spec(policy):  # the latency recorded per step is the client's whole request
         meta["settings"].update(latency="http_round_trip", threads=None, served_checkpoint=(agent.health or {}).get("id"))
     return BenchmarkResult(records, meta, env_cfg, checkpoint_parents(policy) + scene_parents(files))
+
+
+def record_paths(specs: list[EpisodeSpec], record: tuple[Path, int] | None) -> dict:
+    """{spec index: .rrd path} of the first n specs, record = (dir, n)."""
+    if not record:
+        return {}
+    from navcmpo.eval.recording import rrd_name
+
+    folder, n = Path(record[0]), int(record[1])
+    return {s.index: str(folder / rrd_name(s.index, s.family)) for s in specs[:n]}
 
 
 def warn_other_robot(agent, ckpt_cfg, robot: str) -> None:
@@ -267,23 +308,36 @@ def warn_other_robot(agent, ckpt_cfg, robot: str) -> None:
 
 
 def evaluate(cfg, policy: str, plan: dict | None = None, out: str | Path = "eval.h5", json_path: str | Path | None = None,
-             *, overwrite: bool = False, progress=None) -> tuple[dict, BenchmarkResult]:
+             *, overwrite: bool = False, progress=None, record: int = 0,
+             record_dir: str | Path | None = None) -> tuple[dict, BenchmarkResult]:
     """run_benchmark with cfg.eval's families/episodes/seed/robot/workers, then write the results HDF5 and the
-    summary JSON (default: `out` with .json). Refuses existing outputs before running unless overwrite.
+    summary JSON (default: `out` with .json). `record` > 0: Rerun recordings of the first `record` episodes in
+    `record_dir` (default: OUT_rrd beside `out`). Refuses existing outputs before running unless overwrite.
     Returns (summary document, result)."""
     from navcmpo.eval.results import build_summary, ensure_new, write_results, write_summary
 
     out = Path(out)
     json_path = Path(json_path) if json_path is not None else out.with_suffix(".json")
     ensure_new([out, json_path], overwrite)
+    recording = None
+    if record:
+        from navcmpo.eval.recording import check_record_dir
+
+        recording = (check_record_dir(record, record_dir or default_record_dir(out), overwrite), record)
     from navcmpo.sim.mesh_scenes import cache_root
 
-    result = run_benchmark(cfg, policy, plan=plan, progress=progress, scene_cache=cache_root(out))
+    result = run_benchmark(cfg, policy, plan=plan, progress=progress, scene_cache=cache_root(out), record=recording)
     config = result.env_config.to_dict()
     write_results(out, result.records, result.meta, config, result.parents, overwrite=overwrite)
     summary = build_summary(result.records, result.meta, config, result.parents)
     write_summary(json_path, summary, overwrite=overwrite)
     return summary, result
+
+
+def default_record_dir(out: str | Path) -> Path:
+    """Where `eval --record` puts its recordings without --record-dir: OUT_rrd beside the results file."""
+    out = Path(out)
+    return out.with_name(out.stem + "_rrd")
 
 
 def checkpoint_parents(policy: str) -> list[dict]:

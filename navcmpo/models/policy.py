@@ -49,6 +49,9 @@ class PlanResult:
     fallback: np.ndarray | None = None  # (B,) bool: the robot turns in place (best score below plan.fallback)
     index: np.ndarray | None = None  # (B,) the chosen candidate of each environment
     chain: object = None  # with return_chain: the generators.Chain of the chosen candidates (Stage 2's action)
+    # with details (recordings, navcmpo.eval.recording): "opp" (B, S) metres where the policy trains OPP, and
+    # where CGTR ran "cgtr_before" / "cgtr_after" (B, K, W, 3), the state it refined decoded to waypoints
+    details: dict | None = None
 
 
 def turn_in_place(goal: torch.Tensor, waypoints: int, spacing: float = 0.1) -> torch.Tensor:
@@ -240,7 +243,7 @@ class NavPolicy(nn.Module):
              profile: bool = False, seed: int | None = None, fallback: float | None = None,
              hold_turn: bool | None = None, last_turn=None, generator: torch.Generator | None = None,
              sigma: float = 0.0, stochastic: int = 0, noise_clip: float = 3.0, return_chain: bool = False,
-             cond: Condition | None = None) -> PlanResult:
+             cond: Condition | None = None, details: bool = False) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
 
         CGTR is applied once, to the state entering the last step (the output of
@@ -256,6 +259,8 @@ class NavPolicy(nn.Module):
         Stage 2 plans through here too: `generator` (instead of `seed`), `sigma` / `stochastic` /
         `noise_clip` make the chain's last steps Gaussian (IterativeGenerator.sample), `return_chain`
         keeps the chosen candidates' Chain, `cond` is a Condition already encoded from `obs`.
+        `details` fills PlanResult.details (what a recording shows; it computes no more than it reads, so the
+        plan is the same with or without it).
         """
         dev = self.device
         res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn)
@@ -273,11 +278,17 @@ class NavPolicy(nn.Module):
         cond_k = self.decoder.share(cond, K)  # memory K/V projected once for all candidates, steps, CGTR, ranking
         critic_mem = self.critic_memory(self.critic_share(cond, K, cond_k))
         cgtr_ms = [0.0]
+        extra = None
+        if details:
+            extra = {"opp": self.opp_head(cond.pooled).cpu().numpy() if self.use_opp else None}
 
         def guide(z):
             t0 = clock.now()
             out = self.cgtr(z, critic_mem, eta, delta)
             cgtr_ms[0] = clock.since(t0)
+            if extra is not None:
+                for key, state in (("cgtr_before", z), ("cgtr_after", out)):
+                    extra[key] = self.denormalize(state).view(B, K, z.shape[1], 3).cpu().numpy()
             return out
 
         use_cgtr = use_cgtr and eta > 0  # eta = 0 is no refinement: skip it, so it equals CGTR off exactly
@@ -307,7 +318,7 @@ class NavPolicy(nn.Module):
         timings["rank"] = clock.lap()
         self.train(was_training)
         return PlanResult(best.cpu().numpy(), cands_np, scores.cpu().numpy(), timings if profile else {},
-                          turn.cpu().numpy(), index.cpu().numpy(), chain)
+                          turn.cpu().numpy(), index.cpu().numpy(), chain, extra)
 
 
 def _against(cands: np.ndarray, turn, device) -> torch.Tensor:
