@@ -2,8 +2,10 @@
 rerun's own reader (rerun.chunk.RrdReader), and the one-line error without the `view` extra."""
 
 import shutil
+import subprocess
 import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,6 +37,14 @@ def read_rrd(path) -> tuple[dict, set, dict]:
             if step >= max(steps[chunk.entity_path]):
                 last[chunk.entity_path] = {k: v[i] for k, v in rows.items()}
     return {k: sorted(v) for k, v in steps.items()}, static, last
+
+
+def viewer_verifies(path) -> bool:
+    """`rerun rrd verify`: the viewer's own loader reads every message and knows every component logged."""
+    exe = Path(sys.executable).with_name("rerun")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "rerun"]
+    done = subprocess.run([*cmd, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    return done.returncode == 0 and "1 file verified without error" in done.stdout + done.stderr
 
 
 @pytest.fixture(scope="module")
@@ -101,6 +111,7 @@ def test_eval_record_writes_every_layer_per_step(evals):
     assert len(last["/plan/scores"]["BarChart:values"][0]["buffer"]) == K
     assert len(last["/opp/predicted"]["BarChart:values"][0]["buffer"]) == 12  # the OPP sectors
     assert np.isfinite(last["/plan/cgtr_shift_m"]["Scalars:scalars"][0])
+    assert viewer_verifies(files[0])
 
 
 def test_view_replays_an_evaluated_episode(evals, tmp_path):
