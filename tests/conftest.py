@@ -1,4 +1,5 @@
 import os
+import shutil
 import sys
 
 import pytest
@@ -41,6 +42,18 @@ def tiny_store(tmp_path_factory):
     from navcmpo.data.build import build_dataset
 
     return build_dataset(load_config("tiny"), tmp_path_factory.mktemp("tiny_store") / "tiny.zarr", progress=False)
+
+
+@pytest.fixture(scope="session")
+def labelled_tiny(tiny_store, tmp_path_factory):
+    """A labelled copy of the shared tiny store (the shared one stays unlabelled for other tests)."""
+    from navcmpo.config import load_config
+    from navcmpo.data.labels import label_store
+
+    path = tmp_path_factory.mktemp("labelled_store") / "tiny.zarr"
+    shutil.copytree(tiny_store, path)
+    label_store(path, load_config("tiny"))
+    return path
 
 
 @pytest.fixture(scope="session")

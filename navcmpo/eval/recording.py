@@ -191,6 +191,13 @@ class Recording:
         if depth is not None:
             self.log("camera/depth", self.rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=1.0))
 
+    def abort(self) -> None:
+        """Stop writing and remove the partial file."""
+        try:
+            self.rec.disconnect()
+        finally:
+            self.tmp.unlink(missing_ok=True)
+
     def close(self) -> Path:
         self.rec.flush()
         self.rec.disconnect()  # writes the footer (the recording's index) and closes the file
@@ -263,6 +270,8 @@ class EvalRecorder:
             import warnings
 
             self.failed = True
+            if self.rec is not None:
+                self.rec.abort()
             warnings.warn(f"recording {self.path} stopped at step {self.steps}: {type(exc).__name__}: {exc}",
                           stacklevel=2)
 
@@ -334,8 +343,7 @@ def record_store_episode(store: str | Path, episode: int, out: str | Path, *, ov
     for i in range(n):
         pose = poses[i]
         rec.time(i, float(frames["time"][i]) if "time" in frames else None)
-        rgb = frames["rgb"][i]
-        rec.images(rgb, frames["depth"][i])
+        rec.images(frames["rgb"][i], frames["depth"][i])
         rec.robot(pose, poses[: i + 1])
         rec.scalar("episode/goal_distance_m", np.linalg.norm(goal - pose[:2]))
         expert = labels["traj_expert"][i] if labels else frames.get("expert", [None] * n)[i]

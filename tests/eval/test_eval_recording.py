@@ -1,7 +1,6 @@
 """Rerun recordings: `navcmpo eval --record`, `navcmpo view` of a store and of a results file, read back with
 rerun's own reader (rerun.chunk.RrdReader), and the one-line error without the `view` extra."""
 
-import shutil
 import subprocess
 import sys
 from collections import Counter
@@ -128,24 +127,13 @@ def test_view_replays_an_evaluated_episode(evals, tmp_path):
     assert result.exit_code == 2 and "holds episodes 0..1" in result.output
 
 
-@pytest.fixture(scope="module")
-def labelled_store(tiny_store, tmp_path_factory):
-    from navcmpo.config import load_config
-    from navcmpo.data.labels import label_store
-
-    path = tmp_path_factory.mktemp("view_store") / "tiny.zarr"
-    shutil.copytree(tiny_store, path)
-    label_store(path, load_config("tiny"))
-    return path
-
-
-def test_view_of_a_labelled_store_episode(labelled_store, tmp_path):
+def test_view_of_a_labelled_store_episode(labelled_tiny, tmp_path):
     from navcmpo.artifacts import open_zarr
 
-    root = open_zarr(labelled_store, "navcmpo.episodes")
+    root = open_zarr(labelled_tiny, "navcmpo.episodes")
     n = int(root["episodes/num_frames"][1])
     out = tmp_path / "ep1.rrd"
-    result = runner.invoke(app, ["view", str(labelled_store), "--episode", "1", "--out", str(out)])
+    result = runner.invoke(app, ["view", str(labelled_tiny), "--episode", "1", "--out", str(out)])
     assert result.exit_code == 0, result.output
     steps, static, last = read_rrd(out)
     for entity in ("/camera/rgb", "/camera/depth", "/map/robot/footprint", "/map/expert", "/map/augmented",
@@ -156,7 +144,7 @@ def test_view_of_a_labelled_store_episode(labelled_store, tmp_path):
     rgb = last["/camera/rgb"]
     pixels = np.frombuffer(bytes(rgb["Image:buffer"][0]), np.uint8)
     np.testing.assert_array_equal(pixels, np.asarray(root["frames/rgb"][int(root["episodes/frame_start"][1]) + n - 1]).ravel())
-    again = runner.invoke(app, ["view", str(labelled_store), "--episode", "1", "--out", str(out)])
+    again = runner.invoke(app, ["view", str(labelled_tiny), "--episode", "1", "--out", str(out)])
     assert again.exit_code == 2 and "--overwrite" in again.output
 
 
@@ -171,9 +159,9 @@ def test_view_of_a_store_without_scene_specs_draws_its_points(tmp_path, tiny_cfg
     assert "/map/expert" not in steps  # nothing a store does not hold
 
 
-def test_without_rerun_view_and_record_say_how_to_install_it(monkeypatch, checkpoint, labelled_store, tmp_path):
+def test_without_rerun_view_and_record_say_how_to_install_it(monkeypatch, checkpoint, labelled_tiny, tmp_path):
     monkeypatch.setitem(sys.modules, "rerun", None)  # `import rerun` now raises ImportError
-    result = runner.invoke(app, ["view", str(labelled_store), "--out", str(tmp_path / "a.rrd")])
+    result = runner.invoke(app, ["view", str(labelled_tiny), "--out", str(tmp_path / "a.rrd")])
     assert result.exit_code == 2
     assert result.output.strip().splitlines() == ["error: recordings need rerun-sdk, which is not installed: "
                                                   "pip install -e '.[view]'"]
@@ -191,3 +179,17 @@ def test_record_refuses_bad_counts_and_old_recordings(checkpoint, evals, tmp_pat
                                  "--record", "1", "--record-dir", str(evals / "rec_rrd")])
     assert result.exit_code == 2 and "already holds recordings" in result.output
     assert Counter(p.suffix for p in tmp_path.iterdir()) == Counter()
+
+
+def test_a_failing_recording_stops_without_changing_the_episode(evals, tmp_path, monkeypatch):
+    from navcmpo.eval import recording
+
+    def broken(self, rgb, depth):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(recording.Recording, "images", broken)
+    out = tmp_path / "broken.rrd"
+    with pytest.warns(UserWarning, match="stopped at step 0: RuntimeError: disk full"):
+        res = recording.replay_eval_episode(evals / "plain.h5", 1, out)
+    assert res["same"] and "recording" not in res["record"]  # the episode ran on as evaluated
+    assert not list(tmp_path.iterdir())  # neither the file nor its .partial
