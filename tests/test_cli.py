@@ -11,7 +11,7 @@ from tests.test_artifacts import write_episodes
 runner = CliRunner()
 
 COMMANDS = [[], ["data"], ["data", "build"], ["data", "ingest"], ["data", "label"], ["data", "info"],
-            ["train"], ["train", "stage1"], ["train", "stage2"], ["eval"], ["profile"], ["quickstart"]]
+            ["train"], ["train", "stage1"], ["train", "stage2"], ["eval"], ["profile"], ["quickstart"], ["view"]]
 
 
 @pytest.mark.parametrize("cmd", COMMANDS, ids=lambda c: " ".join(c) or "root")
@@ -28,7 +28,7 @@ def test_version():
 
 def test_help_does_not_import_heavy_modules():
     code = ("import sys; from navcmpo_cli.main import app\n"
-            "heavy = [m for m in ('torch', 'pybullet', 'transformers', 'zarr', 'h5py') if m in sys.modules]\n"
+            "heavy = [m for m in ('torch', 'pybullet', 'transformers', 'zarr', 'h5py', 'rerun') if m in sys.modules]\n"
             "print(','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == ""
