@@ -282,7 +282,6 @@ class EvalRecorder:
             self._open(env)
         rec, lc = self.rec, self.cfg.labels
         rec.time(self.steps, env.t)
-        self.steps += 1
         rec.images(np.asarray(obs["rgb"])[-1], obs["depth"])
         rec.robot(env.pose, env.path)
         rec.scalar("episode/goal_distance_m", np.linalg.norm(env.goal - env.pose[:2]))
@@ -296,6 +295,7 @@ class EvalRecorder:
         rec.trajectories("map/chosen", env.pose, action, colour=CHOSEN_RGB, width=2.0)
         label = opp_labels(self.tree, env.pose[None], lc.opp_sectors, lc.opp_max)[0]
         rec.opp(env.pose, predicted, label, lc.opp_max)
+        self.steps += 1
 
     def finish(self, env, termination: str, reason: str = "") -> Path | None:
         """The final pose and how the episode ended; closes the file."""
