@@ -385,6 +385,25 @@ class SceneFileConfig(Section):
         return self
 
 
+class ClusterConfig(Section):
+    """Where the episode-parallel steps run (`data build`, `data aggregate`, `eval`; navcmpo.cluster): processes
+    of this machine (`local`) or tasks on a Ray cluster (`ray`, the `ray` extra). Either gives the same arrays
+    and records for the same seed and config; `workers` of each step is how many run at once."""
+
+    backend: Literal["local", "ray"] = "local"
+    address: str | None = Field(None, description="ray: the cluster to join (what `ray start --head` prints, "
+                                "or auto for the one this machine joined); None = start a local Ray with this "
+                                "machine's cores")
+    max_retries: int = Field(3, ge=0, description="ray: times a task is run again after its worker process or "
+                             "node died (a task that raises is not retried: the run fails naming its scene)")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ClusterConfig":
+        if self.address and self.backend != "ray":
+            raise ValueError(f"address {self.address!r} is a Ray cluster's; set backend ray (--backend ray)")
+        return self
+
+
 class ProfileConfig(Section):
     """`navcmpo profile`: latency of one planning step."""
 
@@ -411,6 +430,7 @@ class NavcmpoConfig(Section):
     eval: EvalConfig = Field(default_factory=EvalConfig)
     profile: ProfileConfig = Field(default_factory=ProfileConfig)
     scene_files: SceneFileConfig = Field(default_factory=SceneFileConfig)
+    cluster: ClusterConfig = Field(default_factory=ClusterConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")

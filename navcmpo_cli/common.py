@@ -25,6 +25,8 @@ SceneFileOpt = typer.Option(None, "--scene-file", help="A mesh (.obj .ply .stl .
 UpOpt = typer.Option(None, "--up", help="Up axis of the scene files: z or y.")
 ScaleOpt = typer.Option(None, "--scale", help="Scene file units to metres (0.01 for centimetres).")
 FloorOpt = typer.Option(None, "--floor", help="Floor height of the scene files in metres after scaling (default: detected).")
+BackendOpt = typer.Option(None, "--backend", help="Where the episodes run: local (this machine's processes) or ray (Ray tasks; pip install 'navcmpo[ray]'); same output either way.")
+AddressOpt = typer.Option(None, "--address", help="With --backend ray: the cluster's head (HOST:PORT from `ray start --head`, or auto); default: a local Ray on this machine's cores.")
 BandOpt = typer.Option(None, "--obstacle-band", help="LO,HI: heights above the floor in metres where surfaces are obstacles (default 0.1,1.0).")
 
 
@@ -80,6 +82,13 @@ def scene_file_values(paths, up, scale, floor, band) -> dict:
         except ValueError:
             raise NavcmpoError(f"--obstacle-band {band!r} is not LO,HI in metres; write e.g. 0.1,1.0") from None
     return values
+
+
+def cluster_values(backend, address) -> dict:
+    """The `cluster` config values of --backend / --address (an address alone means backend ray)."""
+    if address is not None and backend is None:
+        backend = "ray"
+    return {"backend": backend, "address": address}
 
 
 def dry_run_exit(cfg, dry_run: bool) -> None:

@@ -9,6 +9,8 @@ from typing import Optional
 import typer
 
 from navcmpo_cli.common import (
+    AddressOpt,
+    BackendOpt,
     BandOpt,
     ConfigOpt,
     DryRunOpt,
@@ -19,6 +21,7 @@ from navcmpo_cli.common import (
     SceneFileOpt,
     SetOpt,
     UpOpt,
+    cluster_values,
     dry_run_exit,
     handle_errors,
     resolve_config,
@@ -37,7 +40,9 @@ def build_command(
     episodes_per_scene: Optional[int] = typer.Option(None, "--episodes-per-scene", help="Expert episodes per scene, scene files included (default: the preset's data.episodes_per_scene; files: scene_files.episodes)."),
     robot: Optional[str] = typer.Option(None, "--robot", help="dingo or go2."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of scenes and episodes (same seed + config = same arrays)."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Processes, one PyBullet client each."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (or Ray tasks at once), one PyBullet client each."),
+    backend: Optional[str] = BackendOpt,
+    address: Optional[str] = AddressOpt,
     resume: bool = typer.Option(False, "--resume", help="Finish a partial store left by an interrupted build."),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
     scene_file: Optional[list[Path]] = SceneFileOpt,
@@ -64,6 +69,7 @@ def build_command(
         families = []
     values = {"seed": seed, "data": {"families": families, "num_scenes": num_scenes, "robot": robot,
                                      "episodes_per_scene": episodes_per_scene, "workers": workers},
+              "cluster": cluster_values(backend, address),
               "scene_files": {**scene_file_values(scene_file, up, scale, floor, obstacle_band),
                               "episodes": episodes_per_scene}}
     cfg = resolve_config(preset, config, sets, values)
@@ -92,7 +98,9 @@ def aggregate_command(
     beta: Optional[float] = typer.Option(None, "--beta", help="Chance per step of executing the expert's plan (0 = pure policy)."),
     candidates: Optional[int] = typer.Option(None, "--candidates", help="Policy candidates per plan (default: the checkpoint's)."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the new episodes and the policy noise."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Processes, one simulator and policy each."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (or Ray tasks at once), one simulator and policy each."),
+    backend: Optional[str] = BackendOpt,
+    address: Optional[str] = AddressOpt,
     resume: bool = typer.Option(False, "--resume", help="Finish a partial store left by an interrupted run."),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
     scene_file: Optional[list[Path]] = typer.Option(None, "--scene-file", help="Where the store's scene files are now, if they moved: files, folders or .txt lists of them (repeatable), matched to the store's scenes by content."),
@@ -109,7 +117,8 @@ def aggregate_command(
 
     values = {"seed": seed, "aggregate": {"episodes": episodes, "beta": beta, "candidates": candidates,
                                           "workers": workers},
-              "scene_files": {"paths": [str(p) for p in scene_file] if scene_file else None}}
+              "scene_files": {"paths": [str(p) for p in scene_file] if scene_file else None},
+              "cluster": cluster_values(backend, address)}
     cfg = resolve_config(preset, config, sets, values)
     dry_run_exit(cfg, dry_run)
     from navcmpo.artifacts import describe

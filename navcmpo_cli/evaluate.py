@@ -8,6 +8,8 @@ from typing import Optional
 import typer
 
 from navcmpo_cli.common import (
+    AddressOpt,
+    BackendOpt,
     BandOpt,
     ConfigOpt,
     DryRunOpt,
@@ -18,6 +20,7 @@ from navcmpo_cli.common import (
     SceneFileOpt,
     SetOpt,
     UpOpt,
+    cluster_values,
     dry_run_exit,
     echo_table,
     handle_errors,
@@ -47,7 +50,9 @@ def eval_command(
     fallback: Optional[float] = typer.Option(None, "--fallback", help="NavDP's rule: turn in place when the best critic score is below this (e.g. -3)."),
     hold_turn: Optional[bool] = typer.Option(None, "--hold-turn/--no-hold-turn", help="Hysteresis: keep turning in place the way the last plan turned (default: the checkpoint's plan.hold_turn)."),
     odometry: Optional[str] = typer.Option(None, "--odometry", help="What a checkpoint that reads odometry gets: true (the simulator's poses, default), estimated (dead reckoning along its own plans, what `navcmpo serve` gives a client that sends no pose_data) or none."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (one simulator each)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (or Ray tasks at once), one simulator each."),
+    backend: Optional[str] = BackendOpt,
+    address: Optional[str] = AddressOpt,
     out: Optional[Path] = typer.Option(None, "--out", help="Results HDF5 (navcmpo.eval v1)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Summary JSON (default: next to --out)."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Directory for PNG figures (episode maps, sweep curves)."),
@@ -77,7 +82,8 @@ def eval_command(
     cfg = resolve_config(preset, config, sets, {"eval": {"families": families, "episodes": episodes, "seed": seed,
                                                          "robot": robot, "workers": workers, "odometry": odometry},
                                                 "scene_files": scene_file_values(scene_file, up, scale, floor,
-                                                                                 obstacle_band)})
+                                                                                 obstacle_band),
+                                                "cluster": cluster_values(backend, address)})
     dry_run_exit(cfg, dry_run)
     if out is None:
         raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")

@@ -13,8 +13,8 @@ from navcmpo.artifacts.schemas import CURRENT_VERSIONS
 PARTIAL, COMPLETE = "partial", "complete"
 
 
-# Settings that change how fast an artifact is made, never what it holds.
-EXECUTION_KEYS = frozenset({"workers", "num_workers", "threads", "device"})
+# Settings that change how fast an artifact is made, never what it holds (cluster: where its tasks ran).
+EXECUTION_KEYS = frozenset({"workers", "num_workers", "threads", "device", "cluster"})
 
 
 def recipe_config(config: dict) -> dict:

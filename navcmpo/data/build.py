@@ -52,6 +52,10 @@ class EpisodeTask:
     scene: SceneTask
     episode: int  # j, the episode's number within its scene
 
+    def __str__(self) -> str:  # what a failed task's message names
+        s = self.scene
+        return f"episode {self.episode} of scene {s.index} ({s.family} {s.number}, scene seed {s.seed})"
+
 
 def scene_tasks(cfg, files: list = ()) -> list[SceneTask]:
     """Generated scenes, then `files` (prepared SceneSpecs of scene files)."""
@@ -160,9 +164,11 @@ FRAME_DTYPES = {k: LAYOUT[f"frames/{k}"].dtype for k in ("rgb", "depth", "pose",
 
 def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
     """Build the episodes store `out` (navcmpo.episodes v1); returns its path."""
-    from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files, scene_parents
+    from navcmpo.cluster import check_backend
+    from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files, scene_caches, scene_parents
     from navcmpo.sim.robots import get_robot
 
+    check_backend(cfg.cluster)
     robot = get_robot(cfg.data.robot)
     files = prepare_scene_files(cfg, cache_root(out), robot)  # bad files fail here, before the store exists
     if not cfg.data.families and not files:
@@ -182,8 +188,9 @@ def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, pr
     try:
         todo = tasks[done:]
         since = 0  # episodes since the last flush
-        for (scene, episodes), task in zip(ordered_episodes(SceneBuilder, (cfg.to_dict(),), todo, cfg.data.workers,
-                                                            spool, PRELOAD), todo):
+        recorded = ordered_episodes(SceneBuilder, (cfg.to_dict(),), todo, cfg.data.workers, spool, PRELOAD,
+                                    cluster=cfg.cluster, assets=scene_caches(files))
+        for (scene, episodes), task in zip(recorded, todo):
             if scene is not None:
                 attrs = {"spec": str(scene["spec"]), "family": str(scene["family"]), "seed": int(scene["seed"])}
                 if scene.get("source"):  # a scene from a file: its name, content hash and options

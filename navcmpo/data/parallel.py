@@ -9,6 +9,9 @@ where `head` is what the writer needs before the task's episodes (a new scene's 
 so tasks should come grouped by scene. With workers, each finished episode is saved to the `spool`
 folder and read back by the caller in task order, with at most 2 x workers tasks in flight: any
 worker count gives the same arrays, and memory holds about one episode per process.
+
+With cluster.backend `ray` the same runners run as Ray tasks (navcmpo.cluster.RayPool): the episodes come
+back through the object store instead of the spool, and the files the runner reads (`assets`) are shipped.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ _NAMES = itertools.count()
 
 def _init(runner_cls, args: tuple) -> None:
     global _RUNNER
+    if _RUNNER is not None:  # a Ray worker process serves one run after another
+        _RUNNER.close()
     _RUNNER = runner_cls(*args)
 
 
@@ -40,6 +45,11 @@ def _spool(task, spool: str) -> tuple[object, list[str]]:
     return head, files
 
 
+def _collect(task) -> tuple[object, list[dict]]:
+    head, episodes = _RUNNER.run(task)
+    return head, list(episodes)
+
+
 def _read_spooled(files: list[str]):
     for name in files:
         with np.load(name) as data:
@@ -48,8 +58,14 @@ def _read_spooled(files: list[str]):
         yield ep
 
 
-def ordered_episodes(runner_cls, args: tuple, tasks: list, workers: int, spool: Path, preload: list[str]):
-    """Yield (head, episode iterator) per task, in task order, from `workers` processes (inline for one)."""
+def ordered_episodes(runner_cls, args: tuple, tasks: list, workers: int, spool: Path, preload: list[str], *,
+                     cluster=None, assets=(), label=str):
+    """Yield (head, episode iterator) per task, in task order, from `workers` processes (inline for one) or,
+    with cluster.backend ray, `workers` Ray tasks at a time; a Ray task that fails is a NavcmpoError naming
+    label(task)."""
+    if cluster is not None and cluster.backend == "ray":
+        yield from _ray_episodes(runner_cls, args, tasks, workers, cluster, assets, label)
+        return
     if workers <= 1 or len(tasks) <= 1:
         runner = runner_cls(*args)
         try:
@@ -69,3 +85,15 @@ def ordered_episodes(runner_cls, args: tuple, tasks: list, workers: int, spool: 
                 pending.append(pool.apply_async(_spool, (todo.popleft(), str(spool))))
             head, files = pending.popleft().get()
             yield head, _read_spooled(files)
+
+
+def _ray_episodes(runner_cls, args: tuple, tasks: list, workers: int, cluster, assets, label):
+    from navcmpo.cluster import RayPool, failure
+    from navcmpo.errors import NavcmpoError
+
+    pool = RayPool(cluster, workers, _init, (runner_cls, args), assets)
+    for task, result, error in pool.imap(_collect, tasks):
+        if error is not None:
+            raise NavcmpoError(f"{label(task)} failed on a Ray worker: {failure(error)}")
+        head, episodes = result
+        yield head, iter(episodes)

@@ -1,4 +1,4 @@
-"""The benchmark runner: episodes over `workers` processes, one NavEnv each.
+"""The benchmark runner: episodes over `workers` processes, one NavEnv each (or Ray tasks: cfg.cluster).
 
 Every episode is reset to its spec (scene, start, goal) and seeded with its
 own seed, so results do not depend on the worker layout or on the order in
@@ -144,6 +144,8 @@ _WORKER: _Worker | None = None
 
 def _init_worker(args) -> None:
     global _WORKER
+    if _WORKER is not None:  # a Ray worker process serves one run after another
+        _WORKER.close()
     _WORKER = _Worker(*args)
 
 
@@ -162,7 +164,7 @@ def _chunks(specs: list[EpisodeSpec], workers: int) -> list[list[EpisodeSpec]]:
 
 def run_specs(cfg, specs: list[EpisodeSpec], policy: str, plan: dict, robot: str, workers: int = 1,
               progress: Callable[[dict, int, int], None] | None = None) -> list[dict]:
-    """Run `specs` with `workers` processes; returns records ordered by spec index."""
+    """Run `specs` with `workers` processes (or Ray tasks, cfg.cluster); returns records ordered by spec index."""
     records: list[dict] = []
 
     def done(record: dict) -> None:
@@ -170,7 +172,8 @@ def run_specs(cfg, specs: list[EpisodeSpec], policy: str, plan: dict, robot: str
         if progress is not None:
             progress(record, len(records), len(specs))
 
-    if workers <= 1 or len(specs) <= 1:
+    ray = cfg.cluster.backend == "ray"
+    if not ray and (workers <= 1 or len(specs) <= 1):
         worker = _Worker(cfg, robot, policy, plan, None)  # in-process: the caller's torch threads
         try:
             for spec in specs:
@@ -178,24 +181,44 @@ def run_specs(cfg, specs: list[EpisodeSpec], policy: str, plan: dict, robot: str
         finally:
             worker.close()
     else:
-        init = (cfg, robot, policy, plan, worker_threads(workers))
-        map_chunks(_run_chunk, _chunks(specs, workers), workers, init, done)
+        init = (cfg, robot, policy, plan, worker_threads(workers, cfg.cluster))
+        map_chunks(_run_chunk, _chunks(specs, workers), workers, init, done, cluster=cfg.cluster,
+                   assets=eval_assets(policy, specs))
     return sorted(records, key=lambda r: r["index"])
 
 
-def worker_threads(workers: int) -> int:
+def worker_threads(workers: int, cluster=None) -> int:
     """torch intra-op threads per worker process: the cores shared out (oversubscribed OpenMP threads
-    slow a planning step 10x or more on a busy machine)."""
+    slow a planning step 10x or more on a busy machine); a Ray task holds one core."""
+    if cluster is not None and cluster.backend == "ray":
+        return 1
     return max(1, (os.cpu_count() or 1) // max(1, workers))
 
 
-def map_chunks(fn, chunks: list[list[EpisodeSpec]], workers: int, init_args: tuple, done) -> None:
+def eval_assets(policy: str, specs: list[EpisodeSpec]) -> list[str]:
+    """The files a worker elsewhere needs: the checkpoint directory and the file scenes' prepared caches."""
+    from navcmpo.sim.mesh_scenes import scene_caches
+    from navcmpo.sim.scenes import SceneSpec
+
+    scenes = [SceneSpec.from_json(text) for text in dict.fromkeys(s.scene_spec for s in specs if s.scene_spec)]
+    own = [policy] if is_checkpoint_spec(policy) and not is_http_spec(policy) else []
+    return own + scene_caches(scenes)
+
+
+def map_chunks(fn, chunks: list[list[EpisodeSpec]], workers: int, init_args: tuple, done, *, cluster=None,
+               assets=()) -> None:
     """Run fn(chunk) -> records in `workers` spawned processes, calling done(record) as chunks finish.
 
     A worker process that dies (a crash inside the simulator's C code, not an
     exception) breaks the pool: its episodes and those still pending are
-    recorded as errors instead of hanging the run.
+    recorded as errors instead of hanging the run. With cluster.backend ray the
+    chunks are Ray tasks (navcmpo.cluster), `assets` shipped to them; a chunk
+    whose worker died on every retry is recorded as errors, one that raised
+    (the worker could not be set up) fails the run.
     """
+    if cluster is not None and cluster.backend == "ray":
+        _ray_chunks(fn, chunks, workers, init_args, done, cluster, assets)
+        return
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     # spawn: a fresh interpreter per worker (no inherited torch threads or PyBullet clients).
@@ -210,6 +233,22 @@ def map_chunks(fn, chunks: list[list[EpisodeSpec]], workers: int, init_args: tup
                 records = [_record(spec, {}, 0, [], None, "error", why) for spec in futures[future]]
             for record in records:
                 done(record)
+
+
+def _ray_chunks(fn, chunks, workers: int, init_args: tuple, done, cluster, assets) -> None:
+    from navcmpo.cluster import RayPool, failure, task_died
+    from navcmpo.errors import NavcmpoError
+
+    pool = RayPool(cluster, workers, _init_worker, (init_args,), assets)
+    for chunk, records, error in pool.imap(fn, chunks):
+        if error is not None:
+            where = f"episodes {chunk[0].index}..{chunk[-1].index} ({chunk[0].family} scene {chunk[0].scene})"
+            if not task_died(error):
+                raise NavcmpoError(f"{where} failed on a Ray worker: {failure(error)}")
+            why = f"{failure(error)}: a crash in one of these episodes"
+            records = [_record(spec, {}, 0, [], None, "error", why) for spec in chunk]
+        for record in records:
+            done(record)
 
 
 def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
@@ -236,6 +275,9 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     robot = robot or ev.robot
     plan = {k: v for k, v in (plan or {}).items() if v is not None}
     workers = workers or ev.workers
+    from navcmpo.cluster import check_backend
+
+    check_backend(cfg.cluster)
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
     warn_other_robot(agent, ckpt_cfg, robot)
     env_cfg = env_config(cfg, ckpt_cfg)
@@ -247,7 +289,7 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     records = run_specs(env_cfg, specs, policy, plan, robot, workers, progress)
     meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed),
             "families": families + ([CUSTOM] if files else []),
-            "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry),
+            "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry, cfg.cluster),
             "scene_specs": {(CUSTOM, s.seed): s.to_json() for s in files}}  # for the maps
     if is_http_spec(policy):  # the latency recorded per step is the client's whole request
         meta["settings"].update(latency="http_round_trip", threads=None, served_checkpoint=(agent.health or {}).get("id"))
@@ -308,18 +350,21 @@ def env_config(cfg, ckpt_cfg):
     return cfg.model_copy(update={"sim": sim})
 
 
-def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int, odometry: str = "true") -> dict:
+def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int, odometry: str = "true",
+             cluster=None) -> dict:
     """The planner settings the run used (None where the agent has none), the odometry a checkpoint that reads
-    it was given (eval.odometry) and the torch threads per worker."""
+    it was given (eval.odometry), where it ran (local or ray) and the torch threads per worker."""
+    ray = cluster is not None and cluster.backend == "ray"
     out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
+           "backend": "ray" if ray else "local",
            "steps": None, "candidates": None, "cgtr": None, "eta": None, "fallback": None, "hold_turn": None,
            "odometry": None, "threads": None}
     if ckpt_cfg is not None:
         res = resolve_plan(ckpt_cfg, **plan)
         out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "fallback", "hold_turn")})
         out["odometry"] = odometry if ckpt_cfg.sim.odometry else None
-        if workers > 1:
-            out["threads"] = worker_threads(workers)
+        if workers > 1 or ray:
+            out["threads"] = worker_threads(workers, cluster)
         else:
             import torch
 

@@ -457,6 +457,11 @@ def find_scene_files(specs: list[SceneSpec], paths, resolution: float, root) -> 
     return out
 
 
+def scene_caches(specs: list[SceneSpec]) -> list[str]:
+    """The prepared cache folders of the file scenes among `specs`: what a worker on another machine needs."""
+    return list(dict.fromkeys(s.source["cache"] for s in specs if s.source is not None))
+
+
 def scene_parents(specs: list[SceneSpec]) -> list[dict]:
     """Lineage entries of file scenes: the file and its content hash."""
     return [{"schema": "navcmpo.scene_file", "id": s.source["sha256"][:16], "path": s.source["path"],

@@ -172,15 +172,17 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
     the simulator settings are the checkpoint's.
     """
     from navcmpo.artifacts import open_zarr, parent_ref
+    from navcmpo.cluster import check_backend
     from navcmpo.config import config_from_dict
     from navcmpo.data.build import episode_bar, episode_columns
     from navcmpo.data.episode_store import EpisodeWriter
     from navcmpo.data.parallel import ordered_episodes
     from navcmpo.models.checkpoint import stored_config
-    from navcmpo.sim.mesh_scenes import cache_root
+    from navcmpo.sim.mesh_scenes import cache_root, scene_caches
 
     data, policy, out = Path(data), Path(policy), Path(out)
     attrs, doc = check_inputs(cfg, data, policy)
+    check_backend(cfg.cluster)
     ck_cfg = stored_config(doc, policy)
     robot = attrs.get("robot") or ck_cfg.data.robot
     # the scenes, file scenes checked (moved or edited files are errors here, before anything is written)
@@ -208,8 +210,10 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
     spool.mkdir(parents=True)
     bar = episode_bar("data aggregate", cfg.aggregate.episodes, done, progress)
     try:
-        for k, ((_, episodes), task) in enumerate(zip(ordered_episodes(_Roller, args, tasks, workers, spool, PRELOAD),
-                                                      tasks)):
+        driven = ordered_episodes(_Roller, args, tasks, workers, spool, PRELOAD, cluster=cfg.cluster,
+                                  assets=[str(policy), *scene_caches(specs)],
+                                  label=lambda t: f"episode {t.episode} in scene {t.scene} (scene seed {specs[t.scene].seed})")
+        for k, ((_, episodes), task) in enumerate(zip(driven, tasks)):
             for ep in episodes:
                 writer.append_episode(*episode_columns(ep, task.scene))
             if k + 1 == len(tasks) or tasks[k + 1].scene != task.scene or (k + 1) % FLUSH_EVERY == 0:
