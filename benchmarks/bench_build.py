@@ -2,6 +2,7 @@
 
     python benchmarks/bench_build.py [--preset default] [--memory-episodes 2]
     python benchmarks/bench_build.py --scenes-only [--scene-faces 0,500000] [--scene-episodes 48]
+    python benchmarks/bench_build.py --ray-only [--ray-episodes 8]      (needs the ray extra)
 
 1. frames/s of the default preset with 1 worker and with 2 workers, run one
    after the other in this process (same machine state), and the speed-up; the
@@ -15,6 +16,12 @@
    generated, about 25k faces; else subdivided and jittered to that many), with
    1 worker and with 2 (the episode is the unit of work, so one scene uses both).
    Each building is prepared once before its builds (its time printed apart).
+4. the Ray backend beside the process pool (`--ray`, `--ray-only`): frames/s of a build of `--ray-episodes`
+   episodes (cluttered-easy, 2 scenes) with 1 and 2 workers on each backend, the same arrays, Ray's overhead
+   at equal workers (a local Ray of 2 CPUs, started and warmed once, its start-up printed apart), and a
+   simulated scale-out: tasks that replay a recorded episode (no simulation), written by the driver as a
+   build writes them, give the episodes/s one driver takes in; with the per-episode time of one worker,
+   how many workers saturate it.
 """
 
 from __future__ import annotations
@@ -94,6 +101,88 @@ def building_runs(preset: str, tmp: Path, faces: list[int], episodes: int) -> No
               "from 1 to 2 workers")
 
 
+class _Replay:
+    """A runner of navcmpo.data.parallel that hands back recorded episodes: the driver's side of a build alone."""
+
+    def __init__(self, episodes: list[dict]):
+        self.episodes = episodes
+
+    def run(self, task: int):
+        return None, [self.episodes[task % len(self.episodes)]]
+
+    def close(self) -> None:
+        pass
+
+
+def driver_rate(preset: str, tmp: Path, recorded: list[dict], head: dict, cluster, count: int) -> float:
+    """Episodes/s that a driver takes in and writes (as build_dataset does) from 2 Ray workers replaying `recorded`."""
+    from navcmpo.config import load_config
+    from navcmpo.data.build import episode_columns
+    from navcmpo.data.episode_store import SIM, EpisodeWriter
+    from navcmpo.data.parallel import ordered_episodes
+
+    cfg = load_config(preset)
+    spool = tmp / "replay.spool"
+    spool.mkdir()
+    writer = EpisodeWriter.create(tmp / "replay.zarr", cfg, SIM)
+    writer.add_scene(head["points"], {"spec": head["spec"], "family": head["family"], "seed": head["seed"]})
+    t0 = time.perf_counter()
+    for k, (_, episodes) in enumerate(ordered_episodes(_Replay, (recorded,), list(range(count)), 2, spool, [],
+                                                       cluster=cluster)):
+        for ep in episodes:
+            writer.append_episode(*episode_columns(ep, 0))
+        if (k + 1) % 8 == 0:
+            writer.flush()
+    writer.commit()
+    return count / (time.perf_counter() - t0)
+
+
+def ray_runs(preset: str, tmp: Path, episodes: int) -> None:
+    """Section 4 of the module doc."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from ray_common import overhead_line, scale_out_line, start_ray
+
+    from navcmpo.config import load_config
+    from navcmpo.data.build import SceneBuilder, episode_tasks, scene_tasks
+
+    print(f"local Ray started and its 2 workers warmed in {start_ray(['navcmpo.data.build', 'navcmpo.sim.env']):.1f} s "
+          "(once per command)")
+    build = {"data": {"families": ["cluttered-easy"], "num_scenes": 2, "episodes_per_scene": max(1, episodes // 2)}}
+    count = 2 * build["data"]["episodes_per_scene"]
+    rates, secs, stores = {}, {}, {}
+    for workers in (1, 2):  # the backends take turns, so a change in the machine's load hits both
+        for backend in ("local", "ray"):
+            out = tmp / f"{backend}{workers}.zarr"
+            n, s = timed_build(preset, out, workers, {**build, "cluster": {"backend": backend}})
+            rates[backend, workers], secs[backend, workers], stores[backend, workers] = n / s, s, out
+            print(f"  {backend:5s} workers={workers}: {n} frames in {s:.1f} s = {n / s:.1f} frames/s "
+                  f"(load average {os.getloadavg()[0]:.2f})")
+    print(f"  same arrays on Ray as with 1 local worker: {same_store(stores['local', 1], stores['ray', 2])}")
+    print("  " + overhead_line("frames/s", {w: rates["local", w] for w in (1, 2)}, {w: rates["ray", w] for w in (1, 2)}))
+    cfg = load_config(preset, values=build)
+    builder = SceneBuilder(cfg.to_dict())
+    try:
+        head, recorded = None, []
+        for task in episode_tasks(scene_tasks(cfg))[:2]:
+            h, eps = builder.run(task)
+            head, recorded = head or h, recorded + list(eps)
+    finally:
+        builder.close()
+    frames = sum(len(ep["pose"]) for ep in recorded) / len(recorded)
+    rate = driver_rate(preset, tmp, recorded, head, cfg.cluster.model_copy(update={"backend": "ray"}), 64)
+    print(f"  driver on Ray: {rate:.1f} replayed episodes/s written ({rate * frames:.0f} frames/s, {frames:.0f} "
+          "frames an episode)")
+    print("  " + scale_out_line("episode", secs["ray", 1] / count, rate))
+
+
+def same_store(a: Path, b: Path) -> bool:
+    import numpy as np
+    import zarr
+
+    ga, gb = zarr.open_group(str(a), mode="r"), zarr.open_group(str(b), mode="r")
+    return all(np.array_equal(ga[k][:], gb[k][:]) for k in ("frames/rgb", "frames/depth", "frames/pose", "frames/expert"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="default")
@@ -102,9 +191,16 @@ def main() -> None:
     ap.add_argument("--no-scenes", action="store_true", help="without section 3")
     ap.add_argument("--scene-faces", default="0,500000", help="face counts of the building, 0 = as generated")
     ap.add_argument("--scene-episodes", type=int, default=48, help="episodes of each build in section 3")
+    ap.add_argument("--ray", action="store_true", help="with section 4 (the Ray backend; needs the ray extra)")
+    ap.add_argument("--ray-only", action="store_true", help="only section 4")
+    ap.add_argument("--ray-episodes", type=int, default=8, help="episodes of each build in section 4")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-build-") as tmp:
         tmp = Path(tmp)
+        if args.ray_only:
+            print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+            ray_runs(args.preset, tmp, args.ray_episodes)
+            return
         if args.scenes_only:
             print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
             building_runs(args.preset, tmp, [int(v) for v in args.scene_faces.split(",")], args.scene_episodes)
@@ -121,6 +217,8 @@ def main() -> None:
                   f"peak Python allocations {m['traced_mib']:.1f} MiB")
         if not args.no_scenes:
             building_runs(args.preset, tmp, [int(v) for v in args.scene_faces.split(",")], args.scene_episodes)
+        if args.ray:
+            ray_runs(args.preset, tmp, args.ray_episodes)
 
 
 if __name__ == "__main__":

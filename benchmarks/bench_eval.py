@@ -1,6 +1,7 @@
 """Speed of `navcmpo eval` and the latency ratio of `navcmpo profile` (issue 6). Prints figures only.
 
     python benchmarks/bench_eval.py [--preset default] [--episodes 4] [--repeats 20] [--policy expert]
+    python benchmarks/bench_eval.py --ray-only [--episodes 2]      (needs the ray extra)
 
 1. episodes per minute of the benchmark (all four families, `--episodes` per
    family) with 1 worker and with 2 workers, one after the other in this
@@ -9,6 +10,11 @@
    navdp (its DDPM steps), random weights on the preset, all candidates in one
    batch, the two taking turns: median / p10 / p90, the breakdown and the ratio
    (the paper: 60 / 85 ms = 0.71).
+3. the Ray backend beside the process pool (`--ray`, `--ray-only`): episodes per minute of section 1's
+   benchmark with 1 and 2 workers on each backend, the same records, Ray's overhead at equal workers (a
+   local Ray of 2 CPUs, started and warmed once, its start-up printed apart), and a simulated scale-out:
+   chunks whose tasks hand back records without simulating give the episodes/s one driver takes in; with
+   the per-episode time of one worker, how many workers saturate it.
 """
 
 from __future__ import annotations
@@ -19,11 +25,11 @@ import time
 import numpy as np
 
 
-def episodes_per_minute(preset: str, policy: str, episodes: int, workers: int):
+def episodes_per_minute(preset: str, policy: str, episodes: int, workers: int, backend: str = "local"):
     from navcmpo.config import load_config
     from navcmpo.eval.benchmark import run_benchmark
 
-    cfg = load_config(preset)
+    cfg = load_config(preset, values={"cluster": {"backend": backend}})
     t0 = time.perf_counter()
     result = run_benchmark(cfg, policy, families=["all"], episodes=episodes, workers=workers)
     secs = time.perf_counter() - t0
@@ -47,6 +53,48 @@ def latency(preset: str, repeats: int, threads: int) -> dict:
     return doc
 
 
+def _replay_chunk(chunk) -> list[dict]:
+    """A chunk's records without simulating it: the driver's and Ray's side of an eval alone."""
+    from navcmpo.eval.benchmark import _record
+
+    return [_record(spec, {}, 100, [1.0] * 100, np.zeros((100, 3)), "timeout", "") for spec in chunk]
+
+
+def ray_runs(preset: str, policy: str, episodes: int) -> None:
+    """Section 3 of the module doc."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from ray_common import overhead_line, scale_out_line, start_ray
+
+    from navcmpo.config import load_config
+    from navcmpo.eval.benchmark import _chunks, map_chunks
+    from navcmpo.eval.episodes import benchmark_episodes
+
+    print(f"local Ray started and its 2 workers warmed in {start_ray(['navcmpo.eval.benchmark', 'navcmpo.sim.env']):.1f} s "
+          "(once per command)")
+    rates, secs, records = {}, {}, {}
+    for workers in (1, 2):  # the backends take turns, so a change in the machine's load hits both
+        for backend in ("local", "ray"):
+            r, s = episodes_per_minute(preset, policy, episodes, workers, backend)
+            rates[backend, workers], secs[backend, workers], records[backend, workers] = 60 * len(r) / s, s, r
+            print(f"  {backend:5s} workers={workers}: {len(r)} episodes in {s:.1f} s = {60 * len(r) / s:.0f} episodes/min")
+    print(f"  same records on Ray as with 1 local worker: {same_records(records['local', 1], records['ray', 2])}")
+    print("  " + overhead_line("episodes/min", {w: rates["local", w] for w in (1, 2)},
+                               {w: rates["ray", w] for w in (1, 2)}))
+    cfg = load_config(preset)
+    specs = benchmark_episodes(cfg, list(cfg.eval.families), 0, 50, "dingo")  # 200 episodes, 4 chunks of 50
+    done = []
+    t0 = time.perf_counter()
+    map_chunks(_replay_chunk, _chunks(specs, 2), 2, (cfg, "dingo", "expert", {}, 1), done.append,
+               cluster=cfg.cluster.model_copy(update={"backend": "ray"}))
+    rate = len(done) / (time.perf_counter() - t0)
+    print(f"  driver on Ray: {rate:.0f} replayed episode records/s")
+    n = len(records["ray", 1])
+    print("  " + scale_out_line("episode", secs["ray", 1] / n, rate))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="default")
@@ -55,7 +103,12 @@ def main() -> None:
     ap.add_argument("--policy", default="expert")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads for the latency part (1 is steadier on a shared machine)")
+    ap.add_argument("--ray", action="store_true", help="with section 3 (the Ray backend; needs the ray extra)")
+    ap.add_argument("--ray-only", action="store_true", help="only section 3")
     args = ap.parse_args()
+    if args.ray_only:
+        ray_runs(args.preset, args.policy, args.episodes)
+        return
     r1, s1 = episodes_per_minute(args.preset, args.policy, args.episodes, 1)
     print(f"eval   workers=1: {len(r1)} episodes in {s1:.1f} s = {60 * len(r1) / s1:.0f} episodes/min "
           f"({args.policy}, {args.preset} preset, {sum(r['steps'] for r in r1)} planning steps)")
@@ -71,6 +124,8 @@ def main() -> None:
               f"generate {b['generate']:.1f} ({b['generate_per_step']:.2f}/step), cgtr {b['cgtr']:.1f}, rank {b['rank']:.1f}")
     navcmp, navdp = doc["policies"]
     print(f"ratio navcmp / navdp = {navcmp['median_ms'] / navdp['median_ms']:.2f} (paper 0.71; target <= 0.55)")
+    if args.ray:
+        ray_runs(args.preset, args.policy, args.episodes)
 
 
 if __name__ == "__main__":

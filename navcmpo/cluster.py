@@ -58,7 +58,7 @@ def connect(cluster):
         if cluster.address:
             ray.init(address=cluster.address, runtime_env={"py_modules": [str(Path(navcmpo.__file__).parent)]})
         else:
-            ray.init(include_dashboard=False)
+            ray.init(address="local", include_dashboard=False)  # a new one, not a cluster this machine joined
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = f"the Ray cluster at {cluster.address}" if cluster.address else "a local Ray"
         raise NavcmpoError(f"could not start or join {where}: {_first_line(exc)}; start the head with "

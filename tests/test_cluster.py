@@ -27,7 +27,7 @@ RAY = {"cluster": {"backend": "ray"}}
 @pytest.fixture(scope="module")
 def ray_session():
     ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[test]' has it)")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     # the helpers below run on the workers: send them by value (the workers need not import this file)
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     yield ray
