@@ -84,7 +84,7 @@ def ray_runs(preset: str, policy: str, episodes: int) -> None:
     print("  " + overhead_line("episodes/min", {w: rates["local", w] for w in (1, 2)},
                                {w: rates["ray", w] for w in (1, 2)}))
     cfg = load_config(preset)
-    specs = benchmark_episodes(cfg, list(cfg.eval.families), 0, 50, "dingo")  # 200 episodes, 4 chunks of 50
+    specs = benchmark_episodes(cfg, list(cfg.eval.families), 0, 50, "dingo")  # 200 episodes, a chunk a scene
     done = []
     t0 = time.perf_counter()
     map_chunks(_replay_chunk, _chunks(specs, 2), 2, (cfg, "dingo", "expert", {}, 1), done.append,

@@ -20,10 +20,11 @@ def _warm(modules: list[str]) -> int:
 def start_ray(modules: list[str]) -> float:
     """Start a local Ray of RAY_CPUS CPUs and import `modules` in each of its workers; returns the seconds it took
     (what a command line pays once, before its first task)."""
-    import ray
+    from navcmpo.cluster import connect
+    from navcmpo.config import ClusterConfig
 
     t0 = time.perf_counter()
-    ray.init(address="local", num_cpus=RAY_CPUS, include_dashboard=False, log_to_driver=False)
+    ray = connect(ClusterConfig(backend="ray", local_cpus=RAY_CPUS))
     warm = ray.remote(_warm).options(num_cpus=1)
     ray.get([warm.remote(modules) for _ in range(RAY_CPUS)])
     return time.perf_counter() - t0

@@ -36,6 +36,8 @@ from navcmpo.errors import NavcmpoError
 
 HINT = "pip install 'navcmpo[ray]' (in a checkout: pip install -e '.[ray]')"
 ASSET_DIR = "navcmpo-assets"  # under each node's temp dir
+# a local Ray gives its processes 30 s to register, which a machine busy with other work can miss
+LOCAL_TRIES = 3
 
 
 def require_ray():
@@ -48,22 +50,25 @@ def require_ray():
 
 
 def connect(cluster):
-    """The ray module, joined to cluster.address or to a local Ray started with this machine's cores."""
+    """The ray module, joined to cluster.address or to a new local Ray of cluster.local_cpus (None: all cores)."""
     ray = require_ray()
     if ray.is_initialized():
         return ray
     import navcmpo
 
-    try:
-        if cluster.address:
-            ray.init(address=cluster.address, runtime_env={"py_modules": [str(Path(navcmpo.__file__).parent)]})
-        else:
-            ray.init(address="local", include_dashboard=False)  # a new one, not a cluster this machine joined
-    except (ConnectionError, RuntimeError, ValueError) as exc:
-        where = f"the Ray cluster at {cluster.address}" if cluster.address else "a local Ray"
-        raise NavcmpoError(f"could not start or join {where}: {_first_line(exc)}; start the head with "
-                           "`ray start --head` and pass the address it prints (--address HOST:PORT)") from None
-    return ray
+    for _ in range(1 if cluster.address else LOCAL_TRIES):
+        try:
+            if cluster.address:
+                ray.init(address=cluster.address, runtime_env={"py_modules": [str(Path(navcmpo.__file__).parent)]})
+            else:  # a new Ray, not a cluster this machine joined with `ray start`
+                ray.init(address="local", num_cpus=cluster.local_cpus, include_dashboard=False)
+            return ray
+        except Exception as exc:  # Ray raises ConnectionError, RuntimeError, ValueError or a bare Exception here
+            ray.shutdown()  # what a start that timed out left running
+            error = exc
+    where = f"the Ray cluster at {cluster.address}" if cluster.address else "a local Ray"
+    raise NavcmpoError(f"could not start or join {where}: {_first_line(error)}; start the head with "
+                       "`ray start --head` and pass the address it prints (--address HOST:PORT)")
 
 
 def check_backend(cluster) -> None:
@@ -106,23 +111,27 @@ class RayPool:
         """Yield (item, fn(item) or None, None or its Ray error) in item order."""
         ray, w = self.ray, self.workers
         todo, outstanding, running = deque(items), deque(), set()
-        while todo or outstanding:
-            while todo and len(outstanding) < 2 * w and len(running) < w:
-                item = todo.popleft()
-                ref = self.remote.remote(self.setup, fn, item)
-                outstanding.append((item, ref))
-                running.add(ref)
-            item, ref = outstanding[0]
-            if ref in running:  # wait for any task, so a free slot is refilled while the first one runs
-                ready, _ = ray.wait(list(running), num_returns=1)
-                running.difference_update(ready)
-                continue
-            outstanding.popleft()
-            try:
-                result, error = ray.get(ref), None
-            except ray.exceptions.RayError as exc:
-                result, error = None, exc
-            yield item, result, error
+        try:
+            while todo or outstanding:
+                while todo and len(outstanding) < 2 * w and len(running) < w:
+                    item = todo.popleft()
+                    ref = self.remote.remote(self.setup, fn, item)
+                    outstanding.append((item, ref))
+                    running.add(ref)
+                item, ref = outstanding[0]
+                if ref in running:  # wait for any task, so a free slot is refilled while the first one runs
+                    ready, _ = ray.wait(list(running), num_returns=1)
+                    running.difference_update(ready)
+                    continue
+                outstanding.popleft()
+                try:
+                    result, error = ray.get(ref), None
+                except ray.exceptions.RayError as exc:
+                    result, error = None, exc
+                yield item, result, error
+        finally:  # a run that stopped early (failed, interrupted) leaves no task running for nothing
+            for ref in running:
+                ray.cancel(ref)
 
 
 # ---------------------------------------------------------------- on a worker
@@ -144,12 +153,13 @@ def _run_task(setup: list, fn, item):
 
 
 # ---------------------------------------------------------------- assets
-def ship(ray, paths) -> dict:
-    """{path as given: (content digest, object ref of its tar archive)} for files or folders."""
-    out = {}
+def ship(ray, paths) -> list[tuple]:
+    """(path as given, its absolute path on the driver, content digest, object ref of its tar archive) for
+    files or folders."""
+    out = []
     for given in dict.fromkeys(str(p) for p in paths):
         digest, data = pack(Path(given))
-        out[given] = (digest, ray.put(data))
+        out.append((given, str(Path(given).resolve()), digest, ray.put(data)))
     return out
 
 
@@ -169,11 +179,11 @@ def pack(path: Path) -> tuple[str, bytes]:
     return hashlib.sha256(data).hexdigest()[:20], data
 
 
-def unpack(ray, shipped: dict) -> dict:
-    """{path as given on the driver: its unpacked copy on this node}."""
+def unpack(ray, shipped: list[tuple]) -> list[tuple[str, str, str]]:
+    """(path as given on the driver, its absolute path there, its unpacked copy on this node) per asset."""
     root = Path(tempfile.gettempdir()) / ASSET_DIR
-    out = {}
-    for given, (digest, ref) in shipped.items():
+    out = []
+    for given, absolute, digest, ref in shipped:
         folder = root / digest
         if not folder.is_dir():
             tmp = root / f"{digest}.partial-{os.getpid()}"
@@ -189,7 +199,7 @@ def unpack(ray, shipped: dict) -> dict:
                 import shutil
 
                 shutil.rmtree(tmp, ignore_errors=True)
-        out[given] = str(folder / Path(given).name)
+        out.append((given, absolute, str(folder / Path(absolute).name)))
     return out
 
 
@@ -199,9 +209,10 @@ class Relocation:
     A string equal to a path as given is replaced whole; an absolute path is also replaced where it
     starts a longer path or sits in a JSON text (followed by the end, `/`, `"` or `\\`)."""
 
-    def __init__(self, paths: dict):
-        self.forward = self._rules({**paths, **{str(Path(k).resolve()): v for k, v in paths.items()}})
-        self.backward = self._rules({v: str(Path(k).resolve()) for k, v in paths.items()})
+    def __init__(self, paths: list[tuple[str, str, str]]):
+        """paths: (as given, absolute on the driver, local copy) per asset."""
+        self.forward = self._rules({**{g: local for g, _, local in paths}, **{a: local for _, a, local in paths}})
+        self.backward = self._rules({local: a for _, a, local in paths})
 
     @staticmethod
     def _rules(mapping: dict) -> tuple[dict, list]:

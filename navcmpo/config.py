@@ -396,6 +396,8 @@ class ClusterConfig(Section):
                                 "machine's cores")
     max_retries: int = Field(3, ge=0, description="ray: times a task is run again after its worker process or "
                              "node died (a task that raises is not retried: the run fails naming its scene)")
+    local_cpus: int | None = Field(None, ge=1, description="ray without an address: the CPUs of the local Ray "
+                                   "(None = this machine's cores)")
 
     @model_validator(mode="after")
     def _check(self) -> "ClusterConfig":

@@ -27,7 +27,10 @@ RAY = {"cluster": {"backend": "ray"}}
 @pytest.fixture(scope="module")
 def ray_session():
     ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[test]' has it)")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    from navcmpo.cluster import connect
+    from navcmpo.config import ClusterConfig
+
+    connect(ClusterConfig(backend="ray", local_cpus=2))  # what the runs below then use
     # the helpers below run on the workers: send them by value (the workers need not import this file)
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     yield ray
@@ -72,7 +75,7 @@ def test_relocation_rewrites_asset_paths_and_back(tmp_path):
     from navcmpo.cluster import Relocation
 
     ckpt = tmp_path / "ckpt"
-    paths = Relocation({str(ckpt): "/node/tmp/abc/ckpt", "rel/dir": "/node/tmp/def/dir"})
+    paths = Relocation([(str(ckpt), str(ckpt), "/node/tmp/abc/ckpt"), ("rel/dir", "/driver/rel/dir", "/node/tmp/def/dir")])
     item = _Item(spec=f'{{"cache": "{ckpt}", "more": "{ckpt}/meta.json"}}', path="rel/dir",
                  other=f"{ckpt}_2/x")  # another folder that only starts with the same characters
     moved = paths.apply([item, {"k": (str(ckpt),)}])

@@ -65,8 +65,10 @@ def success_rate(records: list[dict]) -> float:
 def make_validator(cfg, robot: str, scenes: list[dict]):
     """validate(checkpoint_dir) -> SR on cfg.stage2.val_episodes fixed episodes in `scenes`, run by
     cfg.stage2.val_workers processes; the episodes are drawn (and checked) here, once."""
+    from navcmpo.cluster import check_backend
     from navcmpo.eval.benchmark import run_specs
 
+    check_backend(cfg.cluster)  # validation runs where eval runs (cluster): fail before training, not at the first
     s2 = cfg.stage2
     specs = validation_episodes(cfg, robot, scenes, s2.val_episodes, s2.val_seed)
 
