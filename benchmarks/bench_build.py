@@ -17,7 +17,8 @@
    1 worker and with 2 (the episode is the unit of work, so one scene uses both).
    Each building is prepared once before its builds (its time printed apart).
 4. the Ray backend beside the process pool (`--ray`, `--ray-only`): frames/s of a build of `--ray-episodes`
-   episodes (cluttered-easy, 2 scenes) with 1 and 2 workers on each backend, the same arrays, Ray's overhead
+   episodes (cluttered-easy, 2 scenes) with 1 and 2 workers on each backend (the fastest of
+   `--ray-repeats` runs, the backends taking turns), the same arrays, Ray's overhead
    at equal workers (a local Ray of 2 CPUs, started and warmed once, its start-up printed apart), and a
    simulated scale-out: tasks that replay a recorded episode (no simulation), written by the driver as a
    build writes them, give the episodes/s one driver takes in; with the per-episode time of one worker,
@@ -137,7 +138,7 @@ def driver_rate(preset: str, tmp: Path, recorded: list[dict], head: dict, cluste
     return count / (time.perf_counter() - t0)
 
 
-def ray_runs(preset: str, tmp: Path, episodes: int) -> None:
+def ray_runs(preset: str, tmp: Path, episodes: int, repeats: int) -> None:
     """Section 4 of the module doc."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from ray_common import overhead_line, scale_out_line, start_ray
@@ -150,14 +151,17 @@ def ray_runs(preset: str, tmp: Path, episodes: int) -> None:
     build = {"data": {"families": ["cluttered-easy"], "num_scenes": 2, "episodes_per_scene": max(1, episodes // 2)}}
     count = 2 * build["data"]["episodes_per_scene"]
     rates, secs, stores = {}, {}, {}
-    for workers in (1, 2):  # the backends take turns, so a change in the machine's load hits both
-        for backend in ("local", "ray"):
-            out = tmp / f"{backend}{workers}.zarr"
-            n, s = timed_build(preset, out, workers, {**build, "cluster": {"backend": backend}})
-            rates[backend, workers], secs[backend, workers], stores[backend, workers] = n / s, s, out
-            print(f"  {backend:5s} workers={workers}: {n} frames in {s:.1f} s = {n / s:.1f} frames/s "
-                  f"(load average {os.getloadavg()[0]:.2f})")
+    for rep in range(repeats):  # the backends take turns, so a change in the machine's load hits both; best kept
+        for workers in (1, 2):
+            for backend in ("local", "ray"):
+                out = tmp / f"{backend}{workers}-{rep}.zarr"
+                n, s = timed_build(preset, out, workers, {**build, "cluster": {"backend": backend}})
+                if s < secs.get((backend, workers), float("inf")):
+                    rates[backend, workers], secs[backend, workers], stores[backend, workers] = n / s, s, out
+                print(f"  {backend:5s} workers={workers}: {n} frames in {s:.1f} s = {n / s:.1f} frames/s "
+                      f"(load average {os.getloadavg()[0]:.2f})")
     print(f"  same arrays on Ray as with 1 local worker: {same_store(stores['local', 1], stores['ray', 2])}")
+    print(f"  best of {repeats}: " + ", ".join(f"{b} {w}: {rates[b, w]:.1f}" for b, w in rates) + " frames/s")
     print("  " + overhead_line("frames/s", {w: rates["local", w] for w in (1, 2)}, {w: rates["ray", w] for w in (1, 2)}))
     cfg = load_config(preset, values=build)
     builder = SceneBuilder(cfg.to_dict())
@@ -194,12 +198,13 @@ def main() -> None:
     ap.add_argument("--ray", action="store_true", help="with section 4 (the Ray backend; needs the ray extra)")
     ap.add_argument("--ray-only", action="store_true", help="only section 4")
     ap.add_argument("--ray-episodes", type=int, default=8, help="episodes of each build in section 4")
+    ap.add_argument("--ray-repeats", type=int, default=2, help="section 4: runs of each build, the fastest kept")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-build-") as tmp:
         tmp = Path(tmp)
         if args.ray_only:
             print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-            ray_runs(args.preset, tmp, args.ray_episodes)
+            ray_runs(args.preset, tmp, args.ray_episodes, args.ray_repeats)
             return
         if args.scenes_only:
             print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
@@ -218,7 +223,7 @@ def main() -> None:
         if not args.no_scenes:
             building_runs(args.preset, tmp, [int(v) for v in args.scene_faces.split(",")], args.scene_episodes)
         if args.ray:
-            ray_runs(args.preset, tmp, args.ray_episodes)
+            ray_runs(args.preset, tmp, args.ray_episodes, args.ray_repeats)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@
    batch, the two taking turns: median / p10 / p90, the breakdown and the ratio
    (the paper: 60 / 85 ms = 0.71).
 3. the Ray backend beside the process pool (`--ray`, `--ray-only`): episodes per minute of section 1's
-   benchmark with 1 and 2 workers on each backend, the same records, Ray's overhead at equal workers (a
+   benchmark with 1 and 2 workers on each backend (the fastest of `--ray-repeats` runs, the backends
+   taking turns), the same records, Ray's overhead at equal workers (a
    local Ray of 2 CPUs, started and warmed once, its start-up printed apart), and a simulated scale-out:
    chunks whose tasks hand back records without simulating give the episodes/s one driver takes in; with
    the per-episode time of one worker, how many workers saturate it.
@@ -20,6 +21,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -60,7 +62,7 @@ def _replay_chunk(chunk) -> list[dict]:
     return [_record(spec, {}, 100, [1.0] * 100, np.zeros((100, 3)), "timeout", "") for spec in chunk]
 
 
-def ray_runs(preset: str, policy: str, episodes: int) -> None:
+def ray_runs(preset: str, policy: str, episodes: int, repeats: int) -> None:
     """Section 3 of the module doc."""
     import sys
     from pathlib import Path
@@ -75,12 +77,16 @@ def ray_runs(preset: str, policy: str, episodes: int) -> None:
     print(f"local Ray started and its 2 workers warmed in {start_ray(['navcmpo.eval.benchmark', 'navcmpo.sim.env']):.1f} s "
           "(once per command)")
     rates, secs, records = {}, {}, {}
-    for workers in (1, 2):  # the backends take turns, so a change in the machine's load hits both
-        for backend in ("local", "ray"):
-            r, s = episodes_per_minute(preset, policy, episodes, workers, backend)
-            rates[backend, workers], secs[backend, workers], records[backend, workers] = 60 * len(r) / s, s, r
-            print(f"  {backend:5s} workers={workers}: {len(r)} episodes in {s:.1f} s = {60 * len(r) / s:.0f} episodes/min")
+    for _ in range(repeats):  # the backends take turns, so a change in the machine's load hits both; best kept
+        for workers in (1, 2):
+            for backend in ("local", "ray"):
+                r, s = episodes_per_minute(preset, policy, episodes, workers, backend)
+                if s < secs.get((backend, workers), float("inf")):
+                    rates[backend, workers], secs[backend, workers], records[backend, workers] = 60 * len(r) / s, s, r
+                print(f"  {backend:5s} workers={workers}: {len(r)} episodes in {s:.1f} s = "
+                      f"{60 * len(r) / s:.0f} episodes/min (load average {os.getloadavg()[0]:.2f})")
     print(f"  same records on Ray as with 1 local worker: {same_records(records['local', 1], records['ray', 2])}")
+    print(f"  best of {repeats}: " + ", ".join(f"{b} {w}: {rates[b, w]:.0f}" for b, w in rates) + " episodes/min")
     print("  " + overhead_line("episodes/min", {w: rates["local", w] for w in (1, 2)},
                                {w: rates["ray", w] for w in (1, 2)}))
     cfg = load_config(preset)
@@ -105,9 +111,10 @@ def main() -> None:
                     help="torch threads for the latency part (1 is steadier on a shared machine)")
     ap.add_argument("--ray", action="store_true", help="with section 3 (the Ray backend; needs the ray extra)")
     ap.add_argument("--ray-only", action="store_true", help="only section 3")
+    ap.add_argument("--ray-repeats", type=int, default=2, help="section 3: runs of each eval, the fastest kept")
     args = ap.parse_args()
     if args.ray_only:
-        ray_runs(args.preset, args.policy, args.episodes)
+        ray_runs(args.preset, args.policy, args.episodes, args.ray_repeats)
         return
     r1, s1 = episodes_per_minute(args.preset, args.policy, args.episodes, 1)
     print(f"eval   workers=1: {len(r1)} episodes in {s1:.1f} s = {60 * len(r1) / s1:.0f} episodes/min "
@@ -125,7 +132,7 @@ def main() -> None:
     navcmp, navdp = doc["policies"]
     print(f"ratio navcmp / navdp = {navcmp['median_ms'] / navdp['median_ms']:.2f} (paper 0.71; target <= 0.55)")
     if args.ray:
-        ray_runs(args.preset, args.policy, args.episodes)
+        ray_runs(args.preset, args.policy, args.episodes, args.ray_repeats)
 
 
 if __name__ == "__main__":
