@@ -21,25 +21,20 @@ def main() -> None:
     ap.add_argument("--label-b", default=None)
     args = ap.parse_args()
 
-    import numpy as np
-
-    from navcmpo.eval.metrics import difference_interval
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.eval.metrics import paired_difference
     from navcmpo.eval.results import read_results
 
     (ra, _), (rb, _) = read_results(args.a), read_results(args.b)
-    key = lambda r: (r["family"], tuple(np.round(r["start"], 4)), tuple(np.round(r["goal"], 4)))  # noqa: E731
-    if [key(r) for r in ra] != [key(r) for r in rb]:
-        raise SystemExit("error: the two runs are not the same episodes; evaluate both with the same --scene, "
-                         "--episodes and --seed")
-    sa = np.array([bool(r["success"]) for r in ra])
-    sb = np.array([bool(r["success"]) for r in rb])
-    n = len(sa)
-    d, lo, hi = difference_interval(int(sa.sum()), n, int(sb.sum()), n)
+    try:
+        c = paired_difference(ra, rb)
+    except NavcmpoError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    n, a, b = c["n"], c["only_a"] + c["both"], c["only_b"] + c["both"]
     la, lb = args.label_a or args.a, args.label_b or args.b
-    print(f"{la}: SR {100 * sa.mean():.1f}% ({sa.sum()}/{n});  {lb}: SR {100 * sb.mean():.1f}% ({sb.sum()}/{n})")
-    print(f"difference {la} - {lb}: {100 * d:+.1f} points, 95% interval [{100 * lo:+.1f}, {100 * hi:+.1f}]")
-    print(f"paired: only {la} {int((sa & ~sb).sum())}, only {lb} {int((~sa & sb).sum())}, both {int((sa & sb).sum())}, "
-          f"neither {int((~sa & ~sb).sum())}")
+    print(f"{la}: SR {100 * c['sr_a']:.1f}% ({a}/{n});  {lb}: SR {100 * c['sr_b']:.1f}% ({b}/{n})")
+    print(f"difference {la} - {lb}: {100 * c['diff']:+.1f} points, 95% interval [{100 * c['lo']:+.1f}, {100 * c['hi']:+.1f}]")
+    print(f"paired: only {la} {c['only_a']}, only {lb} {c['only_b']}, both {c['both']}, neither {c['neither']}")
 
 
 if __name__ == "__main__":

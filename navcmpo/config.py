@@ -341,6 +341,35 @@ class QuickstartConfig(Section):
                                        "of two or more files, none of one")
 
 
+class ReproduceConfig(Section):
+    """`navcmpo reproduce` (navcmpo.reproduce, issue 23): the paper's tables under one budget. Every variant
+    trains the quickstart's chain (expert data -> Stage 1 -> DAgger rounds, each aggregating with its own
+    policy) at the sizes below (None = the preset's stage1 / aggregate values), then every cell is evaluated
+    on eval's episodes."""
+
+    methods: list[str] = Field(default_factory=lambda: ["navdp", "flownav", "mp1", "navcmp"],
+                               description="the main table's methods (--methods)")
+    iters: int | None = Field(None, ge=1, description="Stage 1 iterations from scratch (None = stage1.iters)")
+    rounds: int | None = Field(None, ge=0, description="DAgger rounds (None = aggregate.rounds)")
+    round_iters: int | None = Field(None, ge=1, description="iterations of each round (None = aggregate.round_iters)")
+    ablations: bool = Field(True, description="navcmp without OPP (trained), without CGTR and with K = 1 (at eval)")
+    sweep_steps: list[Annotated[StrictInt, Field(ge=1)]] = Field(
+        default_factory=lambda: [1, 2, 3, 5], description="navcmp's MeanFlow steps, each with and without CGTR")
+    sweep_eta: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(
+        default_factory=lambda: [0.0, 0.2, 0.4, 0.8], description="navcmp's CGTR step sizes (0 = CGTR off exactly)")
+    stage2: bool = Field(False, description="the Stage 2 rows on stage2.robot: navcmpo, without BC, without critic "
+                         "adaptation (train stage2 with the preset's settings)")
+    workers: int = Field(1, ge=1, description="variant chains trained at once, one process each (evaluations stay "
+                         "one at a time with eval.workers); 1 on 2 cores: two trainings would share them")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ReproduceConfig":
+        _check_names("method", self.methods, tuple(METHODS))
+        if not self.methods:
+            raise ValueError("methods is empty; list at least one of " + ", ".join(METHODS))
+        return self
+
+
 class EvalConfig(Section):
     """`navcmpo eval`: the point-goal benchmark."""
 
@@ -408,6 +437,7 @@ class NavcmpoConfig(Section):
     plan: PlanConfig = Field(default_factory=PlanConfig)
     aggregate: AggregateConfig = Field(default_factory=AggregateConfig)
     quickstart: QuickstartConfig = Field(default_factory=QuickstartConfig)
+    reproduce: ReproduceConfig = Field(default_factory=ReproduceConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
     profile: ProfileConfig = Field(default_factory=ProfileConfig)
     scene_files: SceneFileConfig = Field(default_factory=SceneFileConfig)

@@ -59,6 +59,18 @@ def _say(log: Callable[[str], None] | None, text: str) -> None:
         log(text)
 
 
+def elapsed_log(log: Callable[[str], None] | None, t0: float) -> Callable[[str], None] | None:
+    """`log` with the minutes:seconds since `t0` before each line, so the log shows where the minutes went."""
+    if log is None:
+        return None
+
+    def timed(text: str) -> None:
+        elapsed = time.perf_counter() - t0
+        log(f"{int(elapsed // 60):02d}:{int(elapsed % 60):02d} {text}")
+
+    return timed
+
+
 def _check_same_recipe(cfg, episodes: Path) -> None:
     """Keeping a finished step is only right when it was made from the same data config."""
     import zarr
@@ -141,10 +153,11 @@ def _round_config(cfg):
     return cfg.model_copy(update={"stage1": cfg.stage1.model_copy(update=s1)})
 
 
-def _rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None) -> Path:
+def _rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, name: str | None = None) -> Path:
     """Train round 0 (from scratch, or a fine-tune of `init` like a round) and the aggregation rounds of
-    cfg.generator.method; returns the last checkpoint."""
-    agg, method = cfg.aggregate, cfg.generator.method
+    cfg.generator.method; returns the last checkpoint. `name` (default: the method) names the artifacts,
+    ckpt_<name>_r<k> and agg_<name>_r<k>.zarr, so that variants of one method have chains of their own."""
+    agg, method = cfg.aggregate, name or cfg.generator.method
     ckpt = out / f"ckpt_{method}_r0"
     if init is None:
         _train(cfg, episodes, ckpt, log)
@@ -159,7 +172,8 @@ def _rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None) -> Pa
     return ckpt
 
 
-def _evaluate(cfg, policy: str, name: str, out: Path, log, progress) -> dict:
+def _evaluate(cfg, policy: str, name: str, out: Path, log, progress, plan: dict | None = None) -> dict:
+    """eval_<name>.h5/.json of `policy` planned with `plan` (NavPolicy.plan overrides); kept when both exist."""
     from navcmpo.artifacts import read_json
     from navcmpo.eval.benchmark import evaluate
 
@@ -168,7 +182,7 @@ def _evaluate(cfg, policy: str, name: str, out: Path, log, progress) -> dict:
         _say(log, f"[eval] {name}: {js} exists, kept")
         return read_json(js, "navcmpo.eval_summary")
     _say(log, f"[eval] {name} -> {h5}")
-    summary, _ = evaluate(cfg, policy, out=h5, json_path=js, overwrite=True,
+    summary, _ = evaluate(cfg, policy, plan, out=h5, json_path=js, overwrite=True,
                           progress=progress or _episode_progress(f"eval {name}"))
     return summary
 
@@ -202,19 +216,28 @@ def _stage2(cfg, init: Path, ckpt: Path, log) -> None:
     train_stage2(cfg, init, ckpt, resume=resume, overwrite=not resume, validator=make_validator)
 
 
-def _adapt(cfg, navcmp: Path, out: Path, log, progress) -> list[tuple[str, dict]]:
-    """Stage 1 navcmp on cfg.stage2.robot, its Stage 2 fine-tune there, and that checkpoint on the same episodes."""
+def adapt_eval_config(cfg):
+    """cfg with eval on cfg.stage2.robot, quickstart.adapt_episodes per family (None: eval.episodes)."""
+    return cfg.model_copy(update={"eval": cfg.eval.model_copy(update={
+        "robot": cfg.stage2.robot, "episodes": cfg.quickstart.adapt_episodes or cfg.eval.episodes})})
+
+
+def stage2_policy(ckpt: Path) -> str:
+    """What to evaluate of a Stage 2 run: its best-validating checkpoint (stage2.val_every), else its last."""
     from navcmpo.train.stage2 import BEST
 
+    best = ckpt / BEST
+    return str(best if best.is_dir() else ckpt)
+
+
+def _adapt(cfg, navcmp: Path, out: Path, log, progress) -> list[tuple[str, dict]]:
+    """Stage 1 navcmp on cfg.stage2.robot, its Stage 2 fine-tune there, and that checkpoint on the same episodes."""
     robot = cfg.stage2.robot
-    qs = cfg.quickstart
-    ecfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={
-        "robot": robot, "episodes": qs.adapt_episodes or cfg.eval.episodes})})
+    ecfg = adapt_eval_config(cfg)
     before = _evaluate(ecfg, str(navcmp), f"navcmp-{robot}", out, log, progress)
     ckpt = out / f"ckpt_navcmpo_{robot}"
     _stage2(cfg, navcmp, ckpt, log)
-    best = ckpt / BEST  # the run's best-validating checkpoint (stage2.val_every), else its last
-    after = _evaluate(ecfg, str(best if best.is_dir() else ckpt), f"navcmpo-{robot}", out, log, progress)
+    after = _evaluate(ecfg, stage2_policy(ckpt), f"navcmpo-{robot}", out, log, progress)
     return [(f"navcmp-{robot}", before), (f"navcmpo-{robot}", after)]
 
 
@@ -295,12 +318,7 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
     from navcmpo.artifacts import write_json
 
     t0 = time.perf_counter()
-    if log is not None:  # every step's line says when it started, so the log shows where the minutes went
-        plain = log
-
-        def log(text: str) -> None:
-            elapsed = time.perf_counter() - t0
-            plain(f"{int(elapsed // 60):02d}:{int(elapsed % 60):02d} {text}")
+    log = elapsed_log(log, t0)
     init = Path(init) if init is not None else None
     if init is not None:
         _check_init(init, methods)

@@ -1,4 +1,4 @@
-"""Root of the command tree: `navcmpo data|train|eval|profile|quickstart|serve`."""
+"""Root of the command tree: `navcmpo data|train|eval|profile|quickstart|reproduce|serve`."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from navcmpo_cli import common
 from navcmpo_cli.data import app as data_app
 from navcmpo_cli.evaluate import eval_command, profile_command
 from navcmpo_cli.quickstart import quickstart_command
+from navcmpo_cli.reproduce import reproduce_command
 from navcmpo_cli.serve import serve_command
 from navcmpo_cli.train import app as train_app
 
@@ -40,6 +41,7 @@ app.add_typer(train_app, name="train")
 app.command("eval")(eval_command)
 app.command("profile")(profile_command)
 app.command("quickstart")(quickstart_command)
+app.command("reproduce")(reproduce_command)
 app.command("serve")(serve_command)
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ CURRENT_VERSIONS = {
     "navcmpo.eval_summary": 1,
     "navcmpo.profile": 1,
     "navcmpo.quickstart": 1,
+    "navcmpo.reproduce": 1,
 }
 
 

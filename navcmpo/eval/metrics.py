@@ -59,6 +59,29 @@ def difference_interval(s1: int, n1: int, s2: int, n2: int) -> tuple[float, floa
     return d, float(d - np.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2)), float(d + np.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2))
 
 
+def _episode_key(record: dict) -> tuple:
+    return (record["family"], tuple(np.round(record["start"], 4)), tuple(np.round(record["goal"], 4)))
+
+
+def paired_difference(records_a: Sequence[dict], records_b: Sequence[dict]) -> dict:
+    """SR of A minus SR of B over the same episodes: {sr_a, sr_b, diff, lo, hi, n, only_a, only_b, both,
+    neither}; [lo, hi] is Newcombe's 95% interval (difference_interval, the runs treated as independent,
+    which is conservative for paired episodes), the counts are the pairs. Episodes that differ (family,
+    start, goal, in order) are a one-line NavcmpoError."""
+    from navcmpo.errors import NavcmpoError
+
+    if [_episode_key(r) for r in records_a] != [_episode_key(r) for r in records_b]:
+        raise NavcmpoError("the two runs are not the same episodes; evaluate both with the same --scene, "
+                           "--episodes and --seed")
+    sa = np.array([bool(r["success"]) for r in records_a], dtype=bool)
+    sb = np.array([bool(r["success"]) for r in records_b], dtype=bool)
+    n = len(sa)
+    d, lo, hi = difference_interval(int(sa.sum()), n, int(sb.sum()), n)
+    return {"sr_a": float(sa.mean()) if n else 0.0, "sr_b": float(sb.mean()) if n else 0.0, "diff": d, "lo": lo,
+            "hi": hi, "n": n, "only_a": int((sa & ~sb).sum()), "only_b": int((~sa & sb).sum()),
+            "both": int((sa & sb).sum()), "neither": int((~sa & ~sb).sum())}
+
+
 def summarize(records: Iterable[dict]) -> dict:
     """Rates over a set of episodes -> {sr, sr_ci95, spl, spl_straight, collisions_per_episode, episodes,
     latency_ms, errors, terminations}.

@@ -5,6 +5,7 @@
   trajectory figure);
 - sweep: SR (and SPL) versus a planner setting, one curve per variant
   (the paper's steps-with/without-CGTR and eta figures);
+- quality-latency: SR against planning latency, one point per method;
 - Stage 2 curves: reward and success rate per PPO iteration from a
   checkpoint's metrics.jsonl (the paper's reward figure).
 """
@@ -73,6 +74,28 @@ def plot_sweep(out: str | Path, xs: list[float], series: dict[str, list[float]],
     if latency:
         _curves(axes[0, 1], xs, {k: np.asarray(v, dtype=float) for k, v in latency.items()}, xlabel, "inference (ms)")
     fig.suptitle(title, fontsize=9)
+    return _save(fig, plt, out)
+
+
+def plot_quality_latency(out: str | Path, points: list[dict], curves: dict[str, list[tuple[float, float]]] | None = None,
+                         *, title: str = "") -> Path:
+    """SR against planning latency: one marker per point {label, ms, sr, ci (lo, hi)} with its SR interval as an
+    error bar (rates in [0,1], drawn in %), and `curves` {label: [(ms, sr), ...]} as dashed lines (a sweep)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
+    for (label, line), colour in zip((curves or {}).items(), COLOURS[::-1] * 4):
+        line = sorted(line)
+        ax.plot([m for m, _ in line], [100 * r for _, r in line], "--", color=colour, alpha=0.6, label=label)
+    for point, colour in zip(points, COLOURS * 4):
+        lo, hi = point["ci"]
+        err = [[100 * (point["sr"] - lo)], [100 * (hi - point["sr"])]]
+        ax.errorbar([point["ms"]], [100 * point["sr"]], yerr=err, fmt="o", color=colour, capsize=3, label=point["label"])
+    ax.set_xlabel("planning latency (ms, profile)")
+    ax.set_ylabel("SR (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(title, fontsize=9)
     return _save(fig, plt, out)
 
 

@@ -50,18 +50,22 @@ class ProfileEntry:
 RANDOM_STATS = {"delta_mean": [0.1, 0.0, 0.0], "delta_std": [0.02, 0.02, 0.05]}
 
 
+def checkpoint_entry(cfg, path: str, plan: dict, name: str | None = None) -> ProfileEntry:
+    """The checkpoint `path` (loaded) planned with `plan`, reported as `name` (default: the path)."""
+    from navcmpo.eval.policy_spec import load_agent
+
+    agent, ckpt_cfg = load_agent(path, cfg, plan)
+    return ProfileEntry(name or path, agent.policy, ckpt_cfg, dict(plan), agent.method)
+
+
 def build_entries(cfg, checkpoints: list[str], methods: list[str], plan: dict) -> list[ProfileEntry]:
     """Checkpoints (loaded) then random-weight models of `methods` built on cfg's preset."""
     from navcmpo.config import METHODS
-    from navcmpo.eval.policy_spec import load_agent
 
     for method in methods:  # check all names before building anything
         if method not in METHODS:
             raise NavcmpoError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
-    entries = []
-    for path in checkpoints:
-        agent, ckpt_cfg = load_agent(path, cfg, plan)
-        entries.append(ProfileEntry(path, agent.policy, ckpt_cfg, dict(plan), agent.method))
+    entries = [checkpoint_entry(cfg, path, plan) for path in checkpoints]
     if methods:
         from navcmpo.models.policy import build_policy
     for method in methods:
@@ -203,10 +207,19 @@ def run_profile(cfg, policies: list[str], methods: list[str], plan: dict | None 
     """Time checkpoints `policies` then random-weight models of `methods` (on cfg's preset) with cfg.profile's
     repeats, warm-up, device, threads and batch; write the HDF5 and the JSON (default: `out` with .json).
     Returns the profile document."""
-    from navcmpo.eval.results import ensure_new
-
     if not policies and not methods:
         raise NavcmpoError("nothing to profile; pass --policy CKPT_DIR or --method M (repeatable)")
+    plan = {k: v for k, v in (plan or {}).items() if v is not None}
+    return profile_to_files(cfg, lambda: build_entries(cfg, policies, methods, plan), out, json_path,
+                            overwrite=overwrite)
+
+
+def profile_to_files(cfg, build, out: str | Path = "profile.h5", json_path: str | Path | None = None, *,
+                     overwrite: bool = False) -> dict:
+    """Time the entries `build()` returns (built after cfg.profile's threads are set) with cfg.profile's
+    repeats, warm-up, device and batch; write the HDF5 and the JSON (default: `out` with .json)."""
+    from navcmpo.eval.results import ensure_new
+
     out = Path(out)
     json_path = Path(json_path) if json_path is not None else out.with_suffix(".json")
     ensure_new([out, json_path], overwrite)
@@ -216,7 +229,7 @@ def run_profile(cfg, policies: list[str], methods: list[str], plan: dict | None 
         import torch
 
         torch.set_num_threads(pc.threads)
-    entries = build_entries(cfg, policies, methods, {k: v for k, v in (plan or {}).items() if v is not None})
+    entries = build()
     doc, raws = profile_policies(entries, repeats=pc.repeats, warmup=pc.warmup, device=device, batch=pc.batch)
     write_profile(out, doc, raws, cfg.to_dict(), json_path=json_path, overwrite=overwrite)
     return doc

@@ -95,3 +95,13 @@ profile:
   # one robot's planner on one core, as the README's latency figures (without it the profile took the
   # threads stage1 left set in the quickstart's process)
   threads: 1
+reproduce:
+  # `navcmpo reproduce --budget quick`: every method (and navcmp without OPP) trains the quickstart's chain
+  # smaller, 1200 iterations + 3 DAgger rounds of 96 episodes x 600 (the quickstart: 1800 + 4 x 900, about
+  # 14 minutes a method), so that 5 chains, 14 evaluations of 100 episodes and the profile fit in about
+  # 90 minutes on 2 idle cores (the estimate per step: docs/reproduce.md); steps 3 and eta 0.2 are left out
+  iters: 1200
+  rounds: 3
+  round_iters: 600
+  sweep_steps: [1, 2, 5]
+  sweep_eta: [0.0, 0.4, 0.8]

@@ -43,3 +43,9 @@ eval:
   scenes_per_family: 10
 profile:
   device: cuda
+reproduce:
+  # `navcmpo reproduce --budget full` (for a GPU; never run): the paper preset's training, 4 DAgger rounds
+  # (what made the CPU preset navigate), every sweep point, and the Stage 2 rows
+  rounds: 4
+  round_iters: 20000
+  stage2: true

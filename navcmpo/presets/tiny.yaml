@@ -53,3 +53,6 @@ aggregate:
   max_frames_per_episode: 5
   rounds: 1
   round_iters: 2
+reproduce:
+  sweep_steps: [1, 2]
+  sweep_eta: [0.0, 0.4]
