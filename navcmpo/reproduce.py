@@ -137,8 +137,8 @@ def _sweep_cells(cfg, navcmp: str) -> tuple[list[Cell], dict]:
     return cells, sweeps
 
 
-def plan_cells(cfg, methods: list[str], ckpts: dict[str, str], stage2: dict[str, str]) -> tuple[list[Cell], dict]:
-    """Every cell and the tables {main, ablations, stage2, sweeps}; owners set (cells planning alike share one)."""
+def plan_cells(cfg, methods: list[str], ckpts: dict[str, str]) -> tuple[list[Cell], dict]:
+    """Every Stage 1 cell and the tables {main, ablations, stage2 (empty), sweeps}; owners set (share_plans)."""
     cells = [Cell(m, ckpts[m]) for m in methods] + [Cell(r, r, learned=False) for r in ("expert", "straight")]
     tables: dict = {"main": [c.name for c in cells], "ablations": [], "stage2": [], "sweeps": {}}
     if NAVCMP in ckpts:
@@ -148,17 +148,26 @@ def plan_cells(cfg, methods: list[str], ckpts: dict[str, str], stage2: dict[str,
                 tables["ablations"].append([name, what])
         sweep, tables["sweeps"] = _sweep_cells(cfg, ckpts[NAVCMP])
         cells += sweep
-    if stage2:
-        robot = cfg.stage2.robot
-        cells.append(Cell(f"{NAVCMP}-{robot}", ckpts[NAVCMP], robot=robot))
-        tables["stage2"].append([cells[-1].name, "Stage 1 (navcmp's last checkpoint)"])
-        for name, _, what in STAGE2_RUNS:
-            cells.append(Cell(f"{name}-{robot}", stage2[name], robot=robot))
-            tables["stage2"].append([cells[-1].name, what])
+    return share_plans(cells), tables
+
+
+def stage2_cells(cfg, navcmp: str, stage2: dict[str, str]) -> tuple[list[Cell], list[list[str]]]:
+    """The Stage 2 table's cells on stage2.robot (navcmp's checkpoint, then each Stage 2 run) and its rows."""
+    robot = cfg.stage2.robot
+    cells = [Cell(f"{NAVCMP}-{robot}", navcmp, robot=robot)]
+    rows = [[cells[0].name, "Stage 1 (navcmp's last checkpoint)"]]
+    for name, _, what in STAGE2_RUNS:
+        cells.append(Cell(f"{name}-{robot}", stage2[name], robot=robot))
+        rows.append([cells[-1].name, what])
+    return share_plans(cells), rows
+
+
+def share_plans(cells: list[Cell]) -> list[Cell]:
+    """Set each cell's owner: the first cell that plans identically (same policy, robot and resolved plan)."""
     owners: dict[tuple, str] = {}
     for cell in cells:
         cell.owner = owners.setdefault(_plan_key(cell), cell.name)
-    return cells, tables
+    return cells
 
 
 def _resolved(cell: Cell) -> dict:
@@ -185,14 +194,15 @@ def _stderr(prefix: str, text: str) -> None:
     print(f"{prefix}{text}", file=sys.stderr, flush=True)
 
 
-def _chain_job(cfg_doc: dict, variant: Variant, episodes: str, out: str) -> tuple[str, float]:
-    """One variant's chain in a worker process (reproduce.workers > 1); returns (last checkpoint, seconds)."""
+def _chain_job(cfg_doc: dict, variant: Variant, episodes: str, out: str, started: float) -> tuple[str, float]:
+    """One variant's chain in a worker process (reproduce.workers > 1); returns (last checkpoint, seconds).
+    `started`: the run's start (time.time()), so that its log lines count from it as the parent's do."""
     from functools import partial
 
     from navcmpo.config import config_from_dict
 
     t0 = time.perf_counter()
-    log = elapsed_log(partial(_stderr, f"[{variant.name}] "), t0)
+    log = elapsed_log(partial(_stderr, f"[{variant.name}] "), t0 - (time.time() - started))
     ckpt = _rounds(variant_config(config_from_dict(cfg_doc), variant), Path(episodes), Path(out), log,
                    name=variant.name)
     return str(ckpt), time.perf_counter() - t0
@@ -208,7 +218,8 @@ def _shared(cfg, workers: int):
         "labels": cfg.labels.model_copy(update={"workers": split(cfg.labels.workers)})})
 
 
-def _train_variants(cfg, variants: list[Variant], episodes: Path, out: Path, log, times: dict) -> dict[str, str]:
+def _train_variants(cfg, variants: list[Variant], episodes: Path, out: Path, log, times: dict,
+                    started: float) -> dict[str, str]:
     """Each variant's chain (one after another, or reproduce.workers at once); {variant: last checkpoint}."""
     workers = min(cfg.reproduce.workers, len(variants))
     if workers <= 1:
@@ -225,7 +236,7 @@ def _train_variants(cfg, variants: list[Variant], episodes: Path, out: Path, log
         log(f"[reproduce] {len(variants)} chains, {workers} at a time")
     doc = _shared(cfg, workers).to_dict()
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {v.name: pool.submit(_chain_job, doc, v, str(episodes), str(out)) for v in variants}
+        futures = {v.name: pool.submit(_chain_job, doc, v, str(episodes), str(out), started) for v in variants}
         ckpts = {}
         for name, future in futures.items():
             ckpts[name], times[f"train {name} (parallel)"] = future.result()
@@ -382,7 +393,7 @@ def run_reproduce(cfg, out: str | Path, *, methods=None, budget: str = "", comma
     from navcmpo.artifacts import stamp, write_json
     from navcmpo.eval.report import write_figures, write_markdown
 
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     log = elapsed_log(log, t0)
     methods = check_methods(cfg.reproduce.methods if methods is None else methods)
     if cfg.scene_files.paths:
@@ -395,10 +406,13 @@ def run_reproduce(cfg, out: str | Path, *, methods=None, budget: str = "", comma
     episodes = out / "episodes.zarr"
     _build_and_label(cfg, episodes, log)
     times["data build + label"] = time.perf_counter() - t0
-    ckpts = _train_variants(cfg, plan_variants(cfg, methods), episodes, out, log, times)
-    stage2 = _train_stage2(cfg, ckpts[NAVCMP], out, log, times) if cfg.reproduce.stage2 and NAVCMP in ckpts else {}
-    cells, tables = plan_cells(cfg, methods, ckpts, stage2)
+    ckpts = _train_variants(cfg, plan_variants(cfg, methods), episodes, out, log, times, started)
+    cells, tables = plan_cells(cfg, methods, ckpts)
     summaries = _evaluate_cells(cfg, cells, out, log, progress, times)
+    if cfg.reproduce.stage2 and NAVCMP in ckpts:  # after the Stage 1 tables: Stage 2 runs are the long part
+        more, tables["stage2"] = stage2_cells(cfg, ckpts[NAVCMP], _train_stage2(cfg, ckpts[NAVCMP], out, log, times))
+        summaries.update(_evaluate_cells(cfg, more, out, log, progress, times))
+        cells += more
     t1 = time.perf_counter()
     profile = _profile(cfg, cells, out, log)
     times["profile"] = time.perf_counter() - t1

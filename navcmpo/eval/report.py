@@ -19,6 +19,7 @@ NAV = "navcmp"
 PAPER = {"navdp": "68.3 / 60.3, 85 ms", "mp1": "59.1 / 53.2, 30 ms", "navcmp": "69.2 / 62.2, 60 ms",
          "flownav": "51.0 / 46.8 (Table II)", "navcmpo": "74.7 / 65.1, 60 ms"}
 PAPER_ABLATIONS = {"navcmp-noopp": "64.5 (w/o OPP, of navcmpo's 73.5)", "navcmp-nocgtr": "60.0 (w/o CGTR)",
+                   "navcmp": "66.0 (w/o RFT, Table II)", "navcmpo": "73.5 (Table II; 74.7 in Table I)",
                    "navcmpo-nobc": "73.5 (w/o BC Loss)", "navcmpo-nocritic": "72.5 (w/o CriUp)"}
 
 
