@@ -233,7 +233,10 @@ def _train_variants(cfg, variants: list[Variant], episodes: Path, out: Path, log
     from concurrent.futures import ProcessPoolExecutor
 
     if log is not None:
-        log(f"[reproduce] {len(variants)} chains, {workers} at a time")
+        cores = os.cpu_count() or 1
+        log(f"[reproduce] {len(variants)} chains, {workers} at a time, {max(1, cores // workers)} of the {cores} "
+            "cores each" + ("; fewer cores than 2 a chain make each slower than one at a time" if cores < 2 * workers
+                            else ""))
     doc = _shared(cfg, workers).to_dict()
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         futures = {v.name: pool.submit(_chain_job, doc, v, str(episodes), str(out), started) for v in variants}
@@ -406,6 +409,8 @@ def run_reproduce(cfg, out: str | Path, *, methods=None, budget: str = "", comma
     episodes = out / "episodes.zarr"
     _build_and_label(cfg, episodes, log)
     times["data build + label"] = time.perf_counter() - t0
+    if NAVCMP not in methods and log is not None:
+        log("[reproduce] navcmp is not among the methods: no ablations, sweeps or Stage 2 rows")
     ckpts = _train_variants(cfg, plan_variants(cfg, methods), episodes, out, log, times, started)
     cells, tables = plan_cells(cfg, methods, ckpts)
     summaries = _evaluate_cells(cfg, cells, out, log, progress, times)

@@ -11,7 +11,7 @@ from tests.test_artifacts import write_episodes
 runner = CliRunner()
 
 COMMANDS = [[], ["data"], ["data", "build"], ["data", "ingest"], ["data", "label"], ["data", "info"],
-            ["train"], ["train", "stage1"], ["train", "stage2"], ["eval"], ["profile"], ["quickstart"]]
+            ["train"], ["train", "stage1"], ["train", "stage2"], ["eval"], ["profile"], ["quickstart"], ["reproduce"]]
 
 
 @pytest.mark.parametrize("cmd", COMMANDS, ids=lambda c: " ".join(c) or "root")

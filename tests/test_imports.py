@@ -8,7 +8,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # with eval: the HTTP eval agent and the server share the protocol module, and the server the agents' seeds.
 LAYERS = [("navcmpo", "navcmpo.errors", "navcmpo.config", "navcmpo.methods", "navcmpo.frames", "navcmpo.artifacts"),
           ("navcmpo.sim",), ("navcmpo.data",), ("navcmpo.models",), ("navcmpo.train",), ("navcmpo.eval", "navcmpo.serve"),
-          ("navcmpo.quickstart",), ("navcmpo_cli",)]
+          ("navcmpo.quickstart", "navcmpo.reproduce"), ("navcmpo_cli",)]
 
 
 def layer(module: str) -> int:

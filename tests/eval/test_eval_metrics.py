@@ -71,3 +71,22 @@ def test_difference_interval_contains_the_difference_and_shrinks_with_more_episo
     assert d == pytest.approx(0.15) and lo < 0.15 < hi and lo > 0.0  # 15 points over 100 episodes: significant
     d2, lo2, hi2 = difference_interval(6, 10, 4, 10)
     assert lo2 < 0 < hi2 and (hi2 - lo2) > (hi - lo)
+
+
+def test_paired_difference_counts_the_pairs_and_refuses_other_episodes():
+    import numpy as np
+    import pytest
+
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.eval.metrics import difference_interval, paired_difference
+
+    def run(successes):
+        return [{"family": "home", "start": np.array([i, 0.0, 0.0]), "goal": np.array([i, 5.0]), "success": s}
+                for i, s in enumerate(successes)]
+
+    a, b = run([1, 1, 1, 0, 0, 1]), run([1, 0, 0, 0, 1, 1])
+    c = paired_difference(a, b)
+    assert (c["only_a"], c["only_b"], c["both"], c["neither"], c["n"]) == (2, 1, 2, 1, 6)
+    assert (c["diff"], c["lo"], c["hi"]) == difference_interval(4, 6, 3, 6) and c["sr_a"] == 4 / 6
+    with pytest.raises(NavcmpoError, match="not the same episodes"):
+        paired_difference(a, run([1, 0, 0, 0, 1, 1])[::-1])
