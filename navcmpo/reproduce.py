@@ -188,24 +188,22 @@ def _plan_key(cell: Cell) -> tuple:
             res["eta"] if refine else None, res["delta"] if refine else None, res["fallback"], res["hold_turn"])
 
 
-def _stderr(prefix: str, text: str) -> None:
-    import sys
-
-    print(f"{prefix}{text}", file=sys.stderr, flush=True)
-
-
-def _chain_job(cfg_doc: dict, variant: Variant, episodes: str, out: str, started: float) -> tuple[str, float]:
+def _chain_job(cfg_doc: dict, variant: Variant, episodes: str, out: str, lines) -> tuple[str, float]:
     """One variant's chain in a worker process (reproduce.workers > 1); returns (last checkpoint, seconds).
-    `started`: the run's start (time.time()), so that its log lines count from it as the parent's do."""
-    from functools import partial
-
+    Its log lines go to the queue `lines` (None: no log), which the parent relays to its own log."""
     from navcmpo.config import config_from_dict
 
     t0 = time.perf_counter()
-    log = elapsed_log(partial(_stderr, f"[{variant.name}] "), t0 - (time.time() - started))
+    log = None if lines is None else (lambda text: lines.put(f"[{variant.name}] {text}"))
     ckpt = _rounds(variant_config(config_from_dict(cfg_doc), variant), Path(episodes), Path(out), log,
                    name=variant.name)
     return str(ckpt), time.perf_counter() - t0
+
+
+def _relay(lines, log) -> None:
+    """Pass the workers' log lines to `log` until a None arrives."""
+    while (text := lines.get()) is not None:
+        log(text)
 
 
 def _shared(cfg, workers: int):
@@ -218,8 +216,7 @@ def _shared(cfg, workers: int):
         "labels": cfg.labels.model_copy(update={"workers": split(cfg.labels.workers)})})
 
 
-def _train_variants(cfg, variants: list[Variant], episodes: Path, out: Path, log, times: dict,
-                    started: float) -> dict[str, str]:
+def _train_variants(cfg, variants: list[Variant], episodes: Path, out: Path, log, times: dict) -> dict[str, str]:
     """Each variant's chain (one after another, or reproduce.workers at once); {variant: last checkpoint}."""
     workers = min(cfg.reproduce.workers, len(variants))
     if workers <= 1:
@@ -229,20 +226,37 @@ def _train_variants(cfg, variants: list[Variant], episodes: Path, out: Path, log
             ckpts[v.name] = str(_rounds(variant_config(cfg, v), episodes, out, log, name=v.name))
             times[f"train {v.name}"] = time.perf_counter() - t0
         return ckpts
+    return _train_parallel(cfg, variants, episodes, out, log, times, workers)
+
+
+def _train_parallel(cfg, variants: list[Variant], episodes: Path, out: Path, log, times: dict,
+                    workers: int) -> dict[str, str]:
+    """The chains in `workers` spawned processes, the cores shared out (_shared); their log lines relayed."""
     import multiprocessing as mp
+    import threading
     from concurrent.futures import ProcessPoolExecutor
 
+    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited torch threads or PyBullet clients
+    cores = os.cpu_count() or 1
     if log is not None:
-        cores = os.cpu_count() or 1
         log(f"[reproduce] {len(variants)} chains, {workers} at a time, {max(1, cores // workers)} of the {cores} "
             "cores each" + ("; fewer cores than 2 a chain make each slower than one at a time" if cores < 2 * workers
                             else ""))
-    doc = _shared(cfg, workers).to_dict()
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {v.name: pool.submit(_chain_job, doc, v, str(episodes), str(out), started) for v in variants}
-        ckpts = {}
-        for name, future in futures.items():
-            ckpts[name], times[f"train {name} (parallel)"] = future.result()
+    doc, ckpts = _shared(cfg, workers).to_dict(), {}
+    with ctx.Manager() as manager:  # a queue the spawned workers can reach: their lines reach this log
+        lines = manager.Queue() if log is not None else None
+        relay = threading.Thread(target=_relay, args=(lines, log), daemon=True) if lines is not None else None
+        if relay is not None:
+            relay.start()
+        try:
+            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+                futures = {v.name: pool.submit(_chain_job, doc, v, str(episodes), str(out), lines) for v in variants}
+                for name, future in futures.items():
+                    ckpts[name], times[f"train {name} (parallel)"] = future.result()
+        finally:
+            if relay is not None:
+                lines.put(None)
+                relay.join()
     return ckpts
 
 
@@ -396,7 +410,7 @@ def run_reproduce(cfg, out: str | Path, *, methods=None, budget: str = "", comma
     from navcmpo.artifacts import stamp, write_json
     from navcmpo.eval.report import write_figures, write_markdown
 
-    t0, started = time.perf_counter(), time.time()
+    t0 = time.perf_counter()
     log = elapsed_log(log, t0)
     methods = check_methods(cfg.reproduce.methods if methods is None else methods)
     if cfg.scene_files.paths:
@@ -411,7 +425,7 @@ def run_reproduce(cfg, out: str | Path, *, methods=None, budget: str = "", comma
     times["data build + label"] = time.perf_counter() - t0
     if NAVCMP not in methods and log is not None:
         log("[reproduce] navcmp is not among the methods: no ablations, sweeps or Stage 2 rows")
-    ckpts = _train_variants(cfg, plan_variants(cfg, methods), episodes, out, log, times, started)
+    ckpts = _train_variants(cfg, plan_variants(cfg, methods), episodes, out, log, times)
     cells, tables = plan_cells(cfg, methods, ckpts)
     summaries = _evaluate_cells(cfg, cells, out, log, progress, times)
     if cfg.reproduce.stage2 and NAVCMP in ckpts:  # after the Stage 1 tables: Stage 2 runs are the long part

@@ -147,3 +147,19 @@ def test_a_kept_evaluation_made_with_other_settings_is_refused(tmp_path):
     assert runner.invoke(app, args).exit_code == 0
     result = runner.invoke(app, [*args, "--set", "eval.episodes=2"])
     assert result.exit_code == 2 and "made with other settings: episodes_per_family 1 (wanted 2)" in result.output
+
+
+def test_reproduce_trains_the_chains_in_parallel_with_the_cores_shared_out(tmp_path):
+    import os
+
+    out = tmp_path / "rep"
+    result = CliRunner().invoke(app, ["reproduce", "--out", str(out), *FAST, "--methods", "mp1,flownav",
+                                      "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    assert "2 chains, 2 at a time" in result.output
+    for method in ("mp1", "flownav"):
+        assert f"[{method}] " in result.output  # each worker's lines name its chain
+        s1 = read_json(out / f"ckpt_{method}_r1" / "config.json", "navcmpo.checkpoint")["config"]["stage1"]
+        assert s1["threads"] == max(1, (os.cpu_count() or 1) // 2) and s1["iters"] == 2
+    doc = read_json(out / "results.json", "navcmpo.reproduce")
+    assert set(doc["seconds"]) >= {"train mp1 (parallel)", "train flownav (parallel)"}
