@@ -115,6 +115,15 @@ def _n(count: int, noun: str) -> str:
     return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
+def _profiled(doc: dict) -> str:
+    """How the profile timed: device, threads, repeats (each row plans with its own steps and candidates)."""
+    p = doc.get("profile")
+    if not p:
+        return "none was run"
+    return (f"{p['device_name']}, {_n(p['threads'], 'thread')}, batch {p['batch']}, median of {p['repeats']} "
+            "interleaved repeats, each row with its own steps and candidates")
+
+
 def _rounds(r: dict) -> str:
     return f"{_n(r['rounds'], 'DAgger round')} of {_n(r['round_episodes'], 'episode')}"
 
@@ -133,8 +142,8 @@ def _main(doc: dict, comparisons: dict) -> list[str]:
              "aggregating episodes driven by the method's own latest checkpoint and labelled by the expert. Every "
              f"row runs the same {r['eval_episodes_per_family']} benchmark episodes per family "
              f"({', '.join(r['eval_families'])}; seed {r['eval_seed']}, {r['robot']}). SR and SPL in %, the SR's "
-             "Wilson 95% interval, episodes that ended stuck, planning latency = median of one planning step in "
-             "the run's profile (K candidates, 1 robot). No setting was chosen on these episodes: every planner "
+             "Wilson 95% interval, episodes that ended stuck, planning latency = median wall time of one planning "
+             f"step in the run's profile ({_profiled(doc)}). No setting was chosen on these episodes: every planner "
              "runs the preset's settings. The paper's column is its own benchmark: compare orders, not levels.", "",
              *_md(header, rows), ""]
     pairs = [comparisons[(NAV, n)] for n in names if (NAV, n) in comparisons]  # the methods and straight
