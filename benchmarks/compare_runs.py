@@ -21,17 +21,20 @@ def main() -> None:
     ap.add_argument("--label-b", default=None)
     args = ap.parse_args()
 
+    from navcmpo.errors import NavcmpoError
     from navcmpo.eval.metrics import paired_difference
     from navcmpo.eval.results import read_results
 
-    p = paired_difference(read_results(args.a)[0], read_results(args.b)[0])
-    if p is None:
-        raise SystemExit("error: the two runs are not the same episodes; evaluate both with the same --scene, "
-                         "--episodes and --seed")
-    n, la, lb = p["n"], args.label_a or args.a, args.label_b or args.b
-    print(f"{la}: SR {100 * p['sr_a']:.1f}% ({p['successes_a']}/{n});  {lb}: SR {100 * p['sr_b']:.1f}% ({p['successes_b']}/{n})")
-    print(f"difference {la} - {lb}: {100 * p['diff']:+.1f} points, 95% interval [{100 * p['lo']:+.1f}, {100 * p['hi']:+.1f}]")
-    print(f"paired: only {la} {p['only_a']}, only {lb} {p['only_b']}, both {p['both']}, neither {p['neither']}")
+    (ra, _), (rb, _) = read_results(args.a), read_results(args.b)
+    try:
+        c = paired_difference(ra, rb)
+    except NavcmpoError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    n, a, b = c["n"], c["only_a"] + c["both"], c["only_b"] + c["both"]
+    la, lb = args.label_a or args.a, args.label_b or args.b
+    print(f"{la}: SR {100 * c['sr_a']:.1f}% ({a}/{n});  {lb}: SR {100 * c['sr_b']:.1f}% ({b}/{n})")
+    print(f"difference {la} - {lb}: {100 * c['diff']:+.1f} points, 95% interval [{100 * c['lo']:+.1f}, {100 * c['hi']:+.1f}]")
+    print(f"paired: only {la} {c['only_a']}, only {lb} {c['only_b']}, both {c['both']}, neither {c['neither']}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Root of the command tree: `navcmpo data|train|eval|profile|quickstart|report|serve|view`."""
+"""Root of the command tree: `navcmpo data|train|eval|profile|quickstart|report|reproduce|serve|view`."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from navcmpo_cli import common
 from navcmpo_cli.data import app as data_app
 from navcmpo_cli.evaluate import eval_command, profile_command
 from navcmpo_cli.quickstart import quickstart_command, report_command
+from navcmpo_cli.reproduce import reproduce_command
 from navcmpo_cli.serve import serve_command
 from navcmpo_cli.train import app as train_app
 from navcmpo_cli.view import view_command
@@ -42,6 +43,7 @@ app.command("eval")(eval_command)
 app.command("profile")(profile_command)
 app.command("quickstart")(quickstart_command)
 app.command("report")(report_command)
+app.command("reproduce")(reproduce_command)
 app.command("serve")(serve_command)
 app.command("view")(view_command)
 

@@ -11,7 +11,8 @@ from tests.test_artifacts import write_episodes
 runner = CliRunner()
 
 COMMANDS = [[], ["data"], ["data", "build"], ["data", "ingest"], ["data", "label"], ["data", "info"],
-            ["train"], ["train", "stage1"], ["train", "stage2"], ["eval"], ["profile"], ["quickstart"], ["view"]]
+            ["train"], ["train", "stage1"], ["train", "stage2"], ["eval"], ["profile"], ["quickstart"], ["view"],
+            ["reproduce"]]
 
 
 @pytest.mark.parametrize("cmd", COMMANDS, ids=lambda c: " ".join(c) or "root")

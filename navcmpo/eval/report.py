@@ -161,7 +161,7 @@ def _eval_records(d: Path, name: str):
 
 def _maps_section(d: Path, method: str) -> list[str]:
     from navcmpo.config import config_from_dict
-    from navcmpo.eval.metrics import paired_difference
+    from navcmpo.eval.metrics import same_episodes
     from navcmpo.eval.plots import plot_results_maps
     from navcmpo.config import FAMILIES
 
@@ -172,7 +172,7 @@ def _maps_section(d: Path, method: str) -> list[str]:
     others = {}
     for name in REFERENCE_POLICIES:
         recs, _ = _eval_records(d, name)
-        if recs is not None and paired_difference(recs, records) is not None:  # the same episodes
+        if recs is not None and same_episodes(recs, records):
             others[name] = recs
     rows = []
     for family in [f for f in attrs["families"] if f in FAMILIES]:  # scenes from files have no generator
@@ -199,7 +199,7 @@ def _maps_section(d: Path, method: str) -> list[str]:
 # ---------------------------------------------------------------- Stage 2 on another robot
 
 def _adaptation_section(d: Path, summaries: dict) -> list[str]:
-    from navcmpo.eval.metrics import paired_difference
+    from navcmpo.eval.metrics import paired_difference, same_episodes
     from navcmpo.eval.plots import plot_stage2_curves
     from navcmpo.eval.results import table_rows
 
@@ -212,7 +212,8 @@ def _adaptation_section(d: Path, summaries: dict) -> list[str]:
         header, rows = table_rows([{**summaries[n], "label": n} for n in pair])
         out += [f"## {robot}: Stage 1 against its Stage 2 fine-tune", "", *_md_table(header, rows)]
         (before, _), (after, _) = _eval_records(d, pair[0]), _eval_records(d, pair[1])
-        p = paired_difference(after, before) if before is not None and after is not None else None
+        p = (paired_difference(after, before) if before is not None and after is not None and same_episodes(after, before)
+             else None)
         if p is not None:
             out += [f"Paired over the same {p['n']} episodes: {100 * p['diff']:+.1f} points, 95% interval "
                     f"[{100 * p['lo']:+.1f}, {100 * p['hi']:+.1f}] (Newcombe); only after Stage 2 {p['only_a']}, "

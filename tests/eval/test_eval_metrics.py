@@ -74,14 +74,19 @@ def test_difference_interval_contains_the_difference_and_shrinks_with_more_episo
 
 
 def test_paired_difference_counts_the_pairs_and_refuses_other_episodes():
+    import numpy as np
+    import pytest
+
+    from navcmpo.errors import NavcmpoError
     from navcmpo.eval.metrics import difference_interval, paired_difference
 
-    def rec(i, ok):
-        return {"family": "home", "start": np.array([i, 0.0, 0.0]), "goal": np.array([i, 5.0]), "success": ok}
+    def run(successes):
+        return [{"family": "home", "start": np.array([i, 0.0, 0.0]), "goal": np.array([i, 5.0]), "success": s}
+                for i, s in enumerate(successes)]
 
-    a = [rec(i, ok) for i, ok in enumerate([1, 1, 1, 0, 0, 1])]
-    b = [rec(i, ok) for i, ok in enumerate([1, 0, 0, 0, 1, 1])]
-    p = paired_difference(a, b)
-    assert (p["n"], p["only_a"], p["only_b"], p["both"], p["neither"]) == (6, 2, 1, 2, 1)
-    assert (p["diff"], p["lo"], p["hi"]) == difference_interval(4, 6, 3, 6)
-    assert paired_difference(a, b[::-1]) is None  # not the same episodes in the same order
+    a, b = run([1, 1, 1, 0, 0, 1]), run([1, 0, 0, 0, 1, 1])
+    c = paired_difference(a, b)
+    assert (c["only_a"], c["only_b"], c["both"], c["neither"], c["n"]) == (2, 1, 2, 1, 6)
+    assert (c["diff"], c["lo"], c["hi"]) == difference_interval(4, 6, 3, 6) and c["sr_a"] == 4 / 6
+    with pytest.raises(NavcmpoError, match="not the same episodes"):
+        paired_difference(a, run([1, 0, 0, 0, 1, 1])[::-1])
