@@ -22,7 +22,8 @@ def view_command(
     scores, CGTR's move, OPP against its label. A results file's episode is replayed as the evaluation ran it.
     Open it with `rerun FILE.rrd`."""
     from navcmpo.errors import NavcmpoError
-    from navcmpo.eval.recording import record_store_episode, replay_eval_episode, require_rerun
+    from navcmpo.eval.recording import record_store_episode, require_rerun
+    from navcmpo.eval.replay import replay_eval_episode
 
     require_rerun()
     if not source.exists():

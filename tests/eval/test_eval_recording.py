@@ -183,6 +183,7 @@ def test_record_refuses_bad_counts_and_old_recordings(checkpoint, evals, tmp_pat
 
 def test_a_failing_recording_stops_without_changing_the_episode(evals, tmp_path, monkeypatch):
     from navcmpo.eval import recording
+    from navcmpo.eval.replay import replay_eval_episode
 
     def broken(self, rgb, depth):
         raise RuntimeError("disk full")
@@ -190,6 +191,6 @@ def test_a_failing_recording_stops_without_changing_the_episode(evals, tmp_path,
     monkeypatch.setattr(recording.Recording, "images", broken)
     out = tmp_path / "broken.rrd"
     with pytest.warns(UserWarning, match="stopped at step 0: RuntimeError: disk full"):
-        res = recording.replay_eval_episode(evals / "plain.h5", 1, out)
+        res = replay_eval_episode(evals / "plain.h5", 1, out)
     assert res["same"] and "recording" not in res["record"]  # the episode ran on as evaluated
     assert not list(tmp_path.iterdir())  # neither the file nor its .partial
