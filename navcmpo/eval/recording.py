@@ -3,7 +3,7 @@
     record_store_episode(store, episode, out)     an episode of an episodes store (data build, aggregate, ingest)
     EvalRecorder(out, spec, cfg)                   an evaluated episode as it runs (`navcmpo eval --record N`):
                                                    run_episode calls step() each planning step, finish() at its end
-    (navcmpo.eval.benchmark.replay_eval_episode: an episode of an eval results file run again and recorded)
+    navcmpo.eval.replay.replay_eval_episode        an episode of an eval results file run again and recorded
 
 Entities. `map/*` is in the pixels of the scene's top-down occupancy image
 (column = x, rows flipped so that +y is up; the `map` property gives origin
@@ -320,7 +320,7 @@ def record_store_episode(store: str | Path, episode: int, out: str | Path, *, ov
     count = int(root["episodes/scene"].shape[0])
     if not 0 <= episode < count:
         raise NavcmpoError(f"--episode {episode}: {store} holds episodes 0..{count - 1}")
-    _refuse_existing(out, overwrite)
+    refuse_existing(out, overwrite)
     rows = np.flatnonzero(np.asarray(root["frames/episode"][:]) == episode)  # contiguous (the store's layout)
     lo, n = (int(rows[0]), len(rows)) if len(rows) else (0, 0)
     if n == 0:
@@ -358,7 +358,7 @@ def record_store_episode(store: str | Path, episode: int, out: str | Path, *, ov
     return {"frames": n, "labels": bool(labels)}
 
 
-def _refuse_existing(out, overwrite: bool) -> None:
+def refuse_existing(out, overwrite: bool) -> None:
     if Path(out).exists() and not overwrite:
         raise NavcmpoError(f"{out} already exists; pass --overwrite to replace it")
 

@@ -183,7 +183,7 @@ def test_record_refuses_bad_counts_and_old_recordings(checkpoint, evals, tmp_pat
 
 def test_a_failing_recording_stops_without_changing_the_episode(evals, tmp_path, monkeypatch):
     from navcmpo.eval import recording
-    from navcmpo.eval.benchmark import replay_eval_episode
+    from navcmpo.eval.replay import replay_eval_episode
 
     def broken(self, rgb, depth):
         raise RuntimeError("disk full")
