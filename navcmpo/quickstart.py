@@ -89,7 +89,8 @@ def _check_same_recipe(cfg, episodes: Path) -> None:
                            "rerun with the same options or choose a new --out")
 
 
-def _build_and_label(cfg, episodes: Path, log) -> None:
+def build_and_label(cfg, episodes: Path, log) -> None:
+    """data build (kept when complete, continued when partial, refused when made from another data config) + label."""
     from navcmpo.data.build import build_dataset
 
     if episodes.exists():
@@ -153,7 +154,7 @@ def _round_config(cfg):
     return cfg.model_copy(update={"stage1": cfg.stage1.model_copy(update=s1)})
 
 
-def _rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, name: str | None = None) -> Path:
+def train_rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, name: str | None = None) -> Path:
     """Train round 0 (from scratch, or a fine-tune of `init` like a round) and the aggregation rounds of
     cfg.generator.method; returns the last checkpoint. `name` (default: the method) names the artifacts,
     ckpt_<name>_r<k> and agg_<name>_r<k>.zarr, so that variants of one method have chains of their own."""
@@ -172,7 +173,7 @@ def _rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, name:
     return ckpt
 
 
-def _evaluate(cfg, policy: str, name: str, out: Path, log, progress, plan: dict | None = None) -> dict:
+def evaluate_step(cfg, policy: str, name: str, out: Path, log, progress, plan: dict | None = None) -> dict:
     """eval_<name>.h5/.json of `policy` planned with `plan` (NavPolicy.plan overrides); kept when both exist."""
     from navcmpo.artifacts import read_json
     from navcmpo.eval.benchmark import evaluate
@@ -204,7 +205,8 @@ def _episode_progress(desc: str):
     return update
 
 
-def _stage2(cfg, init: Path, ckpt: Path, log) -> None:
+def stage2_step(cfg, init: Path, ckpt: Path, log) -> None:
+    """`train stage2` of `init` into `ckpt` with cfg.stage2 (kept when it has stage2.iters, else resumed or started)."""
     from navcmpo.eval.validation import make_validator
     from navcmpo.train.stage2 import train_stage2
 
@@ -234,10 +236,10 @@ def _adapt(cfg, navcmp: Path, out: Path, log, progress) -> list[tuple[str, dict]
     """Stage 1 navcmp on cfg.stage2.robot, its Stage 2 fine-tune there, and that checkpoint on the same episodes."""
     robot = cfg.stage2.robot
     ecfg = adapt_eval_config(cfg)
-    before = _evaluate(ecfg, str(navcmp), f"navcmp-{robot}", out, log, progress)
+    before = evaluate_step(ecfg, str(navcmp), f"navcmp-{robot}", out, log, progress)
     ckpt = out / f"ckpt_navcmpo_{robot}"
-    _stage2(cfg, navcmp, ckpt, log)
-    after = _evaluate(ecfg, stage2_policy(ckpt), f"navcmpo-{robot}", out, log, progress)
+    stage2_step(cfg, navcmp, ckpt, log)
+    after = evaluate_step(ecfg, stage2_policy(ckpt), f"navcmpo-{robot}", out, log, progress)
     return [(f"navcmp-{robot}", before), (f"navcmpo-{robot}", after)]
 
 
@@ -303,11 +305,11 @@ def _scene_evals(cfg, report: QuickstartReport, trained: list[tuple[str, str]], 
         ecfg = _with_files(cfg, files, families=[], episodes=cfg.quickstart.route_episodes)
         for policy, name in [*trained, ("expert", "expert"), ("straight", "straight")]:
             report.names.append(f"{name}-{suffix}")
-            report.summaries.append(_evaluate(ecfg, policy, f"{name}-{suffix}", out, log, progress))
+            report.summaries.append(evaluate_step(ecfg, policy, f"{name}-{suffix}", out, log, progress))
     bench = _with_files(cfg, [])
     for policy, name in trained:
         report.names.append(name)
-        report.summaries.append(_evaluate(bench, policy, name, out, log, progress))
+        report.summaries.append(evaluate_step(bench, policy, name, out, log, progress))
 
 
 def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp",), init: str | Path | None = None,
@@ -333,18 +335,18 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
                             get_robot(cfg.data.robot))
     out.mkdir(parents=True, exist_ok=True)
     episodes = out / "episodes.zarr"
-    _build_and_label(chain, episodes, log)
+    build_and_label(chain, episodes, log)
     checkpoints = []
     for method in methods:
         mcfg = chain.model_copy(update={"generator": chain.generator.model_copy(update={"method": method})})
-        checkpoints.append(str(_rounds(mcfg, episodes, out, log, init)))
+        checkpoints.append(str(train_rounds(mcfg, episodes, out, log, init)))
     report = QuickstartReport(out)
     if train:
         trained = [*zip(checkpoints, methods), *([(str(init), "init")] if init is not None else [])]
         _scene_evals(cfg, report, trained, train, held, out, log, progress)
     else:
         for policy, name in [*zip(checkpoints, methods), ("expert", "expert"), ("straight", "straight")]:
-            report.summaries.append(_evaluate(cfg, policy, name, out, log, progress))
+            report.summaries.append(evaluate_step(cfg, policy, name, out, log, progress))
             report.names.append(name)
         if cfg.quickstart.stage2 and "navcmp" in methods:
             for name, summary in _adapt(cfg, Path(checkpoints[methods.index("navcmp")]), out, log, progress):

@@ -29,8 +29,8 @@ from pathlib import Path
 from typing import Callable
 
 from navcmpo.errors import NavcmpoError
-from navcmpo.quickstart import _build_and_label, _evaluate, _rounds, _stage2, adapt_eval_config, elapsed_log, \
-    stage2_policy
+from navcmpo.quickstart import (adapt_eval_config, build_and_label, elapsed_log, evaluate_step, stage2_policy,
+                                stage2_step, train_rounds)
 
 RESULTS_KIND = "navcmpo.reproduce"
 BUDGETS = {"quick": "default", "full": "paper"}  # budget -> the preset whose reproduce section sizes it
@@ -195,7 +195,7 @@ def _chain_job(cfg_doc: dict, variant: Variant, episodes: str, out: str, lines) 
 
     t0 = time.perf_counter()
     log = None if lines is None else (lambda text: lines.put(f"[{variant.name}] {text}"))
-    ckpt = _rounds(variant_config(config_from_dict(cfg_doc), variant), Path(episodes), Path(out), log,
+    ckpt = train_rounds(variant_config(config_from_dict(cfg_doc), variant), Path(episodes), Path(out), log,
                    name=variant.name)
     return str(ckpt), time.perf_counter() - t0
 
@@ -223,7 +223,7 @@ def _train_variants(cfg, variants: list[Variant], episodes: Path, out: Path, log
         ckpts = {}
         for v in variants:
             t0 = time.perf_counter()
-            ckpts[v.name] = str(_rounds(variant_config(cfg, v), episodes, out, log, name=v.name))
+            ckpts[v.name] = str(train_rounds(variant_config(cfg, v), episodes, out, log, name=v.name))
             times[f"train {v.name}"] = time.perf_counter() - t0
         return ckpts
     return _train_parallel(cfg, variants, episodes, out, log, times, workers)
@@ -266,7 +266,7 @@ def _train_stage2(cfg, navcmp: str, out: Path, log, times: dict) -> dict[str, st
     for name, update, _ in STAGE2_RUNS:
         ckpt = out / f"ckpt_{name}_{cfg.stage2.robot}"
         t0 = time.perf_counter()
-        _stage2(cfg.model_copy(update={"stage2": cfg.stage2.model_copy(update=update)}), Path(navcmp), ckpt, log)
+        stage2_step(cfg.model_copy(update={"stage2": cfg.stage2.model_copy(update=update)}), Path(navcmp), ckpt, log)
         times[f"train stage2 {name}"] = time.perf_counter() - t0
         stage2[name] = stage2_policy(ckpt)
     return stage2
@@ -302,7 +302,7 @@ def _evaluate_cells(cfg, cells: list[Cell], out: Path, log, progress, times: dic
             log(f"[reproduce] evaluation {i}/{len(owners)}: {cell.name}"
                 + (f" ({', '.join(f'{k} {v}' for k, v in cell.plan.items())})" if cell.plan else ""))
         t0 = time.perf_counter()
-        summary = _evaluate(ecfg, cell.policy, cell.name, out, log, progress, cell.plan)
+        summary = evaluate_step(ecfg, cell.policy, cell.name, out, log, progress, cell.plan)
         times[f"eval {cell.name}"] = time.perf_counter() - t0
         want, got = _expected(ecfg, cell), _found(summary, cell)
         if want != got:
@@ -421,7 +421,7 @@ def run_reproduce(cfg, out: str | Path, *, methods=None, budget: str = "", comma
     out.mkdir(parents=True, exist_ok=True)
     times: dict[str, float] = {}
     episodes = out / "episodes.zarr"
-    _build_and_label(cfg, episodes, log)
+    build_and_label(cfg, episodes, log)
     times["data build + label"] = time.perf_counter() - t0
     if NAVCMP not in methods and log is not None:
         log("[reproduce] navcmp is not among the methods: no ablations, sweeps or Stage 2 rows")
