@@ -66,8 +66,8 @@ stage2:
   ckpt_every: 5
   # the critic adaptation reads all 16 ranked candidates of each replayed state: with 4 (stage2.critic_candidates=4)
   # an iteration took 12.0 s instead of 21.0 on 2 idle cores (benchmarks/bench_stage2.py --envs 4 --steps 64 --set
-  # stage2.critic_candidates=4), but the same seed-0 run reached 55% on the 100 go2 episodes against 79% with all
-  # 16 (Stage 1: 47%; docs/results.md): the speed is not worth what it may cost
+  # stage2.critic_candidates=4), but the same seed-0 run ended at 46% on its 24 validation episodes against 83% with
+  # all 16 (the choice; the benchmark, reported once afterwards: 55% against 79%, docs/results.md)
   critic_candidates: null
 plan:
   candidates: 16
