@@ -307,6 +307,10 @@ class AggregateConfig(Section):
     episodes: int = Field(64, ge=1, description="new episodes, spread over the store's scenes")
     families: list[str] | None = Field(None, description="drive only in the store's scenes of these families "
                                        "(custom: the scene files); None = in all of them")
+    file_share: float | None = Field(None, ge=0, le=1, description="share of the new episodes driven in the "
+                                     "store's file scenes when it drives in file and procedural scenes both; "
+                                     "None = spread evenly over the scenes (the scene-file quickstart: None = "
+                                     "drive in the files only)")
     beta: float = Field(0.5, description="chance that a step executes the expert's plan instead of the policy's")
     candidates: int | None = Field(None, ge=1, description="policy candidates per plan; None = the checkpoint's")
     cgtr: bool | None = Field(None, description="CGTR while rolling out; None = the checkpoint's")

@@ -11,9 +11,10 @@ checkpoint starts from the last one's weights on the grown store.
 With scene files (cfg.scene_files.paths) the expert data is built in the
 files (and in cfg.data.families' scenes, if any: `--mix-families`), the last
 quickstart.held_out_files files are held out as unseen buildings, the rounds
-drive in the files' scenes only (cfg.aggregate.families, unless set), and
-round 0 fine-tunes `init` when given (a checkpoint, e.g. the procedural
-quickstart's) like a round. Evaluated: each trained checkpoint (and `init`)
+drive in the files' scenes only (unless cfg.aggregate.families is set, or
+cfg.aggregate.file_share: that share of a round in the files, the rest in the
+procedural scenes), and round 0 fine-tunes `init` when given (a checkpoint,
+e.g. the procedural quickstart's) like a round. Evaluated: each trained checkpoint (and `init`)
 on held-out routes of the training files (quickstart.route_episodes per
 file, start-goal pairs from the benchmark's seeds, which training never
 uses), on the held-out files, and on the procedural benchmark (cfg.eval);
@@ -279,11 +280,12 @@ def _with_files(cfg, files: list[str], **eval_update):
 
 
 def _scene_chain_config(cfg, train: list[str]):
-    """The build and rounds' config of the scene chain: the training files; rounds drive in them only."""
+    """The build and rounds' config of the scene chain: the training files; rounds drive in them only,
+    unless aggregate.families or aggregate.file_share says otherwise (a share: in every scene of the store)."""
     from navcmpo.config import CUSTOM
 
     cfg = _with_files(cfg, train)
-    if cfg.aggregate.families is None:
+    if cfg.aggregate.families is None and cfg.aggregate.file_share is None:
         cfg = cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update={"families": [CUSTOM]})})
     return cfg
 

@@ -47,10 +47,21 @@ class _Task:
     episode: int  # e, the store episode number that seeds it
 
 
-def _tasks(scenes: list[int], first: int, count: int) -> list[_Task]:
-    """Episodes first .. first + count - 1, episode e in scenes[e mod len(scenes)], in write order (by scene)."""
-    return sorted((_Task(scenes[e % len(scenes)], e) for e in range(first, first + count)),
-                  key=lambda t: (t.scene, t.episode))
+def _tasks(scenes: list[int], first: int, count: int, file_scenes: list[int] | None = None,
+           file_share: float | None = None) -> list[_Task]:
+    """Episodes first .. first + count - 1 in write order (by scene): episode e in scenes[e mod len(scenes)];
+    with `file_share` and both kinds among `scenes`, the first round(count * file_share) episodes go round
+    the file scenes and the others round the procedural ones (a building gets its share however many
+    procedural scenes the store has)."""
+    files = [k for k in scenes if k in set(file_scenes or [])]
+    procedural = [k for k in scenes if k not in set(files)]
+    if file_share is None or not files or not procedural:
+        groups = [(scenes, range(first, first + count))]
+    else:
+        split = first + round(count * file_share)
+        groups = [(files, range(first, split)), (procedural, range(split, first + count))]
+    tasks = [_Task(group[e % len(group)], e) for group, episodes in groups for e in episodes]
+    return sorted(tasks, key=lambda t: (t.scene, t.episode))
 
 
 class _Roller:
@@ -173,7 +184,7 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
     """
     from navcmpo.artifacts import open_zarr, parent_ref
     from navcmpo.cluster import check_backend
-    from navcmpo.config import config_from_dict
+    from navcmpo.config import CUSTOM, config_from_dict
     from navcmpo.data.build import episode_bar, episode_columns
     from navcmpo.data.episode_store import EpisodeWriter
     from navcmpo.data.parallel import ordered_episodes
@@ -201,7 +212,9 @@ def aggregate_store(cfg, data, policy, out, *, overwrite: bool = False, resume: 
         if spec.source is not None:
             writer.set_scene_attrs(k, {"spec": spec.to_json(), "source": spec.source})
     done = writer.progress["episodes"] - int(source["episodes"])
-    tasks = _tasks(scenes, int(source["episodes"]), cfg.aggregate.episodes)[done:]
+    file_scenes = [k for k, spec in enumerate(specs) if spec.family == CUSTOM]
+    tasks = _tasks(scenes, int(source["episodes"]), cfg.aggregate.episodes, file_scenes,
+                   cfg.aggregate.file_share)[done:]
     workers = max(1, cfg.aggregate.workers)
     plan = {"candidates": cfg.aggregate.candidates, "cgtr": cfg.aggregate.cgtr}
     args = (run_cfg.to_dict(), [s.to_json() for s in specs], str(policy), robot, plan, cfg.aggregate.threads)

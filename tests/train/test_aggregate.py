@@ -139,3 +139,24 @@ def test_a_checkpoint_that_reads_odometry_drives_on_its_poses(labelled_tiny, tmp
     out = aggregate_store(_cfg(episodes=1, beta=0.0, max_frames_per_episode=4), labelled_tiny, ck,
                           tmp_path / "agg.zarr", progress=False)  # beta 0: every step is the policy's plan
     assert len(_arrays(out)["episodes/beta"]) == len(_arrays(labelled_tiny)["episodes/beta"]) + 1
+
+
+def test_a_file_share_splits_a_round_between_the_file_and_the_procedural_scenes():
+    from navcmpo.config import load_config
+    from navcmpo.quickstart import _scene_chain_config
+    from navcmpo.train.aggregate import _tasks
+
+    def per_scene(tasks):
+        assert sorted(t.episode for t in tasks) == list(range(10, 18))  # every episode once, numbered on
+        assert tasks == sorted(tasks, key=lambda t: (t.scene, t.episode))  # written scene by scene
+        return {k: sum(t.scene == k for t in tasks) for k in range(4)}
+
+    assert per_scene(_tasks([0, 1, 2, 3], 10, 8)) == {0: 2, 1: 2, 2: 2, 3: 2}  # evenly: 1 file scene of 4
+    assert per_scene(_tasks([0, 1, 2, 3], 10, 8, [3], 0.5)) == {0: 1, 1: 1, 2: 2, 3: 4}  # half in the file
+    assert per_scene(_tasks([0, 1, 2, 3], 10, 8, [3], 1.0)) == {0: 0, 1: 0, 2: 0, 3: 8}
+    assert per_scene(_tasks([0, 1, 2, 3], 10, 8, [3], 0.0))[3] == 0
+    assert per_scene(_tasks([3], 10, 8, [3], 0.5))[3] == 8  # no procedural scene driven: the share has no say
+    cfg = load_config("tiny")
+    assert _scene_chain_config(cfg, ["a.obj"]).aggregate.families == ["custom"]  # the files only, by default
+    shared = cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update={"file_share": 0.5})})
+    assert _scene_chain_config(shared, ["a.obj"]).aggregate.families is None  # a share drives in every scene
