@@ -14,7 +14,9 @@ beta = 0 is the pure policy). New episodes record their beta in
 path is not the expert's and draws no goal from it.
 
 Episode e (numbered after the source's episodes) runs in scene e mod S of the
-S scenes it drives in (all, or those of cfg.aggregate.families), with a
+S scenes it drives in (all, or those of cfg.aggregate.families; with
+cfg.aggregate.file_share, that share of the episodes round the file scenes and
+the rest round the procedural ones), with a
 start/goal pair and policy noise from (cfg.seed, e); episodes are written scene
 by scene (e ascending within a scene), one episode per task over the workers
 (navcmpo.data.parallel): the same arrays for any worker count, and a resumed
