@@ -343,6 +343,9 @@ class QuickstartConfig(Section):
     held_out_files: int | None = Field(None, ge=0, description="with scene files: the last N listed are held out of "
                                        "training and evaluated as unseen buildings; None = a quarter (at least 1) "
                                        "of two or more files, none of one")
+    scene_round_iters: int | None = Field(None, ge=1, description="with scene files: the chain's "
+                                          "aggregate.round_iters (round 0's too, when it fine-tunes --init); "
+                                          "None = aggregate.round_iters")
 
 
 class ReproduceConfig(Section):

@@ -11,10 +11,11 @@ checkpoint starts from the last one's weights on the grown store.
 With scene files (cfg.scene_files.paths) the expert data is built in the
 files (and in cfg.data.families' scenes, if any: `--mix-families`), the last
 quickstart.held_out_files files are held out as unseen buildings, the rounds
-drive in the files' scenes only (unless cfg.aggregate.families is set, or
-cfg.aggregate.file_share: that share of a round in the files, the rest in the
-procedural scenes), and round 0 fine-tunes `init` when given (a checkpoint,
-e.g. the procedural quickstart's) like a round. Evaluated: each trained checkpoint (and `init`)
+(of quickstart.scene_round_iters iterations, when set) drive in the files'
+scenes only (unless cfg.aggregate.families is set, or cfg.aggregate.file_share:
+that share of a round in the files, the rest in the procedural scenes), and
+`init`, when given (a checkpoint, e.g. the procedural quickstart's), is round
+0's checkpoint: round 1 drives it (no ckpt_<method>_r0). Evaluated: each trained checkpoint (and `init`)
 on held-out routes of the training files (quickstart.route_episodes per
 file, start-goal pairs from the benchmark's seeds, which training never
 uses), on the held-out files, and on the procedural benchmark (cfg.eval);
@@ -22,7 +23,7 @@ expert and straight on the routes and held-out files. No Stage 2, no profile.
 
 Layout of `out`:
   episodes.zarr            data build (+ labels group from data label)
-  ckpt_<method>_r0/        train stage1 on episodes.zarr, one per method
+  ckpt_<method>_r0/        train stage1 on episodes.zarr, one per method (none with `init`)
   agg_<method>_r<k>.zarr   round k's store: round k-1's plus its aggregated episodes (+ labels)
   ckpt_<method>_r<k>/      round k's checkpoint (train stage1 --init the previous one)
   eval_<policy>.h5/.json   eval of each method's last checkpoint, expert and straight
@@ -157,15 +158,17 @@ def _round_config(cfg):
 
 
 def train_rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, name: str | None = None) -> Path:
-    """Train round 0 (from scratch, or a fine-tune of `init` like a round) and the aggregation rounds of
+    """Train round 0 from scratch (or take `init` as round 0's checkpoint) and the aggregation rounds of
     cfg.generator.method; returns the last checkpoint. `name` (default: the method) names the artifacts,
-    ckpt_<name>_r<k> and agg_<name>_r<k>.zarr, so that variants of one method have chains of their own."""
+    ckpt_<name>_r<k> and agg_<name>_r<k>.zarr, so that variants of one method have chains of their own.
+    `init` is not fine-tuned on the expert store alone: that cost a trained checkpoint 30 points on
+    validation episodes (82% -> 52%, docs/scenes.md); round 1 drives it and trains on on-policy data too."""
     agg, method = cfg.aggregate, name or cfg.generator.method
-    ckpt = out / f"ckpt_{method}_r0"
     if init is None:
+        ckpt = out / f"ckpt_{method}_r0"
         _train(cfg, episodes, ckpt, log)
     else:
-        _train(_round_config(cfg), episodes, ckpt, log, init=init)
+        ckpt = init
     store = episodes
     for k in range(1, agg.rounds + 1):
         nxt = out / f"agg_{method}_r{k}.zarr"
@@ -280,14 +283,18 @@ def _with_files(cfg, files: list[str], **eval_update):
 
 
 def _scene_chain_config(cfg, train: list[str]):
-    """The build and rounds' config of the scene chain: the training files; rounds drive in them only,
-    unless aggregate.families or aggregate.file_share says otherwise (a share: in every scene of the store)."""
+    """The build and rounds' config of the scene chain: the training files; rounds of
+    quickstart.scene_round_iters (when set) that drive in the files only, unless aggregate.families or
+    aggregate.file_share says otherwise (a share: in every scene of the store)."""
     from navcmpo.config import CUSTOM
 
     cfg = _with_files(cfg, train)
+    agg = {}
+    if cfg.quickstart.scene_round_iters is not None:
+        agg["round_iters"] = cfg.quickstart.scene_round_iters
     if cfg.aggregate.families is None and cfg.aggregate.file_share is None:
-        cfg = cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update={"families": [CUSTOM]})})
-    return cfg
+        agg["families"] = [CUSTOM]
+    return cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update=agg)}) if agg else cfg
 
 
 def _check_init(init: Path, methods: tuple[str, ...]) -> None:

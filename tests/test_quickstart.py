@@ -110,8 +110,9 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path):
                                          for s in ("routes", "buildings")} | {"navcmp", "init"}
     assert results["summaries"]["navcmp"]["families"].keys() == {"cluttered-easy"}  # the benchmark, no files
     assert results["summaries"]["init-routes"]["policy"] == str(init)  # what the fine-tune started from
-    r0 = read_json(out / "ckpt_navcmp_r0" / "config.json", "navcmpo.checkpoint")
-    assert any(p["path"] == str(init) for p in r0["parents"]) and r0["config"]["stage1"]["iters"] == 2  # a round
+    assert not (out / "ckpt_navcmp_r0").exists()  # the init is round 0's checkpoint: round 1 drives it
+    r1 = read_json(out / "ckpt_navcmp_r1" / "config.json", "navcmpo.checkpoint")
+    assert any(p["path"] == str(init) for p in r1["parents"]) and r1["config"]["stage1"]["iters"] == 2  # a round
     store = zarr.open_group(str(out / "agg_navcmp_r1.zarr"), mode="r")
     families = [dict(store[f"scenes/{k}"].attrs)["family"] for k in range(2)]
     assert families == ["cluttered-easy", "custom"]  # --mix-families: the preset's family, then the training file
@@ -127,7 +128,7 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path):
         pair = np.r_[r["start"][:2], r["goal"]]
         assert np.abs(trained - pair).max(axis=1).min() > 0.25
     again = runner.invoke(app, args)
-    assert again.exit_code == 0 and again.output.count("kept") == 16, again.output
+    assert again.exit_code == 0 and again.output.count("kept") == 15, again.output
     other = runner.invoke(app, [*args, "--methods", "navdp"])
     assert other.exit_code == 2 and "pass --methods navcmp" in other.output
 

@@ -57,8 +57,9 @@ def write_report(directory: str | Path) -> Path:
 
 
 def _trained_methods(d: Path, results: dict) -> list[str]:
-    """The summaries' names that are methods trained in `d` (a ckpt_<name>_r0 directory), in results order."""
-    return [name for name in results["summaries"] if (d / f"ckpt_{name}_r0").is_dir()]
+    """The summaries' names that are methods trained in `d` (a ckpt_<name>_r0 directory, or r1 where round 0
+    was an --init checkpoint), in results order."""
+    return [name for name in results["summaries"] if any((d / f"ckpt_{name}_r{k}").is_dir() for k in (0, 1))]
 
 
 def _rel(d: Path, path: Path) -> str:
@@ -92,6 +93,8 @@ def _rounds(d: Path, method: str) -> list[dict]:
 
     rounds, done, prev_episodes = [], 0, None
     k = 0
+    if not (d / f"ckpt_{method}_r0").is_dir() and (d / "episodes.zarr").exists():  # round 0 was --init
+        k, prev_episodes = 1, open_zarr(d / "episodes.zarr", "navcmpo.episodes")["episodes"]["success"].shape[0]
     while (d / f"ckpt_{method}_r{k}").is_dir():
         ckpt = d / f"ckpt_{method}_r{k}"
         store = d / ("episodes.zarr" if k == 0 else f"agg_{method}_r{k}.zarr")
