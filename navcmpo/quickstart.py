@@ -9,7 +9,8 @@ the training scenes, the expert labels what it visited, and the next
 checkpoint starts from the last one's weights on the grown store.
 
 With scene files (cfg.scene_files.paths) the expert data is built in the
-files (and in cfg.data.families' scenes, if any: `--mix-families`), the last
+files (and in cfg.data.families' scenes, if any: `--mix-families`; with `init`, the store it was
+trained on instead, copied: cfg.quickstart.replay_init), the last
 quickstart.held_out_files files are held out as unseen buildings, the rounds
 (of quickstart.scene_round_iters iterations, when set) drive in the files'
 scenes only (unless cfg.aggregate.families is set, or cfg.aggregate.file_share:
@@ -92,8 +93,9 @@ def _check_same_recipe(cfg, episodes: Path) -> None:
                            "rerun with the same options or choose a new --out")
 
 
-def build_and_label(cfg, episodes: Path, log) -> None:
-    """data build (kept when complete, continued when partial, refused when made from another data config) + label."""
+def build_and_label(cfg, episodes: Path, log, base: Path | None = None) -> None:
+    """data build (kept when complete, continued when partial, refused when made from another data config) + label;
+    `base`: the store the build extends (build_dataset)."""
     from navcmpo.data.build import build_dataset
 
     if episodes.exists():
@@ -101,9 +103,26 @@ def build_and_label(cfg, episodes: Path, log) -> None:
         _say(log, f"[data build] {episodes} exists, kept")
     else:
         resume = partial_path(episodes).exists()
-        _say(log, f"[data build] -> {episodes}{' (resuming)' if resume else ''}")
-        build_dataset(cfg, episodes, resume=resume)
+        _say(log, f"[data build] -> {episodes}{f' on a copy of {base}' if base else ''}{' (resuming)' if resume else ''}")
+        build_dataset(cfg, episodes, base=base, resume=resume)
     _label(cfg, episodes, log)
+
+
+def init_store(init: Path) -> Path:
+    """The episodes store checkpoint `init` was trained on (its lineage's first), checked unchanged since."""
+    from navcmpo.artifacts import open_zarr
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.models.checkpoint import read_checkpoint_meta
+
+    ref = next((p for p in read_checkpoint_meta(init)["parents"] if p.get("schema") == "navcmpo.episodes"), None)
+    fix = "or --set quickstart.replay_init=false for fresh procedural expert episodes instead"
+    if ref is None:
+        raise NavcmpoError(f"--init {init} names no episodes store it was trained on; {fix}")
+    store = Path(ref["path"])
+    if not store.is_dir() or dict(open_zarr(store, "navcmpo.episodes").attrs).get("id") != ref["id"]:
+        raise NavcmpoError(f"--init {init} was trained on {store}, which is missing or has changed since; "
+                           f"run from the directory it was trained in, {fix}")
+    return store
 
 
 def _label(cfg, store: Path, log) -> None:
@@ -336,6 +355,10 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
         _check_init(init, methods)
     train, held = split_scene_files(cfg) if cfg.scene_files.paths else ([], [])
     chain = _scene_chain_config(cfg, train) if train else cfg
+    base = None
+    if train and init is not None and chain.data.families and cfg.quickstart.replay_init:
+        base = init_store(init)  # the procedural part: the init's own data, not fresh expert episodes
+        chain = chain.model_copy(update={"data": chain.data.model_copy(update={"families": []})})
     out = Path(out)
     if train:  # every file, held-out ones too, is checked before the chain starts (one-line errors)
         from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files
@@ -345,7 +368,7 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
                             get_robot(cfg.data.robot))
     out.mkdir(parents=True, exist_ok=True)
     episodes = out / "episodes.zarr"
-    build_and_label(chain, episodes, log)
+    build_and_label(chain, episodes, log, base)
     checkpoints = []
     for method in methods:
         mcfg = chain.model_copy(update={"generator": chain.generator.model_copy(update={"method": method})})

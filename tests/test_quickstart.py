@@ -84,10 +84,11 @@ def test_a_store_from_before_a_new_sim_key_is_kept_only_where_the_key_has_its_ol
         _check_same_recipe(load_config("tiny", overrides=["sim.expert_margin=0.2"]), tmp_path / "e.zarr")
 
 
-def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path):
+def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path, labelled_tiny):
     import numpy as np
     import zarr
 
+    from navcmpo.artifacts import open_zarr, parent_ref
     from navcmpo.config import load_config
     from navcmpo.eval.results import read_results
     from navcmpo.models.checkpoint import save_checkpoint
@@ -97,7 +98,9 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path):
 
     runner = CliRunner()
     cfg = load_config("tiny")
-    init = save_checkpoint(tmp_path / "init", build_policy(cfg, STATS), cfg, STATS)  # random weights will do
+    trained_on = [parent_ref(str(labelled_tiny), dict(open_zarr(labelled_tiny, "navcmpo.episodes").attrs))]
+    init = save_checkpoint(tmp_path / "init", build_policy(cfg, STATS), cfg, STATS,  # random weights will do
+                           parents=trained_on)
     a, b = write_room(tmp_path / "a.ply"), write_room(tmp_path / "b.ply", offset=(3.0, -2.0, 0.0))
     out = tmp_path / "qs"
     args = ["quickstart", "--out", str(out), *FAST, "--set", "quickstart.route_episodes=2", "--init", str(init),
@@ -115,7 +118,11 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path):
     assert any(p["path"] == str(init) for p in r1["parents"]) and r1["config"]["stage1"]["iters"] == 2  # a round
     store = zarr.open_group(str(out / "agg_navcmp_r1.zarr"), mode="r")
     families = [dict(store[f"scenes/{k}"].attrs)["family"] for k in range(2)]
-    assert families == ["cluttered-easy", "custom"]  # --mix-families: the preset's family, then the training file
+    assert families == ["cluttered-easy", "custom"]  # --mix-families: the init's store's scene, then the file
+    base, built = zarr.open_group(str(labelled_tiny), mode="r"), zarr.open_group(str(out / "episodes.zarr"), mode="r")
+    n = base["frames/pose"].shape[0]  # the init's own episodes are replayed, the file's expert episodes follow
+    assert np.array_equal(built["frames/pose"][:n], base["frames/pose"][:]) and built["frames/pose"].shape[0] > n
+    assert dict(built.attrs)["parents"][0]["path"] == str(labelled_tiny)
     beta = store["episodes/beta"][:]
     assert (store["episodes/scene"][:][beta < 1] == 1).all()  # the rounds drove in the file only
     routes, _ = read_results(out / "eval_navcmp-routes.h5")
@@ -131,6 +138,11 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path):
     assert again.exit_code == 0 and again.output.count("kept") == 15, again.output
     other = runner.invoke(app, [*args, "--methods", "navdp"])
     assert other.exit_code == 2 and "pass --methods navcmp" in other.output
+    stranger = save_checkpoint(tmp_path / "stranger", build_policy(cfg, STATS), cfg, STATS)  # no store named
+    fresh = [a if a != str(init) else str(stranger) for a in args]
+    refused = runner.invoke(app, [*fresh, "--out", str(tmp_path / "qs2")])
+    assert refused.exit_code == 2 and "quickstart.replay_init=false" in refused.output, refused.output
+    assert not (tmp_path / "qs2" / "episodes.zarr").exists()
 
 
 def test_quickstart_on_a_scene_file_without_free_floor_stops_before_building(tmp_path):

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navcmpo.data.episode_store import LAYOUT, SIM, TERMINATIONS, EpisodeWriter
+from navcmpo.data.episode_store import KIND, LAYOUT, SIM, TERMINATIONS, EpisodeWriter
 from navcmpo.data.parallel import ordered_episodes
 from navcmpo.errors import NavcmpoError
 from navcmpo.sim.scenes import FAMILY_CODES
@@ -57,16 +57,16 @@ class EpisodeTask:
         return f"episode {self.episode} of scene {s.index} ({s.family} {s.number}, scene seed {s.seed})"
 
 
-def scene_tasks(cfg, files: list = ()) -> list[SceneTask]:
-    """Generated scenes, then `files` (prepared SceneSpecs of scene files)."""
+def scene_tasks(cfg, files: list = (), first: int = 0) -> list[SceneTask]:
+    """Generated scenes, then `files` (prepared SceneSpecs of scene files); store indices from `first`."""
     tasks = []
     for family in cfg.data.families:
         for i in range(cfg.data.num_scenes):
             state = np.random.SeedSequence([cfg.seed, FAMILY_CODES[family], i]).generate_state(1)[0]
-            tasks.append(SceneTask(len(tasks), family, i, int(state & 0x7FFFFFFF), cfg.data.episodes_per_scene))
+            tasks.append(SceneTask(first + len(tasks), family, i, int(state & 0x7FFFFFFF), cfg.data.episodes_per_scene))
     per_file = cfg.scene_files.episodes or cfg.data.episodes_per_scene
     for i, spec in enumerate(files):
-        tasks.append(SceneTask(len(tasks), spec.family, i, spec.seed, per_file, spec.to_json()))
+        tasks.append(SceneTask(first + len(tasks), spec.family, i, spec.seed, per_file, spec.to_json()))
     return tasks
 
 
@@ -162,8 +162,12 @@ def drive_episode(env, options: dict, max_frames: int, choose) -> dict:
 FRAME_DTYPES = {k: LAYOUT[f"frames/{k}"].dtype for k in ("rgb", "depth", "pose", "expert", "time", "trace_index")}
 
 
-def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
-    """Build the episodes store `out` (navcmpo.episodes v1); returns its path."""
+def build_dataset(cfg, out, *, base=None, resume: bool = False, overwrite: bool = False,
+                  progress: bool = True) -> Path:
+    """Build the episodes store `out` (navcmpo.episodes v1); returns its path.
+
+    `base`: a committed simulator store that `out` extends: a copy of it, then this build's scenes and
+    episodes after its own (the scene chain replays an --init checkpoint's training store this way)."""
     from navcmpo.cluster import check_backend
     from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files, scene_caches, scene_parents
     from navcmpo.sim.robots import get_robot
@@ -174,16 +178,22 @@ def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, pr
     if not cfg.data.families and not files:
         raise NavcmpoError("nothing to build: no scene families (data.families) and no scene files; "
                            "pass --scenes or --scene-file")
-    writer = EpisodeWriter.create(out, cfg, SIM, parents=scene_parents(files), overwrite=overwrite, resume=resume,
-                                  attrs={"robot": robot.name})
-    if not writer.resumed:
+    if base is None:
+        writer = EpisodeWriter.create(out, cfg, SIM, parents=scene_parents(files), overwrite=overwrite,
+                                      resume=resume, attrs={"robot": robot.name})
+        first = {"scenes": 0, "episodes": 0}
+    else:
+        first = check_base_store(cfg, base, robot.name)
+        writer = EpisodeWriter.extend(base, out, cfg, parents=[_ref(base), *scene_parents(files)],
+                                      attrs={"robot": robot.name}, overwrite=overwrite, resume=resume)
+    if not writer.resumed and base is None:
         writer.add_robot(robot.name, robot.intrinsics(cfg.sim.image_height, cfg.sim.image_width),
                          robot.base_to_camera(), attrs=robot.to_dict())
     spool = Path(out).with_name(Path(out).name + ".spool")  # a killed build's leftovers go on the next run
     shutil.rmtree(spool, ignore_errors=True)
     spool.mkdir()
-    tasks = episode_tasks(scene_tasks(cfg, files))
-    done = writer.progress["episodes"]
+    tasks = episode_tasks(scene_tasks(cfg, files, first["scenes"]))
+    done = writer.progress["episodes"] - first["episodes"]
     bar = episode_bar("data build", len(tasks), done, progress)
     try:
         todo = tasks[done:]
@@ -208,6 +218,29 @@ def build_dataset(cfg, out, *, resume: bool = False, overwrite: bool = False, pr
         bar.close()
         shutil.rmtree(spool, ignore_errors=True)
     return writer.commit()
+
+
+def _ref(store) -> dict:
+    from navcmpo.artifacts import open_zarr, parent_ref
+
+    return parent_ref(str(store), dict(open_zarr(store, KIND).attrs))
+
+
+def check_base_store(cfg, base, robot: str) -> dict:
+    """The scenes and episodes of the committed simulator store `base` ({"scenes", "episodes"}) after checking
+    that its frames are what this build records (robot and simulator settings); else a one-line error."""
+    from navcmpo.artifacts import open_zarr
+    from navcmpo.models.checkpoint import stored_config
+
+    attrs = dict(open_zarr(base, KIND).attrs)  # a missing or unfinished store is a one-line error here
+    if "trace" not in dict(open_zarr(base, KIND).groups()):
+        raise NavcmpoError(f"{base} was not recorded in the simulator (an ingested store); extend a built one")
+    stored = stored_config({"config": attrs.get("config") or {}}, Path(base))
+    if attrs.get("robot", stored.data.robot) != robot or stored.sim != cfg.sim:
+        raise NavcmpoError(f"{base} was recorded with another robot or other sim settings than this build's; "
+                           "give this build its settings (--set sim.KEY=VALUE) or build without it")
+    progress = attrs["build_progress"]
+    return {"scenes": int(progress["scenes"]), "episodes": int(progress["episodes"])}
 
 
 def episode_columns(ep: dict, scene: int) -> tuple[dict, dict, np.ndarray]:

@@ -79,6 +79,9 @@ aggregate:
   candidates: 4
   rounds: 4
   round_iters: 900
+  # with scene files and --mix-families, half of each round in the files and half round the procedural
+  # scenes: the fine-tune keeps seeing on-policy states in the families (docs/scenes.md, "Choosing the rounds")
+  file_share: 0.5
   workers: 2
 quickstart:
   # the go2 pair (before / after Stage 2) on the benchmark's 100 episodes (eval.episodes per family), paired as the
