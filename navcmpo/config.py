@@ -346,9 +346,6 @@ class QuickstartConfig(Section):
     replay_init: bool = Field(True, description="with scene files, --init and --mix-families: the expert store "
                               "starts as a copy of the store the init was trained on (its lineage's), so the "
                               "fine-tune keeps seeing the init's own data; false: fresh procedural expert episodes")
-    scene_round_iters: int | None = Field(None, ge=1, description="with scene files: the chain's "
-                                          "aggregate.round_iters (round 0's too, when it fine-tunes --init); "
-                                          "None = aggregate.round_iters")
 
 
 class ReproduceConfig(Section):

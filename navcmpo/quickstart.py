@@ -12,9 +12,9 @@ With scene files (cfg.scene_files.paths) the expert data is built in the
 files (and in cfg.data.families' scenes, if any: `--mix-families`; with `init`, the store it was
 trained on instead, copied: cfg.quickstart.replay_init), the last
 quickstart.held_out_files files are held out as unseen buildings, the rounds
-(of quickstart.scene_round_iters iterations, when set) drive in the files'
-scenes only (unless cfg.aggregate.families is set, or cfg.aggregate.file_share:
-that share of a round in the files, the rest in the procedural scenes), and
+drive in the files' scenes only (unless cfg.aggregate.families is set, or
+cfg.aggregate.file_share: that share of a round in the files, the rest in the
+procedural scenes: 0.5 in the default preset), and
 `init`, when given (a checkpoint, e.g. the procedural quickstart's), is round
 0's checkpoint: round 1 drives it (no ckpt_<method>_r0). Evaluated: each trained checkpoint (and `init`)
 on held-out routes of the training files (quickstart.route_episodes per
@@ -302,18 +302,14 @@ def _with_files(cfg, files: list[str], **eval_update):
 
 
 def _scene_chain_config(cfg, train: list[str]):
-    """The build and rounds' config of the scene chain: the training files; rounds of
-    quickstart.scene_round_iters (when set) that drive in the files only, unless aggregate.families or
-    aggregate.file_share says otherwise (a share: in every scene of the store)."""
+    """The build and rounds' config of the scene chain: the training files; rounds drive in them only,
+    unless aggregate.families or aggregate.file_share says otherwise (a share: in every scene of the store)."""
     from navcmpo.config import CUSTOM
 
     cfg = _with_files(cfg, train)
-    agg = {}
-    if cfg.quickstart.scene_round_iters is not None:
-        agg["round_iters"] = cfg.quickstart.scene_round_iters
     if cfg.aggregate.families is None and cfg.aggregate.file_share is None:
-        agg["families"] = [CUSTOM]
-    return cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update=agg)}) if agg else cfg
+        cfg = cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update={"families": [CUSTOM]})})
+    return cfg
 
 
 def _check_init(init: Path, methods: tuple[str, ...]) -> None:

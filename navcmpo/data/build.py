@@ -230,12 +230,12 @@ def check_base_store(cfg, base, robot: str) -> dict:
     """The scenes and episodes of the committed simulator store `base` ({"scenes", "episodes"}) after checking
     that its frames are what this build records (robot and simulator settings); else a one-line error."""
     from navcmpo.artifacts import open_zarr
-    from navcmpo.models.checkpoint import stored_config
+    from navcmpo.config import config_from_dict
 
     attrs = dict(open_zarr(base, KIND).attrs)  # a missing or unfinished store is a one-line error here
     if "trace" not in dict(open_zarr(base, KIND).groups()):
         raise NavcmpoError(f"{base} was not recorded in the simulator (an ingested store); extend a built one")
-    stored = stored_config({"config": attrs.get("config") or {}}, Path(base))
+    stored = config_from_dict({k: v for k, v in (attrs.get("config") or {}).items() if k in ("sim", "data")})
     if attrs.get("robot", stored.data.robot) != robot or stored.sim != cfg.sim:
         raise NavcmpoError(f"{base} was recorded with another robot or other sim settings than this build's; "
                            "give this build its settings (--set sim.KEY=VALUE) or build without it")

@@ -160,6 +160,3 @@ def test_a_file_share_splits_a_round_between_the_file_and_the_procedural_scenes(
     assert _scene_chain_config(cfg, ["a.obj"]).aggregate.families == ["custom"]  # the files only, by default
     shared = cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update={"file_share": 0.5})})
     assert _scene_chain_config(shared, ["a.obj"]).aggregate.families is None  # a share drives in every scene
-    rounds = cfg.model_copy(update={"quickstart": cfg.quickstart.model_copy(update={"scene_round_iters": 7})})
-    assert _scene_chain_config(rounds, ["a.obj"]).aggregate.round_iters == 7 != cfg.aggregate.round_iters
-    assert _scene_chain_config(cfg, ["a.obj"]).aggregate.round_iters == cfg.aggregate.round_iters
