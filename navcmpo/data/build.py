@@ -181,14 +181,14 @@ def build_dataset(cfg, out, *, base=None, resume: bool = False, overwrite: bool 
     if base is None:
         writer = EpisodeWriter.create(out, cfg, SIM, parents=scene_parents(files), overwrite=overwrite,
                                       resume=resume, attrs={"robot": robot.name})
+        if not writer.resumed:
+            writer.add_robot(robot.name, robot.intrinsics(cfg.sim.image_height, cfg.sim.image_width),
+                             robot.base_to_camera(), attrs=robot.to_dict())
         first = {"scenes": 0, "episodes": 0}
-    else:
-        first = check_base_store(cfg, base, robot.name)
-        writer = EpisodeWriter.extend(base, out, cfg, parents=[_ref(base), *scene_parents(files)],
+    else:  # the base store has the robot already
+        first, ref = _check_base_store(cfg, base, robot.name)
+        writer = EpisodeWriter.extend(base, out, cfg, parents=[ref, *scene_parents(files)],
                                       attrs={"robot": robot.name}, overwrite=overwrite, resume=resume)
-    if not writer.resumed and base is None:
-        writer.add_robot(robot.name, robot.intrinsics(cfg.sim.image_height, cfg.sim.image_width),
-                         robot.base_to_camera(), attrs=robot.to_dict())
     spool = Path(out).with_name(Path(out).name + ".spool")  # a killed build's leftovers go on the next run
     shutil.rmtree(spool, ignore_errors=True)
     spool.mkdir()
@@ -220,27 +220,22 @@ def build_dataset(cfg, out, *, base=None, resume: bool = False, overwrite: bool 
     return writer.commit()
 
 
-def _ref(store) -> dict:
+def _check_base_store(cfg, base, robot: str) -> tuple[dict, dict]:
+    """({"scenes", "episodes"} of the committed simulator store `base`, its parent ref) after checking that
+    its frames are what this build records (robot and simulator settings); else a one-line error."""
     from navcmpo.artifacts import open_zarr, parent_ref
-
-    return parent_ref(str(store), dict(open_zarr(store, KIND).attrs))
-
-
-def check_base_store(cfg, base, robot: str) -> dict:
-    """The scenes and episodes of the committed simulator store `base` ({"scenes", "episodes"}) after checking
-    that its frames are what this build records (robot and simulator settings); else a one-line error."""
-    from navcmpo.artifacts import open_zarr
     from navcmpo.config import config_from_dict
 
-    attrs = dict(open_zarr(base, KIND).attrs)  # a missing or unfinished store is a one-line error here
-    if "trace" not in dict(open_zarr(base, KIND).groups()):
+    group = open_zarr(base, KIND)  # a missing or unfinished store is a one-line error here
+    attrs = dict(group.attrs)
+    if "trace" not in dict(group.groups()):
         raise NavcmpoError(f"{base} was not recorded in the simulator (an ingested store); extend a built one")
     stored = config_from_dict({k: v for k, v in (attrs.get("config") or {}).items() if k in ("sim", "data")})
     if attrs.get("robot", stored.data.robot) != robot or stored.sim != cfg.sim:
         raise NavcmpoError(f"{base} was recorded with another robot or other sim settings than this build's; "
                            "give this build its settings (--set sim.KEY=VALUE) or build without it")
     progress = attrs["build_progress"]
-    return {"scenes": int(progress["scenes"]), "episodes": int(progress["episodes"])}
+    return {"scenes": int(progress["scenes"]), "episodes": int(progress["episodes"])}, parent_ref(str(base), attrs)
 
 
 def episode_columns(ep: dict, scene: int) -> tuple[dict, dict, np.ndarray]:

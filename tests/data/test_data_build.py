@@ -138,3 +138,19 @@ def test_cli_build_and_errors(tmp_path):
         assert result.exit_code == 2 and word in result.output and "Traceback" not in result.output
     result = runner.invoke(app, ["data", "build", "--preset", "tiny", "--scenes", "all", "--dry-run"])
     assert result.exit_code == 0 and "commercial" in result.output
+
+
+def test_a_build_on_a_base_store_continues_it_and_refuses_other_frames(tmp_path, tiny_store):
+    from navcmpo.errors import NavcmpoError
+
+    cfg = load_config("tiny", overrides=["seed=5"])
+    out = build_dataset(cfg, tmp_path / "more.zarr", base=tiny_store, progress=False)
+    base, more = zarr.open_group(str(tiny_store), mode="r"), zarr.open_group(str(out), mode="r")
+    n, e = base["frames/pose"].shape[0], base["episodes/scene"].shape[0]
+    assert np.array_equal(more["frames/pose"][:n], base["frames/pose"][:])  # the base's rows, copied
+    assert more["episodes/scene"].shape[0] == 2 * e and (more["episodes/scene"][e:] >= len(base["scenes"])).all()
+    assert dict(more.attrs)["parents"][0]["path"] == str(tiny_store)
+    with pytest.raises(NavcmpoError, match="other sim settings"):
+        build_dataset(load_config("tiny", overrides=["sim.image_width=40"]), tmp_path / "x.zarr", base=tiny_store,
+                      progress=False)
+    assert not (tmp_path / "x.zarr").exists()
