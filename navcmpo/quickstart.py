@@ -132,7 +132,9 @@ def _label(cfg, store: Path, log) -> None:
         _say(log, f"[data label] {store}/labels exist, kept")
     else:
         _say(log, f"[data label] -> {store}/labels")
-        label_store(store, cfg, progress=True)
+        reused = label_store(store, cfg, progress=True)
+        if reused:
+            _say(log, f"[data label] {reused} frames' labels taken from the parent store, the new ones labelled")
 
 
 def _aggregate(cfg, store: Path, ckpt: Path, out: Path, beta: float, log) -> None:

@@ -187,11 +187,13 @@ def label_command(
     from navcmpo.data.labels import label_store
 
     t0 = time.perf_counter()
-    label_store(path, cfg, overwrite=overwrite, progress=not no_progress)
+    reused = label_store(path, cfg, overwrite=overwrite, progress=not no_progress)
     seconds = time.perf_counter() - t0
     attrs = dict(open_subgroup(path, "labels", "navcmpo.labels").attrs)
+    source = f", {reused} of them taken from the parent store {attrs['reused']['path']}," if reused else ""
+    rate = (attrs["frames"] - reused) / max(seconds, 1e-9)
     typer.echo(
-        f"labelled {attrs['frames']} frames of {path} in {seconds:.1f} s ({attrs['frames'] / max(seconds, 1e-9):.0f} frames/s); "
+        f"labelled {attrs['frames']} frames of {path}{source} in {seconds:.1f} s ({rate:.0f} frames/s); "
         f"A={attrs['num_aug']}, d_safe={attrs['d_safe']:.2f} m (robot {', '.join(attrs['robot'])}); "
         f"unsafe waypoints: expert {attrs['unsafe_expert_mean']:.3f}, augmented {attrs['unsafe_aug_mean']:.3f}"
     )

@@ -23,7 +23,9 @@ waypoints, S sectors.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -199,8 +201,6 @@ def _augment_scene(expert, poses, tree, rng) -> np.ndarray:
 
 def _label_chunk(bounds: tuple[int, int]) -> dict:
     """Labels of frames [start, stop): a dict of float32 arrays plus delta sums."""
-    from navcmpo.frames import trajectory_to_deltas
-
     c, lc = _CTX, _CTX.labels
     A = lc.num_aug
     start, stop = bounds
@@ -227,7 +227,6 @@ def _label_chunk(bounds: tuple[int, int]) -> dict:
         unsafe_a[m] = unsafe_fraction(to_world(aug[m], poses[m]), tree, c.d_safe)
     goal = c.goal[episode]
     world_e, world_a = to_world(expert, poses), to_world(aug, poses)
-    deltas = trajectory_to_deltas(expert).reshape(-1, 3)
     f32 = np.float32
     return {
         "opp": opp.astype(f32),
@@ -237,10 +236,16 @@ def _label_chunk(bounds: tuple[int, int]) -> dict:
         "unsafe_aug": unsafe_a.astype(f32),
         "critic_expert": critic_from_unsafe(unsafe_e, world_e, goal, lc.lambda_c, lc.lambda_g).astype(f32),
         "critic_aug": critic_from_unsafe(unsafe_a, world_a, goal[:, None], lc.lambda_c, lc.lambda_g).astype(f32),
-        "_sum": deltas.sum(axis=0),
-        "_sumsq": (deltas**2).sum(axis=0),
-        "_count": len(deltas),
+        **_delta_sums(expert),
     }
+
+
+def _delta_sums(expert: np.ndarray) -> dict:
+    """The chunk's sums for the stored delta mean and std (the expert trajectories' waypoint steps)."""
+    from navcmpo.frames import trajectory_to_deltas
+
+    deltas = trajectory_to_deltas(expert).reshape(-1, 3)
+    return {"_sum": deltas.sum(axis=0), "_sumsq": (deltas**2).sum(axis=0), "_count": len(deltas)}
 
 
 def store_robots(root) -> list[str]:
@@ -327,14 +332,87 @@ def _create_arrays(group, n: int, lc) -> dict:
     }
 
 
-def _run_chunks(ctx: LabelContext, n: int, lc, progress: bool):
-    """Yield (start, stop, result) for consecutive chunks, in processes when lc.workers > 1."""
-    bounds = [(lo, min(n, lo + lc.chunk_frames)) for lo in range(0, n, lc.chunk_frames)]
+def _parent_stores(path, root):
+    """(path, group) of each episodes store in `root`'s lineage that is still there unchanged (same id): as
+    recorded, or beside `path` under its recorded name (a chain's directory moved or run from elsewhere)."""
+    import zarr
+
+    for ref in root.attrs.get("parents", []):
+        if ref.get("schema") != "navcmpo.episodes":
+            continue
+        for where in dict.fromkeys([Path(ref["path"]), Path(path).parent / Path(ref["path"]).name]):
+            try:
+                group = zarr.open_group(str(where), mode="r")
+            except Exception:  # missing or not a store: nothing to reuse there
+                continue
+            if dict(group.attrs).get("id") == ref.get("id"):
+                yield where, group
+                break
+
+
+def _same_prefix(root, parent, frames: int) -> bool:
+    """Whether `root` starts with `parent`'s first `frames` frames, all its episodes and their scenes' points
+    (a store copied by `data aggregate` or `data build` on a base store, then extended)."""
+    if parent["frames/pose"].shape[0] < frames or root["frames/pose"].shape[0] < frames:
+        return False
+    for name in ("frames/pose", "frames/episode", "frames/expert"):
+        if not np.array_equal(parent[name][:frames], root[name][:frames]):
+            return False
+    episodes = parent["episodes/goal"].shape[0]
+    if root["episodes/goal"].shape[0] < episodes:
+        return False
+    for name in ("episodes/goal", "episodes/scene"):
+        if not np.array_equal(parent[name][:], root[name][:episodes]):
+            return False
+    for k in np.unique(parent["episodes/scene"][:]):
+        key = f"scenes/{int(k)}/points"
+        if key not in root or not np.array_equal(parent[key][:], root[key][:]):
+            return False
+    return True
+
+
+def _reusable_labels(path, root, cfg, ctx: LabelContext):
+    """(parent path, its labels group, frames) when a parent store's labels hold this store's first frames'
+    labels exactly: same label settings, seed and d_safe, the same frames, episodes and scene points, and
+    planner labels (frames/expert); whole label chunks only, so the frames after them are labelled as a full
+    run labels them (the RNG is seeded per chunk). None when nothing can be reused."""
+    from navcmpo.artifacts.lineage import COMPLETE, recipe_config
+
+    if not ctx.plan:
+        return None
+    want = recipe_config({"seed": cfg.seed, "labels": cfg.to_dict()["labels"]})
+    for where, parent in _parent_stores(path, root):
+        labels = parent.get("labels")
+        if labels is None or labels.attrs.get("state") != COMPLETE:
+            continue
+        attrs = dict(labels.attrs)
+        stored = attrs.get("config", {})
+        if recipe_config({"seed": stored.get("seed"), "labels": stored.get("labels", {})}) != want or \
+                attrs.get("d_safe") != ctx.d_safe or attrs.get("trajectory") != "plan":
+            continue
+        frames = int(attrs.get("frames", 0)) // cfg.labels.chunk_frames * cfg.labels.chunk_frames
+        if frames and _same_prefix(root, parent, frames):
+            return where, labels, frames
+    return None
+
+
+def _reused_chunks(labels, root, names, frames: int, chunk: int):
+    """(start, stop, result) of the first `frames` frames, read from a parent's `labels` group."""
+    for lo in range(0, frames, chunk):
+        hi = min(frames, lo + chunk)
+        res = {name: labels[name][lo:hi] for name in names}
+        yield lo, hi, {**res, **_delta_sums(np.asarray(root["frames/expert"][lo:hi], dtype=np.float64))}
+
+
+def _run_chunks(ctx: LabelContext, n: int, lc, progress: bool, start: int = 0):
+    """Yield (start, stop, result) for consecutive chunks from frame `start` (a chunk boundary), in processes
+    when lc.workers > 1."""
+    bounds = [(lo, min(n, lo + lc.chunk_frames)) for lo in range(start, n, lc.chunk_frames)]
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n, desc="label", unit="frame")
+        bar = tqdm(total=n, initial=start, desc="label", unit="frame")
     try:
         if lc.workers <= 1 or len(bounds) <= 1:
             _init_worker(ctx)
@@ -363,13 +441,15 @@ def _progress(bounds, results, bar):
         yield lo, hi, res
 
 
-def label_store(path, cfg, *, overwrite: bool = False, progress: bool = False) -> None:
-    """Write the `labels` group (navcmpo.labels v1) of the episodes store at `path`.
+def label_store(path, cfg, *, overwrite: bool = False, progress: bool = False) -> int:
+    """Write the `labels` group (navcmpo.labels v1) of the episodes store at `path`; return how many frames'
+    labels were taken from a parent store.
 
     Frames are labelled in chunks of cfg.labels.chunk_frames (in cfg.labels.workers
     processes) and written as they come, so only the small per-frame pose and
-    index arrays are held whole. Refuses an existing `labels` group unless
-    `overwrite`.
+    index arrays are held whole. The frames a parent store in the lineage holds unchanged (an aggregated
+    store's copied part) take the parent's labels, which are the ones labelling them again gives: a DAgger
+    round labels only its new episodes. Refuses an existing `labels` group unless `overwrite`.
     """
     from navcmpo.artifacts import commit_subgroup, create_subgroup, open_zarr, parent_ref
 
@@ -378,12 +458,18 @@ def label_store(path, cfg, *, overwrite: bool = False, progress: bool = False) -
     d_safe, robots, radius = safety_distance(root, cfg)
     ctx = _context(path, root, cfg, d_safe)
     n = len(ctx.poses)
+    reuse = _reusable_labels(path, root, cfg, ctx)
     group = create_subgroup(path, "labels", "navcmpo.labels", cfg.to_dict(), [parent_ref(str(path), dict(root.attrs))],
                             overwrite=overwrite)
     arrays = _create_arrays(group, n, lc)
     total, total_sq, count = np.zeros(3), np.zeros(3), 0
     unsafe_sum = np.zeros(2)
-    for lo, hi, res in _run_chunks(ctx, n, lc, progress):
+    reused, chunks = 0, iter(())
+    if reuse is not None:
+        where, labels, reused = reuse
+        group.attrs["reused"] = {"path": str(where), "id": dict(labels.attrs).get("id"), "frames": reused}
+        chunks = _reused_chunks(labels, root, arrays, reused, lc.chunk_frames)
+    for lo, hi, res in itertools.chain(chunks, _run_chunks(ctx, n, lc, progress, start=reused)):
         for name, arr in arrays.items():
             arr[lo:hi] = res[name]
         total, total_sq, count = total + res["_sum"], total_sq + res["_sumsq"], count + res["_count"]
@@ -399,3 +485,4 @@ def label_store(path, cfg, *, overwrite: bool = False, progress: bool = False) -
         unsafe_expert_mean=float(unsafe_sum[0] / max(n, 1)), unsafe_aug_mean=float(unsafe_sum[1] / max(n, 1)),
     )
     commit_subgroup(group, path, "labels")
+    return reused

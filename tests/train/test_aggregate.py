@@ -160,3 +160,32 @@ def test_a_file_share_splits_a_round_between_the_file_and_the_procedural_scenes(
     assert _scene_chain_config(cfg, ["a.obj"]).aggregate.families == ["custom"]  # the files only, by default
     shared = cfg.model_copy(update={"aggregate": cfg.aggregate.model_copy(update={"file_share": 0.5})})
     assert _scene_chain_config(shared, ["a.obj"]).aggregate.families is None  # a share drives in every scene
+
+
+def test_labels_of_an_aggregated_store_reuse_its_parents_exactly(labelled_tiny, tiny_ckpt, tmp_path):
+    """A round labels only its new episodes: the copied frames take the parent's labels, and the store's labels
+    are those a full labelling writes (whole chunks reused, the RNG seeded per chunk)."""
+    from navcmpo.config import load_config
+    from navcmpo.data.labels import label_store
+    from navcmpo.train.aggregate import aggregate_store
+
+    cfg = load_config("tiny", overrides=["labels.chunk_frames=8"])
+    src = tmp_path / "src.zarr"
+    shutil.copytree(labelled_tiny, src)
+    label_store(src, cfg, overwrite=True)
+    out = aggregate_store(_cfg(episodes=2, beta=0.0, max_frames_per_episode=6), src, tiny_ckpt,
+                          tmp_path / "agg.zarr", progress=False)
+    copy = tmp_path / "copy" / "agg.zarr"
+    shutil.copytree(out, copy)
+    parent_frames = zarr.open_group(str(src), mode="r")["labels"].attrs["frames"]
+    assert label_store(out, cfg) == parent_frames // 8 * 8 > 0
+    assert label_store(out, load_config("tiny", overrides=["labels.chunk_frames=8", "seed=1"]), overwrite=True) == 0
+    label_store(out, cfg, overwrite=True)
+    shutil.move(src, tmp_path / "moved.zarr")  # the parent gone: the copy is labelled from scratch
+    assert label_store(copy, cfg) == 0
+    reused, full = (zarr.open_group(str(p), mode="r")["labels"] for p in (out, copy))
+    assert reused.attrs["reused"]["frames"] == parent_frames // 8 * 8 and "reused" not in full.attrs
+    for name, arr in full.arrays():
+        np.testing.assert_array_equal(reused[name][:], arr[:], err_msg=name)
+    skip = {"created", "reused", "id", "parents"}
+    assert {k: v for k, v in reused.attrs.items() if k not in skip} == {k: v for k, v in full.attrs.items() if k not in skip}
