@@ -27,6 +27,8 @@ Layout of `out`:
   ckpt_<method>_r0/        train stage1 on episodes.zarr, one per method (none with `init`)
   agg_<method>_r<k>.zarr   round k's store: round k-1's plus its aggregated episodes (+ labels)
   ckpt_<method>_r<k>/      round k's checkpoint (train stage1 --init the previous one)
+  ckpt_<method>_blend/     with `init`: the last round's weights blended with the init's (quickstart.init_share),
+                           the checkpoint evaluated as <method>
   eval_<policy>.h5/.json   eval of each method's last checkpoint, expert and straight
   ckpt_navcmpo_<robot>/    Stage 2 of the last navcmp checkpoint on cfg.stage2.robot (cfg.quickstart.stage2)
   eval_navcmp-<robot>.*    the navcmp checkpoint on that robot, before Stage 2; eval_navcmpo-<robot>.* after
@@ -197,6 +199,19 @@ def train_rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, 
         store, prev, ckpt = nxt, ckpt, out / f"ckpt_{method}_r{k}"
         _train(_round_config(cfg), store, ckpt, log, init=prev)
     return ckpt
+
+
+def blend_step(last: Path, init: Path, out: Path, share: float, log) -> Path:
+    """`out`: the last round's weights blended with the init's, `share` the init's (kept when complete). On the
+    development building the blend at 0.5 kept the routes' gain (80.0% against the init's 67.5%) and lost 4
+    points on validation episodes elsewhere where the last round lost 6 (docs/scenes.md)."""
+    from navcmpo.models.checkpoint import blend_checkpoints
+
+    if (out / "config.json").is_file():
+        _say(log, f"[blend] {out} exists, kept")
+        return out
+    _say(log, f"[blend] {last} with {share:g} of {init} -> {out}")
+    return blend_checkpoints(out, last, init, share)
 
 
 def evaluate_step(cfg, policy: str, name: str, out: Path, log, progress, plan: dict | None = None) -> dict:
@@ -370,7 +385,10 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
     checkpoints = []
     for method in methods:
         mcfg = chain.model_copy(update={"generator": chain.generator.model_copy(update={"method": method})})
-        checkpoints.append(str(train_rounds(mcfg, episodes, out, log, init)))
+        last = train_rounds(mcfg, episodes, out, log, init)
+        if init is not None and cfg.quickstart.init_share > 0:
+            last = blend_step(last, init, out / f"ckpt_{method}_blend", cfg.quickstart.init_share, log)
+        checkpoints.append(str(last))
     report = QuickstartReport(out)
     if train:
         trained = [*zip(checkpoints, methods), *([(str(init), "init")] if init is not None else [])]

@@ -31,7 +31,7 @@ def quickstart_command(
     methods: str = typer.Option("navcmp", "--methods", help="Comma list of methods to train: navcmp, navdp, flownav, mp1."),
     scene_file: Optional[list[Path]] = SceneFileOpt,
     mix_families: bool = typer.Option(False, "--mix-families", help="With --scene-file: procedural data too: with --init the store it was trained on (quickstart.replay_init), else the preset's families' expert episodes."),
-    init: Optional[Path] = typer.Option(None, "--init", help="A checkpoint to start from instead of training from scratch: round 1 drives it (e.g. runs/quickstart/ckpt_navcmp_r4)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="A checkpoint to start from instead of training from scratch: round 1 drives it (e.g. runs/quickstart/ckpt_navcmp_r4); the delivered checkpoint blends the last round's weights with it (quickstart.init_share)."),
     up: Optional[str] = UpOpt,
     scale: Optional[float] = ScaleOpt,
     floor: Optional[float] = FloorOpt,

@@ -114,6 +114,10 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path, labe
     assert results["summaries"]["navcmp"]["families"].keys() == {"cluttered-easy"}  # the benchmark, no files
     assert results["summaries"]["init-routes"]["policy"] == str(init)  # what the fine-tune started from
     assert not (out / "ckpt_navcmp_r0").exists()  # the init is round 0's checkpoint: round 1 drives it
+    blend = read_json(out / "ckpt_navcmp_blend" / "config.json", "navcmpo.checkpoint")  # what navcmp is evaluated as
+    assert results["summaries"]["navcmp-routes"]["policy"] == str(out / "ckpt_navcmp_blend")
+    assert blend["blend"] == {"init_share": 0.5} and [p["path"] for p in blend["parents"]] == [
+        str(out / "ckpt_navcmp_r1"), str(init)]
     r1 = read_json(out / "ckpt_navcmp_r1" / "config.json", "navcmpo.checkpoint")
     assert any(p["path"] == str(init) for p in r1["parents"]) and r1["config"]["stage1"]["iters"] == 2  # a round
     store = zarr.open_group(str(out / "agg_navcmp_r1.zarr"), mode="r")
@@ -135,7 +139,7 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path, labe
         pair = np.r_[r["start"][:2], r["goal"]]
         assert np.abs(trained - pair).max(axis=1).min() > 0.25
     again = runner.invoke(app, args)
-    assert again.exit_code == 0 and again.output.count("kept") == 15, again.output
+    assert again.exit_code == 0 and again.output.count("kept") == 16, again.output
     other = runner.invoke(app, [*args, "--methods", "navdp"])
     assert other.exit_code == 2 and "pass --methods navcmp" in other.output
     stranger = save_checkpoint(tmp_path / "stranger", build_policy(cfg, STATS), cfg, STATS)  # no store named

@@ -13,6 +13,7 @@
     read_checkpoint_meta(dir) -> config.json document    stored_config(doc, dir) -> NavcmpoConfig
     load_policy(dir, device) -> (policy, cfg)
     load_weights(dir) -> state dict                      load_trainer_state(dir) -> {"tensors", "meta"} | None
+    blend_checkpoints(dir, tuned, init, share) -> dir    (1 - share) x tuned's weights + share x init's
     trained_iterations(dir) -> int | None                metrics_path(dir) -> Path
     existing_files(dir) -> [Path]
 
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from navcmpo.artifacts import DIRECTORY_DOC, read_json, root_attrs, write_json
+from navcmpo.artifacts import DIRECTORY_DOC, parent_ref, read_json, root_attrs, write_json
 from navcmpo.artifacts.zarr_store import partial_path
 from navcmpo.config import NavcmpoConfig, config_from_dict
 from navcmpo.errors import ArtifactError, NavcmpoError
@@ -69,12 +70,12 @@ def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
 
 def save_checkpoint(directory, policy, cfg, stats: dict, trainer_state: dict | None = None, *,
                     weights: dict | None = None, iteration: int | None = None, parents: list | None = None,
-                    finished: bool = True, method: str | None = None) -> Path:
+                    finished: bool = True, method: str | None = None, extra: dict | None = None) -> Path:
     """Write a checkpoint directory; `weights` replaces the policy's own (e.g. EMA weights).
 
     `method` is the row of the paper's table it reports (default the generator's; Stage 2 writes navcmpo).
 
-    `trainer_state` = {"tensors": {name: tensor}, "meta": JSON-able dict}.
+    `trainer_state` = {"tensors": {name: tensor}, "meta": JSON-able dict}; `extra`: more config.json keys.
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -85,7 +86,7 @@ def save_checkpoint(directory, policy, cfg, stats: dict, trainer_state: dict | N
         os.replace(tmp, directory / STATE_META)
     _save_tensors(directory / WEIGHTS, weights if weights is not None else policy.state_dict())
     doc = root_attrs(KIND, cfg.to_dict(), parents, method=method or cfg.generator.method, stats=dict(stats),
-                     weights_format=WEIGHTS_FORMAT, iteration=iteration, finished=finished)
+                     weights_format=WEIGHTS_FORMAT, iteration=iteration, finished=finished, **(extra or {}))
     doc["state"] = "complete"
     write_json(directory / CONFIG, doc, overwrite=True)
     return directory
@@ -207,3 +208,29 @@ def trained_iterations(directory) -> int | None:
     """Iterations done by the trainer whose state is saved in `directory`; None when it holds no trainer state."""
     meta = _trainer_meta(directory)
     return None if meta is None else int(meta.get("iteration", 0))
+
+
+def blend_checkpoints(directory, tuned, init, share: float) -> Path:
+    """A checkpoint whose weights are (1 - share) x `tuned`'s + share x `init`'s, `tuned` being a fine-tune of
+    `init` (the same network): a weight-space ensemble (WiSE-FT, Wortsman et al. 2022) that keeps part of
+    what the init knew where the fine-tune forgot it. Config, stats, method and iteration are `tuned`'s; the
+    parents are both; config.json records the share."""
+    if not 0.0 <= share <= 1.0:
+        raise NavcmpoError(f"blend share {share} is outside [0, 1]; 0 keeps the fine-tune, 1 the init")
+    tuned, init = Path(tuned), Path(init)
+    docs = [read_checkpoint_meta(tuned), read_checkpoint_meta(init)]
+    nets = [{k: stored_config(d, w).to_dict()[k] for k in _MODEL_SECTIONS} for d, w in zip(docs, (tuned, init))]
+    if nets[0] != nets[1]:
+        raise NavcmpoError(f"{tuned} and {init} are different networks (model or generator config); blend a "
+                           "fine-tune with the checkpoint it started from")
+    a, b = load_weights(tuned), load_weights(init)
+    if a.keys() != b.keys() or any(a[k].shape != b[k].shape for k in a):
+        raise NavcmpoError(f"{tuned} and {init} hold different tensors; blend a fine-tune with the checkpoint it "
+                           "started from")
+    weights = {k: ((1.0 - share) * a[k].double() + share * b[k].double()).to(a[k].dtype)
+               if a[k].is_floating_point() else a[k] for k in a}
+    doc = docs[0]
+    return save_checkpoint(directory, None, stored_config(doc, tuned), doc["stats"], weights=weights,
+                           iteration=doc.get("iteration"), method=doc.get("method"),
+                           parents=[parent_ref(str(tuned), doc), parent_ref(str(init), docs[1])],
+                           extra={"blend": {"init_share": share}})

@@ -109,3 +109,29 @@ def make_fixture(out: Path = FIXTURE) -> None:
 
 if __name__ == "__main__":
     make_fixture()
+
+
+def test_a_blend_averages_a_fine_tune_with_its_init_and_refuses_another_network(tmp_path):
+    from navcmpo.models.checkpoint import blend_checkpoints, load_weights, read_checkpoint_meta
+
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    init = save_checkpoint(tmp_path / "init", build_policy(cfg, STATS), cfg, STATS)
+    torch.manual_seed(1)
+    tuned = save_checkpoint(tmp_path / "tuned", build_policy(cfg, STATS), cfg, STATS, iteration=7)
+    out = blend_checkpoints(tmp_path / "blend", tuned, init, 0.25)
+    a, b, w = load_weights(tuned), load_weights(init), load_weights(out)
+    name = next(k for k in a if a[k].is_floating_point() and not torch.equal(a[k], b[k]))
+    torch.testing.assert_close(w[name], 0.75 * a[name] + 0.25 * b[name])
+    assert all(torch.equal(w[k], a[k]) for k in a if not a[k].is_floating_point())
+    doc = read_checkpoint_meta(out)
+    assert doc["blend"] == {"init_share": 0.25} and doc["iteration"] == 7
+    assert [p["path"] for p in doc["parents"]] == [str(tuned), str(init)]
+    load_policy(out)  # a checkpoint like any other
+    other = load_config("tiny", overrides=["generator.method=navdp"])
+    stranger = save_checkpoint(tmp_path / "navdp", build_policy(other, STATS), other, STATS)
+    with pytest.raises(NavcmpoError, match="different networks"):
+        blend_checkpoints(tmp_path / "x", tuned, stranger, 0.5)
+    with pytest.raises(NavcmpoError, match="outside"):
+        blend_checkpoints(tmp_path / "x", tuned, init, 1.5)
+    assert not (tmp_path / "x").exists()
