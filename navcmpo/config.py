@@ -343,7 +343,7 @@ class QuickstartConfig(Section):
     held_out_files: int | None = Field(None, ge=0, description="with scene files: the last N listed are held out of "
                                        "training and evaluated as unseen buildings; None = a quarter (at least 1) "
                                        "of two or more files, none of one")
-    init_share: float = Field(0.5, ge=0, lt=1, description="with --init: the delivered checkpoint "
+    init_share: float = Field(0.25, ge=0, lt=1, description="with --init: the delivered checkpoint "
                               "(ckpt_METHOD_blend, evaluated as METHOD) blends the last round's weights with the "
                               "init's, this share the init's (WiSE-FT), so the fine-tune keeps what the init knew "
                               "elsewhere; 0 = the last round's checkpoint as it is")

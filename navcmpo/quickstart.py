@@ -203,9 +203,8 @@ def train_rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, 
 
 def blend_step(last: Path, init: Path, out: Path, share: float, log) -> Path:
     """`out`: the last round's weights blended with the init's, `share` the init's (kept when complete). On the
-    development building the blend at 0.5 kept the routes' gain (80.0% against the init's 67.5%) and lost 4
-    points on validation episodes elsewhere where the last round lost 6; on the target building it held the
-    benchmark (-1) and gave the routes' gain back (60.0% against the last round's 77.5%; docs/scenes.md)."""
+    development building's validation episodes the last round lost 6 points elsewhere, the blend at 0.5 4, at
+    0.25 none (+4), with the routes' gain kept (80.0 and 82.5% against the init's 67.5%; docs/scenes.md)."""
     from navcmpo.models.checkpoint import blend_checkpoints
 
     if (out / "config.json").is_file():

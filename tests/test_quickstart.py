@@ -116,7 +116,7 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path, labe
     assert not (out / "ckpt_navcmp_r0").exists()  # the init is round 0's checkpoint: round 1 drives it
     blend = read_json(out / "ckpt_navcmp_blend" / "config.json", "navcmpo.checkpoint")  # what navcmp is evaluated as
     assert results["summaries"]["navcmp-routes"]["policy"] == str(out / "ckpt_navcmp_blend")
-    assert blend["blend"] == {"init_share": 0.5} and [p["path"] for p in blend["parents"]] == [
+    assert blend["blend"] == {"init_share": 0.25} and [p["path"] for p in blend["parents"]] == [
         str(out / "ckpt_navcmp_r1"), str(init)]
     r1 = read_json(out / "ckpt_navcmp_r1" / "config.json", "navcmpo.checkpoint")
     assert any(p["path"] == str(init) for p in r1["parents"]) and r1["config"]["stage1"]["iters"] == 2  # a round
