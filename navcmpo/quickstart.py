@@ -205,9 +205,14 @@ def blend_step(last: Path, init: Path, out: Path, share: float, log) -> Path:
     """`out`: the last round's weights blended with the init's, `share` the init's (kept when complete). On the
     development building's validation episodes the last round lost 6 points elsewhere, the blend at 0.5 4, at
     0.25 none (+4), with the routes' gain kept (80.0 and 82.5% against the init's 67.5%; docs/scenes.md)."""
-    from navcmpo.models.checkpoint import blend_checkpoints
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.models.checkpoint import blend_checkpoints, read_checkpoint_meta
 
     if (out / "config.json").is_file():
+        kept = read_checkpoint_meta(out).get("blend", {}).get("init_share")
+        if kept != share:  # its evaluations were made with it too: refuse, never report them as this share's
+            raise NavcmpoError(f"{out} blends {kept} of the init, not quickstart.init_share {share}; "
+                               "use a new --out or the share it was made with")
         _say(log, f"[blend] {out} exists, kept")
         return out
     _say(log, f"[blend] {last} with {share:g} of {init} -> {out}")

@@ -140,6 +140,8 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path, labe
         assert np.abs(trained - pair).max(axis=1).min() > 0.25
     again = runner.invoke(app, args)
     assert again.exit_code == 0 and again.output.count("kept") == 16, again.output
+    share = runner.invoke(app, [*args, "--set", "quickstart.init_share=0.5"])  # the kept blend is another share's
+    assert share.exit_code == 2 and "not quickstart.init_share 0.5" in share.output, share.output
     other = runner.invoke(app, [*args, "--methods", "navdp"])
     assert other.exit_code == 2 and "pass --methods navcmp" in other.output
     stranger = save_checkpoint(tmp_path / "stranger", build_policy(cfg, STATS), cfg, STATS)  # no store named
