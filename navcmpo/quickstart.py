@@ -19,7 +19,8 @@ procedural scenes: 0.5 in the default preset), and
 0's checkpoint: round 1 drives it (no ckpt_<method>_r0). Evaluated: each trained checkpoint (and `init`)
 on held-out routes of the training files (quickstart.route_episodes per
 file, start-goal pairs from the benchmark's seeds, which training never
-uses), on the held-out files, and on the procedural benchmark (cfg.eval);
+uses), on the held-out files, and on the procedural benchmark (cfg.eval; the init's is copied from the
+folder it lies in when an evaluation there is the same one, navcmpo.eval.reuse);
 expert and straight on the routes and held-out files. No Stage 2, no profile.
 
 Layout of `out`:
@@ -219,8 +220,10 @@ def blend_step(last: Path, init: Path, out: Path, share: float, log) -> Path:
     return blend_checkpoints(out, last, init, share)
 
 
-def evaluate_step(cfg, policy: str, name: str, out: Path, log, progress, plan: dict | None = None) -> dict:
-    """eval_<name>.h5/.json of `policy` planned with `plan` (NavPolicy.plan overrides); kept when both exist."""
+def evaluate_step(cfg, policy: str, name: str, out: Path, log, progress, plan: dict | None = None,
+                  reuse: tuple[Path, ...] = ()) -> dict:
+    """eval_<name>.h5/.json of `policy` planned with `plan` (NavPolicy.plan overrides); kept when both exist,
+    copied from `reuse` (folders) where one of their evaluations is the same one (navcmpo.eval.reuse)."""
     from navcmpo.artifacts import read_json
     from navcmpo.eval.benchmark import evaluate
 
@@ -228,6 +231,16 @@ def evaluate_step(cfg, policy: str, name: str, out: Path, log, progress, plan: d
     if h5.exists() and js.exists():
         _say(log, f"[eval] {name}: {js} exists, kept")
         return read_json(js, "navcmpo.eval_summary")
+    if reuse:
+        from navcmpo.eval.benchmark import prepare_benchmark
+        from navcmpo.eval.reuse import copy_evaluation, reusable_evaluation
+        from navcmpo.sim.mesh_scenes import cache_root
+
+        key = prepare_benchmark(cfg, policy, plan=plan, scene_cache=cache_root(h5)).meta["evaluation_key"]
+        found = reusable_evaluation(key, reuse)
+        if found is not None:
+            _say(log, f"[eval] {name}: {found} is the same evaluation (policy, episodes, settings), copied")
+            return copy_evaluation(found, h5, js)
     _say(log, f"[eval] {name} -> {h5}")
     summary, _ = evaluate(cfg, policy, plan, out=h5, json_path=js, overwrite=True,
                           progress=progress or _episode_progress(f"eval {name}"))
@@ -356,7 +369,9 @@ def _scene_evals(cfg, report: QuickstartReport, trained: list[tuple[str, str]], 
     bench = _with_files(cfg, [])
     for policy, name in trained:
         report.names.append(name)
-        report.summaries.append(evaluate_step(bench, policy, name, out, log, progress))
+        # the init's benchmark evaluation is the same for every building: the run that made it may have it
+        reuse = (Path(policy).parent,) if name == "init" else ()
+        report.summaries.append(evaluate_step(bench, policy, name, out, log, progress, reuse=reuse))
 
 
 def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp",), init: str | Path | None = None,

@@ -281,21 +281,30 @@ def _ray_chunks(fn, chunks, workers: int, init_args: tuple, done, cluster, asset
             done(record)
 
 
-def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
-                  seed: int | None = None, robot: str | None = None, plan: dict | None = None,
-                  workers: int | None = None, progress=None, scene_cache: str | Path | None = None,
-                  record: tuple[Path, int] | None = None) -> BenchmarkResult:
-    """Evaluate `policy` (expert | straight | checkpoint dir) on the benchmark sets.
+@dataclass
+class PreparedBenchmark:
+    """What run_benchmark will run, known before any episode: the agent, the envs' config, the scene files and
+    the summary's meta, its `evaluation_key` included (navcmpo.eval.reuse)."""
+    agent: object
+    env_cfg: object
+    files: list
+    families: list[str]
+    episodes: int
+    seed: int
+    robot: str
+    plan: dict
+    workers: int
+    meta: dict
 
-    None arguments take cfg.eval's values; `plan` = NavPolicy.plan overrides
-    (steps, candidates, cgtr, eta). For a checkpoint the envs use the
-    checkpoint's observation settings (image size, RGB history). The scene
-    files of cfg.scene_files (family `custom`) are prepared under `scene_cache`
-    (default: navcmpo-scene-cache in the working directory). `record` = (dir, n): Rerun recordings of the
-    first n episodes in dir (navcmpo.eval.recording).
-    """
+
+def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
+                      seed: int | None = None, robot: str | None = None, plan: dict | None = None,
+                      workers: int | None = None, scene_cache: str | Path | None = None) -> PreparedBenchmark:
+    """Everything of run_benchmark but the episodes (same arguments): loads the agent, prepares the scene files."""
+    from navcmpo.cluster import check_backend
     from navcmpo.errors import NavcmpoError
-    from navcmpo.sim.mesh_scenes import CACHE_DIR, prepare_scene_files, scene_parents
+    from navcmpo.eval.reuse import evaluation_key
+    from navcmpo.sim.mesh_scenes import CACHE_DIR, prepare_scene_files
     from navcmpo.sim.robots import get_robot
     from navcmpo.sim.scenes import CUSTOM
 
@@ -307,8 +316,6 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     robot = robot or ev.robot
     plan = {k: v for k, v in (plan or {}).items() if v is not None}
     workers = workers or ev.workers
-    from navcmpo.cluster import check_backend
-
     check_backend(cfg.cluster)
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
     warn_other_robot(agent, ckpt_cfg, robot)
@@ -317,15 +324,37 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     if not families and not files:
         raise NavcmpoError("nothing to evaluate: no scene families (eval.families) and no scene files; "
                            "pass --scene or --scene-file")
-    specs = benchmark_episodes(env_cfg, families, seed, episodes, robot, files)
-    records = run_specs(env_cfg, specs, policy, plan, robot, workers, progress, record_paths(specs, record))
     meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed),
             "families": families + ([CUSTOM] if files else []),
             "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry, cfg.cluster),
             "scene_specs": {(CUSTOM, s.seed): s.to_json() for s in files}}  # for the maps
     if is_http_spec(policy):  # the latency recorded per step is the client's whole request
         meta["settings"].update(latency="http_round_trip", threads=None, served_checkpoint=(agent.health or {}).get("id"))
-    return BenchmarkResult(records, meta, env_cfg, checkpoint_parents(policy) + scene_parents(files))
+    meta["evaluation_key"] = evaluation_key(env_cfg, policy, meta, files)
+    return PreparedBenchmark(agent, env_cfg, files, families, episodes, int(seed), robot, plan, workers, meta)
+
+
+def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
+                  seed: int | None = None, robot: str | None = None, plan: dict | None = None,
+                  workers: int | None = None, progress=None, scene_cache: str | Path | None = None,
+                  record: tuple[Path, int] | None = None, prepared: PreparedBenchmark | None = None) -> BenchmarkResult:
+    """Evaluate `policy` (expert | straight | checkpoint dir) on the benchmark sets.
+
+    None arguments take cfg.eval's values; `plan` = NavPolicy.plan overrides
+    (steps, candidates, cgtr, eta). For a checkpoint the envs use the
+    checkpoint's observation settings (image size, RGB history). The scene
+    files of cfg.scene_files (family `custom`) are prepared under `scene_cache`
+    (default: navcmpo-scene-cache in the working directory). `record` = (dir, n): Rerun recordings of the
+    first n episodes in dir (navcmpo.eval.recording). `prepared`: prepare_benchmark's result for these
+    arguments, when the caller has it already.
+    """
+    from navcmpo.sim.mesh_scenes import scene_parents
+
+    p = prepared or prepare_benchmark(cfg, policy, families=families, episodes=episodes, seed=seed, robot=robot,
+                                      plan=plan, workers=workers, scene_cache=scene_cache)
+    specs = benchmark_episodes(p.env_cfg, p.families, p.seed, p.episodes, p.robot, p.files)
+    records = run_specs(p.env_cfg, specs, policy, p.plan, p.robot, p.workers, progress, record_paths(specs, record))
+    return BenchmarkResult(records, p.meta, p.env_cfg, checkpoint_parents(policy) + scene_parents(p.files))
 
 
 def record_paths(specs: list[EpisodeSpec], record: tuple[Path, int] | None) -> dict:

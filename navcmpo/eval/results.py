@@ -42,6 +42,8 @@ def write_results(path: str | Path, records: list[dict], meta: dict, config: dic
              "seed": int(meta["seed"]), "families": ",".join(meta["families"])}
     # run settings that are set (HDF5 attributes hold no None): steps, candidates, cgtr, eta, workers, threads
     attrs.update({f"settings_{k}": v for k, v in (meta.get("settings") or {}).items() if v is not None})
+    if meta.get("evaluation_key"):
+        attrs["evaluation_key"] = meta["evaluation_key"]
     with write_h5(path, EVAL_KIND, config, parents, overwrite=overwrite, attrs=attrs) as f:
         ep = f.create_group("episodes")
         text = h5py.string_dtype()
@@ -106,6 +108,7 @@ def build_summary(records: list[dict], meta: dict, config: dict | None = None, p
         "families": per,
         "average": avg,
         "settings": meta.get("settings", {}),
+        **({"evaluation_key": meta["evaluation_key"]} if meta.get("evaluation_key") else {}),  # navcmpo.eval.reuse
     }
 
 
