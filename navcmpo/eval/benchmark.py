@@ -283,9 +283,8 @@ def _ray_chunks(fn, chunks, workers: int, init_args: tuple, done, cluster, asset
 
 @dataclass
 class PreparedBenchmark:
-    """What run_benchmark will run, known before any episode: the agent, the envs' config, the scene files and
-    the summary's meta, its `evaluation_key` included (navcmpo.eval.reuse)."""
-    agent: object
+    """What run_benchmark will run, known before any episode: the envs' config, the scene files, the resolved
+    arguments and the summary's meta, its `evaluation_key` included (navcmpo.eval.reuse)."""
     env_cfg: object
     files: list
     families: list[str]
@@ -300,7 +299,8 @@ class PreparedBenchmark:
 def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
                       seed: int | None = None, robot: str | None = None, plan: dict | None = None,
                       workers: int | None = None, scene_cache: str | Path | None = None) -> PreparedBenchmark:
-    """Everything of run_benchmark but the episodes (same arguments): loads the agent, prepares the scene files."""
+    """Everything of run_benchmark but the episodes (same arguments): checks the policy loads, prepares the
+    scene files."""
     from navcmpo.cluster import check_backend
     from navcmpo.errors import NavcmpoError
     from navcmpo.eval.reuse import evaluation_key
@@ -331,13 +331,13 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
     if is_http_spec(policy):  # the latency recorded per step is the client's whole request
         meta["settings"].update(latency="http_round_trip", threads=None, served_checkpoint=(agent.health or {}).get("id"))
     meta["evaluation_key"] = evaluation_key(env_cfg, policy, meta, files)
-    return PreparedBenchmark(agent, env_cfg, files, families, episodes, int(seed), robot, plan, workers, meta)
+    return PreparedBenchmark(env_cfg, files, families, episodes, int(seed), robot, plan, workers, meta)
 
 
 def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episodes: int | None = None,
                   seed: int | None = None, robot: str | None = None, plan: dict | None = None,
                   workers: int | None = None, progress=None, scene_cache: str | Path | None = None,
-                  record: tuple[Path, int] | None = None, prepared: PreparedBenchmark | None = None) -> BenchmarkResult:
+                  record: tuple[Path, int] | None = None) -> BenchmarkResult:
     """Evaluate `policy` (expert | straight | checkpoint dir) on the benchmark sets.
 
     None arguments take cfg.eval's values; `plan` = NavPolicy.plan overrides
@@ -345,13 +345,12 @@ def run_benchmark(cfg, policy: str, *, families: list[str] | None = None, episod
     checkpoint's observation settings (image size, RGB history). The scene
     files of cfg.scene_files (family `custom`) are prepared under `scene_cache`
     (default: navcmpo-scene-cache in the working directory). `record` = (dir, n): Rerun recordings of the
-    first n episodes in dir (navcmpo.eval.recording). `prepared`: prepare_benchmark's result for these
-    arguments, when the caller has it already.
+    first n episodes in dir (navcmpo.eval.recording).
     """
     from navcmpo.sim.mesh_scenes import scene_parents
 
-    p = prepared or prepare_benchmark(cfg, policy, families=families, episodes=episodes, seed=seed, robot=robot,
-                                      plan=plan, workers=workers, scene_cache=scene_cache)
+    p = prepare_benchmark(cfg, policy, families=families, episodes=episodes, seed=seed, robot=robot, plan=plan,
+                          workers=workers, scene_cache=scene_cache)
     specs = benchmark_episodes(p.env_cfg, p.families, p.seed, p.episodes, p.robot, p.files)
     records = run_specs(p.env_cfg, specs, policy, p.plan, p.robot, p.workers, progress, record_paths(specs, record))
     return BenchmarkResult(records, p.meta, p.env_cfg, checkpoint_parents(policy) + scene_parents(p.files))
