@@ -102,11 +102,18 @@ def test_quickstart_on_scene_files_holds_out_routes_and_buildings(tmp_path, labe
     init = save_checkpoint(tmp_path / "init", build_policy(cfg, STATS), cfg, STATS,  # random weights will do
                            parents=trained_on)
     a, b = write_room(tmp_path / "a.ply"), write_room(tmp_path / "b.ply", offset=(3.0, -2.0, 0.0))
+    # the init's benchmark evaluation, made beside it by a plain `navcmpo eval` (as the procedural quickstart makes
+    # one of its last checkpoint): the chain copies it instead of running it again
+    earlier = runner.invoke(app, ["eval", "--policy", str(init), "--preset", "tiny", "--set", "eval.episodes=1",
+                                  "--out", str(tmp_path / "eval_navcmp.h5")])
+    assert earlier.exit_code == 0, earlier.output
     out = tmp_path / "qs"
     args = ["quickstart", "--out", str(out), *FAST, "--set", "quickstart.route_episodes=2", "--init", str(init),
             "--scene-file", str(a), "--scene-file", str(b), "--mix-families"]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
+    assert f"[eval] init: {tmp_path / 'eval_navcmp.json'} is the same evaluation" in result.output
+    assert (out / "eval_init.h5").read_bytes() == (tmp_path / "eval_navcmp.h5").read_bytes()
     results = read_json(out / "results.json", "navcmpo.quickstart")
     assert results["scene_files"] == {"train": [str(a)], "held_out": [str(b)], "init": str(init)}
     assert set(results["summaries"]) == {f"{p}-{s}" for p in ("navcmp", "init", "expert", "straight")

@@ -440,11 +440,11 @@ def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int, odo
     ray = cluster is not None and cluster.backend == "ray"
     out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
            "backend": "ray" if ray else "local",
-           "steps": None, "candidates": None, "cgtr": None, "eta": None, "fallback": None, "hold_turn": None,
-           "odometry": None, "threads": None}
+           "steps": None, "candidates": None, "cgtr": None, "eta": None, "delta": None, "fallback": None,
+           "hold_turn": None, "odometry": None, "threads": None}
     if ckpt_cfg is not None:
         res = resolve_plan(ckpt_cfg, **plan)
-        out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "fallback", "hold_turn")})
+        out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn")})
         out["odometry"] = odometry if ckpt_cfg.sim.odometry else None
         if workers > 1 or ray:
             out["threads"] = worker_threads(workers, cluster)

@@ -4,7 +4,7 @@
     reusable_evaluation(key, dirs) -> Path | None               an eval_*.json there with this key
     copy_evaluation(summary, h5, js) -> dict                    it and its results file, copied
 
-Episodes are seeded per spec, so an evaluation's records depend on the policy, the simulator and episode
+Episodes are seeded per spec, so an evaluation's records depend on the policy, the simulator, label and episode
 settings, the planner settings and the scene files' content, not on the worker layout (navcmpo.eval.benchmark).
 The key hashes exactly those: a checkpoint by its weights' and its recipe's content (not its path or its
 id, which two trainings on two machines share), the scene files by content hash. The quickstart on scene
@@ -22,8 +22,8 @@ from pathlib import Path
 import navcmpo
 
 # the settings that decide what an episode does (workers, threads and the backend do not: episodes are seeded)
-OUTCOME_SETTINGS = ("episodes_per_family", "scenes_per_family", "steps", "candidates", "cgtr", "eta", "fallback",
-                    "hold_turn", "odometry")
+OUTCOME_SETTINGS = ("episodes_per_family", "scenes_per_family", "steps", "candidates", "cgtr", "eta", "delta",
+                    "fallback", "hold_turn", "odometry")
 
 
 def _sha256(path: Path) -> str:
@@ -59,24 +59,28 @@ def evaluation_key(env_cfg, policy: str, meta: dict, files: list) -> str | None:
     if files:
         options = {k: v for k, v in recipe_config(config["scene_files"]).items() if k != "paths"}
         scene_files = {"options": options, "sha256": sorted(s.source["sha256"] for s in files)}
+    # sim and labels: the envs' physics, episode limits and action shape, and the expert's and straight's paths
     blob = {"producer": navcmpo.__version__, "policy": identity, "robot": meta["robot"], "seed": meta["seed"],
             "families": meta["families"], "settings": {k: meta["settings"].get(k) for k in OUTCOME_SETTINGS},
-            "sim": recipe_config(config["sim"]), "scene_files": scene_files}
+            "sim": recipe_config(config["sim"]), "labels": recipe_config(config["labels"]),
+            "scene_files": scene_files}
     return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _complete_summary(js: Path) -> dict | None:
-    """The summary document at `js` when it and its results file are complete navcmpo evaluations, else None."""
+    """The summary document at `js` when it and its results file beside it are one complete evaluation, else None."""
     from navcmpo.artifacts import read_json
     from navcmpo.errors import NavcmpoError
     from navcmpo.eval.results import read_results
 
     try:
         doc = read_json(js, "navcmpo.eval_summary")
-        read_results(js.with_suffix(".h5"))
+        _, attrs = read_results(js.with_suffix(".h5"))
     except (NavcmpoError, OSError, ValueError, KeyError):
         return None  # not an evaluation this code reads: never stands for one
-    return doc if doc.get("state") == "complete" else None
+    # the results file must be this summary's (an interrupted --overwrite can leave another run's beside it)
+    same = attrs.get("id") == doc.get("id") and attrs.get("evaluation_key") == doc.get("evaluation_key")
+    return doc if doc.get("state") == "complete" and same else None
 
 
 def reusable_evaluation(key: str | None, dirs) -> Path | None:

@@ -59,6 +59,20 @@ def test_another_policy_episode_set_or_plan_is_run(earlier, odometry_ckpt, tmp_p
     assert _key(_cfg(), odometry_ckpt, tmp_path, plan={"steps": 3}) != base
     assert _key(_cfg(odometry="none"), odometry_ckpt, tmp_path) != base
     assert _key(_cfg(), "expert", tmp_path) != base
+    assert _key(_cfg(), odometry_ckpt, tmp_path, plan={"delta": 0.5}) != base
+    assert _key(_cfg(robot="go2"), odometry_ckpt, tmp_path) != base
+    assert _key(_cfg(families=["home"]), odometry_ckpt, tmp_path) != base
+    assert _key(_cfg(scenes_per_family=2), odometry_ckpt, tmp_path) != base
+    for section, update in (("sim", {"max_episode_s": 6.0}), ("labels", {"safety_margin": 0.2})):
+        other_cfg = load_config("tiny", values={**SHORT, section: {**SHORT.get(section, {}), **update}})
+        assert _key(other_cfg, odometry_ckpt, tmp_path) != base, section
+    # what only the training reads does not count: a scene chain's config, its files taken off for the benchmark
+    from navcmpo.quickstart import _with_files
+
+    chain = load_config("tiny", values={**SHORT, "scene_files": {"paths": ["building.obj"], "episodes": 16},
+                                        "data": {"families": []}, "aggregate": {"file_share": 0.5},
+                                        "stage1": {"iters": 7}})
+    assert _key(_with_files(chain, []), odometry_ckpt, tmp_path) == base
     # the same recipe with other weights (a retrained copy): the key reads the weights' content
     other = tmp_path / "retrained"
     shutil.copytree(odometry_ckpt, other)
@@ -70,14 +84,19 @@ def test_another_policy_episode_set_or_plan_is_run(earlier, odometry_ckpt, tmp_p
     assert reusable_evaluation(_key(_cfg(seed=1), odometry_ckpt, tmp_path), (earlier,)) is None
 
 
-def test_a_summary_without_its_results_file_stands_for_nothing(earlier, odometry_ckpt, tmp_path):
+def test_a_summary_without_its_own_results_file_stands_for_nothing(earlier, odometry_ckpt, tmp_path):
     from navcmpo.eval.reuse import reusable_evaluation
 
     key = _key(_cfg(), odometry_ckpt, tmp_path)
+    _, attrs = read_results(earlier / "eval_navcmp.h5")
+    assert attrs["evaluation_key"] == key  # the results file carries it too
     folder = tmp_path / "half"
     folder.mkdir()
     shutil.copyfile(earlier / "eval_navcmp.json", folder / "eval_navcmp.json")
     assert reusable_evaluation(key, (folder,)) is None
     (folder / "eval_navcmp.h5").write_bytes(b"not hdf5")
-    assert reusable_evaluation(key, (folder, Path(earlier))) == \
-        Path(earlier) / "eval_navcmp.json"
+    assert reusable_evaluation(key, (folder,)) is None
+    # a complete results file of another evaluation beside the summary (an interrupted --overwrite leaves that)
+    evaluate(_cfg(seed=1), str(odometry_ckpt), out=folder / "other.h5")
+    (folder / "other.h5").replace(folder / "eval_navcmp.h5")
+    assert reusable_evaluation(key, (folder, Path(earlier))) == Path(earlier) / "eval_navcmp.json"
