@@ -69,13 +69,14 @@ def evaluation_key(env_cfg, policy: str, meta: dict, files: list) -> str | None:
 
 def _complete_summary(js: Path) -> dict | None:
     """The summary document at `js` when it and its results file beside it are one complete evaluation, else None."""
-    from navcmpo.artifacts import read_json
+    from navcmpo.artifacts import open_h5, read_attrs, read_json
     from navcmpo.errors import NavcmpoError
-    from navcmpo.eval.results import read_results
+    from navcmpo.eval.results import EVAL_KIND
 
     try:
         doc = read_json(js, "navcmpo.eval_summary")
-        _, attrs = read_results(js.with_suffix(".h5"))
+        with open_h5(js.with_suffix(".h5"), EVAL_KIND) as f:  # the root attributes only, not every episode
+            attrs = read_attrs(f)
     except (NavcmpoError, OSError, ValueError, KeyError):
         return None  # not an evaluation this code reads: never stands for one
     # the results file must be this summary's (an interrupted --overwrite can leave another run's beside it)
