@@ -9,7 +9,6 @@ from the depth buffer to metres along the optical axis and set to 0 outside
 from __future__ import annotations
 
 import math
-import shutil
 import tempfile
 from pathlib import Path
 
@@ -52,7 +51,6 @@ class Renderer:
         self.client = pybullet.connect(pybullet.DIRECT)
         self.h, self.w = int(height), int(width)
         self.depth_min, self.depth_max = float(depth_min), float(depth_max)
-        self._tmp = Path(tempfile.mkdtemp(prefix="navcmpo-tex-"))
         self.spec: SceneSpec | None = None
         self._culler: ViewCuller | None = None
 
@@ -60,14 +58,19 @@ class Renderer:
         if self.client is not None and self.p.isConnected(self.client):
             self.p.disconnect(self.client)
         self.client = None
-        shutil.rmtree(self._tmp, ignore_errors=True)
 
-    def _load_texture(self, seed: int, kind: str) -> int:
+    def load_texture(self, img: np.ndarray) -> int:
+        """A (T, T, 3) uint8 image as a texture of this client.
+
+        PyBullet loads textures only from files; the file lives for the call alone (TinyRenderer keeps the
+        pixels), so a renderer that is never closed, in a killed worker, leaves nothing behind.
+        """
         from PIL import Image
 
-        path = self._tmp / f"{kind}-{seed}.png"
-        Image.fromarray(_texture(seed, kind)).save(path)
-        return self.p.loadTexture(str(path), physicsClientId=self.client)
+        with tempfile.TemporaryDirectory(prefix="navcmpo-tex-") as tmp:
+            path = Path(tmp) / "texture.png"
+            Image.fromarray(img).save(path)
+            return self.p.loadTexture(str(path), physicsClientId=self.client)
 
     def _add_body(self, shape: int, x: float, y: float, z: float, yaw: float = 0.0) -> int:
         quat = self.p.getQuaternionFromEuler([0, 0, yaw])
@@ -80,10 +83,10 @@ class Renderer:
         if spec.source is not None:  # a scene from a file: its own mesh, colours and textures, in tiles
             from navcmpo.sim.mesh_scenes import add_render_mesh
 
-            self._culler = ViewCuller(add_render_mesh(p, cid, spec, self._tmp))
+            self._culler = ViewCuller(add_render_mesh(p, cid, spec, self.load_texture))
             self.spec = spec
             return
-        tex = {kind: self._load_texture(spec.texture_seed, kind) for kind in TEXTURE_KINDS}
+        tex = {kind: self.load_texture(_texture(spec.texture_seed, kind)) for kind in TEXTURE_KINDS}
         choice = np.random.default_rng([spec.texture_seed, 99]).integers(0, 3, len(spec.obstacles))
         xmin, ymin, xmax, ymax = spec.bounds
         half = FLOOR_TILE / 2

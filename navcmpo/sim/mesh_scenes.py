@@ -29,6 +29,7 @@ import os
 import re
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -310,28 +311,24 @@ def load_geometry(spec: SceneSpec, resolution: float) -> MeshSceneGeometry:
     return MeshSceneGeometry(spec, occupancy, meta["origin"], meta["resolution"], points)
 
 
-def add_render_mesh(p, client: int, spec: SceneSpec, tmp_dir: Path) -> list[tuple[int, np.ndarray, np.ndarray, list]]:
+def add_render_mesh(p, client: int, spec: SceneSpec,
+                    load_texture: Callable[[np.ndarray], int]) -> list[tuple[int, np.ndarray, np.ndarray, list]]:
     """Create the spec's render mesh as visual bodies in a PyBullet client, cut into RENDER_TILE squares.
 
     Faces get their own vertices with the face normal (TinyRenderer shades by the given normals), and
     both sides (TinyRenderer culls back faces, and scanned or modelled walls are often single surfaces)
     unless they are faces of a closed solid the camera is always outside of (s<g>, see _one_sided).
     Returns (body, lo (3,), hi (3,), rgba) per body: its bounding box and colour, for view culling
-    (navcmpo.sim.camera: a body out of view is hidden, so a frame costs the faces in view).
+    (navcmpo.sim.camera: a body out of view is hidden, so a frame costs the faces in view). `load_texture`
+    makes a texture of the client from an (T, T, 3) uint8 image (navcmpo.sim.camera.Renderer.load_texture).
     """
-    from PIL import Image
-
     folder = Path(spec.source["cache"])
     out = []
     with np.load(folder / "render.npz") as data:
         for g, rgba in enumerate(data["rgba"]):
             v, f = data[f"v{g}"], data[f"f{g}"]
             uv = data[f"uv{g}"] if f"uv{g}" in data else None
-            texture = None
-            if uv is not None:
-                file = tmp_dir / f"{folder.name}-{g}.png"
-                Image.fromarray(data[f"tex{g}"]).save(file)
-                texture = p.loadTexture(str(file), physicsClientId=client)
+            texture = None if uv is None else load_texture(data[f"tex{g}"])
             rgba = [float(c) for c in rgba]
             single = data[f"s{g}"] if f"s{g}" in data else np.zeros(len(f), bool)  # caches of version 1: none
             for idx in _tiles(v, f):

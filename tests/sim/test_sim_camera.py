@@ -68,3 +68,17 @@ def test_embodiments_differ_and_intrinsics():
 def test_unknown_robot_lists_valid_ones():
     with pytest.raises(NavcmpoError, match="valid: dingo, go2"):
         get_robot("spot")
+
+
+def test_textures_leave_no_files_behind(tmp_path, monkeypatch):
+    """A renderer that is never closed (a worker killed mid-run) must not leave its textures in the temp dir."""
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    wall = {"kind": "box", "center": [WALL_X + 0.1, 5.0], "size": [0.2, 10.0], "yaw": 0.0, "height": 3.0,
+            "color": [0.8, 0.8, 0.8], "role": "wall"}
+    r = Renderer(48, 64)
+    r.set_scene(SceneSpec("home", 0, (0.0, 0.0, 10.0, 10.0), [wall], texture_seed=3))
+    rgb, _ = r.render(np.array([1.0, 5.0, 0.0]), get_robot("dingo"))
+    assert list(tmp_path.iterdir()) == []  # while the renderer is still open
+    upper = rgb[: 48 // 2 - 2].astype(int)
+    assert upper.std() > 2  # the wall is striped: the texture was loaded, not a plain colour
+    r.close()
