@@ -102,8 +102,8 @@ profile:
 reproduce:
   # `navcmpo reproduce --budget quick`: every method (and navcmp without OPP) trains the quickstart's chain
   # smaller, 1200 iterations + 3 DAgger rounds of 96 episodes x 600 (the quickstart's 1800 + 4 x 900 take
-  # about 14 minutes a method), so that 5 chains (about 42 min), 11 learned-policy evaluations of 100
-  # episodes (3-6 min each), expert, straight and the profile came to about 120 minutes on 2 idle cores when run (docs/reproduce.md)
+  # about 14 minutes a method), so that 5 chains (55 min), 11 learned-policy evaluations of 100 episodes
+  # (1-3 min each), expert, straight and the profile took 75 minutes from a fresh clone on 2 idle cores
   # (docs/reproduce.md, per step); steps 3, eta 0.2 and 0.8 are left out (the full budget has them)
   iters: 1200
   rounds: 3
