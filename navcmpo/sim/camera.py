@@ -60,7 +60,7 @@ class Renderer:
         self.client = None
 
     def load_texture(self, img: np.ndarray) -> int:
-        """A (T, T, 3) uint8 image as a texture of this client.
+        """An (H, W, 3) uint8 image as a texture of this client.
 
         PyBullet loads textures only from files; the file lives for the call alone (TinyRenderer keeps the
         pixels), so a renderer that is never closed, in a killed worker, leaves nothing behind.

@@ -320,7 +320,7 @@ def add_render_mesh(p, client: int, spec: SceneSpec,
     unless they are faces of a closed solid the camera is always outside of (s<g>, see _one_sided).
     Returns (body, lo (3,), hi (3,), rgba) per body: its bounding box and colour, for view culling
     (navcmpo.sim.camera: a body out of view is hidden, so a frame costs the faces in view). `load_texture`
-    makes a texture of the client from an (T, T, 3) uint8 image (navcmpo.sim.camera.Renderer.load_texture).
+    makes a texture of the client from an (H, W, 3) uint8 image (navcmpo.sim.camera.Renderer.load_texture).
     """
     folder = Path(spec.source["cache"])
     out = []

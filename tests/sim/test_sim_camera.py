@@ -13,12 +13,16 @@ from navcmpo.sim.scenes import SceneSpec
 WALL_X = 4.0  # the wall's near face
 
 
+def _wall(color: list[float]) -> dict:
+    """A wall along y whose near face is at x = WALL_X."""
+    return {"kind": "box", "center": [WALL_X + 0.1, 5.0], "size": [0.2, 10.0], "yaw": 0.0, "height": 3.0,
+            "color": color, "role": "wall"}
+
+
 @pytest.fixture(scope="module")
 def renderer():
-    wall = {"kind": "box", "center": [WALL_X + 0.1, 5.0], "size": [0.2, 10.0], "yaw": 0.0, "height": 3.0,
-            "color": [0.8, 0.3, 0.3], "role": "wall"}
     r = Renderer(48, 64, depth_min=0.1, depth_max=5.0)
-    r.set_scene(SceneSpec("home", 0, (0.0, 0.0, 10.0, 10.0), [wall]))
+    r.set_scene(SceneSpec("home", 0, (0.0, 0.0, 10.0, 10.0), [_wall([0.8, 0.3, 0.3])]))
     yield r
     r.close()
 
@@ -73,12 +77,10 @@ def test_unknown_robot_lists_valid_ones():
 def test_textures_leave_no_files_behind(tmp_path, monkeypatch):
     """A renderer that is never closed (a worker killed mid-run) must not leave its textures in the temp dir."""
     monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
-    wall = {"kind": "box", "center": [WALL_X + 0.1, 5.0], "size": [0.2, 10.0], "yaw": 0.0, "height": 3.0,
-            "color": [0.8, 0.8, 0.8], "role": "wall"}
     r = Renderer(48, 64)
-    r.set_scene(SceneSpec("home", 0, (0.0, 0.0, 10.0, 10.0), [wall], texture_seed=3))
+    r.set_scene(SceneSpec("home", 0, (0.0, 0.0, 10.0, 10.0), [_wall([0.8, 0.8, 0.8])], texture_seed=3))
     rgb, _ = r.render(np.array([1.0, 5.0, 0.0]), get_robot("dingo"))
     assert list(tmp_path.iterdir()) == []  # while the renderer is still open
     upper = rgb[: 48 // 2 - 2].astype(int)
-    assert upper.std() > 2  # the wall is striped: the texture was loaded, not a plain colour
+    assert upper.std() > 2  # striped (about 7) where an untextured face renders one value (0): the texture loaded
     r.close()
