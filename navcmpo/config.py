@@ -244,8 +244,10 @@ class Stage2Config(Section):
     value_hidden: int = Field(256, ge=8)
     grad_clip: float = Field(1.0, gt=0)
     reward_scale: bool = Field(True, description="divide rewards by a running std of the discounted return")
-    bc: bool = Field(True, description="BC loss to the frozen Stage 1 policy")
-    w_bc: float = Field(0.05, ge=0)
+    bc: bool = Field(True, description="BC regularisation to the frozen Stage 1 policy")
+    w_bc: float = Field(1.0, ge=0, description="weight of BC: the KL (nats) of each fine-tuned chain step's Gaussian "
+                        "from the frozen Stage 1 step's at the stored chain states, the ratio's units (metrics: bc_loss, "
+                        "and bc_share, its part of the actor gradient)")
     critic_update: bool = Field(True, description="adapt the trajectory critic to the robot: it learns the true scores "
                                 "(the label function with this robot's radius and d_safe, from the scene's points) of "
                                 "the candidates it ranked at visited states")
@@ -253,8 +255,10 @@ class Stage2Config(Section):
     critic_candidates: int | None = Field(None, ge=1, description="of each replayed state's ranked candidates, the "
                                           "critic loss of a minibatch reads this many, drawn afresh (the critic's "
                                           "forward and backward grow with it); None = all")
-    critic_replay: int = Field(5, ge=1, description="iterations of ranked candidates the critic update replays (those "
-                               "since the last checkpoint boundary, at most this many)")
+    critic_replay: int = Field(5, ge=1, description="iterations of ranked candidates the critic update draws from")
+    critic_epochs: int = Field(1, ge=1, description="the critic update's states per iteration, in units of the "
+                               "iteration's own (envs x steps_per_env), drawn without replacement from the replay")
+    critic_minibatch: int = Field(64, ge=1, description="states per step of the critic update")
     critic_fork: bool = Field(True, description="the critic gets a decoder of its own, a copy of Stage 1's shared one: "
                               "PPO and BC then move the generator only and the critic loss the critic only "
                               "(shared, each update also moves the other); off = NavDP's shared decoder")

@@ -98,7 +98,8 @@ class Generator(abc.ABC):
         """z0 (B, W, C) from noise in `steps` steps; with return_chain also the `Chain`."""
 
     @abc.abstractmethod
-    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0), waypoints: int | None = None) -> torch.Tensor:
+    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0), waypoints: int | None = None,
+                 means: list | None = None) -> torch.Tensor:
         """(B, n) log-density of each step of `chain` under the current network, over the first `waypoints`."""
 
 
@@ -112,13 +113,15 @@ class IterativeGenerator(Generator):
     def sample(self, cond, steps: int, return_chain: bool = False, noise: torch.Tensor | None = None,
                guide: Callable | None = None, generator: torch.Generator | None = None,
                step_times: list | None = None, sigma: float = 0.0, stochastic: int = 0,
-               noise_clip: float = 3.0, start: int = 0, stop: int | None = None):
+               noise_clip: float = 3.0, start: int = 0, stop: int | None = None,
+               step_noise: torch.Tensor | None = None):
         """Integrate steps [start, stop) of a `steps`-step chain from t=1 (noise) to t=0 (data).
 
         `noise` is the state entering step `start` (drawn N(0, I) when None).
         `guide(z) -> z` is applied once, to the state entering the last step
         (the output of the penultimate step; for steps=1 the noise itself).
-        With sigma > 0 the last `stochastic` steps add sigma * clip(xi, +-noise_clip), xi ~ N(0, I).
+        With sigma > 0 the last `stochastic` steps add sigma * clip(xi, +-noise_clip), xi ~ N(0, I), or xi =
+        step_noise[j] for the j-th of them where `step_noise` (stochastic, B, W, C) is given.
         `step_times` (a list) receives the wall time of each step in ms.
         """
         stop = steps if stop is None else stop
@@ -131,21 +134,29 @@ class IterativeGenerator(Generator):
             t0 = time.perf_counter()
             z = self.step(z, k, steps, cond, generator)
             if sigma > 0 and k >= steps - stochastic:
-                xi = torch.randn(z.shape, device=z.device, generator=generator).clamp(-noise_clip, noise_clip)
-                z = z + sigma * xi
+                j = k - (steps - stochastic)
+                xi = step_noise[j] if step_noise is not None else torch.randn(z.shape, device=z.device,
+                                                                              generator=generator)
+                z = z + sigma * xi.clamp(-noise_clip, noise_clip)
             if step_times is not None:
                 cuda_sync(z.device)
                 step_times.append(1000.0 * (time.perf_counter() - t0))
             states.append(z)
         return (z, Chain(torch.stack(states), guided, start, steps)) if return_chain else z
 
-    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0), waypoints: int | None = None) -> torch.Tensor:
+    def step_means(self, cond, chain: Chain) -> list[torch.Tensor]:
+        """The mean (B, W, C) of each stored step of `chain` under the current network: step(input_j)."""
+        return [self.step(chain.step_input(j), chain.start + j, chain.steps, cond) for j in range(len(chain.states) - 1)]
+
+    def log_prob(self, cond, chain: Chain, sigma: float, clamp=(-5.0, 2.0), waypoints: int | None = None,
+                 means: list | None = None) -> torch.Tensor:
         """(B, n): log N(states[j+1]; step(input_j), sigma^2), summed over the first `waypoints` waypoints'
-        dimensions (the executed prefix; DPPO scores only the executed action)."""
+        dimensions (the executed prefix; DPPO scores only the executed action). `means`: step_means already
+        computed for this chain and cond."""
         if len(chain.states) == 1:  # no stochastic step (K_ft = 0)
             return chain.states.new_zeros(chain.states.shape[1], 0)
-        out = [gaussian_log_prob(chain.states[j + 1], self.step(chain.step_input(j), chain.start + j, chain.steps, cond),
-                                 sigma, clamp, waypoints) for j in range(len(chain.states) - 1)]
+        means = self.step_means(cond, chain) if means is None else means
+        out = [gaussian_log_prob(chain.states[j + 1], mu, sigma, clamp, waypoints) for j, mu in enumerate(means)]
         return torch.stack(out, dim=1)
 
 
@@ -266,7 +277,7 @@ class DDPM(IterativeGenerator):
                                f"asked for {steps}; pass --steps {self.n_train} or fewer")
         return super().sample(cond, steps, **kwargs)
 
-    def log_prob(self, cond, chain, sigma, clamp=(-5.0, 2.0), waypoints=None):
+    def log_prob(self, cond, chain, sigma, clamp=(-5.0, 2.0), waypoints=None, means=None):
         # its steps draw their own noise: a fixed-sigma Gaussian around `step` is not its chain's density
         raise NavcmpoError("the DDPM chain (navdp) has no likelihood here; Stage 2 fine-tunes MeanFlow chains (navcmp, mp1)")
 

@@ -243,7 +243,7 @@ class NavPolicy(nn.Module):
              profile: bool = False, seed: int | None = None, fallback: float | None = None,
              hold_turn: bool | None = None, last_turn=None, generator: torch.Generator | None = None,
              sigma: float = 0.0, stochastic: int = 0, noise_clip: float = 3.0, return_chain: bool = False,
-             cond: Condition | None = None, details: bool = False) -> PlanResult:
+             cond: Condition | None = None, details: bool = False, noise: torch.Tensor | None = None) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
 
         CGTR is applied once, to the state entering the last step (the output of
@@ -259,6 +259,8 @@ class NavPolicy(nn.Module):
         Stage 2 plans through here too: `generator` (instead of `seed`), `sigma` / `stochastic` /
         `noise_clip` make the chain's last steps Gaussian (IterativeGenerator.sample), `return_chain`
         keeps the chosen candidates' Chain, `cond` is a Condition already encoded from `obs`.
+        `noise` (B, K, W, C): the candidates' initial states (else drawn from `generator` / `seed`), so that a
+        batch plans each of its rows exactly as that row alone with its own noise.
         `details` fills PlanResult.details (what a recording shows; it computes no more than it reads, so the
         plan is the same with or without it).
         """
@@ -292,7 +294,9 @@ class NavPolicy(nn.Module):
             return out
 
         use_cgtr = use_cgtr and eta > 0  # eta = 0 is no refinement: skip it, so it equals CGTR off exactly
-        z = self.generator.sample(cond_k, T, guide=guide if use_cgtr else None, generator=gen,
+        if noise is not None:
+            noise = _tensor(noise, dev).float().reshape(B * K, *noise.shape[-2:])
+        z = self.generator.sample(cond_k, T, noise=noise, guide=guide if use_cgtr else None, generator=gen,
                                   step_times=timings["generate_steps"] if profile else None, return_chain=return_chain,
                                   sigma=sigma, stochastic=stochastic, noise_clip=noise_clip)
         z, chain = z if return_chain else (z, None)

@@ -6,8 +6,9 @@ W waypoints. One environment step is one action: the chain's last K steps
 are K Gaussian "denoising actions", each with its own ratio; they share the
 environment step's advantage, discounted over the chain by gamma_den^(T-1-k).
 
-    ChainActor.act(obs, generator, last_turn) -> PlanResult (the executed plan, the K candidates, the Chain)
+    ChainActor.act(obs, generator, last_turn) -> PlanResult (the executed plan, eval's K candidates, the Chain)
     ChainActor.log_prob(cond, chain) -> (B, K)
+    ChainActor.bc_loss(means, ref_cond, chain) -> KL to the frozen Stage 1 chain (nats)
     gae(rewards, values, next_values, terminated, truncated, gamma, lam) -> (advantages, returns)
     policy_loss(logp, logp_old, adv, disc, clip) -> (loss, diagnostics)
 """
@@ -19,6 +20,7 @@ import math
 import numpy as np
 import torch
 
+from navcmpo.errors import NavcmpoError
 from navcmpo.models.generators import Chain
 from navcmpo.models.heads import Condition
 from navcmpo.models.policy import _tensor
@@ -43,14 +45,15 @@ def executed_waypoints(cfg, robot) -> int:
 class ChainActor:
     """The planner eval runs, as PPO's action process.
 
-    A rollout step plans exactly as `eval` does (NavPolicy.plan: K candidates, CGTR, the
-    critic's ranking, the turn hold), with the chain's last K_ft steps Gaussian (std sigma):
-    the action PPO scores is the executed candidate's chain, its log-probability summed over
-    the waypoints the tracker reaches in the interval. The critic's choice among the K is
-    treated as part of the environment (its dependence on the weights is not differentiated):
-    the ratio is that of the chosen chain alone, an approximation that ignores how moving the
-    generator changes which candidate the critic picks. Every chain step runs the fine-tuned
-    network, as eval does; the deterministic steps carry no likelihood. The frozen reference
+    A rollout step first plans exactly as `eval` does (NavPolicy.plan: K deterministic candidates,
+    CGTR, the critic's ranking, the turn hold), then runs the chosen candidate's chain once more
+    from the same initial noise with its last K_ft steps Gaussian (std sigma) and CGTR where eval
+    applies it: that noisy chain is what the robot executes and what PPO scores, its
+    log-probability summed over the waypoints the tracker reaches in the interval. The K ranked
+    candidates stay eval's own, so the critic adapts on what it ranks at evaluation. The critic's
+    choice is treated as part of the environment (its dependence on the weights is not
+    differentiated): the ratio is that of the chosen chain alone, an approximation that ignores
+    how moving the generator changes which candidate the critic picks. The frozen reference
     serves BC only.
     """
 
@@ -59,8 +62,12 @@ class ChainActor:
         from navcmpo.sim.robots import get_robot
 
         plan = resolve_plan(policy.cfg, candidates=s2cfg.candidates)
+        if plan["fallback"] is not None:
+            raise NavcmpoError("stage 2 does not train NavDP's fallback turn (plan.fallback): set plan.fallback=null")
         self.policy, self.ref = policy, ref
         self.steps, self.candidates = plan["steps"], plan["candidates"]
+        self.cgtr = plan["cgtr"] and plan["eta"] > 0
+        self.eta, self.delta = plan["eta"], plan["delta"]
         self.k_ft = self.steps if s2cfg.ft_steps is None else min(s2cfg.ft_steps, self.steps)
         self.start = self.steps - self.k_ft
         self.sigma = max(s2cfg.sigma, s2cfg.sigma_min)
@@ -68,33 +75,59 @@ class ChainActor:
         self.clamp = (s2cfg.logprob_min, s2cfg.logprob_max)
         self.waypoints = s2cfg.logprob_waypoints or executed_waypoints(policy.cfg, get_robot(robot or s2cfg.robot))
 
+    def draw_noise(self, n: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(noise (n, K, W, C): the candidates' initial states, xi (K_ft, n, W, C): the exploration steps) for n envs."""
+        gen, dev = self.policy.generator, self.policy.device
+        noise = torch.randn(n, self.candidates, gen.waypoints, gen.channels, device=dev, generator=generator)
+        xi = torch.randn(self.k_ft, n, gen.waypoints, gen.channels, device=dev, generator=generator)
+        return noise, xi
+
     @torch.no_grad()
-    def act(self, obs: dict, generator: torch.Generator | None = None, last_turn=None, cond=None):
-        """Plan for E environments: the PlanResult (trajectory (E, W, 3), candidates, critic scores, index)
-        with `chain` = the chosen candidates' Chain over the K_ft stochastic steps."""
-        res = self.policy.plan(obs, candidates=self.candidates, generator=generator, last_turn=last_turn,
-                               sigma=self.sigma, stochastic=self.k_ft, noise_clip=self.noise_clip,
-                               return_chain=True, cond=cond)
-        c = res.chain
-        res.chain = Chain(c.states[self.start:], c.guided, self.start, c.steps)
+    def act(self, obs: dict, generator: torch.Generator | None = None, last_turn=None, cond=None, noise=None):
+        """Plan for E environments: eval's PlanResult (candidates, critic scores, index) with `trajectory` (E, W, 3)
+        the explored (executed) version of the chosen candidate and `chain` its Chain over the K_ft stochastic
+        steps. `noise`: draw_noise's pair (else drawn from `generator`); row e of a batch plans as env e alone
+        with row e of the noise."""
+        cond = self.policy.encode_obs(obs) if cond is None else cond
+        E = cond.memory.shape[0]
+        noise, xi = self.draw_noise(E, generator) if noise is None else noise
+        res = self.policy.plan(obs, candidates=self.candidates, last_turn=last_turn, cond=cond, noise=noise)
+        index = torch.as_tensor(res.index, device=noise.device)
+        z, chain = self.explore(cond, noise[torch.arange(E, device=noise.device), index], xi)
+        res.trajectory = self.policy.denormalize(z).cpu().numpy()
+        res.chain = Chain(chain.states[self.start:], chain.guided, self.start, chain.steps)
         return res
 
-    def log_prob(self, cond, chain) -> torch.Tensor:
+    def explore(self, cond, z0: torch.Tensor, xi: torch.Tensor):
+        """The chain from initial states z0 (E, W, C) with the last K_ft steps Gaussian (noise xi) and CGTR
+        where eval applies it: (z (E, W, C), the whole Chain)."""
+        policy = self.policy
+        one = policy.decoder.share(cond, 1)
+        guide = None
+        if self.cgtr:
+            memory = policy.critic_memory(policy.critic_share(cond, 1, one))
+            guide = lambda z: policy.cgtr(z, memory, self.eta, self.delta)  # noqa: E731
+        return policy.generator.sample(one, self.steps, noise=z0, guide=guide, sigma=self.sigma, stochastic=self.k_ft,
+                                       noise_clip=self.noise_clip, step_noise=xi, return_chain=True)
+
+    def step_means(self, cond, chain) -> list[torch.Tensor]:
+        """The current network's mean (B, W, C) of each stored stochastic step."""
+        return self.policy.generator.step_means(cond, chain)
+
+    def log_prob(self, cond, chain, means=None) -> torch.Tensor:
         """(B, K_ft) log-probability of each stored stochastic step under the current weights, summed over
         the executed waypoints."""
-        return self.policy.generator.log_prob(cond, chain, self.sigma, self.clamp, self.waypoints)
+        return self.policy.generator.log_prob(cond, chain, self.sigma, self.clamp, self.waypoints, means)
 
-    def bc_loss(self, cond, ref_cond, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Mean squared XY waypoint difference (m^2) of deterministic chains of the policy (on `cond`) and the
-        reference (on `ref_cond`, its own encoding of the same observations), same noise. Yaw is left out: it is
-        derived from the path's tangent, undefined where the path stalls, and the tracker does not read it."""
-        gen = self.policy.generator
-        noise = torch.randn(cond.memory.shape[0], gen.waypoints, gen.channels, device=cond.memory.device,
-                            generator=generator)
-        mine = self.policy.denormalize(self.policy.generator.sample(cond, self.steps, noise=noise))
+    def bc_loss(self, means: list[torch.Tensor], ref_cond, chain) -> torch.Tensor:
+        """BC as a divergence in the ratio's units: the mean over states of KL(pi_theta || pi_ref) summed over
+        the stochastic steps, each step a Gaussian of std sigma around its mean at the stored input (all
+        waypoints and channels): sum_j |mu_j - mu_ref_j|^2 / (2 sigma^2), in nats. The frozen Stage 1 policy
+        reads its own encoding `ref_cond` of the same observations."""
         with torch.no_grad():
-            ref = self.ref.denormalize(self.ref.generator.sample(ref_cond, self.steps, noise=noise))
-        return (mine[..., :2] - ref[..., :2]).pow(2).mean()
+            ref = self.ref.generator.step_means(ref_cond, chain)
+        kl = sum((mu - r).pow(2).flatten(1).sum(1) for mu, r in zip(means, ref)) / (2 * self.sigma ** 2)
+        return kl.mean()
 
     def critic_loss(self, cond, z: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
         """MSE of the critic on ranked candidates z (B, K, W, C) against their true scores (B, K).
@@ -154,21 +187,25 @@ def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: 
 
 
 class ReturnScaler:
-    """Divides rewards by a running std of the per-env discounted return (DPPO's reward scaling)."""
+    """Divides rewards by a running std of the per-env discounted return (DPPO's reward scaling).
+    With `on` False it passes rewards through unscaled (stage2.reward_scale=false)."""
 
-    def __init__(self, n_envs: int, gamma: float, state: dict | None = None):
-        self.gamma = gamma
-        self.ret = np.zeros(n_envs)
+    def __init__(self, n_envs: int, gamma: float, state: dict | None = None, on: bool = True):
+        self.gamma, self.on = gamma, on
         state = state or {"count": 1e-4, "mean": 0.0, "var": 1.0}
         self.count, self.mean, self.var = float(state["count"]), float(state["mean"]), float(state["var"])
+        self.ret = np.asarray(state.get("ret", np.zeros(n_envs)), np.float64).copy()
 
     def state(self) -> dict:
-        return {"count": self.count, "mean": self.mean, "var": self.var}
+        """The running statistics and each env's running return: what a resumed run continues from."""
+        return {"count": self.count, "mean": self.mean, "var": self.var, "ret": self.ret.tolist()}
 
     def reset(self) -> None:
         self.ret[:] = 0.0
 
     def __call__(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        if not self.on:
+            return np.asarray(reward, np.float64)
         self.ret = self.ret * self.gamma + reward
         self._update(self.ret)
         self.ret[np.asarray(done, bool)] = 0.0

@@ -3,10 +3,12 @@
 The planner is called once per step on the whole batch of E environments, as
 eval plans (ChainActor.act: K candidates, CGTR, the critic's ranking, the turn
 hold). Episodes run on across iterations: a `Collector` keeps each env's
-episode, its return so far and its turn hold between calls, and the envs are
-reset only where the run says so (at a checkpoint boundary, so a resumed run
-replays the same curve). The rollout horizon is then a bootstrap point, not an
-episode end. Finished episodes reset in the same step (gymnasium SAME_STEP
+episode, its return so far and its turn hold between calls; the envs are reset once, at the start of a run, and
+`state` / `restore` carry all of it (each env's episode as its seed and the
+trajectories driven, navcmpo.train.envs.TrainEnv.snapshot) across a
+checkpoint, so a resumed run continues every episode where it was and a
+checkpoint boundary changes nothing. The rollout horizon is a bootstrap
+point, not an episode end. Finished episodes reset in the same step (gymnasium SAME_STEP
 autoreset), so obs[s + 1] is the first observation of a new episode where step
 s ended one; the final observation of a truncated episode is kept for
 bootstrapping. Each step's ranked candidates are labelled with their true
@@ -78,6 +80,28 @@ class Collector:
         self.ep_return, self.ep_len, self.ep_hit = np.zeros(E), np.zeros(E, int), np.zeros(E, bool)
         self.turn = np.zeros(E, np.int8)
         self.scaler.reset()
+
+    def state(self) -> tuple[dict, dict]:
+        """(tensors, meta) of the running episodes: each env's snapshot, returns so far, lengths, contacts,
+        turn hold (the scaler's own state is saved with it by the trainer)."""
+        snaps = self.envs.call("snapshot")
+        tensors = {f"env/{e}/actions": np.ascontiguousarray(s["actions"]) for e, s in enumerate(snaps)}
+        meta = {"envs": [{"base": int(s["base"]), "episode": int(s["episode"])} for s in snaps],
+                "ep_return": self.ep_return.tolist(), "ep_len": self.ep_len.tolist(),
+                "ep_hit": self.ep_hit.tolist(), "turn": self.turn.tolist()}
+        return tensors, meta
+
+    def restore(self, tensors: dict, meta: dict) -> None:
+        """The running episodes of `state`: every env replays its episode to the step it had reached."""
+        snaps = [{**m, "actions": np.asarray(tensors[f"env/{e}/actions"])} for e, m in enumerate(meta["envs"])]
+        if len(snaps) != len(self.envs.call("snapshot")):
+            raise ValueError(f"the saved rollout has {len(snaps)} envs, this run {len(self.envs.call('snapshot'))}")
+        obs = self.envs.call("restore", snaps)
+        self.obs = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+        self.ep_return = np.asarray(meta["ep_return"], np.float64)
+        self.ep_len = np.asarray(meta["ep_len"], int)
+        self.ep_hit = np.asarray(meta["ep_hit"], bool)
+        self.turn = np.asarray(meta["turn"], np.int8)
 
     def collect(self, n_steps: int, generator=None) -> Rollout:
         from navcmpo.sim.control import turn_side

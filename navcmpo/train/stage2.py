@@ -3,25 +3,35 @@
     train_stage2(cfg, init, out, resume=False, overwrite=False, progress=True, device=None) -> out
 
 One iteration (cleanrl / DPPO layout, STYLE.md item 8):
-  1. rollout: E envs x S planning steps planned as eval plans (`ChainActor.act`:
-     K candidates from the stochastic chain, CGTR, the critic's ranking, the
-     turn hold), the navcmpo.sim.env rewards scaled by a running return std;
-     episodes run on across iterations and the envs are reset from seeds of
-     (seed, iteration, rank, env) at every checkpoint boundary, so a resumed
-     run replays the same curve;
+  1. rollout: E envs x S planning steps, all envs planned in one batch as eval
+     plans (`ChainActor.act`: K candidates, CGTR, the critic's ranking, the
+     turn hold), the chosen candidate's chain explored with Gaussian last
+     steps; the navcmpo.sim.env rewards scaled by a running return std
+     (stage2.reward_scale). Episodes run on across iterations and across
+     checkpoints: the envs are reset once, and a resumed run replays each
+     env's episode to where it was (navcmpo.train.envs.TrainEnv.snapshot),
+     so `ckpt_every` changes nothing that is learnt;
   2. recompute: old log-probs of the executed chains and values V(o), batched;
   3. GAE(gamma, lambda) with bootstrapping at the time limit and at the
      rollout horizon; advantages normalised;
   4. update: `epochs` passes of minibatches, the clipped surrogate over the
      stochastic chain steps of the executed candidate (summed over the
-     waypoints executed in one interval), 0.5 MSE value loss, BC to the frozen
-     Stage 1 policy (`--no-bc` drops it), critic adaptation: the critic's MSE
-     on the true scores of the candidates it ranked, over the last
-     `critic_replay` iterations (`--no-critic-update` drops it); V trains alone
-     for `value_warmup_iters` iterations and then until its explained variance
-     reaches `value_warmup_ev` (at most `value_warmup_max` more); early stop on
-     approx_kl. With `stage2.train_encoder` off the Stage 1 encoders stay
-     frozen and each stored step is encoded once, in step 2, for every epoch.
+     waypoints executed in one interval), 0.5 MSE value loss, BC as the KL of
+     each fine-tuned step from the frozen Stage 1 step at the stored chain
+     states (nats, the ratio's units; `--no-bc` drops it; `bc_share` logs its
+     part of the actor gradient); V trains alone for `value_warmup_iters`
+     iterations and then until its explained variance reaches
+     `value_warmup_ev` (at most `value_warmup_max` more); early stop on
+     approx_kl;
+  5. critic adaptation (`--no-critic-update` drops it): the critic's MSE on
+     the true scores of the deterministic candidates it ranked (eval's own),
+     `critic_epochs` passes' worth of this iteration's states drawn from the
+     last `critic_replay` iterations, in minibatches of its own.
+With `stage2.train_encoder` off the Stage 1 encoders stay frozen and each stored
+step is encoded once, in step 2, for every epoch.
+Validation (stage2.val_every): closed-loop SR on fixed episodes in the training
+scenes at iteration 0 (Stage 1's weights) and every val_every iterations;
+OUT/best is the best of them, Stage 1 included, so it never validates below its init.
 The policy stays in eval mode throughout (no dropout), so the rollout's and
 the update's log-probs of a chain agree (ratio 1 before the first step).
 `out` is a checkpoint directory that `eval` and `profile` load (method
@@ -177,7 +187,7 @@ class _Stage2Run:
         if critic:
             groups.append({"params": [p for p in self.policy.critic_decoder.parameters()], "lr": s2.lr_critic})
         self.opt = torch.optim.Adam(groups)
-        self.scaler = ReturnScaler(s2.envs, s2.gamma)
+        self.scaler = ReturnScaler(s2.envs, s2.gamma, on=s2.reward_scale)
         self.it = self._restore(state) if state is not None else 0
         self.last_saved = self.it or None
         self.metrics = out / "metrics.jsonl"
@@ -201,6 +211,10 @@ class _Stage2Run:
         self.best = state["meta"].get("best") if state is not None else None  # {"iter", "val_success_rate"}
         self.envs = make_vector_env(self.cfg, s2.robot, choices, s2.envs, s2.async_envs, self.actor.candidates)
         self.collector = Collector(self.envs, self.actor, self.scaler)
+        if state is not None and "collector" in state["meta"]:  # every env continues its episode
+            self.collector.restore({k[len("collector/"):]: v.numpy() for k, v in state["tensors"].items()
+                                    if k.startswith("collector/")}, state["meta"]["collector"])
+            self.replay = _unpack_replay(state["tensors"], state["meta"].get("replay", 0), device)
 
     def close(self) -> None:
         self.envs.close()
@@ -236,7 +250,8 @@ class _Stage2Run:
         self.policy.load_state_dict(_load_tensors(self.out / "model.safetensors"))
         self.value.load_state_dict({k[len("value/"):]: v for k, v in t.items() if k.startswith("value/")})
         load_optimizer_state(self.opt, {k: v for k, v in t.items() if k.startswith("optim/")}, meta["optimizer"])
-        self.scaler = ReturnScaler(self.cfg.stage2.envs, self.cfg.stage2.gamma, meta["scaler"])
+        self.scaler = ReturnScaler(self.cfg.stage2.envs, self.cfg.stage2.gamma, meta["scaler"],
+                                   on=self.cfg.stage2.reward_scale)
         self.actor_on = bool(meta.get("actor_on", meta["iteration"] >= self.cfg.stage2.value_warmup_iters))
         return int(meta["iteration"])
 
@@ -249,6 +264,11 @@ class _Stage2Run:
             tensors.update({f"value/{k}": v for k, v in self.value.state_dict().items()})
             meta = {"iteration": self.it, "optimizer": opt_meta, "scaler": self.scaler.state(), "world": self.info.world,
                     "actor_on": self.actor_on, "best": self.best}
+            if self.collector.started:  # the running episodes and the critic's replay: a boundary changes nothing
+                env_t, meta["collector"] = self.collector.state()
+                tensors.update({f"collector/{k}": torch.from_numpy(v) for k, v in env_t.items()})
+                tensors.update(_pack_replay(self.replay))
+                meta["replay"] = len(self.replay)
             save_checkpoint(self.out, self.policy, self.cfg, self.policy.stats, {"tensors": tensors, "meta": meta},
                             iteration=self.it, parents=self.parents, finished=finished, method=METHOD)
             self.last_saved = self.it
@@ -260,12 +280,12 @@ class _Stage2Run:
 
         s2 = self.cfg.stage2
         bar = tqdm(total=s2.iters, initial=self.it, disable=not (progress and self.info.main), desc="stage2", unit="it")
-        if self.validate is not None and self.it == 0 and self.info.main:  # the Stage 1 policy's point of the curve
-            sr = self.validate(str(self.init))
-            with self.metrics.open("a") as fh:
-                fh.write(json.dumps({"iter": 0, "env_steps": 0, "val_success_rate": sr}) + "\n")
-            self.curves.row({"iter": 0, "val_success_rate": sr})
         val = None
+        if self.validate is not None and self.it == 0 and self.best is None:
+            # Stage 1's weights are the first candidate for `best` (the forked critic scores as Stage 1's)
+            self.save(finished=False)
+            if self.info.main:
+                val = self._validation_row(0, 0)
         while self.it < s2.iters:
             row = self.iteration()
             self.it += 1
@@ -276,17 +296,21 @@ class _Stage2Run:
             if self.it % s2.ckpt_every == 0 or self.it == s2.iters:
                 self.save(finished=self.it == s2.iters)
                 if self.validate is not None and (self.it % s2.val_every == 0 or self.it == s2.iters) and self.info.main:
-                    val = self.validate(str(self.out))
-                    with self.metrics.open("a") as fh:  # a row of its own: iter, env_steps, val_success_rate
-                        fh.write(json.dumps({"iter": self.it, "env_steps": row["env_steps"],
-                                             "val_success_rate": val}) + "\n")
-                    self.curves.row({"iter": self.it, "val_success_rate": val})
-                    self._keep_best(val)
+                    val = self._validation_row(self.it, row["env_steps"])
             bar.set_postfix({"return": _fmt(row["episode_return"]), "SR": _fmt(row["success_rate"]),
                              "kl": _fmt(row.get("approx_kl")), "clip": _fmt(row.get("clipfrac")),
                              "val": _fmt(val), "sps": f"{row['steps_per_s']:.1f}"}, refresh=False)
             bar.update(1)
         bar.close()
+
+    def _validation_row(self, it: int, env_steps: int) -> float:
+        """Validate the checkpoint just saved, log the row (iter, env_steps, val_success_rate), keep the best."""
+        sr = self.validate(str(self.out))
+        with self.metrics.open("a") as fh:
+            fh.write(json.dumps({"iter": it, "env_steps": env_steps, "val_success_rate": sr}) + "\n")
+        self.curves.row({"iter": it, "val_success_rate": sr})
+        self._keep_best(sr)
+        return sr
 
     def _keep_best(self, sr: float) -> None:
         """OUT/best: a copy of the checkpoint that validated best so far (ties keep the earlier one)."""
@@ -309,9 +333,8 @@ class _Stage2Run:
         s2, seed, rank = self.cfg.stage2, self.cfg.seed, self.info.rank
         t0 = time.perf_counter()
         gen = torch.Generator(device=self.device).manual_seed(seed_of(seed, self.it, rank, 0))
-        if not self.collector.started or self.it % s2.ckpt_every == 0:  # where a resumed run starts too
-            self.collector.reset([seed_of(seed, self.it, rank, 1, e) for e in range(s2.envs)])
-            self.replay = []  # the critic replays the iterations since, so a resumed run replays them alike
+        if not self.collector.started:  # once per run: a resumed run restored its envs' episodes
+            self.collector.reset([seed_of(seed, rank, 1, e) for e in range(s2.envs)])
         ro = self.collector.collect(s2.steps_per_env, gen)
         t1 = time.perf_counter()
         if not np.isfinite(ro.reward).all():
@@ -323,19 +346,16 @@ class _Stage2Run:
         warm = self._warm(ev)
         terms = self._update(ro, logp_old, adv, ret, warm)
         t3 = time.perf_counter()
+        if s2.critic_update:
+            terms.update(self._critic_update(ro.reward.size))
+        t4 = time.perf_counter()
         n = ro.reward.size * self.info.world
-        S, E = ro.shape
-        best = ro.true_score.max(-1)
-        chosen = np.take_along_axis(ro.true_score, ro.chosen[..., None], -1)[..., 0]
         return {"iter": self.it + 1, "env_steps": (self.it + 1) * n, **episode_stats(ro.episodes),
                 "reward": float(ro.reward.mean()), **{k: float(v.mean()) for k, v in ro.terms.items()},
-                **terms, "explained_variance": ev, "value_warmup": warm,
-                # the critic on this iteration's states, which it has not trained on yet (held out)
-                "critic_rank_corr": rank_correlation(ro.predicted.reshape(S * E, -1), ro.true_score.reshape(S * E, -1)),
-                "chosen_score_gap": float((best - chosen).mean()),
+                **terms, "explained_variance": ev, "value_warmup": warm, **ranking_stats(ro),
                 "logp_old_min": float(logp_old.min()), "logp_old_max": float(logp_old.max()),
                 "sigma": self.actor.sigma, "rollout_s": t1 - t0, "logprob_s": t2 - t1, "update_s": t3 - t2,
-                "steps_per_s": n / max(t1 - t0, 1e-9)}
+                "critic_s": t4 - t3, "steps_per_s": n / max(t1 - t0, 1e-9)}
 
     def _warm(self, ev: float) -> bool:
         """Whether this iteration trains V only: the first value_warmup_iters, then while the explained
@@ -383,10 +403,11 @@ class _Stage2Run:
         cond_all = Condition(torch.cat([c.memory for c in conds]), torch.cat([c.goal for c in conds]))
         if self.frozen:
             self._conds = cond_all
-        if self.cfg.stage2.critic_update:
+        if self.cfg.stage2.critic_update:  # eval's candidates at these states, with their true scores
             cands = torch.from_numpy(ro.candidates.reshape(S * E, *ro.candidates.shape[2:])).to(self.device)
             score = torch.from_numpy(ro.true_score.reshape(S * E, -1)).to(self.device)
-            self.replay = (self.replay + [(cond_all, self.policy.normalize(cands), score)])[-self.cfg.stage2.critic_replay:]
+            plain = Condition(cond_all.memory, cond_all.goal)
+            self.replay = (self.replay + [(plain, self.policy.normalize(cands), score)])[-self.cfg.stage2.critic_replay:]
         values = np.concatenate(values).reshape(S, E)
         last = self._value(obs_tensors({k: v[S] for k, v in ro.obs.items()}, self.device)).cpu().numpy()
         next_values = np.concatenate([values[1:], last[None]])
@@ -403,8 +424,6 @@ class _Stage2Run:
         batch = {"logp_old": flat(logp_old), "adv": flat(adv), "ret": flat(ret)}
         disc = self.actor.denoise_discount(s2.gamma_denoise).to(dev)
         perm_gen = torch.Generator().manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 2))
-        noise_gen = torch.Generator(device=dev).manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 3))
-        replay_gen = torch.Generator().manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 4))
         sums: dict = {}
         first_dev = None
         epochs = 0
@@ -412,7 +431,7 @@ class _Stage2Run:
             epochs += 1
             stop = False
             for idx in torch.randperm(S * E, generator=perm_gen).split(s2.minibatch):
-                terms = self._minibatch(ro, idx.numpy(), batch, disc, warm, noise_gen, replay_gen)
+                terms = self._minibatch(ro, idx.numpy(), batch, disc, warm, share=first_dev is None)
                 if first_dev is None and "ratio_max" in terms:
                     first_dev = max(abs(terms["ratio_max"] - 1), abs(terms["ratio_min"] - 1))
                 for k, v in terms.items():
@@ -437,7 +456,9 @@ class _Stage2Run:
         out.update(epochs=epochs, value_warmup=warm, ratio_first_dev=first_dev)
         return out
 
-    def _minibatch(self, ro, idx, batch, disc, warm: bool, noise_gen, replay_gen) -> dict:
+    def _minibatch(self, ro, idx, batch, disc, warm: bool, share: bool = False) -> dict:
+        """One PPO step on the stored steps `idx`: value loss, and after the warm-up the clipped surrogate and
+        BC. `share`: also measure BC's part of the actor gradient (two more backward passes)."""
         s2 = self.cfg.stage2
         b = {k: v[idx] for k, v in batch.items()}
         if self.frozen:  # the Conditions kept by _recompute; no observation is read again
@@ -448,22 +469,22 @@ class _Stage2Run:
         value_loss = 0.5 * (self._value(obs_t, cond) - b["ret"]).pow(2).mean()
         loss = s2.value_coef * value_loss
         terms = {"value_loss": value_loss.item()}
+        actor_params = self.opt.param_groups[0]["params"]
         if not warm:
             cond = cond if cond is not None else self.policy.encode(*obs_t)
-            pg, diag = policy_loss(self.actor.log_prob(cond, self._chain(ro, idx)), b["logp_old"], b["adv"], disc, s2.clip)
+            chain = self._chain(ro, idx)
+            means = self.actor.step_means(cond, chain)
+            pg, diag = policy_loss(self.actor.log_prob(cond, chain, means), b["logp_old"], b["adv"], disc, s2.clip)
             loss = loss + pg
             terms.update(policy_loss=pg.item(), **diag)
             if s2.bc:
                 with torch.no_grad():
                     ref_cond = cond if self.frozen else self.ref.encode(*obs_t)
-                bc = self.actor.bc_loss(cond, ref_cond, noise_gen)
+                bc = self.actor.bc_loss(means, ref_cond, chain)
                 loss = loss + s2.w_bc * bc
                 terms["bc_loss"] = bc.item()
-        if s2.critic_update:  # supervised on true scores: it need not wait for the value warm-up
-            critic = self.actor.critic_loss(*self._replayed(len(idx), replay_gen))
-            w = s2.w_critic if s2.w_critic is not None else self.cfg.stage1.w_critic
-            loss = loss + w * critic
-            terms["critic_loss"] = critic.item()
+                if share:
+                    terms["bc_share"] = _gradient_share(s2.w_bc * bc, pg, actor_params)
         terms["loss"] = loss.item()
         bad = {k: v for k, v in terms.items() if not math.isfinite(v)}
         if bad:
@@ -473,18 +494,49 @@ class _Stage2Run:
         dist_utils.all_reduce_gradients(self.policy)
         dist_utils.all_reduce_gradients(self.value)
         if not warm:
-            terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[0]["params"], s2.grad_clip))
+            terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(actor_params, s2.grad_clip))
         terms["grad_norm_value"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[1]["params"], s2.grad_clip))
-        if len(self.opt.param_groups) > 2 and s2.critic_update:
-            terms["grad_norm_critic"] = float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[2]["params"], s2.grad_clip))
-        self.opt.step()
+        self._step(groups=(0, 1))
         return terms
 
-    def _replayed(self, n: int, generator) -> tuple:
-        """(Condition, candidates z (n, K, W, C), true scores (n, K)) of n states drawn from the replay, K at most
-        stage2.critic_candidates."""
+    def _step(self, groups: tuple) -> None:
+        """An optimiser step of the given param groups only (Adam skips parameters without a gradient: the
+        other groups' gradients are cleared first, so the PPO step never moves the critic nor the reverse)."""
+        for g, group in enumerate(self.opt.param_groups):
+            if g not in groups:
+                for p in group["params"]:
+                    p.grad = None
+        self.opt.step()
+
+    def _critic_update(self, n_new: int) -> dict:
+        """The critic's regression on eval's candidates and their true scores: critic_epochs x n_new states
+        (this iteration's count) drawn without replacement from the replay of the last critic_replay
+        iterations, critic_minibatch states a step, critic_candidates of each state's K."""
+        s2 = self.cfg.stage2
+        gen = torch.Generator().manual_seed(seed_of(self.cfg.seed, self.it, self.info.rank, 4))
+        pool = sum(len(r[2]) for r in self.replay)
+        w = s2.w_critic if s2.w_critic is not None else self.cfg.stage1.w_critic
+        group = 2 if len(self.opt.param_groups) > 2 else 0  # a forked critic has a group of its own
+        losses, norms = [], []
+        for _ in range(s2.critic_epochs):
+            rows = torch.randperm(pool, generator=gen)[:n_new]
+            for part in rows.split(s2.critic_minibatch):
+                loss = self.actor.critic_loss(*self._replayed(part, gen))
+                self.opt.zero_grad(set_to_none=True)
+                (w * loss).backward()
+                dist_utils.all_reduce_gradients(self.policy)
+                norms.append(float(torch.nn.utils.clip_grad_norm_(self.opt.param_groups[group]["params"], s2.grad_clip)))
+                self._step(groups=(group,))
+                losses.append(loss.item())
+        if not all(math.isfinite(v) for v in losses):
+            self._stop("loss", {"critic_loss": float(np.mean(losses))})
+        return {"critic_loss": float(np.mean(losses)), "grad_norm_critic": float(np.mean(norms)),
+                "critic_steps": len(losses)}
+
+    def _replayed(self, rows: torch.Tensor, generator) -> tuple:
+        """(Condition, candidates z (n, K, W, C), true scores (n, K)) of replay rows (indices into the
+        concatenated replay), K at most stage2.critic_candidates."""
         sizes = torch.tensor([len(r[2]) for r in self.replay])
-        rows = torch.randint(int(sizes.sum()), (n,), generator=generator, device="cpu")
         which = torch.bucketize(rows, sizes.cumsum(0), right=True)
         local = rows - torch.cat([sizes.new_zeros(1), sizes.cumsum(0)[:-1]])[which]
         parts = [(self.replay[i], local[which == i].to(self.device)) for i in range(len(self.replay)) if (which == i).any()]
@@ -498,6 +550,44 @@ class _Stage2Run:
                 else "no checkpoint was written yet")
         raise NavcmpoError(f"{what} is not finite at iteration {self.it + 1} ({shown}); training stopped, {kept}; "
                            "lower stage2.lr_actor or stage2.sigma, or check the reward")
+
+
+def _gradient_share(bc: torch.Tensor, pg: torch.Tensor, params: list) -> float:
+    """|grad BC| / (|grad BC| + |grad PPO|) over the actor's parameters: how much of the actor's update BC is."""
+    params = [p for p in params if p.requires_grad]
+    norm = lambda grads: math.sqrt(sum(float(g.pow(2).sum()) for g in grads if g is not None))  # noqa: E731
+    g_bc = norm(torch.autograd.grad(bc, params, retain_graph=True, allow_unused=True))
+    g_pg = norm(torch.autograd.grad(pg, params, retain_graph=True, allow_unused=True))
+    return g_bc / (g_bc + g_pg) if g_bc + g_pg > 0 else 0.0
+
+
+def ranking_stats(ro) -> dict:
+    """How the critic ranked this iteration's candidates (held out: it has not trained on these states yet).
+    critic_rank_corr: Spearman over each state's K; critic_rank_corr_wide: over states whose true scores span
+    more than 0.2 (where the choice matters); chosen_score_gap / random_score_gap: the true score left on the
+    table by the critic's choice and, on average, by a random one."""
+    S, E = ro.shape
+    pred, true = ro.predicted.reshape(S * E, -1), ro.true_score.reshape(S * E, -1)
+    wide = np.ptp(true, axis=1) > 0.2
+    chosen = np.take_along_axis(true, ro.chosen.reshape(S * E, 1), 1)[:, 0]
+    return {"critic_rank_corr": rank_correlation(pred, true),
+            "critic_rank_corr_wide": rank_correlation(pred[wide], true[wide]) if wide.any() else None,
+            "wide_states": float(wide.mean()),
+            "chosen_score_gap": float((true.max(1) - chosen).mean()),
+            "random_score_gap": float((true.max(1) - true.mean(1)).mean())}
+
+
+def _pack_replay(replay: list) -> dict:
+    out = {}
+    for i, (cond, z, score) in enumerate(replay):
+        out.update({f"replay/{i}/memory": cond.memory, f"replay/{i}/goal": cond.goal, f"replay/{i}/z": z,
+                    f"replay/{i}/score": score})
+    return out
+
+
+def _unpack_replay(tensors: dict, n: int, device) -> list:
+    t = lambda i, k: tensors[f"replay/{i}/{k}"].to(device)  # noqa: E731
+    return [(Condition(t(i, "memory"), t(i, "goal")), t(i, "z"), t(i, "score")) for i in range(n)]
 
 
 def _copy_policy(ref, cfg):

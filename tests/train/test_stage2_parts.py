@@ -55,33 +55,61 @@ def test_log_prob_of_a_stored_step_is_the_closed_form_gaussian_over_the_executed
         assert not torch.allclose(actor.log_prob(cond, Chain(near, chain.guided, chain.start, chain.steps)), logp)
 
 
-def test_the_rollout_plans_as_eval_does_for_the_same_noise(tiny_policy):
-    """ChainActor.act is NavPolicy.plan (K candidates, CGTR, ranking, turn hold) with Gaussian last steps:
-    with none stochastic, or sigma -> 0, it picks eval's plan; with noise it explores."""
+def test_the_rollout_ranks_eval_candidates_and_explores_the_chosen_one(tiny_policy):
+    """ChainActor.act ranks exactly eval's K candidates (NavPolicy.plan: CGTR, ranking, turn hold) for the same
+    noise; what it executes is the chosen candidate's chain again with Gaussian last steps: eval's plan as
+    sigma -> 0 or with no stochastic step, an explored one with noise."""
     obs = _obs()
     turn = np.array([1, 0, -1])
-    expected = tiny_policy.plan(obs, candidates=4, seed=7, last_turn=turn)
-    frozen = _actor(tiny_policy, "stage2.ft_steps=0", "stage2.candidates=4").act(obs, _gen(7), last_turn=turn)
-    assert np.array_equal(frozen.trajectory, expected.trajectory) and frozen.chain.states.shape[0] == 1
-    assert np.array_equal(frozen.index, expected.index) and frozen.candidates.shape == (3, 4, 24, 3)
-    tiny = _actor(tiny_policy, "stage2.sigma=1e-9", "stage2.sigma_min=0", "stage2.candidates=4").act(
-        obs, _gen(7), last_turn=turn)
-    assert_same_waypoints(tiny.trajectory, expected.trajectory)
-    noisy = _actor(tiny_policy, "stage2.sigma=0.3", "stage2.candidates=4").act(obs, _gen(7), last_turn=turn)
+    actor = _actor(tiny_policy, "stage2.sigma=0.3", "stage2.candidates=4")
+    noise, xi = actor.draw_noise(3, _gen(7))
+    expected = tiny_policy.plan(obs, candidates=4, last_turn=turn, noise=noise)
+    noisy = actor.act(obs, last_turn=turn, noise=(noise, xi))
+    assert np.array_equal(noisy.candidates, expected.candidates) and np.array_equal(noisy.index, expected.index)
     assert not np.allclose(noisy.trajectory, expected.trajectory, atol=1e-3)
+    frozen = _actor(tiny_policy, "stage2.ft_steps=0", "stage2.candidates=4")
+    res = frozen.act(obs, last_turn=turn, noise=(noise, xi[:0]))
+    assert_same_waypoints(res.trajectory, expected.trajectory)
+    assert res.chain.states.shape[0] == 1
+    tiny = _actor(tiny_policy, "stage2.sigma=1e-9", "stage2.sigma_min=0", "stage2.candidates=4")
+    assert_same_waypoints(tiny.act(obs, last_turn=turn, noise=(noise, xi)).trajectory, expected.trajectory)
+    assert expected.candidates.shape == (3, 4, 24, 3)
 
 
-def test_bc_loss_is_zero_at_initialisation(tiny_policy):
+def test_bc_is_the_kl_of_the_chain_steps_from_stage_1_and_zero_at_initialisation(tiny_policy):
     from navcmpo.train.stage2 import _copy_policy
 
     fine = _copy_policy(tiny_policy, tiny_policy.cfg)
-    actor = ChainActor(fine, tiny_policy, load_config("tiny").stage2)
-    obs_t = obs_tensors(_obs(), "cpu")
-    bc = actor.bc_loss(fine.encode(*obs_t), tiny_policy.encode(*obs_t), _gen())
+    actor = ChainActor(fine, tiny_policy, load_config("tiny", overrides=["stage2.sigma=0.2"]).stage2)
+    obs = _obs()
+    cond = fine.encode(*obs_tensors(obs, "cpu"))
+    chain = actor.act(obs, _gen()).chain
+    bc = actor.bc_loss(actor.step_means(cond, chain), cond, chain)
     assert float(bc.detach()) == 0.0 and bc.requires_grad
     with torch.no_grad():
         next(fine.decoder.parameters()).add_(0.05)
-    assert float(actor.bc_loss(fine.encode(*obs_t), tiny_policy.encode(*obs_t), _gen()).detach()) > 0
+    means = actor.step_means(cond, chain)
+    with torch.no_grad():
+        ref = tiny_policy.generator.step_means(cond, chain)
+    closed = sum(((m - r) ** 2).flatten(1).sum(1) for m, r in zip(means, ref)) / (2 * 0.2 ** 2)
+    kl = actor.bc_loss(means, cond, chain)
+    assert float(kl) > 0 and torch.allclose(kl, closed.mean())  # nats: the ratio's units, every waypoint
+
+
+def test_the_batched_planner_plans_each_env_as_it_alone_for_the_same_noise(tiny_policy):
+    """One forward pass over all environments' candidates gives each environment the plan it gets alone."""
+    actor = _actor(tiny_policy, "stage2.sigma=0.2", "stage2.candidates=4")
+    obs, turn = _obs(4, seed=3), np.array([1, 0, -1, 0])
+    noise, xi = actor.draw_noise(4, _gen(11))
+    batch = actor.act(obs, last_turn=turn, noise=(noise, xi))
+    for e in range(4):
+        one = actor.act({k: v[e:e + 1] for k, v in obs.items()}, last_turn=turn[e:e + 1],
+                        noise=(noise[e:e + 1], xi[:, e:e + 1]))
+        assert one.index[0] == batch.index[e]
+        np.testing.assert_allclose(one.candidates[0], batch.candidates[e], atol=1e-5)
+        np.testing.assert_allclose(one.scores[0], batch.scores[e], atol=1e-5)
+        np.testing.assert_allclose(one.trajectory[0], batch.trajectory[e], atol=1e-5)
+        torch.testing.assert_close(one.chain.states[:, 0], batch.chain.states[:, e], atol=1e-5, rtol=1e-5)
 
 
 def test_gae_matches_a_hand_computed_case_with_a_termination_and_a_truncation():
@@ -107,6 +135,10 @@ def test_return_scaler_and_clipped_surrogate():
     s = ReturnScaler(2, 0.99)
     out = s(np.array([10.0, -10.0]), np.array([False, True]))
     assert s.ret.tolist() == [10.0, 0.0] and np.all(np.abs(out) < 10.0)  # scaled by the std of the returns
+    again = ReturnScaler(2, 0.99, s.state())  # a resumed run continues each env's running return
+    assert again.ret.tolist() == [10.0, 0.0] and again.var == s.var
+    off = ReturnScaler(2, 0.99, on=False)  # stage2.reward_scale=false
+    assert off(np.array([10.0, -10.0]), np.array([False, True])).tolist() == [10.0, -10.0]
     logp_old = torch.zeros(2, 3)
     logp = torch.log(torch.tensor([[1.5, 1.0, 1.0], [0.5, 1.0, 1.0]]))
     loss, diag = policy_loss(logp, logp_old, torch.tensor([1.0, -1.0]), torch.ones(3), clip=0.2)
