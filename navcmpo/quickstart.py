@@ -264,17 +264,19 @@ def _episode_progress(desc: str):
     return update
 
 
-def stage2_step(cfg, init: Path, ckpt: Path, log) -> None:
-    """`train stage2` of `init` into `ckpt` with cfg.stage2 (kept when it has stage2.iters, else resumed or started)."""
+def stage2_step(cfg, init: Path, ckpt: Path, log) -> bool:
+    """`train stage2` of `init` into `ckpt` with cfg.stage2 (kept when it has stage2.iters, else resumed or started);
+    whether it was kept."""
     from navcmpo.eval.validation import make_validator
     from navcmpo.train.stage2 import train_stage2
 
     resume = _resume(ckpt, cfg.stage2.iters)
     if resume is None:
         _say(log, f"[train stage2] {ckpt} has {cfg.stage2.iters} iterations, kept")
-        return
+        return True
     _say(log, f"[train stage2] {init} on {cfg.stage2.robot} -> {ckpt}{' (resuming)' if resume else ''}")
     train_stage2(cfg, init, ckpt, resume=resume, overwrite=not resume, validator=make_validator)
+    return False
 
 
 def adapt_eval_config(cfg):

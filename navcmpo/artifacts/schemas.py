@@ -26,6 +26,7 @@ CURRENT_VERSIONS = {
     "navcmpo.profile": 1,
     "navcmpo.quickstart": 1,
     "navcmpo.reproduce": 1,
+    "navcmpo.seeds": 1,
 }
 
 
