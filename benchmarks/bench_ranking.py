@@ -60,7 +60,7 @@ def _agent(policy, rank: str):
             cands = np.asarray(result.candidates)[0]
             scores = _true_scores(env, cands, rank == "geodesic")
             if self.policy.cfg.plan.hold_turn:  # the same turn hysteresis as the critic's pick
-                scores = np.where(_against(cands[None], [self.turn], "cpu").numpy()[0], -np.inf, scores)
+                scores = np.where(_against(cands[None], [self.turn])[0], -np.inf, scores)
             return cands[int(np.argmax(scores))]
 
     return PolicyAgent(policy) if rank == "critic" else RankedAgent(policy)

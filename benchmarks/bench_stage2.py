@@ -1,4 +1,4 @@
-"""Speed of Stage 2 (issue 10). Prints figures only.
+"""Speed of Stage 2. Prints figures only.
 
     python benchmarks/bench_stage2.py [--preset default] [--envs 2] [--steps 32] [--iters 3]
     python benchmarks/bench_stage2.py --set stage2.critic_candidates=4 [--set ...]
@@ -15,7 +15,7 @@ end of the executed prefix (ChainActor.waypoints) and of the last waypoint.
    environments in 1 process (SyncVectorEnv) and in one process each
    (AsyncVectorEnv), and the ratio;
 2. the time shares of one PPO iteration: rollout, log-prob (and value)
-   recomputation, update, from `--iters` iterations of `train_stage2` on a
+   recomputation, PPO update, critic update, and environment steps per minute, from `--iters` iterations of `train_stage2` on a
    random-weight navcmp checkpoint of the preset (the first iteration, which
    pays for warm-up, is left out), with the Stage 1 encoders frozen
    (`stage2.train_encoder=false`) and fine-tuned, one after the other.
@@ -87,11 +87,14 @@ def iteration_shares(preset: str, iters: int, envs: int, steps: int, train_encod
                                              *overrides])
         out = train_stage2(cfg, init, Path(tmp) / "s2", progress=False)
         rows = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()][1:]
-    return {k: sum(r[k] for r in rows) / len(rows) for k in ("rollout_s", "logprob_s", "update_s", "steps_per_s")}
+    out = {k: sum(r.get(k, 0.0) for r in rows) / len(rows) for k in ("rollout_s", "logprob_s", "update_s", "critic_s",
+                                                                      "steps_per_s")}
+    out["steps_per_min"] = 60 * envs * steps / _total(out)
+    return out
 
 
 def _total(t: dict) -> float:
-    return t["rollout_s"] + t["logprob_s"] + t["update_s"]
+    return t["rollout_s"] + t["logprob_s"] + t["update_s"] + t["critic_s"]
 
 
 def sigma_spread(checkpoint: str, sigmas: list[float], robot: str, states: int = 32, draws: int = 8) -> dict:
@@ -155,8 +158,8 @@ def main() -> None:
                 " ".join(args.set): iteration_shares(args.preset, args.iters, args.envs, args.steps, None, tuple(args.set))}
         for name, t in rows.items():
             print(f"{args.preset} {name} ({args.envs} envs x {args.steps} steps, mean of {args.iters - 1}): "
-                  f"{_total(t):.2f} s = rollout {t['rollout_s']:.2f} + log-prob/value {t['logprob_s']:.2f} + update "
-                  f"{t['update_s']:.2f} s")
+                  f"{_total(t):.2f} s = rollout {t['rollout_s']:.2f} + log-prob/value {t['logprob_s']:.2f} + PPO update "
+                  f"{t['update_s']:.2f} + critic update {t['critic_s']:.2f} s: {t['steps_per_min']:.0f} env steps/min")
         base, new = rows.values()
         print(f"speed-up of the iteration: {_total(base) / _total(new):.2f}x (update {base['update_s'] / new['update_s']:.2f}x)")
         return
@@ -170,7 +173,9 @@ def main() -> None:
         print(f"iteration, encoders {'fine-tuned' if train_encoder else 'frozen'} ({args.envs} envs x {args.steps} "
               f"steps, mean of {args.iters - 1}): {total:.2f} s = rollout {t['rollout_s']:.2f} s "
               f"({100 * t['rollout_s'] / total:.0f}%) + log-prob/value recomputation {t['logprob_s']:.2f} s "
-              f"({100 * t['logprob_s'] / total:.0f}%) + update {t['update_s']:.2f} s ({100 * t['update_s'] / total:.0f}%)")
+              f"({100 * t['logprob_s'] / total:.0f}%) + PPO update {t['update_s']:.2f} s ({100 * t['update_s'] / total:.0f}%)"
+              f" + critic update {t['critic_s']:.2f} s ({100 * t['critic_s'] / total:.0f}%): {t['steps_per_min']:.0f} "
+              "env steps/min")
 
 
 if __name__ == "__main__":

@@ -398,11 +398,17 @@ class EvalConfig(Section):
         "true", description="what a checkpoint with sim.odometry reads: the simulator's poses (true), poses "
         "estimated from its own executed plans as `navcmpo serve` estimates them for clients that send no "
         "pose_data (estimated), or none (the robot seen as standing still)")
+    runtime: Literal["torch", "onnx", "onnx-int8"] = Field("torch", description="what plans for a checkpoint: "
+                                                           "PyTorch, or ONNX Runtime on the graphs of `navcmpo export` "
+                                                           "(eval.export), onnx-int8 with its int8 encoders")
+    export: str | None = Field(None, description="with runtime onnx: the export directory of the checkpoint")
 
     @model_validator(mode="after")
     def _check(self) -> "EvalConfig":
         _check_names("scene family", self.families, FAMILIES)
         _check_names("robot", [self.robot], ROBOTS)
+        if self.runtime != "torch" and not self.export:
+            raise ValueError("runtime onnx needs the export directory: --export DIR (from `navcmpo export`)")
         return self
 
 

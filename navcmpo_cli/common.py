@@ -27,6 +27,8 @@ ScaleOpt = typer.Option(None, "--scale", help="Scene file units to metres (0.01 
 FloorOpt = typer.Option(None, "--floor", help="Floor height of the scene files in metres after scaling (default: detected).")
 BackendOpt = typer.Option(None, "--backend", help="Where the episodes run: local (this machine's processes) or ray (Ray tasks; pip install 'navcmpo[ray]'); same output either way.")
 AddressOpt = typer.Option(None, "--address", help="With --backend ray: the cluster's head (HOST:PORT from `ray start --head`, or auto); default: a local Ray on this machine's cores.")
+RuntimeOpt = typer.Option(None, "--runtime", help="What plans: torch (PyTorch, default), onnx (ONNX Runtime on the graphs of `navcmpo export`, given by --export; the onnx extra) or onnx-int8 (its int8 encoders, exported with --quantize int8).")
+ExportOpt = typer.Option(None, "--export", help="With --runtime onnx: the checkpoint's export directory (from `navcmpo export`).")
 BandOpt = typer.Option(None, "--obstacle-band", help="LO,HI: heights above the floor in metres where surfaces are obstacles (default 0.1,1.0).")
 
 

@@ -12,10 +12,12 @@ from navcmpo_cli.common import (
     BackendOpt,
     BandOpt,
     ConfigOpt,
+    ExportOpt,
     DryRunOpt,
     FloorOpt,
     OverwriteOpt,
     PresetOpt,
+    RuntimeOpt,
     ScaleOpt,
     SceneFileOpt,
     SetOpt,
@@ -51,6 +53,8 @@ def eval_command(
     hold_turn: Optional[bool] = typer.Option(None, "--hold-turn/--no-hold-turn", help="Hysteresis: keep turning in place the way the last plan turned (default: the checkpoint's plan.hold_turn)."),
     odometry: Optional[str] = typer.Option(None, "--odometry", help="What a checkpoint that reads odometry gets: true (the simulator's poses, default), estimated (dead reckoning along its own plans, what `navcmpo serve` gives a client that sends no pose_data) or none."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (or Ray tasks at once), one simulator each."),
+    runtime: Optional[str] = RuntimeOpt,
+    export: Optional[Path] = ExportOpt,
     backend: Optional[str] = BackendOpt,
     address: Optional[str] = AddressOpt,
     out: Optional[Path] = typer.Option(None, "--out", help="Results HDF5 (navcmpo.eval v1)."),
@@ -82,7 +86,8 @@ def eval_command(
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")
     families = check_families(scene.split(",")) if scene else ([] if scene_file else None)
     cfg = resolve_config(preset, config, sets, {"eval": {"families": families, "episodes": episodes, "seed": seed,
-                                                         "robot": robot, "workers": workers, "odometry": odometry},
+                                                         "robot": robot, "workers": workers, "odometry": odometry,
+                                                         "runtime": runtime, "export": export and str(export)},
                                                 "scene_files": scene_file_values(scene_file, up, scale, floor,
                                                                                  obstacle_band),
                                                 "cluster": cluster_values(backend, address)})
@@ -144,7 +149,9 @@ def profile_command(
     repeats: Optional[int] = typer.Option(None, "--repeats", help="Timed planning steps after warm-up."),
     warmup: Optional[int] = typer.Option(None, "--warmup", help="Untimed planning steps first."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch intra-op threads."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch intra-op threads (ONNX Runtime's too with --runtime onnx)."),
+    runtime: Optional[str] = RuntimeOpt,
+    export: Optional[Path] = ExportOpt,
     out: Optional[Path] = typer.Option(None, "--out", help="Profile HDF5 (navcmpo.profile v1)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Profile JSON (default: next to --out)."),
     preset: Optional[str] = PresetOpt,
@@ -157,7 +164,8 @@ def profile_command(
     from navcmpo.errors import NavcmpoError
 
     cfg = resolve_config(preset, config, sets, {"profile": {"repeats": repeats, "warmup": warmup, "device": device,
-                                                            "threads": threads}})
+                                                            "threads": threads},
+                                                "eval": {"runtime": runtime, "export": export and str(export)}})
     dry_run_exit(cfg, dry_run)
     if out is None:
         raise NavcmpoError("--out PROFILE.h5 is required")

@@ -1,4 +1,4 @@
-"""Root of the command tree: `navcmpo data|train|eval|profile|quickstart|report|reproduce|serve|view`."""
+"""Root of the command tree: `navcmpo data|train|eval|export|profile|quickstart|report|reproduce|serve|view`."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import navcmpo
 from navcmpo_cli import common
 from navcmpo_cli.data import app as data_app
 from navcmpo_cli.evaluate import eval_command, profile_command
+from navcmpo_cli.export import export_command
 from navcmpo_cli.quickstart import quickstart_command, report_command
 from navcmpo_cli.reproduce import reproduce_command
 from navcmpo_cli.serve import serve_command
@@ -40,6 +41,7 @@ def main(
 app.add_typer(data_app, name="data")
 app.add_typer(train_app, name="train")
 app.command("eval")(eval_command)
+app.command("export")(export_command)
 app.command("profile")(profile_command)
 app.command("quickstart")(quickstart_command)
 app.command("report")(report_command)

@@ -36,6 +36,8 @@ def serve_command(
     max_sessions: int = typer.Option(16, "--max-sessions", help="Client sessions held at most (429 beyond)."),
     session_idle_s: float = typer.Option(600.0, "--session-idle-s", help="Seconds after which an idle named session is dropped."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sampling noise for requests that send no seed."),
+    runtime: str = typer.Option("torch", "--runtime", help="What plans: torch (PyTorch), onnx (ONNX Runtime on the graphs of `navcmpo export`, given by --export; the onnx extra) or onnx-int8 (its int8 encoders)."),
+    export: Optional[Path] = typer.Option(None, "--export", help="With --runtime onnx: the checkpoint's export directory."),
 ) -> None:
     """Serve a checkpoint over NavDP's protocol (/navigator_reset, /pointgoal_step, ...) plus GET /health."""
     import logging
@@ -54,6 +56,11 @@ def serve_command(
     for name, value in (("--max-mb", max_mb), ("--session-idle-s", session_idle_s)):
         if not (math.isfinite(value) and value > 0):
             raise NavcmpoError(f"{name} {value}: must be a positive number")
+    if runtime not in ("torch", "onnx", "onnx-int8"):
+        raise NavcmpoError(f"--runtime {runtime}: torch, onnx or onnx-int8")
+    if (runtime != "torch") != (export is not None):
+        raise NavcmpoError("--runtime onnx plans on an export: pass --export DIR (from `navcmpo export`), and --export "
+                           "only with --runtime onnx")
     if token is not None and not token.strip():
         raise NavcmpoError("--token is empty; pass a secret or leave it out")
     if not is_loopback(host) and token is None and not insecure:
@@ -70,7 +77,8 @@ def serve_command(
     torch.manual_seed(seed)
     service = load_service(policy, {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta},
                            device=check_device(device), camera_forward=camera_forward, robot=robot,
-                           max_sessions=max_sessions, session_idle_s=session_idle_s)
+                           max_sessions=max_sessions, session_idle_s=session_idle_s, export=export,
+                           threads=threads, int8=runtime == "onnx-int8")
     app = create_app(service, token, int(max_mb * 2**20), max_pixels=max_pixels, allowed_hosts=allowed_host or (),
                      allowed_origins=allowed_origin or ())
     try:

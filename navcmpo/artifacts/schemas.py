@@ -27,6 +27,7 @@ CURRENT_VERSIONS = {
     "navcmpo.quickstart": 1,
     "navcmpo.reproduce": 1,
     "navcmpo.seeds": 1,
+    "navcmpo.export": 1,
 }
 
 

@@ -328,6 +328,9 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
             "families": families + ([CUSTOM] if files else []),
             "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry, cfg.cluster),
             "scene_specs": {(CUSTOM, s.seed): s.to_json() for s in files}}  # for the maps
+    if ckpt_cfg is not None:  # what ran the planner: PyTorch or ONNX Runtime on an export
+        meta["settings"]["runtime"] = ev.runtime
+        meta["settings"]["export"] = ev.export if ev.runtime != "torch" else None
     if is_http_spec(policy):  # the latency recorded per step is the client's whole request
         meta["settings"].update(latency="http_round_trip", threads=None, served_checkpoint=(agent.health or {}).get("id"))
     meta["evaluation_key"] = evaluation_key(env_cfg, policy, meta, files)

@@ -20,6 +20,7 @@ def is_checkpoint_spec(spec: str) -> bool:
 
 def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, object | None]:
     """`expert`, `straight`, a checkpoint directory or a server URL -> (agent, checkpoint config or None).
+    A checkpoint plans with PyTorch, or with ONNX Runtime on its export where cfg.eval.runtime is onnx.
 
     A path that is not a checkpoint gives one line naming what is missing (from load_policy).
     """
@@ -40,6 +41,13 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
 
     policy, ckpt_cfg = load_policy(path, device="cpu")
     policy.eval()
+    if cfg is not None and cfg.eval.runtime != "torch":  # the same agent around ONNX Runtime sessions
+        from navcmpo.export.runtime import load_onnx_planner
+
+        import torch
+
+        policy = load_onnx_planner(path, cfg.eval.export, threads=torch.get_num_threads(),
+                                   int8=cfg.eval.runtime == "onnx-int8")
     # the checkpoint's row of the table: a Stage 2 fine-tune of navcmp reports navcmpo
     method = read_checkpoint_meta(path).get("method") or ckpt_cfg.generator.method
     odometry = cfg.eval.odometry if cfg is not None else "true"

@@ -55,7 +55,8 @@ def checkpoint_entry(cfg, path: str, plan: dict, name: str | None = None) -> Pro
     from navcmpo.eval.policy_spec import load_agent
 
     agent, ckpt_cfg = load_agent(path, cfg, plan)
-    return ProfileEntry(name or path, agent.policy, ckpt_cfg, dict(plan), agent.method)
+    default = path + (f" [{cfg.eval.runtime}]" if cfg.eval.runtime != "torch" else "")
+    return ProfileEntry(name or default, agent.policy, ckpt_cfg, dict(plan), agent.method)
 
 
 def build_entries(cfg, checkpoints: list[str], methods: list[str], plan: dict) -> list[ProfileEntry]:

@@ -60,6 +60,11 @@ def evaluation_key(env_cfg, policy: str, meta: dict, files: list) -> str | None:
         options = {k: v for k, v in recipe_config(config["scene_files"]).items() if k != "paths"}
         scene_files = {"options": options, "sha256": sorted(s.source["sha256"] for s in files)}
     # sim and labels: the envs' physics, episode limits and action shape, and the expert's and straight's paths
+    if identity.get("weights") and env_cfg.eval.runtime != "torch":  # the graphs plan, not the weights
+        from navcmpo.export.runtime import read_manifest
+
+        manifest = read_manifest(env_cfg.eval.export)
+        identity["onnx"] = {k: manifest[k] for k in ("checkpoint", "opset", "chain", "quantize", "graphs")}
     blob = {"producer": navcmpo.__version__, "policy": identity, "robot": meta["robot"], "seed": meta["seed"],
             "families": meta["families"], "settings": {k: meta["settings"].get(k) for k in OUTCOME_SETTINGS},
             "sim": recipe_config(config["sim"]), "labels": recipe_config(config["labels"]),

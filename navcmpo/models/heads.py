@@ -143,6 +143,9 @@ class TrajectoryDecoder(nn.Module):
         self.norm = nn.LayerNorm(d)
         self.vel_out = nn.Linear(d, channels)
         self.critic_out = nn.Linear(d, 1)
+        # the shared path checks that an environment's candidates share their flow times; an exported graph
+        # (navcmpo.export), traced with symbolic shapes, cannot read values and turns it off
+        self.check_times = True
 
     def _run(self, z: torch.Tensor, mem: torch.Tensor, causal: bool) -> torch.Tensor:
         x = self.embed(z) + self.pe
@@ -189,7 +192,7 @@ class TrajectoryDecoder(nn.Module):
         B = shared.kv[0][0].shape[0]
         per_env = times.view(B, -1, times.shape[-1])
         # one set of time tokens per environment: sampling steps all its candidates at the same times
-        if per_env.shape[1] > 1 and not torch.equal(per_env, per_env[:, :1].expand_as(per_env)):
+        if self.check_times and per_env.shape[1] > 1 and not torch.equal(per_env, per_env[:, :1].expand_as(per_env)):
             raise ValueError("shared-memory velocity needs the same flow times for all candidates of an environment")
         tok = self.time(per_env[:, 0])
         kv = []

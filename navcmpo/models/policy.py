@@ -306,10 +306,8 @@ class NavPolicy(nn.Module):
         scores = self.critic(z, critic_mem).view(B, K)
         cands = self.denormalize(z).view(B, K, z.shape[1], 3)
         cands_np = cands.cpu().numpy()  # the result's copy, also what the turn hysteresis reads
-        ranked = scores
-        if res["hold_turn"] and last_turn is not None:
-            ranked = torch.where(_against(cands_np, last_turn, dev), -torch.inf, scores)
-        index = ranked.argmax(1)
+        scores_np = scores.cpu().numpy()
+        index = torch.as_tensor(rank(cands_np, scores_np, last_turn if res["hold_turn"] else None), device=dev)
         best = cands[torch.arange(B, device=dev), index]
         if chain is not None:
             chain = chain.select(torch.arange(B, device=dev) * K + index)
@@ -321,11 +319,21 @@ class NavPolicy(nn.Module):
             best = torch.where(turn[:, None, None], home, best)
         timings["rank"] = clock.lap()
         self.train(was_training)
-        return PlanResult(best.cpu().numpy(), cands_np, scores.cpu().numpy(), timings if profile else {},
+        return PlanResult(best.cpu().numpy(), cands_np, scores_np, timings if profile else {},
                           turn.cpu().numpy(), index.cpu().numpy(), chain, extra)
 
 
-def _against(cands: np.ndarray, turn, device) -> torch.Tensor:
+def rank(cands: np.ndarray, scores: np.ndarray, last_turn=None) -> np.ndarray:
+    """(B,) the chosen candidate of each environment: the best critic score (B, K), passing over candidates
+    (B, K, W, 3) that turn in place opposite to `last_turn` (B,) unless all of a row would (plan.hold_turn;
+    None = no hold). The ranking of NavPolicy.plan and of the ONNX planner (navcmpo.export.runtime)."""
+    ranked = np.asarray(scores, dtype=np.float64)
+    if last_turn is not None:
+        ranked = np.where(_against(cands, last_turn), -np.inf, ranked)
+    return ranked.argmax(1)
+
+
+def _against(cands: np.ndarray, turn) -> np.ndarray:
     """(B, K) bool: candidates (B, K, W, 3) that turn in place opposite to `turn` (B,), none where all of a
     row would."""
     from navcmpo.sim.control import turn_side
@@ -334,8 +342,7 @@ def _against(cands: np.ndarray, turn, device) -> torch.Tensor:
     if len(turn) != cands.shape[0]:
         raise ValueError(f"last_turn has {len(turn)} entries for {cands.shape[0]} environments")
     against = (turn != 0) & (turn_side(cands) == -turn)
-    against &= ~against.all(1, keepdims=True)
-    return torch.as_tensor(against, device=device)
+    return against & ~against.all(1, keepdims=True)
 
 
 def batch_of_one(obs: dict) -> dict:

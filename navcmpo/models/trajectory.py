@@ -40,8 +40,12 @@ def tangent_yaw(xy: torch.Tensor, min_step: float = 1e-4) -> torch.Tensor:
     d = _deltas(xy)
     yaw = torch.atan2(d[..., 1], d[..., 0])
     moving = d.norm(dim=-1) > min_step
-    idx = torch.arange(xy.shape[-2], device=xy.device).expand(yaw.shape)
-    last = torch.cummax(torch.where(moving, idx, torch.zeros_like(idx)), dim=-1).values
+    W = xy.shape[-2]
+    idx = torch.arange(W, device=xy.device).expand(yaw.shape)
+    # the last moving step up to each waypoint: a running max, written as a max under a lower-triangular mask
+    # (exact on these integers; ONNX has no cummax, and navcmpo.export traces this function)
+    upto = torch.tril(torch.ones(W, W, dtype=torch.bool, device=xy.device))
+    last = torch.where(moving, idx, torch.zeros_like(idx))[..., None, :].masked_fill(~upto, 0).amax(-1)
     held = torch.gather(yaw, -1, last)
     return torch.where(moving | (last > 0), held, torch.zeros_like(held))
 

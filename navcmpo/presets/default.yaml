@@ -45,29 +45,25 @@ stage1:
   ema_decay: 0.995
   near_repeat: 4
 stage2:
-  # 4 envs x 64 steps = 256 planning steps per iteration, planned as eval plans (16 candidates, CGTR, the
-  # critic's ranking); envs in-process: on 2 cores one process per env measured 0.88x (0.34x when busy) the
-  # steps/s (benchmarks/bench_stage2.py). Frozen Stage 1 encoders: each stored step is encoded once.
+  # 16 envs, one per training scene (4 families x 4), stepped in-process and planned in one batch (16 x 16
+  # candidates, CGTR, the critic's ranking), 32 steps each: 512 planning steps per iteration. Frozen Stage 1
+  # encoders: each stored step is encoded once.
   async_envs: false
   train_encoder: false
-  iters: 30
-  envs: 4
-  steps_per_env: 64
-  minibatch: 64
-  threads: 1
+  iters: 20
+  envs: 16
+  steps_per_env: 32
+  minibatch: 128
+  threads: 2
   # V alone for 2 iterations, then until it explains 30% of the returns (at most 6 more)
   value_warmup_iters: 2
   value_warmup_ev: 0.3
   value_warmup_max: 6
-  # the learning curve: 24 validation episodes in the training scenes at 0, 15 and 30 iterations; the
-  # quickstart evaluates OUT/best
-  val_every: 15
-  val_episodes: 24
+  # the learning curve: 48 validation episodes in the training scenes at 0 (Stage 1's weights), 10 and 20
+  # iterations; OUT/best is the best of them, which the quickstart evaluates
+  val_every: 10
+  val_episodes: 48
   ckpt_every: 5
-  # the critic adaptation reads all 16 ranked candidates of each replayed state: with 4 (stage2.critic_candidates=4)
-  # an iteration took 12.0 s instead of 21.0 on 2 idle cores (benchmarks/bench_stage2.py --envs 4 --steps 64 --set
-  # stage2.critic_candidates=4), but the same seed-0 run ended at 46% on its 24 validation episodes against 83% with
-  # all 16 (the choice; the benchmark, reported once afterwards: 55% against 79%, docs/results.md)
   critic_candidates: null
 plan:
   candidates: 16

@@ -17,11 +17,13 @@ from navcmpo.errors import NavcmpoError
 
 
 def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", camera_forward: float | None = None,
-                 robot: str | None = None, **sessions):
+                 robot: str | None = None, export=None, threads: int | None = None, int8: bool = False,
+                 **sessions):
     """A PlanningService over the checkpoint `policy_dir` for clients driving `robot` (None = the robot it was
     trained on): its kinematics estimate the motion of clients that send no poses, its camera offset
     (unless camera_forward is given) moves the trajectories to the camera. `sessions`: max_sessions,
-    session_idle_s, max_envs of PlanningService."""
+    session_idle_s, max_envs of PlanningService. `export`: plan with ONNX Runtime on this export directory of
+    the checkpoint (navcmpo export), `threads` of its sessions, `int8` with its int8 encoders."""
     from navcmpo.artifacts import read_json
     from navcmpo.eval.policy_spec import load_agent
     from navcmpo.serve.service import PlanningService
@@ -31,6 +33,10 @@ def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", c
     if cfg is None:
         raise NavcmpoError(f"--policy {policy_dir}: serve a checkpoint directory (expert and straight need the simulator)")
     policy = agent.policy.to(device).eval()
+    if export is not None:
+        from navcmpo.export.runtime import load_onnx_planner
+
+        policy = load_onnx_planner(policy_dir, export, threads=threads, int8=int8).to(device)
     body = get_robot(robot or cfg.data.robot)
     if camera_forward is None:
         camera_forward = body.camera_forward

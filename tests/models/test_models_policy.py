@@ -181,9 +181,9 @@ def test_hold_turn_keeps_the_ranking_where_every_candidate_turns_against():
     s = 0.1 * torch.arange(1, 5, dtype=torch.float32)[:, None]
     left, right, ahead = (torch.cat([x * s, y * s, 0 * s], 1) for x, y in ((0, 1), (0, -1), (1, 0)))
     cands = torch.stack([torch.stack([left, right, ahead]), torch.stack([left, left, left])])  # (B=2, K=3, W, 3)
-    against = _against(cands.numpy(), [-1, -1], "cpu").numpy()
+    against = _against(cands.numpy(), [-1, -1])
     assert against.tolist() == [[True, False, False], [False, False, False]]
-    assert not _against(cands.numpy(), [0, 0], "cpu").any()
+    assert not _against(cands.numpy(), [0, 0]).any()
 
 
 def test_a_forked_critic_scores_plans_with_its_own_projections():
