@@ -2,7 +2,7 @@
 
 Every artifact records `schema`, `schema_version`, `id`, `created`, `producer`,
 `config`, `parents` and `state` at its root and is checked against
-`data_schemas/<kind>.v<N>.json` when opened.
+`navcmpo/data_schemas/<kind>.v<N>.json` when opened.
 """
 
 from navcmpo.artifacts.hdf5_store import open_h5, read_attrs, write_h5

@@ -1,4 +1,4 @@
-"""JSON Schemas of the artifacts (`data_schemas/<kind>.v<N>.json`).
+"""JSON Schemas of the artifacts (`navcmpo/data_schemas/<kind>.v<N>.json`).
 
 A schema validates an artifact's *description*: a JSON document
 `{"attrs": {root attributes}, "arrays": {"group/name": {"dtype", "ndim", "shape"}}}`
@@ -14,7 +14,7 @@ from pathlib import Path
 
 from navcmpo.errors import ArtifactError
 
-SCHEMA_DIR = Path(__file__).resolve().parents[2] / "data_schemas"
+SCHEMA_DIR = Path(__file__).resolve().parents[1] / "data_schemas"  # package data: inside the wheel
 
 # The newest version of each kind this code reads and writes.
 CURRENT_VERSIONS = {

@@ -3,7 +3,7 @@
 `LAYOUT` names every appendable array, its per-row shape, dtype, chunk rows
 and its origin: `core` arrays are in every store, `sim` ones in stores
 recorded in the simulator (data build, aggregation), `external` ones in
-ingested stores. data_schemas/episodes.v1.json describes the same arrays.
+ingested stores. navcmpo/data_schemas/episodes.v1.json describes the same arrays.
 
     frames/<name>    N rows, one per recorded frame, episodes contiguous
     episodes/<name>  E rows, one per episode
