@@ -1,4 +1,4 @@
-"""How the stuck episodes of an eval run ended (issue 9). Prints figures only.
+"""How the stuck episodes of an eval run ended. Prints figures only.
 
     python benchmarks/bench_stuck.py RESULTS.h5 [--plans 30] [--low 15]
 
@@ -9,7 +9,8 @@ ESDF minus the robot radius) and whether 5 cm straight ahead is blocked by the
 contact rule (sim.control.step_unicycle: closer than the radius and closer than
 before). "Pinned from the side" is blocked ahead with no obstacle on the
 heading line within 1 m (the ESDF stays above 5 cm along it): what holds the
-robot is beside its body, outside a forward camera's view.
+robot is beside its body, outside a forward camera's view (navcmpo.eval.outcomes,
+the classes every `navcmpo eval` records; scene-file evaluations included).
 
     python benchmarks/bench_stuck.py RESULTS.h5 --trace CKPT [--trace-episodes 2] [--trace-plans 15] [--trace-family F]
 
@@ -37,32 +38,25 @@ def main() -> None:
     ap.add_argument("--trace-plans", type=int, default=15, help="last plans printed per traced episode")
     args = ap.parse_args()
     from navcmpo.config import load_config
+    from navcmpo.eval.outcomes import end_outcome
     from navcmpo.eval.results import read_results
-    from navcmpo.sim.control import step_unicycle
-    from navcmpo.sim.mesh_scenes import scene_geometry
     from navcmpo.sim.robots import get_robot
-    from navcmpo.sim.scenes import generate_scene
 
     records, attrs = read_results(args.results)
     cfg = load_config("default")
     robot = get_robot(str(attrs.get("robot") or "dingo"))
     window = int(round(args.plans * cfg.sim.plan_interval_s * cfg.sim.control_hz))
     stuck = [r for r in records if r["termination"] == "stuck"]
-    geometries: dict = {}
+    geometry = _geometries(attrs, cfg, robot, args.results)
     rows = []
     for r in stuck:
-        key = (r["family"], int(r["scene"]))
-        if key not in geometries:
-            geometries[key] = scene_geometry(generate_scene(*key), cfg.sim.grid_resolution)
-        geo, pose = geometries[key], np.asarray(r["path"][-1], dtype=np.float64)
+        geo, pose = geometry(r), np.asarray(r["path"][-1], dtype=np.float64)
         dyaw = np.diff(np.unwrap(np.asarray(r["path"][-window:])[:, 2]))
         turning = np.sign(dyaw[np.abs(dyaw) > 1e-4])
         reversals = int((np.diff(turning) != 0).sum())
-        _, blocked = step_unicycle(geo, robot, pose, 0.5, 0.0, 0.1)
-        line = [float(geo.esdf_point(pose[0] + s * np.cos(pose[2]), pose[1] + s * np.sin(pose[2])))
-                for s in np.linspace(0.0, 1.0, 21)]
-        front = min(line) < 0.05
-        rows.append((r["collisions"], reversals, float(geo.esdf_point(pose[0], pose[1])) - robot.radius, blocked, front))
+        kind = end_outcome("stuck", geo, robot, pose)  # what `navcmpo eval` records since the taxonomy
+        rows.append((r["collisions"], reversals, float(geo.esdf_point(pose[0], pose[1])) - robot.radius,
+                     kind != "stuck_free", kind == "stuck_ahead"))
     n = len(rows)
     low = [x for x in rows if x[0] < args.low]
     pinned = [x for x in rows if x[3] and not x[4]]
@@ -80,6 +74,32 @@ def main() -> None:
         print(f"  clearance of the pinned ones: {clear[0]:.3f}-{clear[-1]:.3f} m (median {np.median(clear):.3f})")
     if args.trace:
         trace(args, records, attrs)
+
+
+def _geometries(attrs, cfg, robot, results):
+    """record -> the SceneGeometry it ran in: generated scenes by (family, seed), scene files from the results
+    file's own config (its scene_files, prepared as eval prepared them)."""
+    from navcmpo.config import NavcmpoConfig
+    from navcmpo.sim.mesh_scenes import cache_root, prepare_scene_files, scene_geometry
+    from navcmpo.sim.scenes import CUSTOM, generate_scene
+
+    cache, files = {}, None
+
+    def geometry(r):
+        nonlocal files
+        key = (r["family"], int(r["scene"]))
+        if key not in cache:
+            if r["family"] == CUSTOM:
+                if files is None:
+                    run_cfg = NavcmpoConfig.model_validate(attrs["config"])
+                    files = {int(s.seed): s for s in prepare_scene_files(run_cfg, cache_root(results), robot)}
+                spec = files[key[1]]
+            else:
+                spec = generate_scene(*key)
+            cache[key] = scene_geometry(spec, cfg.sim.grid_resolution)
+        return cache[key]
+
+    return geometry
 
 
 def _bearing(traj) -> float:

@@ -22,6 +22,7 @@ from navcmpo.eval.policy_spec import is_checkpoint_spec, load_agent
 from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes
 from navcmpo.eval.http_agent import is_http_spec
 from navcmpo.eval.metrics import spl
+from navcmpo.eval.outcomes import end_outcome
 from navcmpo.methods import resolve_plan
 
 
@@ -55,7 +56,8 @@ def _record(spec: EpisodeSpec, info: dict, steps: int, step_ms: list[float], pat
         "goal": np.asarray(spec.goal), "success": success, "spl": spl(success, geo, driven),
         "spl_straight": spl(success, straight, driven), "geodesic_length": geo, "path_length": driven,
         "straight_length": straight, "collisions": int(info.get("collisions", 0)) if info else 0, "steps": steps,
-        "termination": termination, "reason": reason, "step_ms": step_ms,
+        "termination": termination, "outcome": "error" if termination == "error" else "", "reason": reason,
+        "step_ms": step_ms,
         "planning_ms": float(np.median(step_ms)) if step_ms else float("nan"), "path": path,
     }
 
@@ -101,6 +103,7 @@ def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None, 
         _finish(recorder, env, record)
         raise EpisodeError(record) from exc
     record = _record(spec, info, len(step_ms), step_ms, env.path, termination or "timeout", "")
+    record["outcome"] = end_outcome(record["termination"], env.geometry, env.robot, env.pose)
     _finish(recorder, env, record)
     return record
 

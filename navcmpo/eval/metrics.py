@@ -93,15 +93,18 @@ def summarize(records: Iterable[dict]) -> dict:
 
     Errored episodes count as failures (the policy did not reach the goal) and are
     counted separately under `errors`. latency_ms = median over all planning steps.
-    sr_ci95 = the Wilson 95% interval of the SR; terminations = episodes per way of ending.
+    sr_ci95 = the Wilson 95% interval of the SR; terminations = episodes per way of ending; outcomes = the
+    same with stuck split by what held the robot (navcmpo.eval.outcomes; None for records without them).
     """
+    from navcmpo.eval.outcomes import outcome_counts
+
     records = list(records)
     n = len(records)
     steps = [t for r in records for t in r.get("step_ms", [])]
     ends = {t: sum(r["termination"] == t for r in records) for t in TERMINATIONS}
     if n == 0:
         return {"sr": 0.0, "sr_ci95": [0.0, 1.0], "spl": 0.0, "spl_straight": 0.0, "collisions_per_episode": 0.0,
-                "episodes": 0, "latency_ms": None, "errors": 0, "terminations": ends}
+                "episodes": 0, "latency_ms": None, "errors": 0, "terminations": ends, "outcomes": None}
     return {
         "sr": float(np.mean([bool(r["success"]) for r in records])),
         "spl": float(np.mean([r["spl"] for r in records])),
@@ -111,6 +114,7 @@ def summarize(records: Iterable[dict]) -> dict:
         "latency_ms": _median(steps),
         "errors": ends["error"],
         "terminations": ends,
+        "outcomes": outcome_counts(records),
         "sr_ci95": list(wilson_interval(ends["success"], n)),
     }
 

@@ -5,7 +5,8 @@ Episode records (one dict per episode, from `navcmpo.eval.benchmark`) hold:
 from a file, "" otherwise; optional), `start` (3,) world pose, `goal` (2,)
 world xy, `success` bool, `spl`, `spl_straight`, `geodesic_length`,
 `path_length`, `straight_length`, `collisions` int, `steps` int,
-`termination` str (success|timeout|stuck|error), `reason` str ("" unless
+`termination` str (success|timeout|stuck|error), `outcome` str (navcmpo.eval.outcomes: the termination
+with stuck split into stuck_side|stuck_ahead|stuck_free; "" in files from before it), `reason` str ("" unless
 error), `planning_ms` (median per step), `step_ms` list (E_i,), `path` (P,3).
 """
 
@@ -49,8 +50,8 @@ def write_results(path: str | Path, records: list[dict], meta: dict, config: dic
         text = h5py.string_dtype()
         for key in _STR_KEYS:
             ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=object), dtype=text)
-        ep.create_dataset("scene_name", data=np.array([r.get("scene_name", "") for r in records], dtype=object),
-                          dtype=text)
+        for key in ("scene_name", "outcome"):  # optional in older files
+            ep.create_dataset(key, data=np.array([r.get(key, "") for r in records], dtype=object), dtype=text)
         for key in _FLOAT_KEYS:
             ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=np.float64).reshape(-1))
         for key in _INT_KEYS:
@@ -72,7 +73,7 @@ def read_results(path: str | Path) -> tuple[list[dict], dict]:
         attrs = read_attrs(f)
         ep = f["episodes"]
         n = ep["success"].shape[0]
-        names = [k for k in (*_STR_KEYS, "scene_name") if k in ep]  # files before scene_name have none
+        names = [k for k in (*_STR_KEYS, "scene_name", "outcome") if k in ep]  # older files lack the last two
         cols = {k: [v.decode() if isinstance(v, bytes) else str(v) for v in ep[k][()]] for k in names}
         cols.update({k: ep[k][()].tolist() for k in (*_FLOAT_KEYS, *_INT_KEYS)})
         cols["success"] = ep["success"][()].tolist()
@@ -121,13 +122,14 @@ def _pct(x: float) -> str:
 
 
 def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
-    """Header and rows like the paper's main table: SR / SPL (%) per family, average, latency (ms).
+    """Header and rows like the paper's main table: SR / SPL (%) per family, average, the stuck episodes and
+    what held them (pinned from the side / blocked ahead / in free space), latency (ms).
 
     Columns are the union of the summaries' families ("-" where a summary has none).
     """
     families = list(dict.fromkeys(f for s in summaries for f in s["families"]))
     header = ["Method", *[f"{f} SR / SPL" for f in families], "Average SR / SPL", "SR 95% CI", "Stuck",
-              "Inference (ms)"]
+              "side / ahead / free", "Inference (ms)"]
     rows = []
     for s in summaries:
         cells = [s.get("label") or s["method"] or s["policy"]]
@@ -139,6 +141,8 @@ def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
         ci, ends = avg.get("sr_ci95"), avg.get("terminations")
         cells.append(f"{_pct(ci[0])}-{_pct(ci[1])}" if ci else "-")
         cells.append(f"{ends['stuck']}/{avg['episodes']}" if ends else "-")
+        kinds = avg.get("outcomes")  # what held the stuck ones (navcmpo.eval.outcomes)
+        cells.append(f"{kinds['stuck_side']} / {kinds['stuck_ahead']} / {kinds['stuck_free']}" if kinds else "-")
 
         latency = "-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}"
         if (s.get("settings") or {}).get("latency") == "http_round_trip":

@@ -137,3 +137,20 @@ def test_worker_threads_share_the_cores():
 
     cores = os.cpu_count() or 1
     assert worker_threads(1) == cores and worker_threads(2) == max(1, cores // 2) and worker_threads(10 * cores) == 1
+
+
+def test_a_stuck_ending_is_told_apart_by_what_holds_the_robot(tiny_cfg):
+    """The taxonomy every evaluation records: against the wall ahead, pinned by the wall beside, or in free space."""
+    from navcmpo.eval.outcomes import end_outcome, outcome_counts
+    from navcmpo.sim.mesh_scenes import scene_geometry
+    from navcmpo.sim.robots import get_robot
+
+    geo, robot = scene_geometry(_wall_scene(), tiny_cfg.sim.grid_resolution), get_robot("dingo")
+    touch = 5.9 - robot.radius  # the wall's face is at x = 5.9
+    assert end_outcome("stuck", geo, robot, (touch, 2.0, 0.0)) == "stuck_ahead"  # facing the wall
+    assert end_outcome("stuck", geo, robot, (touch, 2.0, 0.5 * np.pi - 0.1)) == "stuck_side"  # along it, rubbing it
+    assert end_outcome("stuck", geo, robot, (3.0, 6.0, 0.0)) == "stuck_free"
+    assert end_outcome("success", geo, robot, (3.0, 6.0, 0.0)) == "success"
+    counts = outcome_counts([{"outcome": "stuck_side"}, {"outcome": "success"}, {"outcome": "stuck_side"}])
+    assert counts["stuck_side"] == 2 and counts["success"] == 1 and sum(counts.values()) == 3
+    assert outcome_counts([{"termination": "stuck"}]) is None  # records from before the taxonomy
