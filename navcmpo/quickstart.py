@@ -114,6 +114,7 @@ def build_and_label(cfg, episodes: Path, log, base: Path | None = None) -> None:
 def init_store(init: Path) -> Path:
     """The episodes store checkpoint `init` was trained on (its lineage's first), checked unchanged since."""
     from navcmpo.artifacts import open_zarr
+    from navcmpo.artifacts.lineage import parent_candidates
     from navcmpo.errors import NavcmpoError
     from navcmpo.models.checkpoint import read_checkpoint_meta
 
@@ -121,11 +122,11 @@ def init_store(init: Path) -> Path:
     fix = "or --set quickstart.replay_init=false for fresh procedural expert episodes instead"
     if ref is None:
         raise NavcmpoError(f"--init {init} names no episodes store it was trained on; {fix}")
-    store = Path(ref["path"])
-    if not store.is_dir() or dict(open_zarr(store, "navcmpo.episodes").attrs).get("id") != ref["id"]:
-        raise NavcmpoError(f"--init {init} was trained on {store}, which is missing or has changed since; "
-                           f"run from the directory it was trained in, {fix}")
-    return store
+    for store in parent_candidates(ref, init):  # found from any directory; the id says it is the same store
+        if store.is_dir() and dict(open_zarr(store, "navcmpo.episodes").attrs).get("id") == ref["id"]:
+            return store
+    raise NavcmpoError(f"--init {init} was trained on {ref['path']}, which is missing or has changed since (looked "
+                       f"for it from here and from the checkpoint's folders); {fix}")
 
 
 def _label(cfg, store: Path, log) -> None:

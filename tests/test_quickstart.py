@@ -169,3 +169,34 @@ def test_quickstart_on_a_scene_file_without_free_floor_stops_before_building(tmp
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and ("no free floor" in lines[0] or "largest free region" in lines[0]), result.output
     assert not (out / "episodes.zarr").exists() and not (out / "episodes.zarr.partial").exists()
+
+
+def test_an_init_finds_its_training_store_from_any_directory(tiny_store, tmp_path, monkeypatch):
+    """A checkpoint records its store relative to the folder it was trained in; from elsewhere the store is found
+    through the checkpoint's own folders, and a store that changed is still refused."""
+    import shutil
+
+    import pytest
+
+    from navcmpo.artifacts import open_zarr
+    from navcmpo.config import load_config
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from navcmpo.quickstart import init_store
+    from tests.synthetic import STATS
+
+    shutil.copytree(tiny_store, tmp_path / "runs" / "qs" / "episodes.zarr")
+    store_id = dict(open_zarr(tiny_store, "navcmpo.episodes").attrs)["id"]
+    monkeypatch.chdir(tmp_path)  # where it was trained: the store named relative to here
+    cfg = load_config("tiny")
+    ref = {"path": "runs/qs/episodes.zarr", "schema": "navcmpo.episodes", "id": store_id}
+    ckpt = save_checkpoint(tmp_path / "runs" / "qs" / "ckpt", build_policy(cfg, STATS), cfg, STATS, parents=[ref])
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert init_store(ckpt).resolve() == (tmp_path / "runs" / "qs" / "episodes.zarr").resolve()
+    import zarr
+
+    zarr.open_group(str(tmp_path / "runs" / "qs" / "episodes.zarr"), mode="r+").attrs["id"] = "another"
+    with pytest.raises(NavcmpoError, match="missing or has changed"):
+        init_store(ckpt)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 from datetime import datetime, timezone
+from pathlib import Path
 from typing import Any
 
 import navcmpo
@@ -52,3 +53,14 @@ def root_attrs(kind: str, config: dict, parents: list[dict] | None = None, **ext
 def parent_ref(path: str, attrs: dict) -> dict:
     """How a child artifact names one of its inputs."""
     return {"path": str(path), "schema": attrs.get("schema"), "id": attrs.get("id")}
+
+
+def parent_candidates(ref: dict, child) -> list[Path]:
+    """Where the input `ref` (parent_ref's) of the artifact at `child` may be now: its path as recorded (relative
+    to the directory the child was made in), that path under each folder above the child (the run's folder
+    seen from elsewhere) and beside the child. The caller keeps the first whose id is ref's."""
+    recorded = Path(ref["path"])
+    if recorded.is_absolute():
+        return [recorded]
+    here = Path(child).resolve()
+    return list(dict.fromkeys([recorded, *(up / recorded for up in here.parents), here.parent / recorded.name]))
