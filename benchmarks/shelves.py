@@ -1,5 +1,5 @@
 """A shelf-and-aisle building (a warehouse or a supermarket) as a mesh file: the fixture of bench_build.py's
-scene-file figures and of the building chain's target (docs/scenes.md).
+scene-file figures and of the building chain (docs/tutorials/your-building.md).
 
     python benchmarks/shelves.py OUT.obj [--seed S] [--rows 6] [--length 20] [--faces N]
 

@@ -4,4 +4,4 @@ The library is importable without torch or pybullet: heavy modules are imported
 by the functions that need them, so `navcmpo --help` stays fast.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.3.0"

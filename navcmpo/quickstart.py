@@ -187,7 +187,7 @@ def train_rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, 
     cfg.generator.method; returns the last checkpoint. `name` (default: the method) names the artifacts,
     ckpt_<name>_r<k> and agg_<name>_r<k>.zarr, so that variants of one method have chains of their own.
     `init` is not fine-tuned on the expert store alone: that cost a trained checkpoint 30 points on
-    validation episodes (82% -> 52%, docs/scenes.md); round 1 drives it and trains on on-policy data too."""
+    validation episodes (82% -> 52%, CHANGELOG.md); round 1 drives it and trains on on-policy data too."""
     agg, method = cfg.aggregate, name or cfg.generator.method
     if init is None:
         ckpt = out / f"ckpt_{method}_r0"
@@ -206,7 +206,7 @@ def train_rounds(cfg, episodes: Path, out: Path, log, init: Path | None = None, 
 def blend_step(last: Path, init: Path, out: Path, share: float, log) -> Path:
     """`out`: the last round's weights blended with the init's, `share` the init's (kept when complete). On the
     development building's validation episodes the last round lost 6 points elsewhere, the blend at 0.5 4, at
-    0.25 none (+4), with the routes' gain kept (80.0 and 82.5% against the init's 67.5%; docs/scenes.md)."""
+    0.25 none (+4), with the routes' gain kept (80.0 and 82.5% against the init's 67.5%; CHANGELOG.md)."""
     from navcmpo.errors import NavcmpoError
     from navcmpo.models.checkpoint import blend_checkpoints, read_checkpoint_meta
 
@@ -228,16 +228,25 @@ def evaluate_step(cfg, policy: str, name: str, out: Path, log, progress, plan: d
     from navcmpo.artifacts import read_json
     from navcmpo.eval.benchmark import evaluate
 
-    h5, js = out / f"eval_{name}.h5", out / f"eval_{name}.json"
-    if h5.exists() and js.exists():
-        _say(log, f"[eval] {name}: {js} exists, kept")
-        return read_json(js, "navcmpo.eval_summary")
-    if reuse:
-        from navcmpo.eval.benchmark import prepare_benchmark
-        from navcmpo.eval.reuse import copy_evaluation, reusable_evaluation
-        from navcmpo.sim.mesh_scenes import cache_root
+    from navcmpo.eval.benchmark import prepare_benchmark
+    from navcmpo.sim.mesh_scenes import cache_root
 
+    h5, js = out / f"eval_{name}.h5", out / f"eval_{name}.json"
+    key = None
+    if h5.exists() and js.exists():
+        kept = read_json(js, "navcmpo.eval_summary")
         key = prepare_benchmark(cfg, policy, plan=plan, scene_cache=cache_root(h5)).meta["evaluation_key"]
+        if kept.get("evaluation_key") not in (None, key):  # never report one evaluation's episodes as another's
+            from navcmpo.errors import NavcmpoError
+
+            raise NavcmpoError(f"{js} is another evaluation (another policy or settings) than {name} of {policy} "
+                               f"now; use a new --out, or delete eval_{name}.* to evaluate it again")
+        _say(log, f"[eval] {name}: {js} exists, kept")
+        return kept
+    if reuse:
+        from navcmpo.eval.reuse import copy_evaluation, reusable_evaluation
+
+        key = key or prepare_benchmark(cfg, policy, plan=plan, scene_cache=cache_root(h5)).meta["evaluation_key"]
         found = reusable_evaluation(key, reuse)
         if found is not None:
             _say(log, f"[eval] {name}: {found} is the same evaluation (policy, episodes, settings), copied")

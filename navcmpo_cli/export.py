@@ -19,6 +19,10 @@ def export_command(
     chain: str = typer.Option("unrolled", "--chain", help="unrolled: the whole chain (steps, CGTR, critic) in one graph; looped: one graph per step, run in turn."),
     quantize: Optional[str] = typer.Option(None, "--quantize", help="int8: also the encoders with int8 weights (ONNX Runtime's dynamic quantization); plan with them by `--runtime onnx-int8`."),
     observations: int = typer.Option(32, "--verify-observations", help="Recorded observations the export is verified on against PyTorch."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Sampling steps baked into the graphs (default: the checkpoint's)."),
+    candidates: Optional[int] = typer.Option(None, "--candidates", help="Candidates per planning step (default: the checkpoint's)."),
+    cgtr: Optional[bool] = typer.Option(None, "--cgtr/--no-cgtr", help="Critic-guided refinement on or off (default: the checkpoint's)."),
+    eta: Optional[float] = typer.Option(None, "--eta", help="CGTR step size (default: the checkpoint's)."),
     overwrite: bool = OverwriteOpt,
 ) -> None:
     """Export the planner (encoders, the generator's chain, CGTR's refinement with the critic's gradient, the critic)
@@ -31,7 +35,8 @@ def export_command(
     if observations < 1:
         raise NavcmpoError(f"--verify-observations {observations}: at least 1")
     manifest = export_onnx(policy, out, opset=opset, chain=chain, quantize=quantize, overwrite=overwrite,
-                           verify_observations=observations, log=lambda s: typer.echo(s, err=True))
+                           verify_observations=observations, log=lambda s: typer.echo(s, err=True),
+                           plan={"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta})
     v = manifest["verify"]
     typer.echo(f"verified on {v['observations']} recorded observations: waypoints within {v['max_waypoint_m']:.1e} m "
                f"of PyTorch's (tolerance {v['tolerance_m']:g} m), scores within {v['max_score']:.1e}, the same choice "

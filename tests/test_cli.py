@@ -5,6 +5,8 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
+import navcmpo
+
 from navcmpo_cli.main import app
 from tests.test_artifacts import write_episodes
 
@@ -24,7 +26,7 @@ def test_help_on_every_level(cmd):
 
 def test_version():
     result = runner.invoke(app, ["--version"])
-    assert result.exit_code == 0 and "navcmpo 0.1.0" in result.output
+    assert result.exit_code == 0 and f"navcmpo {navcmpo.__version__}" in result.output
 
 
 def test_help_does_not_import_heavy_modules():

@@ -1,5 +1,6 @@
-"""The README and docs/: every relative link resolves (files and #headings) and every `navcmpo ...` command
-line parses with the CLI's own parser (tests/markdown.py says what is read); a bad sample fails both."""
+"""The README and docs/: every page is in the site's nav, the generated references match the code, every relative
+link resolves (files and #headings) and every `navcmpo ...` command line parses with the CLI's own parser
+(tests/markdown.py says what is read); a bad sample fails both."""
 
 from pathlib import Path
 
@@ -8,23 +9,45 @@ import pytest
 from tests.markdown import command_errors, count_commands, link_errors
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = ROOT / "docs"
+PAGES = [ROOT / "README.md", *sorted(DOCS.rglob("*.md"))]
+ID = lambda p: str(p.relative_to(ROOT))  # noqa: E731
 
 
-def test_the_docs_pages_exist_and_the_readme_links_every_one():
-    names = {p.name for p in PAGES}
-    assert {"data.md", "training.md", "evaluation.md", "serving.md", "scenes.md", "results.md", "design.md"} <= names
+def _nav_files(node) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    if isinstance(node, dict):
+        return [f for v in node.values() for f in _nav_files(v)]
+    return [f for v in node for f in _nav_files(v)]
+
+
+def test_every_page_is_in_the_site_and_the_readme_opens_every_journey():
+    import yaml
+
+    site = yaml.safe_load((ROOT / "mkdocs.yml").read_text())
+    nav = _nav_files(site["nav"])
+    assert sorted(nav) == sorted(str(p.relative_to(DOCS)) for p in PAGES[1:]), "mkdocs.yml nav and docs/ differ"
     readme = (ROOT / "README.md").read_text()
-    missing = [p.name for p in PAGES[1:] if f"(docs/{p.name})" not in readme]
-    assert not missing, f"README.md does not link {missing}"
+    for page in ("index.md", "tutorials/quickstart.md", "tutorials/your-building.md", "tutorials/serve.md",
+                 "tutorials/reproduce.md", "results.md"):
+        assert f"(docs/{page})" in readme, f"README.md does not link docs/{page}"
 
 
-@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_the_generated_reference_pages_match_the_code():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, str(DOCS / "gen_reference.py"), "--check"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+
+
+@pytest.mark.parametrize("page", PAGES, ids=ID)
 def test_every_relative_link_resolves(page):
     assert link_errors(page) == []
 
 
-@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+@pytest.mark.parametrize("page", PAGES, ids=ID)
 def test_every_navcmpo_command_parses(page):
     assert command_errors(page.read_text()) == []
 

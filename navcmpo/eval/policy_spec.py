@@ -48,6 +48,7 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
 
         policy = load_onnx_planner(path, cfg.eval.export, threads=torch.get_num_threads(),
                                    int8=cfg.eval.runtime == "onnx-int8")
+        policy.check_settings(**(plan or {}))  # before any episode: the graphs fix the plan settings
     # the checkpoint's row of the table: a Stage 2 fine-tune of navcmp reports navcmpo
     method = read_checkpoint_meta(path).get("method") or ckpt_cfg.generator.method
     odometry = cfg.eval.odometry if cfg is not None else "true"

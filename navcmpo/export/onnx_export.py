@@ -98,8 +98,9 @@ def graph_specs(cfg, plan: dict, chain: str, channels: int) -> dict:
 
 def export_onnx(checkpoint, out, *, opset: int = DEFAULT_OPSET, chain: str = "unrolled", quantize: str | None = None,
                 overwrite: bool = False, verify_observations: int = 32, tolerance: float = TOLERANCE_M,
-                log=None) -> dict:
-    """Export the planner of `checkpoint` (as it plans by default) into `out`; returns the manifest."""
+                plan: dict | None = None, log=None) -> dict:
+    """Export the planner of `checkpoint` into `out`, planning with its plan settings or those of `plan`
+    (steps, candidates, cgtr, eta, delta: NavPolicy.plan's overrides, fixed in the graphs); returns the manifest."""
     from navcmpo.artifacts import stamp, write_json
     from navcmpo.methods import resolve_plan
     from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
@@ -122,7 +123,8 @@ def export_onnx(checkpoint, out, *, opset: int = DEFAULT_OPSET, chain: str = "un
         raise NavcmpoError(f"{checkpoint} is a {cfg.generator.method} checkpoint: its DDPM chain draws noise at every "
                            "step, which the export does not carry; export a MeanFlow or flow-matching checkpoint "
                            "(navcmp, navcmpo, mp1, flownav)")
-    plan = resolve_plan(cfg)
+    overrides = {k: v for k, v in (plan or {}).items() if v is not None}
+    plan = resolve_plan(cfg, **overrides)
     for m in policy.modules():
         if hasattr(m, "check_times"):
             m.check_times = False
@@ -141,7 +143,8 @@ def export_onnx(checkpoint, out, *, opset: int = DEFAULT_OPSET, chain: str = "un
                     "plan": {k: plan[k] for k in ("steps", "candidates", "cgtr", "eta", "delta", "hold_turn")},
                     "graphs": specs, "onnxruntime": _ort_version()}
         write_json(tmp / MANIFEST, manifest)
-        manifest["verify"] = verify_export(checkpoint, tmp, observations=verify_observations, tolerance=tolerance)
+        manifest["verify"] = verify_export(checkpoint, tmp, observations=verify_observations, tolerance=tolerance,
+                                           plan=overrides)
         write_json(tmp / MANIFEST, manifest, overwrite=True)
         tmp.rename(out)
     except BaseException:
@@ -219,7 +222,7 @@ def recorded_observations(cfg, n: int, seed: int = 0) -> list[dict]:
 
 
 def verify_export(checkpoint, export_dir, *, observations: int = 32, tolerance: float = TOLERANCE_M,
-                  records: list[dict] | None = None) -> dict:
+                  records: list[dict] | None = None, plan: dict | None = None) -> dict:
     """Plan `observations` recorded observations one at a time with PyTorch and with the export, same noise:
     {observations, max_waypoint_m, max_score, same_choice, tolerance_m} (and the same as `int8` for an int8
     encoder, measured only); NavcmpoError where the float graphs differ by more than `tolerance` metres."""
@@ -228,23 +231,26 @@ def verify_export(checkpoint, export_dir, *, observations: int = 32, tolerance: 
 
     policy, cfg = load_policy(checkpoint)
     records = records or recorded_observations(cfg, observations)
-    report = {**compare_planners(policy, load_onnx_planner(checkpoint, export_dir), records), "tolerance_m": tolerance}
+    plan = plan or {}
+    report = {**compare_planners(policy, load_onnx_planner(checkpoint, export_dir), records, plan),
+              "tolerance_m": tolerance}
     if report["max_waypoint_m"] > tolerance:
         raise NavcmpoError(f"the exported planner differs from PyTorch's by {report['max_waypoint_m']:.2e} m "
                            f"(tolerance {tolerance:g} m) on {len(records)} recorded observations; not exported")
     manifest = json.loads((Path(export_dir) / MANIFEST).read_text())
     if manifest.get("quantize") == "int8":
-        report["int8"] = compare_planners(policy, load_onnx_planner(checkpoint, export_dir, int8=True), records)
+        report["int8"] = compare_planners(policy, load_onnx_planner(checkpoint, export_dir, int8=True), records, plan)
     return report
 
 
-def compare_planners(policy, other, records: list[dict]) -> dict:
-    """Both planners on each observation alone, the same noise (seed = its index): the largest waypoint (m) and
-    score differences over all candidates, and how often they chose the same candidate."""
+def compare_planners(policy, other, records: list[dict], plan: dict | None = None) -> dict:
+    """Both planners on each observation alone, the same noise (seed = its index), PyTorch's with the plan
+    overrides `plan`: the largest waypoint (m) and score differences over all candidates, and how often they
+    chose the same candidate."""
     worst_wp, worst_score, same = 0.0, 0.0, 0
     for i, obs in enumerate(records):
         batch = {k: np.asarray(v)[None] for k, v in obs.items()}
-        a, b = policy.plan(batch, seed=i), other.plan(batch, seed=i)
+        a, b = policy.plan(batch, seed=i, **(plan or {})), other.plan(batch, seed=i)
         worst_wp = max(worst_wp, float(np.abs(a.candidates[..., :2] - b.candidates[..., :2]).max()))
         worst_score = max(worst_score, float(np.abs(a.scores - b.scores).max()))
         same += int(a.index[0] == b.index[0])

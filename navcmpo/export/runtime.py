@@ -103,14 +103,15 @@ class OnnxPlanner:
     def _run(self, name: str, feeds: dict) -> list[np.ndarray]:
         return self.sessions[name].run(None, feeds)
 
-    def _check_settings(self, steps, candidates, cgtr, eta, delta) -> None:
+    def check_settings(self, steps=None, candidates=None, cgtr=None, eta=None, delta=None, **_) -> None:
+        """A one-line NavcmpoError where asked-for plan settings differ from those baked into the graphs."""
         s = self.settings
         asked = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta, "delta": delta}
         other = {k: v for k, v in asked.items() if v is not None and v != s[k]}
         if other:
             k, v = next(iter(other.items()))
-            raise NavcmpoError(f"the ONNX export plans with {k} {s[k]}, asked for {v}; export again with those "
-                               "settings (navcmpo export --set plan....) or plan with --runtime torch")
+            raise NavcmpoError(f"the ONNX export plans with {k} {s[k]}, asked for {v}; export with that setting "
+                               f"(navcmpo export ... --{k} {v}) or plan with --runtime torch")
 
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None, profile: bool = False,
              seed: int | None = None, fallback=None, hold_turn=None, last_turn=None,
@@ -119,7 +120,7 @@ class OnnxPlanner:
         index; timings_ms with `profile`). Stage 2's arguments (sigma, chains) are PyTorch's only."""
         if unsupported:
             raise NavcmpoError(f"the ONNX planner does not take {', '.join(sorted(unsupported))}; use --runtime torch")
-        self._check_settings(steps, candidates, cgtr, eta, delta)
+        self.check_settings(steps, candidates, cgtr, eta, delta)
         K, hold = self.settings["candidates"], self.settings["hold_turn"] if hold_turn is None else hold_turn
         fallback = self.cfg.plan.fallback if fallback is None else fallback
         t0 = time.perf_counter()

@@ -76,7 +76,7 @@ aggregate:
   rounds: 4
   round_iters: 900
   # with scene files and --mix-families, half of each round in the files and half round the procedural
-  # scenes: the fine-tune keeps seeing on-policy states in the families (docs/scenes.md, "Choosing the rounds")
+  # scenes: the fine-tune keeps seeing on-policy states in the families (CHANGELOG.md, "Choosing the rounds")
   file_share: 0.5
   workers: 2
 quickstart:
@@ -85,7 +85,7 @@ quickstart:
   adapt_episodes: null
 scene_files:
   # a building from a file gets 96 expert episodes (a procedural scene 8): the quickstart on scene files
-  # starts from them, and its rounds aggregate aggregate.episodes more there (docs/scenes.md)
+  # starts from them, and its rounds aggregate aggregate.episodes more there (CHANGELOG.md)
   episodes: 96
 eval:
   episodes: 25
@@ -100,7 +100,7 @@ reproduce:
   # smaller, 1200 iterations + 3 DAgger rounds of 96 episodes x 600 (the quickstart's 1800 + 4 x 900 take
   # about 14 minutes a method), so that 5 chains (55 min), 11 learned-policy evaluations of 100 episodes
   # (1-3 min each), expert, straight and the profile took 75 minutes from a fresh clone on 2 idle cores
-  # (docs/reproduce.md, per step); steps 3, eta 0.2 and 0.8 are left out (the full budget has them)
+  # (docs/tutorials/reproduce.md, per step); steps 3, eta 0.2 and 0.8 are left out (the full budget has them)
   iters: 1200
   rounds: 3
   round_iters: 600

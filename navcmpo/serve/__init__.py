@@ -37,6 +37,7 @@ def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", c
         from navcmpo.export.runtime import load_onnx_planner
 
         policy = load_onnx_planner(policy_dir, export, threads=threads, int8=int8).to(device)
+        policy.check_settings(**(plan or {}))  # before serving: the graphs fix the plan settings
     body = get_robot(robot or cfg.data.robot)
     if camera_forward is None:
         camera_forward = body.camera_forward

@@ -1,6 +1,6 @@
 """NavDP's policy-server protocol: the encodings of requests and replies, both sides.
 
-A point-goal step is a multipart POST (REFERENCES.md, "NavDP's policy-server protocol"):
+A point-goal step is a multipart POST (NavDP's policy-server protocol, as its `utils_tasks/client_utils.py` sends it):
 
     file  image      the B current RGB frames stacked vertically (B*H, W, 3), JPEG
     file  depth      the B depth frames stacked the same way, 16-bit PNG, metres x 10000
@@ -41,7 +41,6 @@ import numpy as np
 DEPTH_SCALE = 10000.0  # 16-bit depth units per metre (0.1 mm)
 CODECS = ("navdp", "lossless")
 SESSION_HEADER = "X-Navcmpo-Session"
-MAX_PIXELS = 64_000_000  # a decoded image larger than this is refused before it is decoded
 
 
 class ProtocolError(ValueError):
@@ -118,7 +117,7 @@ def step_request(rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, codec: s
 
 
 # ---- server side ----------------------------------------------------------
-# Limits that keep one request's cost bounded (README "Serving", docs/serving.md).
+# Limits that keep one request's cost bounded (docs/how-to/serving.md).
 MAX_PIXELS = 4_000_000  # per image file (all B frames): 17 of NavDP's 640x360 frames, 4 at 1280x720
 MAX_JSON_CHARS = 256 * 1024  # a JSON body or field; 256 goals take about 13 KB
 MAX_JSON_DEPTH = 4  # the protocol's deepest document is 3 ({"intrinsic": [[...]]})

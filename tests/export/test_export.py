@@ -85,6 +85,8 @@ def test_eval_with_onnx_runtime_drives_the_same_episodes_as_pytorch(exported, tm
         np.testing.assert_allclose(b["path"][:, :2], a["path"][:, :2], atol=1e-3)
     assert onnx_run.meta["settings"]["runtime"] == "onnx" and torch_run.meta["settings"]["runtime"] == "torch"
     assert onnx_run.meta["evaluation_key"] != torch_run.meta["evaluation_key"]
+    with pytest.raises(NavcmpoError, match="plans with steps 2, asked for 3"):  # refused before any episode
+        run_benchmark(onnx_cfg, str(ckpt), families=["cluttered-easy"], episodes=1, workers=1, plan={"steps": 3})
 
 
 def test_the_server_plans_with_onnx_runtime(exported):
