@@ -229,7 +229,8 @@ class Stage2Config(Section):
     gamma: float = Field(0.99, gt=0, le=1)
     gae_lambda: float = Field(0.95, ge=0, le=1)
     gamma_denoise: float = Field(0.9, gt=0, le=1, description="advantage discount over the chain: gamma_den^(T-1-k)")
-    clip: float = Field(0.05, gt=0, le=0.5, description="PPO ratio clip")
+    clip: float = Field(0.1, gt=0, le=0.5, description="PPO ratio clip (measured on the default preset: 0.05 clipped "
+                        "30-52% of the ratios, 0.1 clipped 10-28%)")
     epochs: int = Field(5, ge=1)
     minibatch: int = Field(64, ge=1, description="environment steps per minibatch")
     target_kl: float | None = Field(0.01, gt=0, description="stop the epochs when approx_kl exceeds it; None = never")
@@ -256,13 +257,13 @@ class Stage2Config(Section):
                                           "critic loss of a minibatch reads this many, drawn afresh (the critic's "
                                           "forward and backward grow with it); None = all")
     critic_replay: int = Field(5, ge=1, description="iterations of ranked candidates the critic update draws from")
-    critic_epochs: int = Field(1, ge=1, description="the critic update's states per iteration, in units of the "
+    critic_epochs: int = Field(3, ge=1, description="the critic update's states per iteration, in units of the "
                                "iteration's own (envs x steps_per_env), drawn without replacement from the replay")
     critic_minibatch: int = Field(64, ge=1, description="states per step of the critic update")
     critic_fork: bool = Field(True, description="the critic gets a decoder of its own, a copy of Stage 1's shared one: "
                               "PPO and BC then move the generator only and the critic loss the critic only "
                               "(shared, each update also moves the other); off = NavDP's shared decoder")
-    lr_critic: float = Field(1e-4, gt=0, description="learning rate of the forked critic decoder")
+    lr_critic: float = Field(3e-4, gt=0, description="learning rate of the forked critic decoder")
     # the reward NavEnv pays (navcmpo.sim.env): return and success agree (a success pays more than any failure
     # from the same state; a stuck end costs; safety is shaped by clearance, not a flat fine per step)
     reward_progress: float = Field(1.0, ge=0, description="reward per metre of geodesic progress")
