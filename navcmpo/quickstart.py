@@ -235,12 +235,18 @@ def evaluate_step(cfg, policy: str, name: str, out: Path, log, progress, plan: d
     key = None
     if h5.exists() and js.exists():
         kept = read_json(js, "navcmpo.eval_summary")
-        key = prepare_benchmark(cfg, policy, plan=plan, scene_cache=cache_root(h5)).meta["evaluation_key"]
+        meta = prepare_benchmark(cfg, policy, plan=plan, scene_cache=cache_root(h5)).meta
+        key = meta["evaluation_key"]
         if kept.get("evaluation_key") not in (None, key):  # never report one evaluation's episodes as another's
             from navcmpo.errors import NavcmpoError
+            from navcmpo.eval.reuse import OUTCOME_SETTINGS
 
-            raise NavcmpoError(f"{js} is another evaluation (another policy or settings) than {name} of {policy} "
-                               f"now; use a new --out, or delete eval_{name}.* to evaluate it again")
+            now = {**{k: meta["settings"].get(k) for k in OUTCOME_SETTINGS}, "robot": meta["robot"], "seed": meta["seed"]}
+            then = {**{k: kept.get("settings", {}).get(k) for k in OUTCOME_SETTINGS}, "robot": kept.get("robot"),
+                    "seed": kept.get("seed")}
+            diff = ", ".join(f"{k} {then[k]} (wanted {now[k]})" for k in now if now[k] != then[k])
+            raise NavcmpoError(f"{js} was made with other settings: {diff or 'another policy or simulator'}; use a "
+                               f"new --out, or delete eval_{name}.* to evaluate it again")
         _say(log, f"[eval] {name}: {js} exists, kept")
         return kept
     if reuse:

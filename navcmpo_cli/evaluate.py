@@ -40,7 +40,7 @@ def _progress(record: dict, done: int, total: int) -> None:
 
 @handle_errors
 def eval_command(
-    policy: str = typer.Option(..., "--policy", help="A checkpoint directory, `expert` (privileged planner) or `straight`."),
+    policy: str = typer.Option(..., "--policy", help="A checkpoint directory, `expert` (privileged planner), `straight`, or a planning server's URL (http://HOST:PORT, any server of NavDP's protocol)."),
     scene: Optional[str] = typer.Option(None, "--scene", help="cluttered-easy, cluttered-hard, home, commercial, a comma list of them, or all (default: the config's eval.families)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per family."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the episode sets and the policy noise."),

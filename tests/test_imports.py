@@ -4,11 +4,12 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# Layers, lowest first; a module imports only from its own layer or lower ones. serve (deployment) sits
-# with eval: the HTTP eval agent and the server share the protocol module, and the server the agents' seeds.
+# Layers, lowest first; a module imports only from its own layer or lower ones. serve and export (deployment)
+# sit with eval: the HTTP eval agent and the server share the protocol module, the server the agents' seeds, and
+# eval, serve and profile plan through the ONNX runtime.
 LAYERS = [("navcmpo", "navcmpo.errors", "navcmpo.config", "navcmpo.methods", "navcmpo.frames", "navcmpo.artifacts"),
-          ("navcmpo.sim",), ("navcmpo.data",), ("navcmpo.models",), ("navcmpo.train",), ("navcmpo.eval", "navcmpo.serve"),
-          ("navcmpo.quickstart", "navcmpo.reproduce"), ("navcmpo_cli",)]
+          ("navcmpo.sim",), ("navcmpo.data",), ("navcmpo.models",), ("navcmpo.train",), ("navcmpo.eval", "navcmpo.serve", "navcmpo.export"),
+          ("navcmpo.quickstart", "navcmpo.reproduce", "navcmpo.seeds"), ("navcmpo_cli",)]
 
 
 def layer(module: str) -> int:

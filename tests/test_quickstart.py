@@ -40,8 +40,8 @@ def test_quickstart_runs_and_resumes(tmp_path):
     changed = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "seed=5"])
     assert changed.exit_code == 2 and "another preset or data config" in changed.output
     # a kept evaluation is kept only where it is the same evaluation (policy, episodes, planner settings)
-    other_plan = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "plan.eta=0.2"])
-    assert other_plan.exit_code == 2 and "is another evaluation" in other_plan.output, other_plan.output
+    other_plan = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "eval.episodes=2"])
+    assert other_plan.exit_code == 2 and "made with other settings: episodes_per_family 1 (wanted 2)" in other_plan.output
 
 
 def _check_report(out, runner):

@@ -25,7 +25,6 @@ not held to it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -34,35 +33,12 @@ import numpy as np
 import torch
 
 from navcmpo.errors import NavcmpoError
+from navcmpo.export.manifest import KIND, MANIFEST, require_onnx, weights_sha256
 
-KIND = "navcmpo.export"
-MANIFEST = "export.json"
 CHAINS = ("unrolled", "looped")
 QUANTIZE = ("int8",)
 TOLERANCE_M = 1e-4
 DEFAULT_OPSET = 18
-
-
-def require_onnx() -> None:
-    """A one-line error naming the install line where the `onnx` extra is missing."""
-    try:
-        import onnx  # noqa: F401
-        import onnxruntime  # noqa: F401
-        import onnxscript  # noqa: F401
-    except ImportError as exc:
-        raise NavcmpoError(f"ONNX export and --runtime onnx need the onnx extra ({exc.name} is missing): "
-                           "pip install 'navcmpo[onnx]'") from None
-
-
-def weights_sha256(checkpoint: Path) -> str:
-    """The checkpoint's identity for an export: sha256 of its model.safetensors."""
-    from navcmpo.models.checkpoint import WEIGHTS
-
-    h = hashlib.sha256()
-    with open(Path(checkpoint) / WEIGHTS, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _io(name: str, shape: list, dtype: str, units: str) -> dict:

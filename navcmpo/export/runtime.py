@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from navcmpo.errors import NavcmpoError
-from navcmpo.export.onnx_export import KIND, MANIFEST, require_onnx, weights_sha256
+from navcmpo.export.manifest import KIND, MANIFEST, require_onnx, weights_sha256
 from navcmpo.models.policy import PlanResult, rank
 
 

@@ -146,7 +146,7 @@ def test_export_refuses_bad_input_and_keeps_what_is_there(exported, tmp_path):
 def test_without_the_extra_the_install_line_is_named(monkeypatch, tmp_path):
     import builtins
 
-    from navcmpo.export.onnx_export import require_onnx
+    from navcmpo.export.manifest import require_onnx
 
     real = builtins.__import__
 
