@@ -12,7 +12,8 @@ own decoder) and, with stage2.train_encoder=false, leaves the encoders Stage 1's
     g2c1  Stage 2's, the critic decoder Stage 1's   g1c2  Stage 1's, the critic decoder Stage 2's
 
 A Stage 2 checkpoint whose encoders moved (train_encoder=true) is refused: its critic reads other features.
-Every evaluation is kept in OUT (eval_<mix>_eta<eta>.h5); a rerun evaluates only what is missing.
+Every evaluation is kept in OUT (eval_<mix>_eta<eta>.h5); a rerun evaluates only what is missing, and one that
+is the same evaluation as one in OUT or a `--reuse` folder (the seeds run's, say) is copied, not run again.
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ def main() -> None:
     ap.add_argument("--etas", default="0,0.4")
     ap.add_argument("--preset", default="default")
     ap.add_argument("--set", dest="sets", action="append", default=[])
+    ap.add_argument("--reuse", action="append", default=[], type=Path,
+                    help="a folder whose evaluations are copied where one is the same evaluation (repeatable)")
     args = ap.parse_args()
 
     from navcmpo.config import load_config
@@ -69,13 +72,14 @@ def main() -> None:
     cfg = load_config(args.preset, overrides=args.sets + [f"eval.robot={args.robot}"])
     etas = [float(e) for e in args.etas.split(",")]
     paths = mixtures(args.stage1, args.stage2, args.out)
-    evaluate_step(cfg, str(args.stage1), "control", args.out, print, None)
+    reuse = (args.out, *args.reuse)
+    evaluate_step(cfg, str(args.stage1), "control", args.out, print, None, reuse=reuse)
     control, _ = read_results(args.out / "eval_control.h5")
     print(f"{'mix':<6} {'eta':>5}  SR %   vs Stage 1  95% interval    only mix / only Stage 1")
     for name, path in paths.items():
         for eta in etas:
             tag = f"{name}_eta{eta:g}"
-            evaluate_step(cfg, str(path), tag, args.out, None, None, plan={"eta": eta})
+            evaluate_step(cfg, str(path), tag, args.out, None, None, plan={"eta": eta}, reuse=reuse)
             d = paired_difference(read_results(args.out / f"eval_{tag}.h5")[0], control)
             print(f"{name:<6} {eta:>5g}  {100 * d['sr_a']:5.1f}  {100 * d['diff']:+6.1f}      "
                   f"[{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]   {d['only_a']:>4} / {d['only_b']}")
