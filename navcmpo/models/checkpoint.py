@@ -102,6 +102,11 @@ def read_checkpoint_meta(directory) -> dict:
     return read_json(directory / CONFIG, KIND)
 
 
+def trained_robot(method: str, cfg: NavcmpoConfig) -> str:
+    """The robot a checkpoint's weights were last trained for: Stage 2's (method navcmpo) or its data's."""
+    return cfg.stage2.robot if method == "navcmpo" else cfg.data.robot
+
+
 def existing_files(directory) -> list[Path]:
     """The checkpoint files present in `directory` (to refuse or clear an old checkpoint there)."""
     directory = Path(directory)

@@ -24,8 +24,8 @@ def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", c
     (unless camera_forward is given) moves the trajectories to the camera. `sessions`: max_sessions,
     session_idle_s, max_envs of PlanningService. `export`: plan with ONNX Runtime on this export directory of
     the checkpoint (navcmpo export), `threads` of its sessions, `int8` with its int8 encoders."""
-    from navcmpo.artifacts import read_json
     from navcmpo.eval.policy_spec import load_agent
+    from navcmpo.models.checkpoint import read_checkpoint_meta, trained_robot
     from navcmpo.serve.service import PlanningService
     from navcmpo.sim.robots import get_robot
 
@@ -38,11 +38,11 @@ def load_service(policy_dir, plan: dict | None = None, *, device: str = "cpu", c
 
         policy = load_onnx_planner(policy_dir, export, threads=threads, int8=int8).to(device)
         policy.check_settings(**(plan or {}))  # before serving: the graphs fix the plan settings
-    body = get_robot(robot or cfg.data.robot)
+    doc = read_checkpoint_meta(policy_dir)
+    body = get_robot(robot or trained_robot(doc.get("method", ""), cfg))
     if camera_forward is None:
         camera_forward = body.camera_forward
-    ckpt_id = read_json(f"{policy_dir}/config.json", "navcmpo.checkpoint").get("id")
-    return PlanningService(policy, cfg, plan, name=f"navcmpo-{cfg.generator.method}", ckpt_id=ckpt_id,
+    return PlanningService(policy, cfg, plan, name=f"navcmpo-{cfg.generator.method}", ckpt_id=doc.get("id"),
                            camera_forward=camera_forward, robot=body, **sessions)
 
 

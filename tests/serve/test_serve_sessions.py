@@ -153,3 +153,26 @@ def test_the_motion_estimate_follows_a_plan_as_the_simulator_does_in_free_space(
     assert past[-1, 0] < -0.1  # the start lies behind the robot now
     odo.observe(np.array([5.0, 5.0, 1.0]))  # a given pose replaces the estimate
     assert odo.pose.tolist() == [5.0, 5.0, 1.0]
+
+
+def test_a_stage2_checkpoint_is_served_for_the_robot_it_was_adapted_to(tmp_path):
+    """A Stage 2 checkpoint (method navcmpo) keeps its data's robot in data.robot: without --robot the server
+    estimates motion and offsets the camera with stage2.robot's body, a Stage 1 checkpoint with data.robot's."""
+    import torch
+
+    from navcmpo.config import load_config
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from navcmpo.serve import load_service
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["data.robot=dingo", "stage2.robot=go2"])
+    torch.manual_seed(0)
+    policy = build_policy(cfg, STATS).eval()
+    stage1 = save_checkpoint(tmp_path / "s1", policy, cfg, STATS)
+    stage2 = save_checkpoint(tmp_path / "s2", policy, cfg, STATS, method="navcmpo")
+    assert load_service(stage1).robot.name == "dingo"
+    service = load_service(stage2)
+    assert service.robot.name == "go2"
+    assert service.camera_forward == service.robot.camera_forward
+    assert load_service(stage2, robot="dingo").robot.name == "dingo"
