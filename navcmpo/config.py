@@ -26,7 +26,8 @@ FAMILIES = ("cluttered-easy", "cluttered-hard", "home", "commercial")
 CUSTOM = "custom"  # the family of scenes from files (navcmpo.sim.mesh_scenes)
 # sim keys that shape a policy's observation: a checkpoint's network was trained on them, so eval, Stage 2 and
 # --init / --resume take or require the checkpoint's
-OBSERVATION_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "odometry", "depth_min", "depth_max")
+OBSERVATION_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "odometry", "depth_min", "depth_max",
+                    "memory", "memory_cells", "memory_cell", "memory_heights", "memory_range")
 ROBOTS = ("dingo", "go2")
 
 
@@ -49,6 +50,16 @@ class SimConfig(Section):
     history_stride: int = Field(1, ge=1, description="planning steps between history frames")
     odometry: int = Field(0, ge=0, description="past planning-step poses in the observation (`odom`, robot frame) "
                           "and the policy's input; 0 = none (the RGB history alone)")
+    memory: int = Field(0, ge=0, description="past planning steps whose depth frames, with the current one, are "
+                        "fused into the egocentric local grid (`grid`, navcmpo.sim.memory) the policy reads; "
+                        "0 = no grid")
+    memory_cells: int = Field(32, ge=4, description="cells along each side of the local grid")
+    memory_cell: float = Field(0.1, gt=0, description="side of a local-grid cell, metres")
+    memory_heights: tuple[float, float] = Field((0.15, 1.0), description="heights above the floor (metres) "
+                                                "of the depth points that mark a cell occupied; lower ones "
+                                                "mark it seen floor")
+    memory_range: float = Field(2.0, gt=0, description="depth readings beyond this (metres) stay out of the "
+                                "local grid: a swaying camera's (go2) far floor points would rise into the band")
     control_hz: float = Field(10.0, gt=0, description="controller and kinematics rate")
     plan_interval_s: float = Field(0.5, gt=0, description="time one planned trajectory is followed")
     max_episode_s: float = Field(120.0, gt=0)
@@ -59,6 +70,14 @@ class SimConfig(Section):
     expert_margin: float = Field(0.1, ge=0, description="clearance beyond the radius the expert keeps where it can, metres")
     depth_min: float = 0.1
     depth_max: float = 5.0
+
+    @model_validator(mode="after")
+    def _check_memory(self) -> "SimConfig":
+        low, high = self.memory_heights
+        if not 0 <= low < high:
+            raise ValueError(f"sim.memory_heights {list(self.memory_heights)}: give [low, high] metres with "
+                             "0 <= low < high, e.g. [0.15, 1.0]")
+        return self
 
 
 class DataBuildConfig(Section):

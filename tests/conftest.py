@@ -71,3 +71,19 @@ def odometry_ckpt(tmp_path_factory):
     policy = build_policy(cfg, STATS).eval()
     torch.nn.init.normal_(policy.goal_embed.odom[-1].weight)
     return save_checkpoint(tmp_path_factory.mktemp("odometry") / "ckpt", policy, cfg, STATS)
+
+
+@pytest.fixture(scope="session")
+def memory_ckpt(tmp_path_factory):
+    """A random-weight tiny navcmp checkpoint that reads the local grid of its last 2 planning steps' depth."""
+    import torch
+
+    from navcmpo.config import load_config
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["sim.memory=2", "sim.memory_cells=16"])
+    torch.manual_seed(0)
+    policy = build_policy(cfg, STATS).eval()
+    return save_checkpoint(tmp_path_factory.mktemp("memory") / "ckpt", policy, cfg, STATS)

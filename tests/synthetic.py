@@ -30,4 +30,6 @@ def synthetic_batch(cfg, batch: int = 4, seed: int = 0) -> dict:
         "critic_aug": -torch.rand(batch, A, generator=g) * 5.0,
         "opp": torch.rand(batch, 12, generator=g) * 5.0,
         **({"odom": torch.randn(batch, s.odometry, 3, generator=g)} if s.odometry else {}),
+        **({"grid": (torch.rand(batch, 2, s.memory_cells, s.memory_cells, generator=g) < 0.2).float()}
+           if s.memory else {}),
     }

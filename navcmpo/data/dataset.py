@@ -20,6 +20,9 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   frame of f, those before the episode's first frame its first pose (as NavEnv's PoseHistory). Like the
   RGB history it counts recorded frames: planning steps in stores of `data build` and `data aggregate`,
   the source's frames in ingested ones (whose spacing in time NavEnv then does not reproduce).
+- `grid` (2,G,G) float32 with cfg.sim.memory = M > 0: the local grid (navcmpo.sim.memory) of the depth of
+  frames f-M ... f placed with their poses in the robot frame of f (frames before the episode's first are its
+  first, as NavEnv's DepthMemory adds nothing for them), back-projected with the camera the store records.
 - `frame` () int64 index of f in the store; `pose` (3,) float64 its world pose,
   `goal_world` (2,) float64 the goal in the world, `scene` () int64 its scene.
 
@@ -42,6 +45,7 @@ import torch
 from navcmpo.data.labels import critic_from_unsafe, episode_bounds
 from navcmpo.errors import NavcmpoError
 from navcmpo.frames import arc_length, poses_to_robot, world_to_robot
+from navcmpo.sim.memory import DepthCamera, local_grid
 
 
 # what an item reads per frame: key -> path in the store
@@ -51,6 +55,28 @@ _ARRAYS = {"rgb": "frames/rgb", "depth": "frames/depth", "opp": "labels/opp",
 
 def _episode_goals(root) -> np.ndarray:
     return np.asarray(root["episodes/goal"][:], dtype=np.float64)[:, :2]
+
+
+def _episode_cameras(root, cfg) -> dict:
+    """{episode: DepthCamera} from the store's robots/<name> records (episodes/robot says whose episode where the
+    store mixes robots), for its depth images' size."""
+    from navcmpo.data.labels import store_robots
+    from navcmpo.sim.robots import get_robot
+
+    h, w = root["frames/depth"].shape[1:]
+    names = store_robots(root) or [cfg.data.robot]
+    cameras = {}
+    for name in names:
+        if "robots" in root and name in root["robots"].group_keys():
+            rec = root[f"robots/{name}"]
+            cameras[name] = DepthCamera(np.asarray(rec["intrinsics"][:], dtype=np.float64),
+                                        np.asarray(rec["base_to_camera"][:], dtype=np.float64))
+        else:
+            cameras[name] = DepthCamera.of(get_robot(name), h, w)
+    n = root["episodes/scene"].shape[0]
+    if len(names) > 1 and "robot" in dict(root["episodes"].arrays()):
+        return {e: cameras[str(r)] for e, r in enumerate(np.asarray(root["episodes/robot"][:]).reshape(-1))}
+    return dict.fromkeys(range(n), cameras[names[0]])
 
 
 def split_episodes(path, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
@@ -109,6 +135,7 @@ class NavDataset(torch.utils.data.Dataset):
         # (M,) metres from each item's pose to the nearest obstacle (its closest OPP sector)
         self.obstacle_distance = np.asarray(labels["opp"][:], dtype=np.float32)[self.index].min(axis=1)
         self._windows(episode, float(attrs.get("waypoints", 24)) * float(attrs.get("spacing", 0.1)), expert_driven)
+        self.cameras = _episode_cameras(root, cfg) if cfg.sim.memory else None
         self._handles = None
         self._pid = None
         self._rng = None
@@ -143,6 +170,8 @@ class NavDataset(torch.utils.data.Dataset):
         self.history = np.where(hist >= starts[self.index, None], hist, -1)
         past = self.index[:, None] + np.arange(-self.cfg.sim.odometry, 0)[None, :]
         self.odom_frames = np.maximum(past, starts[self.index, None])
+        seen = self.index[:, None] + np.arange(-self.cfg.sim.memory, 1)[None, :]
+        self.memory_frames = np.maximum(seen, starts[self.index, None])
         # Distance along the whole frame sequence, monotone, so one searchsorted serves all episodes.
         cum = arc_length(self.poses, episode)
         self.later_lo = np.searchsorted(cum, cum[self.index] + horizon, side="left")
@@ -204,6 +233,16 @@ class NavDataset(torch.utils.data.Dataset):
         uniq, inverse = np.unique(rows, return_inverse=True)
         return np.asarray(arr.oindex[uniq])[inverse.reshape(-1)]
 
+    def _grids(self, h, items: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """(B, 2, G, G) local grids of the items (their memory frames' depth and poses)."""
+        seen = self.memory_frames[items]  # (B, M + 1)
+        depth, _ = self._sanitise(self._rows(h["depth"], seen.reshape(-1)))
+        depth = depth.reshape(*seen.shape, *depth.shape[1:])
+        rel = poses_to_robot(self.poses[seen], poses[:, None])
+        episodes = self.episode[items]
+        return np.stack([local_grid(depth[b], rel[b], self.cameras[episodes[b]], self.cfg.sim)
+                         for b in range(len(items))])
+
     def __getitem__(self, i: int) -> dict:
         return self.__getitems__([i])[0]
 
@@ -230,10 +269,12 @@ class NavDataset(torch.utils.data.Dataset):
         odom = None
         if self.cfg.sim.odometry:
             odom = poses_to_robot(self.poses[self.odom_frames[items]], poses[:, None]).astype(np.float32)
+        grid = self._grids(h, items, poses) if self.cfg.sim.memory else None
         f32 = torch.float32
         return [
             {
                 **({"odom": torch.from_numpy(odom[b])} if odom is not None else {}),
+                **({"grid": torch.from_numpy(grid[b])} if grid is not None else {}),
                 "rgb": torch.from_numpy(rgb[b]),
                 "depth": torch.from_numpy(depth[b]),
                 "goal": torch.as_tensor(goal[b], dtype=f32),

@@ -68,7 +68,8 @@ class PolicyAgent(Agent):
 
     `odometry` (cfg.eval.odometry), for a policy that reads odometry: "true" plans on the env's poses,
     "estimated" on poses dead-reckoned along its own executed plans (PlanOdometry, as `navcmpo serve` does
-    for a client that sends no pose_data), "none" on a robot that seems to stand still (zeros)."""
+    for a client that sends no pose_data), "none" on a robot that seems to stand still (zeros). A policy that
+    reads the local grid (sim.memory) gets it built on the same poses."""
 
     def __init__(self, policy, plan: dict | None = None, name: str = "policy", method: str | None = None,
                  odometry: str = "true") -> None:
@@ -84,24 +85,33 @@ class PolicyAgent(Agent):
         self.method = method
         self.odometry = odometry
         self.seed, self.step, self.turn = None, 0, 0
-        self.odo = None  # PlanOdometry of the episode (odometry "estimated")
+        self.odo = None  # PlanOdometry of the episode (odometry "estimated" or "none")
+        self.memory = None  # its DepthMemory where the policy reads the local grid
         self.last_result = None  # the latest PlanResult (candidates and scores), for diagnostics
         self.details = False  # PlanResult.details (OPP, CGTR) too: set while an episode is recorded
 
     def reset(self, seed: int | None = None) -> None:
-        self.seed, self.step, self.turn, self.odo = seed, 0, 0, None
+        self.seed, self.step, self.turn, self.odo, self.memory = seed, 0, 0, None, None
 
     def _odom(self, obs: dict, env) -> dict:
-        """obs with `odom` as this agent's odometry mode sees it."""
-        if "odom" not in obs or self.odometry == "true":
+        """obs with `odom` and `grid` as this agent's odometry mode sees them: the grid (sim.memory) places
+        the episode's depth frames with the same poses as `odom` (none: all where the robot stands now)."""
+        if ("odom" not in obs and "grid" not in obs) or self.odometry == "true":
             return obs
-        if self.odometry == "none":
-            return {**obs, "odom": np.zeros_like(obs["odom"])}
         if self.odo is None:
             from navcmpo.sim.history import PlanOdometry
+            from navcmpo.sim.memory import DepthCamera, DepthMemory
 
-            self.odo = PlanOdometry(len(obs["odom"]), env.robot, env.cfg.sim)
-        return {**obs, "odom": self.odo.observe()}
+            self.odo = PlanOdometry(max(env.cfg.sim.odometry, 1), env.robot, env.cfg.sim)
+            self.memory = DepthMemory(env.cfg.sim, DepthCamera.of(env.robot, *obs["depth"].shape)) \
+                if "grid" in obs else None
+        odom = self.odo.observe()
+        out = dict(obs)
+        if "odom" in obs:
+            out["odom"] = odom if self.odometry == "estimated" else np.zeros_like(obs["odom"])
+        if self.memory is not None:
+            out["grid"] = self.memory.push(obs["depth"], self.odo.pose if self.odometry == "estimated" else np.zeros(3))
+        return out
 
     def _plan(self, obs: dict, env) -> np.ndarray:
         import torch

@@ -442,7 +442,7 @@ def env_config(cfg, ckpt_cfg):
 def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int, odometry: str = "true",
              cluster=None) -> dict:
     """The planner settings the run used (None where the agent has none), the odometry a checkpoint that reads
-    it was given (eval.odometry), where it ran (local or ray) and the torch threads per worker."""
+    it (or places its local grid with it) was given (eval.odometry), where it ran (local or ray) and the torch threads per worker."""
     ray = cluster is not None and cluster.backend == "ray"
     out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
            "backend": "ray" if ray else "local",
@@ -451,7 +451,7 @@ def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int, odo
     if ckpt_cfg is not None:
         res = resolve_plan(ckpt_cfg, **plan)
         out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn")})
-        out["odometry"] = odometry if ckpt_cfg.sim.odometry else None
+        out["odometry"] = odometry if ckpt_cfg.sim.odometry or ckpt_cfg.sim.memory else None  # the grid's poses too
         if workers > 1 or ray:
             out["threads"] = worker_threads(workers, cluster)
         else:

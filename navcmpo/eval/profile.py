@@ -89,7 +89,7 @@ def timing_stats(samples_ms) -> dict:
 
 def synthetic_observation(cfg, batch: int = 1, seed: int = 0) -> dict:
     """obs dict: rgb (B,N,H,W,3) uint8, depth (B,H,W) float32 in [0.1, 5], goal (B,2) float32 4 m ahead,
-    with sim.odometry odom (B,P,3)."""
+    with sim.odometry odom (B,P,3), with sim.memory grid (B,2,G,G)."""
     rng = np.random.default_rng(seed)
     s = cfg.sim
     rgb = rng.integers(0, 256, (batch, s.rgb_history, s.image_height, s.image_width, 3), dtype=np.uint8)
@@ -99,6 +99,9 @@ def synthetic_observation(cfg, batch: int = 1, seed: int = 0) -> dict:
     if s.odometry:  # the robot drove straight at 0.5 m/s
         past = np.arange(-s.odometry, 0, dtype=np.float32) * 0.5 * s.plan_interval_s
         obs["odom"] = np.tile(np.stack([past, 0 * past, 0 * past], -1)[None], (batch, 1, 1))
+    if s.memory:  # a tenth of the cells occupied, a third seen floor
+        cells = (batch, s.memory_cells, s.memory_cells)
+        obs["grid"] = np.stack([rng.random(cells) < 0.1, rng.random(cells) < 0.3], 1).astype(np.float32)
     return obs
 
 

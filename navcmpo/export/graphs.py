@@ -4,7 +4,7 @@
 
 The pieces (modules over a NavPolicy in eval mode; their forward is what the graph computes):
 
-    Encode   rgb (B, N, H, W, 3) uint8, depth (B, H, W) m, goal (B, 2) m[, odom (B, P, 3)]
+    Encode   rgb (B, N, H, W, 3) uint8, depth (B, H, W) m, goal (B, 2) m[, odom (B, P, 3)][, grid (B, 2, G, G)]
              -> memory (B, Q, D), goal_token (B, 1, D)
     Chain    memory, goal_token, noise (B, K, W, C) -> candidates (B, K, W, 3) m/rad, scores (B, K)
              the whole chain unrolled: the T steps, CGTR before the last one (with the critic's gradient
@@ -51,8 +51,13 @@ class _Piece(nn.Module):
 
 
 class Encode(_Piece):
-    def forward(self, rgb, depth, goal, odom=None):
-        cond = self.policy.encode(rgb, depth, goal, odom)
+    def forward(self, rgb, depth, goal, *more):
+        """`more`: odom where the policy reads odometry, then grid where it reads the local grid."""
+        sim = self.policy.cfg.sim
+        more = list(more)
+        odom = more.pop(0) if sim.odometry else None
+        grid = more.pop(0) if sim.memory else None
+        cond = self.policy.encode(rgb, depth, goal, odom, grid)
         return cond.memory, cond.goal
 
 

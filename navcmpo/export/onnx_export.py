@@ -53,6 +53,10 @@ def graph_specs(cfg, plan: dict, chain: str, channels: int) -> dict:
            _io("goal", ["B", 2], "float32", "metres, robot frame (+x forward, +y left)")]
     if s.odometry:
         obs.append(_io("odom", ["B", s.odometry, 3], "float32", "the last poses (x, y m, yaw rad), robot frame"))
+    if s.memory:
+        obs.append(_io("grid", ["B", 2, s.memory_cells, s.memory_cells], "float32",
+                       "local grid, 0/1: occupied, seen floor; cell [i, j] at x = (i - G/2) c, y = (j - G/2) c "
+                       f"(c = {s.memory_cell} m), robot frame (navcmpo.sim.memory)"))
     mem = [_io("memory", ["B", cfg.model.num_queries, D], "float32", "features"),
            _io("goal_token", ["B", 1, D], "float32", "features")]
     z = _io("z", ["B", K, W, channels], "float32", f"trajectory representation {cfg.model.trajectory}")
@@ -138,12 +142,11 @@ def _ort_version() -> str:
 def _write_graphs(policy, cfg, plan, chain, specs, out: Path, opset: int, log) -> None:
     from navcmpo.eval.profile import synthetic_observation
     from navcmpo.export import graphs
+    from navcmpo.models.policy import INPUT_KEYS
 
     B, K, W, C = 2, plan["candidates"], cfg.labels.waypoints, policy.generator.channels
     obs = synthetic_observation(cfg, batch=B)
-    args = [torch.from_numpy(obs["rgb"]), torch.from_numpy(obs["depth"]), torch.from_numpy(obs["goal"])]
-    if "odom" in obs:
-        args.append(torch.from_numpy(obs["odom"]))
+    args = [torch.from_numpy(obs[k]) for k in INPUT_KEYS if k in obs]
     with torch.no_grad():
         cond = policy.encode(*args)
     mem = (cond.memory, cond.goal)

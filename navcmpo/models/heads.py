@@ -1,8 +1,9 @@
 """Fusion into the condition h, the point-goal token, and the heads on top.
 
-NavDP-style: RGB-history and depth tokens (learnable positional embeddings)
-are summarised by Q learnable queries in a small transformer decoder -> h
-(B, Q, D). The trajectory decoder reads W trajectory tokens; as the policy
+NavDP-style: RGB-history and depth tokens (learnable positional embeddings),
+and with sim.memory the local grid's tokens (navcmpo.sim.memory: what this
+episode's depth frames showed around the body), are summarised by Q learnable
+queries in a small transformer decoder -> h (B, Q, D). The trajectory decoder reads W trajectory tokens; as the policy
 head its memory is [flow-time tokens, goal token, h] with a causal mask and it
 outputs a velocity per waypoint; as the critic (same weights) its memory is h
 only, no time tokens, no mask, mean-pooled to one score.
@@ -25,6 +26,7 @@ from torch import nn
 
 from navcmpo.models.encoders import build_image_encoders
 from navcmpo.models.layers import DecoderBlock, TimeEmbedding
+from navcmpo.sim.memory import CHANNELS as GRID_CHANNELS
 
 
 @dataclass
@@ -60,8 +62,28 @@ def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
 
 
+class GridEncoder(nn.Module):
+    """The local grid (B, C, G, G) -> tokens (B, T, D): three stride-2 convolutions (T = ceil(G / 8)^2 cells
+    of 8 x 8 grid cells each) with learnable positional embeddings."""
+
+    def __init__(self, channels: int, cells: int, d: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(channels, 16, 3, 2, 1), nn.GELU(),
+            nn.Conv2d(16, 32, 3, 2, 1), nn.GELU(),
+            nn.Conv2d(32, d, 3, 2, 1),
+        )
+        self.shape = (channels, cells, cells)
+        with torch.no_grad():
+            n = self.net(torch.zeros(1, *self.shape)).flatten(2).shape[-1]
+        self.pe = nn.Parameter(torch.randn(n, d) * 0.02)
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        return self.net(grid.float()).flatten(2).transpose(1, 2) + self.pe
+
+
 class ObservationEncoder(nn.Module):
-    """rgb (B, N, H, W, 3) uint8, depth (B, H, W) metres -> h (B, Q, D)."""
+    """rgb (B, N, H, W, 3) uint8, depth (B, H, W) metres[, grid (B, C, G, G) with sim.memory] -> h (B, Q, D)."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -79,13 +101,21 @@ class ObservationEncoder(nn.Module):
         self.queries = nn.Parameter(torch.randn(m.num_queries, d) * 0.02)
         self.blocks = nn.ModuleList(DecoderBlock(d, m.n_heads, m.ffn_mult, m.dropout) for _ in range(m.fusion_layers))
         self.norm = nn.LayerNorm(d)
+        self.grid_enc = GridEncoder(GRID_CHANNELS, s.memory_cells, d) if s.memory else None
 
-    def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor, grid: torch.Tensor | None = None) -> torch.Tensor:
         B = rgb.shape[0]
         rgb_tok = self.rgb_enc(self.prep.rgb(rgb).flatten(0, 1))  # (B*N, P, D)
         rgb_tok = rgb_tok.reshape(B, -1, rgb_tok.shape[-1]) + self.rgb_pe
         depth_tok = self.depth_enc(self.prep.depth(depth)) + self.depth_pe
-        tokens = torch.cat([rgb_tok, depth_tok], dim=1)
+        tokens = [rgb_tok, depth_tok]
+        if self.grid_enc is not None:
+            if grid is None or tuple(grid.shape[1:]) != self.grid_enc.shape:
+                got = "none" if grid is None else tuple(grid.shape)
+                raise ValueError(f"this policy reads the local grid (sim.memory): expected grid "
+                                 f"(B, {', '.join(map(str, self.grid_enc.shape))}), got {got}")
+            tokens.append(self.grid_enc(grid))
+        tokens = torch.cat(tokens, dim=1)
         x = self.queries.expand(B, -1, -1)
         for blk in self.blocks:
             x = blk(x, tokens)

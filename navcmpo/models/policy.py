@@ -36,8 +36,9 @@ from navcmpo.models.heads import (
 )
 
 
-# NavPolicy.encode's arguments, in order, as observation dicts name them (`odom` only with sim.odometry)
-INPUT_KEYS = ("rgb", "depth", "goal", "odom")
+# NavPolicy.encode's arguments, in order, as observation dicts name them (`odom` only with sim.odometry,
+# `grid` only with sim.memory)
+INPUT_KEYS = ("rgb", "depth", "goal", "odom", "grid")
 
 
 @dataclass
@@ -117,13 +118,13 @@ class NavPolicy(nn.Module):
 
     # ---- networks --------------------------------------------------------
     def encode(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor,
-               odom: torch.Tensor | None = None) -> Condition:
-        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0
-        -> Condition."""
-        return Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal, odom))
+               odom: torch.Tensor | None = None, grid: torch.Tensor | None = None) -> Condition:
+        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0,
+        grid (B, 2, G, G) where sim.memory > 0 -> Condition."""
+        return Condition(self.obs_encoder(rgb, depth, grid), self.goal_embed(goal, odom))
 
     def encode_obs(self, obs: dict) -> Condition:
-        """encode() of a batched observation dict (numpy or torch): its INPUT_KEYS, odom where present."""
+        """encode() of a batched observation dict (numpy or torch): its INPUT_KEYS, odom and grid where present."""
         return self.encode(*(_tensor(obs[k], self.device) if obs.get(k) is not None else None for k in INPUT_KEYS))
 
     def critic_memory(self, cond: Condition) -> torch.Tensor:

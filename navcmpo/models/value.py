@@ -38,10 +38,10 @@ class ValueNet(nn.Module):
         return net.to(policy.device)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor,
-                odom: torch.Tensor | None = None) -> torch.Tensor:
-        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0
-        -> V (B,)."""
-        return self.from_condition(Condition(self.obs_encoder(rgb, depth), self.goal_embed(goal, odom)))
+                odom: torch.Tensor | None = None, grid: torch.Tensor | None = None) -> torch.Tensor:
+        """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0,
+        grid (B, 2, G, G) where sim.memory > 0 -> V (B,)."""
+        return self.from_condition(Condition(self.obs_encoder(rgb, depth, grid), self.goal_embed(goal, odom)))
 
     def from_condition(self, cond: Condition) -> torch.Tensor:
         """V (B,) of encoded observations: h (B, Q, D) pooled, the goal token (B, 1, D)."""

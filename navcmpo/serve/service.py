@@ -16,7 +16,10 @@ environments total at most `max_envs`, so memory stays bounded.
 Odometry: a client that sends no pose_data gets poses estimated from the
 plans this server returned to it (sim.history.PlanOdometry: the robot's
 tracker followed in free space for one planning interval); a client that
-sends poses gets them used as they are.
+sends poses gets them used as they are. A policy trained with sim.memory
+reads the local grid of each environment's depth frames placed with those
+poses (navcmpo.sim.memory), back-projected with the camera matrix the client's
+reset sent (else the serving robot's).
 
 Frames (README "Serving"): the goal arrives in the robot base frame (+x
 forward, +y left, metres), as NavDP's benchmark sends it, which is ours. The
@@ -40,6 +43,7 @@ import numpy as np
 from navcmpo.serve.protocol import ProtocolError, integer, number
 from navcmpo.sim.control import turn_side
 from navcmpo.sim.history import FrameHistory, PlanOdometry
+from navcmpo.sim.memory import DepthCamera, DepthMemory
 
 MAX_BATCH = 256
 MAX_ENVS = 256  # environments of all sessions together
@@ -96,11 +100,12 @@ class Session:
     stop_threshold: float
     intrinsic: np.ndarray | None
     histories: list[FrameHistory]
-    odometry: list[PlanOdometry]  # empty for a policy without sim.odometry
+    odometry: list[PlanOdometry]  # empty for a policy without sim.odometry or sim.memory
     turns: np.ndarray  # per env: turn_side of the last reply, for the plan's hold_turn
     generation: int  # a step decoded for an earlier reset of this session is a conflict
     used: float = field(default_factory=time.monotonic)
     estimated_steps: int = 0  # steps planned on estimated odometry (the client sent no pose_data)
+    memories: list[DepthMemory] = field(default_factory=list)  # the local grids, for a policy with sim.memory
 
 
 class PlanningService:
@@ -169,8 +174,10 @@ class PlanningService:
             self._generation += 1
             self.sessions[session] = Session(
                 batch, threshold, intrinsic, [FrameHistory(n, stride) for _ in range(batch)],
-                [PlanOdometry(sim.odometry, self.robot, sim) for _ in range(batch)] if sim.odometry else [],
-                np.zeros(batch, np.int8), self._generation, now)
+                [PlanOdometry(max(sim.odometry, 1), self.robot, sim) for _ in range(batch)]
+                if sim.odometry or sim.memory else [],
+                np.zeros(batch, np.int8), self._generation, now,
+                memories=[DepthMemory(sim, None) for _ in range(batch)] if sim.memory else [])
         return {"algo": self.name}
 
     def reset_env(self, doc: dict, session: str = DEFAULT_SESSION) -> dict:
@@ -183,6 +190,8 @@ class PlanningService:
             s.histories[i].clear()
             if s.odometry:
                 s.odometry[i].clear()
+            if s.memories:
+                s.memories[i].clear()
             s.turns[i] = 0
             s.used = time.monotonic()
         return {"algo": self.name}
@@ -192,6 +201,22 @@ class PlanningService:
         with self.lock:
             s = self._get(session)
             return s.batch, s.generation
+
+    def grid_camera(self, intrinsic: np.ndarray | None, sent_hw: tuple[int, int]) -> DepthCamera:
+        """The camera that back-projects the fitted depth into the local grid: the client's K from its reset
+        (for the images it sends, moved as fit_image scales and pads them), else the serving robot's; the
+        robot's camera pose on its base either way."""
+        h, w = self.input_hw
+        if intrinsic is None:
+            return DepthCamera.of(self.robot, h, w)
+        H0, W0 = sent_hw
+        scale = min(h / H0, w / W0)
+        top, left = (h - max(1, round(H0 * scale))) // 2, (w - max(1, round(W0 * scale))) // 2
+        K = np.array(intrinsic, dtype=np.float64)
+        K[:2] *= scale
+        K[0, 2] += left
+        K[1, 2] += top
+        return DepthCamera.of(self.robot, h, w, K)
 
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,
@@ -204,6 +229,7 @@ class PlanningService:
         `generation` is that of the reset the request was decoded for: a reset in between is a conflict.
         """
         h, w = self.input_hw
+        sent_hw = depth.shape[1:3]
         t_fit = time.perf_counter()
         rgb = np.stack([fit_image(f, h, w) for f in rgb])
         depth = np.stack([fit_image(f, h, w, nearest=True) for f in depth])
@@ -220,8 +246,15 @@ class PlanningService:
             obs = {"rgb": history, "depth": depth, "goal": goals.astype(np.float32)}
             if s.odometry:
                 given = [None] * B if poses is None else poses
-                obs["odom"] = np.stack([odo.observe(p) for odo, p in zip(s.odometry, given)])
+                odom = np.stack([odo.observe(p) for odo, p in zip(s.odometry, given)])
+                if self.cfg.sim.odometry:
+                    obs["odom"] = odom
                 s.estimated_steps += poses is None
+            if s.memories:
+                camera = self.grid_camera(s.intrinsic, sent_hw)
+                for mem in s.memories:
+                    mem.camera = camera
+                obs["grid"] = np.stack([mem.push(d, odo.pose) for mem, d, odo in zip(s.memories, depth, s.odometry)])
             t0 = time.perf_counter()
             result = self.policy.plan(obs, seed=seed, last_turn=s.turns, **self.plan_kwargs)
             plan_ms = 1e3 * (time.perf_counter() - t0)
@@ -251,7 +284,8 @@ class PlanningService:
             sessions, envs = len(self.sessions), sum(s.batch for s in self.sessions.values())
         return {"status": "ok", "algo": self.name, "id": self.ckpt_id, "method": self.cfg.generator.method,
                 "input": {"height": h, "width": w, "rgb_history": self.cfg.sim.rgb_history,
-                          "history_stride": self.cfg.sim.history_stride, "odometry": self.cfg.sim.odometry},
+                          "history_stride": self.cfg.sim.history_stride, "odometry": self.cfg.sim.odometry,
+                          "memory": self.cfg.sim.memory},
                 "plan": self.plan, "camera_forward": self.camera_forward, "robot": self.robot.name,
                 "batch_size": default.batch if default else None, "steps_served": self.steps_served,
                 "sessions": {"open": sessions, "environments": envs, "max_sessions": self.max_sessions,

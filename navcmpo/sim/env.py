@@ -4,7 +4,9 @@ Observation (dict): `rgb` (N, H, W, 3) uint8, oldest -> newest, N = cfg.sim.rgb_
 one frame per planning step with stride cfg.sim.history_stride; slots before the episode
 start are zeros (as NavDP's loader and NavDataset); `depth` (H, W) float32 metres (0 invalid); `goal` (2,)
 float32 in the robot frame; with cfg.sim.odometry = P > 0 also `odom` (P, 3) float32, the poses of the
-last P planning steps in the robot frame (navcmpo.sim.history.PoseHistory). Action: (W, 3) float32
+last P planning steps in the robot frame (navcmpo.sim.history.PoseHistory); with cfg.sim.memory > 0 also
+`grid` (2, G, G) float32, the local grid of this and the last cfg.sim.memory planning steps' depth frames
+(navcmpo.sim.memory). Action: (W, 3) float32
 robot-frame trajectory (W = cfg.labels.waypoints), followed by the tracker for cfg.sim.plan_interval_s
 at cfg.sim.control_hz.
 Reward (cfg.stage2.reward_*, per planning step): progress * (decrease of the geodesic goal
@@ -33,6 +35,8 @@ from navcmpo.sim.expert import expert_trajectory, plan_path, straight_trajectory
 from navcmpo.sim.geometry import SceneGeometry
 from navcmpo.sim.mesh_scenes import scene_geometry
 from navcmpo.sim.history import FrameHistory, PoseHistory
+from navcmpo.sim.memory import CHANNELS as GRID_CHANNELS
+from navcmpo.sim.memory import DepthCamera, DepthMemory
 from navcmpo.sim.robots import get_robot
 from navcmpo.sim.scenes import SceneSpec, generate_scene
 
@@ -59,6 +63,8 @@ class NavEnv(gym.Env):
             "depth": gym.spaces.Box(0.0, sim.depth_max, (self.h, self.w), np.float32),
             "goal": gym.spaces.Box(-GOAL_LIMIT, GOAL_LIMIT, (2,), np.float32),
             **({"odom": gym.spaces.Box(-GOAL_LIMIT, GOAL_LIMIT, (sim.odometry, 3), np.float32)} if sim.odometry else {}),
+            **({"grid": gym.spaces.Box(0.0, 1.0, (GRID_CHANNELS, sim.memory_cells, sim.memory_cells), np.float32)}
+               if sim.memory else {}),
         })
         self.action_space = gym.spaces.Box(-10.0, 10.0, (cfg.labels.waypoints, 3), np.float32)
         self.renderer = Renderer(self.h, self.w, sim.depth_min, sim.depth_max)
@@ -114,6 +120,8 @@ class NavEnv(gym.Env):
         self.expert_path = None
         self._history = FrameHistory(self.cfg.sim.rgb_history, self.cfg.sim.history_stride)
         self._odometry = PoseHistory(self.cfg.sim.odometry) if self.cfg.sim.odometry else None
+        self._memory = DepthMemory(self.cfg.sim, DepthCamera.of(self.robot, self.h, self.w)) \
+            if self.cfg.sim.memory else None
         obs = self._observe()
         return obs, self._info(False, dict.fromkeys(REWARD_TERMS, 0.0), None)
 
@@ -139,6 +147,8 @@ class NavEnv(gym.Env):
                "goal": world_to_robot(self.goal, self.pose).astype(np.float32)}
         if self._odometry is not None:
             obs["odom"] = self._odometry.push(self.pose)
+        if self._memory is not None:
+            obs["grid"] = self._memory.push(depth, self.pose)
         return obs
 
     def render(self):

@@ -27,10 +27,12 @@ from navcmpo.models.policy import _tensor
 
 
 def obs_tensors(obs: dict, device) -> tuple:
-    """A batch of NavEnv observations -> (rgb uint8, depth, goal, odom or None) tensors on `device`: the
-    arguments of NavPolicy.encode and ValueNet."""
+    """A batch of NavEnv observations -> (rgb uint8, depth, goal, odom or None, grid or None) tensors on `device`:
+    the arguments of NavPolicy.encode and ValueNet."""
     odom = _tensor(obs["odom"], device).float() if "odom" in obs else None
-    return _tensor(obs["rgb"], device), _tensor(obs["depth"], device).float(), _tensor(obs["goal"], device).float(), odom
+    grid = _tensor(obs["grid"], device).float() if "grid" in obs else None
+    return (_tensor(obs["rgb"], device), _tensor(obs["depth"], device).float(), _tensor(obs["goal"], device).float(),
+            odom, grid)
 
 
 def executed_waypoints(cfg, robot) -> int:

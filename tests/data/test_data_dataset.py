@@ -71,6 +71,30 @@ def test_odometry_items_are_what_the_env_would_have_given(make_store, tiny_cfg):
     assert "odom" not in NavDataset(path, tiny_cfg.model_copy(update={"labels": cfg.labels}))[0]
 
 
+def test_grid_items_are_what_the_env_would_have_given(make_store, tiny_cfg):
+    """The loader's local grid of frame f is DepthMemory's after pushing the episode's frames up to f (the same
+    sanitised depth, poses and camera): a policy trains on the grid NavEnv and the server give it."""
+    from navcmpo.sim.memory import DepthCamera, DepthMemory
+    from navcmpo.sim.robots import get_robot
+
+    path, cfg = _labelled(make_store, tiny_cfg)
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"memory": 3, "memory_cells": 16})})
+    ds = NavDataset(path, cfg, later_goal_prob=0.0)
+    root = zarr.open_group(str(path), mode="r")
+    poses = root["frames/pose"][:].astype(np.float64)
+    memory = DepthMemory(cfg.sim, DepthCamera.of(get_robot("dingo"), 16, 16))  # the store records no camera
+    marked = 0
+    for f in range(30, 40):  # episode 1: its first frames never read episode 0's
+        item = ds[int(np.flatnonzero(ds.index == f)[0])]
+        depth = np.nan_to_num(root["frames/depth"][f], nan=0.0, posinf=0.0)
+        want = memory.push(np.where((depth >= cfg.sim.depth_min) & (depth <= cfg.sim.depth_max), depth, 0), poses[f])
+        assert item["grid"].shape == (2, 16, 16)
+        np.testing.assert_array_equal(item["grid"].numpy(), want)
+        marked += int(want.sum())
+    assert marked > 0
+    assert "grid" not in NavDataset(path, tiny_cfg.model_copy(update={"labels": cfg.labels}))[0]
+
+
 def test_later_goals_come_from_the_same_episode(make_store, tiny_cfg):
     path, cfg = _labelled(make_store, tiny_cfg)
     ds = NavDataset(path, cfg, episodes=[1], later_goal_prob=1.0)

@@ -76,12 +76,16 @@ def test_bad_server_urls_are_one_line_errors(tmp_path):
     assert result.exit_code == 2 and "cannot connect" in result.output
 
 
-def test_a_server_given_no_poses_plans_as_eval_odometry_estimated(odometry_ckpt):
+@pytest.mark.parametrize("reads", ["odometry", "memory"])
+def test_a_server_given_no_poses_plans_as_eval_odometry_estimated(reads, request):
     """--odometry estimated is what the server does for a client that sends no pose_data: over HTTP
     without poses the records equal the in-process run on the estimate; none (zeros) differs from it. (Where
-    nothing blocks the robot the estimate is the true odometry: the same tracker in free space.)"""
+    nothing blocks the robot the estimate is the true odometry: the same tracker in free space.) The same for a
+    checkpoint that reads the local grid: the server builds it from the frames it is sent on those poses."""
     from navcmpo.serve import load_service
     from navcmpo.serve.app import BackgroundServer, create_app
+
+    odometry_ckpt = request.getfixturevalue(f"{reads}_ckpt")
 
     runs = {mode: run_benchmark(load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": mode}}),
                                 str(odometry_ckpt)) for mode in ("estimated", "none")}
@@ -91,7 +95,8 @@ def test_a_server_given_no_poses_plans_as_eval_odometry_estimated(odometry_ckpt)
     est = [_comparable(r) for r in runs["estimated"].records]
     assert [_comparable(r) for r in http.records] == est
     assert runs["estimated"].meta["settings"]["odometry"] == "estimated"
-    assert [_comparable(r) for r in runs["none"].records] != est
+    if reads == "odometry":  # (the memory checkpoint's random plans turn in place here whatever its grid)
+        assert [_comparable(r) for r in runs["none"].records] != est
     none_cfg = load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": "none"}})
     with pytest.raises(NavcmpoError, match="--odometry none"):
         run_benchmark(none_cfg, "http://127.0.0.1:9")

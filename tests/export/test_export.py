@@ -10,8 +10,10 @@ import torch
 from navcmpo.config import load_config
 from navcmpo.errors import NavcmpoError
 
-# a small chain keeps the export quick: 2 MeanFlow steps (CGTR before the second), 4 candidates
-SETS = ["generator.method_steps={navcmp: 2}", "plan.candidates=4"]
+# a small chain keeps the export quick: 2 MeanFlow steps (CGTR before the second), 4 candidates; the policy
+# reads odometry and the local grid, so every input of the encoder graph is exported
+SETS = ["generator.method_steps={navcmp: 2}", "plan.candidates=4", "sim.odometry=2", "sim.memory=2",
+        "sim.memory_cells=16"]
 STATS = {"delta_mean": [0.1, 0.0, 0.0], "delta_std": [0.02, 0.02, 0.05]}
 
 
@@ -38,7 +40,9 @@ def _obs(n, seed=0):
     rng = np.random.default_rng(seed)
     return {"rgb": rng.integers(0, 255, (n, 2, 32, 32, 3), dtype=np.uint8),
             "depth": rng.uniform(0.2, 4.0, (n, 32, 32)).astype(np.float32),
-            "goal": rng.uniform(-4, 4, (n, 2)).astype(np.float32)}
+            "goal": rng.uniform(-4, 4, (n, 2)).astype(np.float32),
+            "odom": rng.uniform(-1, 1, (n, 2, 3)).astype(np.float32),
+            "grid": (rng.random((n, 2, 16, 16)) < 0.2).astype(np.float32)}
 
 
 def test_the_export_is_verified_and_its_manifest_says_what_each_graph_takes(exported):
@@ -52,6 +56,8 @@ def test_the_export_is_verified_and_its_manifest_says_what_each_graph_takes(expo
     noise = doc["graphs"]["chain"]["inputs"][-1]
     assert noise["name"] == "noise" and noise["shape"] == ["B", 4, 24, 2]
     assert doc["graphs"]["encode"]["inputs"][1]["units"].startswith("metres")
+    assert [i["name"] for i in doc["graphs"]["encode"]["inputs"]] == ["rgb", "depth", "goal", "odom", "grid"]
+    assert doc["graphs"]["encode"]["inputs"][-1]["shape"] == ["B", 2, 16, 16]
 
 
 def test_a_batch_planned_by_onnx_runtime_is_pytorchs_plan(exported):
@@ -96,7 +102,7 @@ def test_the_server_plans_with_onnx_runtime(exported):
     service = load_service(ckpt, export=out, threads=1)
     service.reset({"batch_size": 2})
     obs = _obs(2, seed=1)
-    reply = service.step(obs["rgb"][:, -1], obs["depth"], obs["goal"])
+    reply = service.step(obs["rgb"][:, -1], obs["depth"], obs["goal"])  # odometry estimated, grid built
     assert np.asarray(reply["all_trajectory"]).shape == (2, 4, 24, 3) and np.asarray(reply["all_values"]).shape == (2, 4)
 
 

@@ -219,3 +219,22 @@ def test_an_odometry_policy_reads_its_poses_and_says_when_they_are_missing():
     a = policy.plan({**obs, "odom": batch["odom"]}, seed=0).trajectory
     b = policy.plan({**obs, "odom": torch.zeros_like(batch["odom"])}, seed=0).trajectory
     assert not np.allclose(a, b)  # the plan depends on where the robot was
+
+
+def test_a_memory_policy_reads_its_grid_and_says_when_it_is_missing():
+    """With sim.memory the local grid's tokens join the fused memory of every method: the loss reaches the grid
+    encoder, the plan depends on the grid, and a missing grid is named."""
+    for method in ("navcmp", "navdp"):
+        policy, cfg = _policy(method, "sim.memory=2", "sim.memory_cells=16")
+        batch = synthetic_batch(cfg, 4)
+        assert batch["grid"].shape == (4, 2, 16, 16)
+        loss, _ = policy.compute_loss(batch)
+        loss.backward()
+        assert policy.obs_encoder.grid_enc.net[0].weight.grad.abs().sum() > 0
+        obs = {k: batch[k] for k in ("rgb", "depth", "goal")}
+        with pytest.raises(ValueError, match=r"reads the local grid \(sim.memory\): expected grid \(B, 2, 16, 16\), "
+                                             r"got none"):
+            policy.plan(obs, seed=0)
+        a = policy.plan({**obs, "grid": batch["grid"]}, seed=0).scores
+        b = policy.plan({**obs, "grid": torch.zeros_like(batch["grid"])}, seed=0).scores
+        assert not np.allclose(a, b)

@@ -176,3 +176,43 @@ def test_a_stage2_checkpoint_is_served_for_the_robot_it_was_adapted_to(tmp_path)
     assert service.robot.name == "go2"
     assert service.camera_forward == service.robot.camera_forward
     assert load_service(stage2, robot="dingo").robot.name == "dingo"
+
+
+def test_a_memory_policy_is_served_its_local_grid_from_the_frames_and_poses_it_is_sent(tmp_path):
+    """The server builds each environment's local grid (sim.memory) from the depth frames it receives, placed
+    with the poses sent (else estimated), back-projected with the client's camera matrix moved as the frames
+    are fitted to the policy's input (else the robot's)."""
+    import torch
+
+    from navcmpo.config import load_config
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from navcmpo.serve import load_service
+    from navcmpo.sim.memory import DepthCamera, DepthMemory
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["sim.memory=2", "sim.memory_cells=16"])
+    torch.manual_seed(0)
+    service = load_service(save_checkpoint(tmp_path / "m", build_policy(cfg, STATS).eval(), cfg, STATS))
+    robot = service.robot
+    np.testing.assert_allclose(service.grid_camera(robot.intrinsics(64, 64), (64, 64)).K, robot.intrinsics(32, 32))
+    wide = service.grid_camera(np.array([[320.0, 0, 320], [0, 320.0, 180], [0, 0, 1]]), (360, 640))
+    np.testing.assert_allclose(wide.K, [[16.0, 0, 16], [0, 16.0, 16], [0, 0, 1]])  # 1/20, centred 7 px down
+
+    service.reset({"batch_size": 1, "intrinsic": robot.intrinsics(64, 64).tolist()}, "g")
+    grids, plan = [], service.policy.plan
+    service.policy.plan = lambda obs, **kw: grids.append(obs["grid"].copy()) or plan(obs, **kw)
+    rng = np.random.default_rng(0)
+    mem = DepthMemory(cfg.sim, DepthCamera.of(robot, 32, 32))
+    for k in range(3):  # a wall 1.0, 1.2, 1.4 m ahead of a robot that drives and turns
+        depth = np.full((1, 64, 64), 1.0 + 0.2 * k, np.float32)
+        pose = np.array([[0.3 * k, 0.0, 0.1 * k]])
+        rgb = rng.integers(0, 255, (1, 64, 64, 3), dtype=np.uint8)
+        service.step(rgb, depth, np.array([[3.0, 0.0]]), seed=0, poses=pose, session="g")
+        want = mem.push(depth[0, ::2, ::2], pose[0])
+        assert grids[-1].shape == (1, 2, 16, 16)
+        np.testing.assert_array_equal(grids[-1][0], want)
+    assert want[0].sum() > 0
+    service.reset_env({"env_id": 0}, "g")
+    service.step(rgb, np.zeros((1, 64, 64), np.float32), np.array([[3.0, 0.0]]), seed=0, session="g")
+    assert grids[-1].sum() == 0  # the reset environment forgot what it saw

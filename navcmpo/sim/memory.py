@@ -1,0 +1,104 @@
+"""What this episode's depth frames showed around the robot: an egocentric local grid (sim.memory).
+
+The RGB-D frames show what is ahead now; a robot pressed against a wall beside it, outside its camera's
+view, sees free space. The grid fuses the depth frames of the current and the last `sim.memory` planning
+steps, each brought into the current robot frame with the poses of the frames (odometry), into a square
+of `memory_cells` x `memory_cells` cells of `memory_cell` metres centred on the robot:
+
+    channel 0  occupied: a depth point between `memory_heights` above the floor fell in the cell
+    channel 1  seen floor: a depth point on the floor (below the band's bottom) fell in the cell
+
+Only readings within `memory_range` metres count. Each frame is placed with the robot's nominal camera and
+its base pose (x, y, yaw): a gait's roll and pitch (go2) are not known to the server either, and tilt far floor
+points into the band (about 0.1 m at 2 m); the 0.15 m band bottom and the 2 m range keep them out.
+
+Cell [i, j] covers x in [(i - G/2) c, (i - G/2 + 1) c) forward and y in [(j - G/2) c, (j - G/2 + 1) c) to
+the left of the robot (c = memory_cell, G = memory_cells): the robot stands at the centre. It is mapless in the paper's sense: no
+prior map, only this episode's own sensing, and the server builds it from the frames and poses it is sent
+(or estimates). One implementation for NavEnv, NavDataset, eval's agents and the server.
+
+    DepthMemory(cfg.sim, camera).push(depth, pose) -> (2, G, G) float32     per step, env/server/agent
+    local_grid(depths, rel_poses, camera, sim) -> (2, G, G) float32            from stored frames (loader)
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from navcmpo.frames import poses_to_robot
+
+CHANNELS = 2
+PIXEL_STRIDE = 2  # every second row and column of a depth image: a 64 x 64 frame gives 1,024 points
+
+
+@dataclass(frozen=True)
+class DepthCamera:
+    """What back-projects a depth image of one size: intrinsics K (3, 3) and the camera pose in the base frame
+    T (4, 4), navcmpo.sim.robots' conventions (OpenCV optical frame, base on the floor)."""
+
+    K: np.ndarray
+    base_to_camera: np.ndarray
+
+    @classmethod
+    def of(cls, robot, height: int, width: int, K: np.ndarray | None = None) -> "DepthCamera":
+        """The robot's nominal camera for an image of height x width, or its pose with intrinsics K."""
+        return cls(np.asarray(robot.intrinsics(height, width) if K is None else K, dtype=np.float64),
+                   robot.base_to_camera())
+
+
+def _pixel_rays(camera: DepthCamera, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel indices (P,) of the sampled pixels and their rays (P, 3) in the base frame per metre of depth."""
+    v, u = np.mgrid[PIXEL_STRIDE // 2:h:PIXEL_STRIDE, PIXEL_STRIDE // 2:w:PIXEL_STRIDE]
+    u, v = u.reshape(-1), v.reshape(-1)
+    K = camera.K
+    rays_cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(u))], 1)
+    return v * w + u, rays_cam @ camera.base_to_camera[:3, :3].T
+
+
+def local_grid(depths: np.ndarray, rel_poses: np.ndarray, camera: DepthCamera, sim) -> np.ndarray:
+    """depths (M, H, W) metres (0 = no reading) taken at rel_poses (M, 3), each the base pose of its frame in
+    the current robot frame (x, y, yaw) -> the grid (2, G, G) float32 (module docstring)."""
+    depths = np.asarray(depths, dtype=np.float64)
+    m, h, w = depths.shape
+    index, rays = _pixel_rays(camera, h, w)
+    d = depths.reshape(m, -1)[:, index]  # (M, P)
+    pts = d[..., None] * rays[None] + camera.base_to_camera[:3, 3]  # (M, P, 3) in each frame's base frame
+    ok = ((d > 0) & (d <= sim.memory_range)).reshape(-1)
+    c, s = np.cos(rel_poses[:, 2]), np.sin(rel_poses[:, 2])
+    x = c[:, None] * pts[..., 0] - s[:, None] * pts[..., 1] + rel_poses[:, 0, None]
+    y = s[:, None] * pts[..., 0] + c[:, None] * pts[..., 1] + rel_poses[:, 1, None]
+    x, y, z = x.reshape(-1)[ok], y.reshape(-1)[ok], pts[..., 2].reshape(-1)[ok]
+    g, cell = sim.memory_cells, sim.memory_cell
+    row = np.floor(x / cell + g / 2).astype(np.int64)
+    col = np.floor(y / cell + g / 2).astype(np.int64)
+    inside = (row >= 0) & (row < g) & (col >= 0) & (col < g)
+    low, high = sim.memory_heights
+    grid = np.zeros((CHANNELS, g, g), dtype=np.float32)
+    obstacle = inside & (z >= low) & (z <= high)
+    floor = inside & (z < low)
+    grid[0, row[obstacle], col[obstacle]] = 1.0
+    grid[1, row[floor], col[floor]] = 1.0
+    return grid
+
+
+class DepthMemory:
+    """The grid of one robot's episode, step by step: push the current depth (H, W) and the base pose (3,)
+    (world or odometry frame, as PoseHistory) -> (2, G, G). Slots before the episode's first frame are
+    empty (the loader repeats the first frame, which adds nothing to a binary grid)."""
+
+    def __init__(self, sim, camera: DepthCamera):
+        self.sim, self.camera = sim, camera
+        self.clear()
+
+    def clear(self) -> None:
+        self._frames: deque = deque(maxlen=self.sim.memory + 1)
+
+    def push(self, depth: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        pose = np.asarray(pose, dtype=np.float64).reshape(3)
+        self._frames.append((np.asarray(depth, dtype=np.float32), pose))
+        depths = np.stack([f[0] for f in self._frames])
+        rel = poses_to_robot(np.stack([f[1] for f in self._frames]), pose)
+        return local_grid(depths, rel, self.camera, self.sim)
