@@ -125,7 +125,8 @@ def test_unsupported_goal_kinds_say_so(server):
 def test_health_names_the_checkpoint(server, service):
     doc = requests.get(f"{server.url}/health", timeout=TIMEOUT).json()
     assert doc["id"] == service.ckpt_id and doc["method"] == "navcmp"
-    assert doc["input"] == {"height": 32, "width": 32, "rgb_history": 2, "history_stride": 1, "odometry": 0}
+    assert doc["input"] == {"height": 32, "width": 32, "rgb_history": 2, "history_stride": 1, "odometry": 0,
+                            "memory": 0}
     assert doc["plan"]["steps"] == 5 and doc["camera_forward"] == pytest.approx(0.15)
 
 
