@@ -24,10 +24,11 @@ PRESET_DIR = Path(__file__).parent / "presets"
 PRESETS = ("tiny", "default", "paper")
 FAMILIES = ("cluttered-easy", "cluttered-hard", "home", "commercial")
 CUSTOM = "custom"  # the family of scenes from files (navcmpo.sim.mesh_scenes)
+MEMORY_KEYS = ("memory", "memory_cells", "memory_cell", "memory_heights", "memory_range")  # sim's local grid
 # sim keys that shape a policy's observation: a checkpoint's network was trained on them, so eval, Stage 2 and
 # --init / --resume take or require the checkpoint's
 OBSERVATION_KEYS = ("image_height", "image_width", "rgb_history", "history_stride", "odometry", "depth_min", "depth_max",
-                    "memory", "memory_cells", "memory_cell", "memory_heights", "memory_range")
+                    *MEMORY_KEYS)
 ROBOTS = ("dingo", "go2")
 
 
@@ -415,7 +416,8 @@ class EvalConfig(Section):
     workers: int = Field(1, ge=1)
     seed: int = Field(0, ge=0, description="seed of the episode sets and of the policy's sampling noise")
     odometry: Literal["true", "estimated", "none"] = Field(
-        "true", description="what a checkpoint with sim.odometry reads: the simulator's poses (true), poses "
+        "true", description="what a checkpoint with sim.odometry or sim.memory reads (and places its grid with): "
+        "the simulator's poses (true), poses "
         "estimated from its own executed plans as `navcmpo serve` estimates them for clients that send no "
         "pose_data (estimated), or none (the robot seen as standing still)")
     runtime: Literal["torch", "onnx", "onnx-int8"] = Field("torch", description="what plans for a checkpoint: "

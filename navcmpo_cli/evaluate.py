@@ -51,7 +51,7 @@ def eval_command(
     eta: Optional[float] = typer.Option(None, "--eta", help="CGTR step size."),
     fallback: Optional[float] = typer.Option(None, "--fallback", help="NavDP's rule: turn in place when the best critic score is below this (e.g. -3)."),
     hold_turn: Optional[bool] = typer.Option(None, "--hold-turn/--no-hold-turn", help="Hysteresis: keep turning in place the way the last plan turned (default: the checkpoint's plan.hold_turn)."),
-    odometry: Optional[str] = typer.Option(None, "--odometry", help="What a checkpoint that reads odometry gets: true (the simulator's poses, default), estimated (dead reckoning along its own plans, what `navcmpo serve` gives a client that sends no pose_data) or none."),
+    odometry: Optional[str] = typer.Option(None, "--odometry", help="What a checkpoint that reads odometry (or places its local grid with it) gets: true (the simulator's poses, default), estimated (dead reckoning along its own plans, what `navcmpo serve` gives a client that sends no pose_data) or none."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (or Ray tasks at once), one simulator each."),
     runtime: Optional[str] = RuntimeOpt,
     export: Optional[Path] = ExportOpt,

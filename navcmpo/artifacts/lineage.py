@@ -10,6 +10,7 @@ from typing import Any
 
 import navcmpo
 from navcmpo.artifacts.schemas import CURRENT_VERSIONS
+from navcmpo.config import MEMORY_KEYS
 
 PARTIAL, COMPLETE = "partial", "complete"
 
@@ -19,8 +20,13 @@ EXECUTION_KEYS = frozenset({"workers", "num_workers", "threads", "device", "clus
 
 
 def recipe_config(config: dict) -> dict:
-    """`config` without execution-only settings: what decides an artifact's content."""
-    return {k: recipe_config(v) if isinstance(v, dict) else v for k, v in config.items() if k not in EXECUTION_KEYS}
+    """`config` without execution-only settings: what decides an artifact's content. A sim section without the
+    local grid (sim.memory 0) leaves out the grid's keys, so that it is the recipe it was before they existed."""
+    out = {k: recipe_config(v) if isinstance(v, dict) else v for k, v in config.items() if k not in EXECUTION_KEYS}
+    if out.get("memory") == 0 and "memory_cells" in out:
+        for k in MEMORY_KEYS:
+            out.pop(k, None)
+    return out
 
 
 def recipe_id(kind: str, config: dict, parents: list[dict]) -> str:

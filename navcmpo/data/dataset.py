@@ -58,11 +58,17 @@ def _episode_goals(root) -> np.ndarray:
 
 
 def _episode_cameras(root, cfg) -> dict:
-    """{episode: DepthCamera} from the store's robots/<name> records (episodes/robot says whose episode where the
-    store mixes robots), for its depth images' size."""
+    """{episode: DepthCamera} for the store's depth images: each episode's own camera where the store keeps one
+    per episode (ingested data: episodes/intrinsics, episodes/base_to_camera), else its robot's record
+    (robots/<name>; episodes/robot says whose episode where the store mixes robots), else the robot's model."""
     from navcmpo.data.labels import store_robots
     from navcmpo.sim.robots import get_robot
 
+    episodes = dict(root["episodes"].arrays())
+    n = root["episodes/scene"].shape[0]
+    if "intrinsics" in episodes and "base_to_camera" in episodes:
+        K, T = (np.asarray(episodes[k][:], dtype=np.float64) for k in ("intrinsics", "base_to_camera"))
+        return {e: DepthCamera(K[e], T[e]) for e in range(n)}
     h, w = root["frames/depth"].shape[1:]
     names = store_robots(root) or [cfg.data.robot]
     cameras = {}
@@ -73,9 +79,8 @@ def _episode_cameras(root, cfg) -> dict:
                                         np.asarray(rec["base_to_camera"][:], dtype=np.float64))
         else:
             cameras[name] = DepthCamera.of(get_robot(name), h, w)
-    n = root["episodes/scene"].shape[0]
-    if len(names) > 1 and "robot" in dict(root["episodes"].arrays()):
-        return {e: cameras[str(r)] for e, r in enumerate(np.asarray(root["episodes/robot"][:]).reshape(-1))}
+    if len(names) > 1 and "robot" in episodes:
+        return {e: cameras[str(r)] for e, r in enumerate(np.asarray(episodes["robot"][:]).reshape(-1))}
     return dict.fromkeys(range(n), cameras[names[0]])
 
 

@@ -146,9 +146,10 @@ def _write_graphs(policy, cfg, plan, chain, specs, out: Path, opset: int, log) -
 
     B, K, W, C = 2, plan["candidates"], cfg.labels.waypoints, policy.generator.channels
     obs = synthetic_observation(cfg, batch=B)
-    args = [torch.from_numpy(obs[k]) for k in INPUT_KEYS if k in obs]
+    inputs = {k: torch.from_numpy(obs[k]) for k in INPUT_KEYS if k in obs}
+    args = list(inputs.values())  # Encode's order: rgb, depth, goal[, odom][, grid]
     with torch.no_grad():
-        cond = policy.encode(*args)
+        cond = policy.encode(**inputs)
     mem = (cond.memory, cond.goal)
     z = torch.randn(B, K, W, C, generator=torch.Generator().manual_seed(0))
     pieces = {"encode": (graphs.Encode(policy, plan), tuple(args))}

@@ -59,9 +59,10 @@ def start_line(server, service, token: bool) -> str:
     """The one line `navcmpo serve` prints when it listens."""
     h = service.health()
     where = "loopback only" if is_loopback(server.host) else "reachable from other machines"
-    odo = h["input"]["odometry"]
-    poses = (f"; reads {odo} odometry poses (estimated from its own plans for clients that send no pose_data)"
-             if odo else "")
+    odo, grid = h["input"]["odometry"], h["input"]["memory"]
+    reads = [f"{odo} odometry poses"] * bool(odo) + [f"a local grid of {grid + 1} depth frames"] * bool(grid)
+    poses = (f"; reads {' and '.join(reads)} (poses estimated from its own plans for clients that send no "
+             "pose_data)" if reads else "")
     guard = "a token guards every request" if token else "no token: anyone who reaches it can use it"
     p = h["plan"]
     return (f"navcmpo serve: {h['method']} checkpoint {h['id']} on {server.url} ({where}; {guard}); "

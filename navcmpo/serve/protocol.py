@@ -8,7 +8,8 @@ A point-goal step is a multipart POST (NavDP's policy-server protocol, as its `u
     field goal_data  JSON {"goal_x": [B floats], "goal_y": [B floats]}
     field pose_data  (ours, optional) JSON {"x": [B], "y": [B], "yaw": [B]}: each robot's base pose from
                      odometry (metres, radians, within +-1e6) in any fixed frame, read by policies trained
-                     with sim.odometry (without it the server estimates the motion from its own replies);
+                     with sim.odometry or sim.memory (without it the server estimates the motion from its own
+                     replies);
                      the server keeps one pose per step, so a client steps once per planning interval
                      (sim.plan_interval_s) as the policy was trained
     fields depth_time, rgb_time (seconds; read by no server)

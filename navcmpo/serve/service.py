@@ -205,10 +205,10 @@ class PlanningService:
     def grid_camera(self, intrinsic: np.ndarray | None, sent_hw: tuple[int, int]) -> DepthCamera:
         """The camera that back-projects the fitted depth into the local grid: the client's K from its reset
         (for the images it sends, moved as fit_image scales and pads them), else the serving robot's; the
-        robot's camera pose on its base either way."""
+        robot's camera mount, `camera_forward` ahead of the base, either way."""
         h, w = self.input_hw
         if intrinsic is None:
-            return DepthCamera.of(self.robot, h, w)
+            return DepthCamera.of(self.robot, h, w, camera_forward=self.camera_forward)
         H0, W0 = sent_hw
         scale = min(h / H0, w / W0)
         top, left = (h - max(1, round(H0 * scale))) // 2, (w - max(1, round(W0 * scale))) // 2
@@ -216,14 +216,15 @@ class PlanningService:
         K[:2] *= scale
         K[0, 2] += left
         K[1, 2] += top
-        return DepthCamera.of(self.robot, h, w, K)
+        return DepthCamera.of(self.robot, h, w, K, camera_forward=self.camera_forward)
 
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,
              poses: np.ndarray | None = None, session: str = DEFAULT_SESSION,
              generation: int | None = None) -> dict:
         """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2), poses (B, 3) the bases' odometry poses
-        (None: estimated from this session's replies; unused without sim.odometry) -> the reply document,
+        (None: estimated from this session's replies; unused without sim.odometry or sim.memory) -> the reply
+        document,
         plus timings_ms {fit (resizing), wait (for another request's planning), plan} that NavDP's clients ignore.
 
         `generation` is that of the reset the request was decoded for: a reset in between is a conflict.

@@ -8,7 +8,7 @@ of `memory_cells` x `memory_cells` cells of `memory_cell` metres centred on the 
     channel 0  occupied: a depth point between `memory_heights` above the floor fell in the cell
     channel 1  seen floor: a depth point on the floor (below the band's bottom) fell in the cell
 
-Only readings within `memory_range` metres count. Each frame is placed with the robot's nominal camera and
+Only valid readings (sim.depth_min to sim.depth_max) within `memory_range` metres count. Each frame is placed with the robot's nominal camera and
 its base pose (x, y, yaw): a gait's roll and pitch (go2) are not known to the server either, and tilt far floor
 points into the band (about 0.1 m at 2 m); the 0.15 m band bottom and the 2 m range keep them out.
 
@@ -19,6 +19,7 @@ prior map, only this episode's own sensing, and the server builds it from the fr
 
     DepthMemory(cfg.sim, camera).push(depth, pose) -> (2, G, G) float32     per step, env/server/agent
     local_grid(depths, rel_poses, camera, sim) -> (2, G, G) float32            from stored frames (loader)
+    back_project(depth, camera, sim) -> (N, 3) base-frame points               what one frame contributes
 """
 
 from __future__ import annotations
@@ -43,10 +44,14 @@ class DepthCamera:
     base_to_camera: np.ndarray
 
     @classmethod
-    def of(cls, robot, height: int, width: int, K: np.ndarray | None = None) -> "DepthCamera":
-        """The robot's nominal camera for an image of height x width, or its pose with intrinsics K."""
-        return cls(np.asarray(robot.intrinsics(height, width) if K is None else K, dtype=np.float64),
-                   robot.base_to_camera())
+    def of(cls, robot, height: int, width: int, K: np.ndarray | None = None,
+           camera_forward: float | None = None) -> "DepthCamera":
+        """The robot's nominal camera for an image of height x width, or its mount with intrinsics K, and its
+        offset ahead of the base `camera_forward` where one is given (the server's --camera-forward)."""
+        T = robot.base_to_camera()
+        if camera_forward is not None:
+            T[0, 3] = camera_forward
+        return cls(np.asarray(robot.intrinsics(height, width) if K is None else K, dtype=np.float64), T)
 
 
 def _pixel_rays(camera: DepthCamera, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
@@ -58,15 +63,25 @@ def _pixel_rays(camera: DepthCamera, h: int, w: int) -> tuple[np.ndarray, np.nda
     return v * w + u, rays_cam @ camera.base_to_camera[:3, :3].T
 
 
+def back_project(depth: np.ndarray, camera: DepthCamera, sim) -> np.ndarray:
+    """The grid's points of one depth image (H, W): (N, 3) in the base frame of the robot that took it."""
+    index, rays = _pixel_rays(camera, *depth.shape)
+    d = np.asarray(depth, dtype=np.float64).reshape(-1)[index]
+    with np.errstate(invalid="ignore"):
+        ok = (d >= sim.depth_min) & (d <= min(sim.memory_range, sim.depth_max))
+    return d[ok, None] * rays[ok] + camera.base_to_camera[:3, 3]
+
+
 def local_grid(depths: np.ndarray, rel_poses: np.ndarray, camera: DepthCamera, sim) -> np.ndarray:
-    """depths (M, H, W) metres (0 = no reading) taken at rel_poses (M, 3), each the base pose of its frame in
+    """depths (M, H, W) metres (0, NaN or out of range = no reading) taken at rel_poses (M, 3), each the base pose of its frame in
     the current robot frame (x, y, yaw) -> the grid (2, G, G) float32 (module docstring)."""
     depths = np.asarray(depths, dtype=np.float64)
     m, h, w = depths.shape
     index, rays = _pixel_rays(camera, h, w)
     d = depths.reshape(m, -1)[:, index]  # (M, P)
     pts = d[..., None] * rays[None] + camera.base_to_camera[:3, 3]  # (M, P, 3) in each frame's base frame
-    ok = ((d > 0) & (d <= sim.memory_range)).reshape(-1)
+    with np.errstate(invalid="ignore"):  # NaN and inf readings fail both tests
+        ok = ((d >= sim.depth_min) & (d <= min(sim.memory_range, sim.depth_max))).reshape(-1)
     c, s = np.cos(rel_poses[:, 2]), np.sin(rel_poses[:, 2])
     x = c[:, None] * pts[..., 0] - s[:, None] * pts[..., 1] + rel_poses[:, 0, None]
     y = s[:, None] * pts[..., 0] + c[:, None] * pts[..., 1] + rel_poses[:, 1, None]

@@ -95,6 +95,28 @@ def test_grid_items_are_what_the_env_would_have_given(make_store, tiny_cfg):
     assert "grid" not in NavDataset(path, tiny_cfg.model_copy(update={"labels": cfg.labels}))[0]
 
 
+def test_a_built_stores_grid_is_back_projected_with_the_camera_it_records(labelled_tiny):
+    """`data build` records robots/dingo's camera: the loader's grid over the stored frames is the env's (the
+    robot's camera model on the same depth and poses); a camera other than the record gives another grid."""
+    from navcmpo.config import load_config
+    from navcmpo.sim.memory import DepthCamera, DepthMemory
+    from navcmpo.sim.robots import get_robot
+
+    cfg = load_config("tiny", overrides=["sim.memory=3", "sim.memory_cells=16"])
+    ds = NavDataset(labelled_tiny, cfg, later_goal_prob=0.0)
+    root = zarr.open_group(str(labelled_tiny), mode="r")
+    first = np.flatnonzero(root["frames/episode"][:] == 0)
+    right = DepthMemory(cfg.sim, DepthCamera.of(get_robot("dingo"), 32, 32))
+    wrong = DepthMemory(cfg.sim, DepthCamera.of(get_robot("go2"), 32, 32))
+    differs = False
+    for f in first[:12]:
+        item = ds[int(np.flatnonzero(ds.index == f)[0])]
+        depth, pose = root["frames/depth"][f], root["frames/pose"][f].astype(np.float64)[:3]
+        np.testing.assert_array_equal(item["grid"].numpy(), right.push(depth, pose))
+        differs |= not np.array_equal(item["grid"].numpy(), wrong.push(depth, pose))
+    assert differs
+
+
 def test_later_goals_come_from_the_same_episode(make_store, tiny_cfg):
     path, cfg = _labelled(make_store, tiny_cfg)
     ds = NavDataset(path, cfg, episodes=[1], later_goal_prob=1.0)

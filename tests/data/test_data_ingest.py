@@ -199,6 +199,14 @@ def test_ingested_store_labels_and_loads(tmp_path, tiny_cfg):
     assert labels.attrs["d_safe"] == pytest.approx(get_robot("dingo").radius + tiny_cfg.labels.safety_margin)
     item = NavDataset(out, tiny_cfg)[T + 2]
     assert item["rgb"].shape == (tiny_cfg.sim.rgb_history, *HW, 3) and item["traj"].shape == (24, 3)
+    # the local grid back-projects each episode's depth with that episode's own camera, as recorded
+    cfg = tiny_cfg.model_copy(update={"sim": tiny_cfg.sim.model_copy(update={"memory": 2})})
+    ds = NavDataset(out, cfg)
+    root = zarr.open_group(str(out), mode="r")
+    for e in range(root["episodes/scene"].shape[0]):
+        np.testing.assert_array_equal(ds.cameras[e].K, root["episodes/intrinsics"][e])
+        np.testing.assert_array_equal(ds.cameras[e].base_to_camera, root["episodes/base_to_camera"][e])
+    assert ds[T + 2]["grid"].shape == (2, cfg.sim.memory_cells, cfg.sim.memory_cells)
 
 
 def test_pcd_cloud_reads_with_open3d_or_names_the_extra(tmp_path):

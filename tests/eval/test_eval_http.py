@@ -77,26 +77,44 @@ def test_bad_server_urls_are_one_line_errors(tmp_path):
 
 
 @pytest.mark.parametrize("reads", ["odometry", "memory"])
-def test_a_server_given_no_poses_plans_as_eval_odometry_estimated(reads, request):
+def test_a_server_given_no_poses_plans_as_eval_odometry_estimated(reads, request, monkeypatch):
     """--odometry estimated is what the server does for a client that sends no pose_data: over HTTP
     without poses the records equal the in-process run on the estimate; none (zeros) differs from it. (Where
-    nothing blocks the robot the estimate is the true odometry: the same tracker in free space.) The same for a
-    checkpoint that reads the local grid: the server builds it from the frames it is sent on those poses."""
+    nothing blocks the robot the estimate is the true odometry: the same tracker in free space.) For a
+    checkpoint that reads the local grid, every grid the server built from the frames it was sent is the one
+    the in-process run planned on."""
+    from navcmpo.models.policy import NavPolicy
     from navcmpo.serve import load_service
     from navcmpo.serve.app import BackgroundServer, create_app
 
-    odometry_ckpt = request.getfixturevalue(f"{reads}_ckpt")
+    ckpt = request.getfixturevalue(f"{reads}_ckpt")
+    seen, plan = [], NavPolicy.plan
 
-    runs = {mode: run_benchmark(load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": mode}}),
-                                str(odometry_ckpt)) for mode in ("estimated", "none")}
+    def recording_plan(self, obs, *args, **kw):
+        if "grid" in obs:
+            seen[-1].append(np.asarray(obs["grid"]).copy())
+        return plan(self, obs, *args, **kw)
+
+    monkeypatch.setattr(NavPolicy, "plan", recording_plan)
+    runs = {}
+    for mode in ("estimated", "none"):
+        seen.append([])
+        runs[mode] = run_benchmark(load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": mode}}),
+                                   str(ckpt))
     cfg = load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": "estimated"}})
-    with BackgroundServer(create_app(load_service(odometry_ckpt)), "127.0.0.1", 0) as srv:
+    seen.append([])
+    with BackgroundServer(create_app(load_service(ckpt)), "127.0.0.1", 0) as srv:
         http = run_benchmark(cfg, f"{srv.url}/?codec=lossless")
     est = [_comparable(r) for r in runs["estimated"].records]
     assert [_comparable(r) for r in http.records] == est
     assert runs["estimated"].meta["settings"]["odometry"] == "estimated"
-    if reads == "odometry":  # (the memory checkpoint's random plans turn in place here whatever its grid)
+    if reads == "odometry":
         assert [_comparable(r) for r in runs["none"].records] != est
+    else:  # (this checkpoint's random plans turn in place whatever its grid: compare the grids themselves)
+        in_process, none, served = seen
+        assert len(served) == len(in_process) > 2 and any(g.sum() > 0 for g in served)
+        assert all(np.array_equal(a, b) for a, b in zip(served, in_process))
+        assert not all(np.array_equal(a, b) for a, b in zip(none, in_process))
     none_cfg = load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "odometry": "none"}})
     with pytest.raises(NavcmpoError, match="--odometry none"):
         run_benchmark(none_cfg, "http://127.0.0.1:9")

@@ -188,7 +188,8 @@ def test_a_memory_policy_is_served_its_local_grid_from_the_frames_and_poses_it_i
     from navcmpo.models.checkpoint import save_checkpoint
     from navcmpo.models.policy import build_policy
     from navcmpo.serve import load_service
-    from navcmpo.sim.memory import DepthCamera, DepthMemory
+    from navcmpo.serve.service import fit_image
+    from navcmpo.sim.memory import DepthCamera, DepthMemory, back_project
     from tests.synthetic import STATS
 
     cfg = load_config("tiny", overrides=["sim.memory=2", "sim.memory_cells=16"])
@@ -196,8 +197,19 @@ def test_a_memory_policy_is_served_its_local_grid_from_the_frames_and_poses_it_i
     service = load_service(save_checkpoint(tmp_path / "m", build_policy(cfg, STATS).eval(), cfg, STATS))
     robot = service.robot
     np.testing.assert_allclose(service.grid_camera(robot.intrinsics(64, 64), (64, 64)).K, robot.intrinsics(32, 32))
-    wide = service.grid_camera(np.array([[320.0, 0, 320], [0, 320.0, 180], [0, 0, 1]]), (360, 640))
+    K_wide = np.array([[320.0, 0, 320], [0, 320.0, 180], [0, 0, 1]])
+    wide = service.grid_camera(K_wide, (360, 640))
     np.testing.assert_allclose(wide.K, [[16.0, 0, 16], [0, 16.0, 16], [0, 0, 1]])  # 1/20, centred 7 px down
+    # the floor as a 360 x 640 client camera (dingo's level mount) sees it, fitted as the server fits it: with
+    # the moved K every fitted point lies on the floor; with the client's K merely scaled (not moved down with
+    # the padding) the points would lie 0.2-0.6 m under it
+    v = np.arange(360)[:, None] + 0.5 - 180
+    floor = np.where(v > 0, robot.camera_height * 320.0 / np.maximum(v, 1e-9), 0.0) * np.ones((1, 640))
+    fitted = fit_image(floor.astype(np.float32), 32, 32, nearest=True)
+    heights = back_project(fitted, wide, cfg.sim)[:, 2]
+    assert len(heights) > 20 and np.abs(heights).max() < 0.03
+    unmoved = DepthCamera(K_wide * np.array([[0.05], [0.05], [1]]), wide.base_to_camera)
+    assert back_project(fitted, unmoved, cfg.sim)[:, 2].max() < -0.15
 
     service.reset({"batch_size": 1, "intrinsic": robot.intrinsics(64, 64).tolist()}, "g")
     grids, plan = [], service.policy.plan
