@@ -13,6 +13,9 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   path, so the expert trajectory label still leads towards it. Episodes
   driven (partly) by a policy (`episodes/beta` < 1, from `data aggregate`)
   always take their episode goal: their path is not the expert's.
+  With "none" in cfg.model.goal_kinds a share cfg.stage1.nogoal_share of the items has no goal: `goal` and
+  `goal_world` NaN, their critic labels safety alone (NavDP trains its no-goal branch on the same
+  trajectories).
 - `traj` (24,3), `traj_aug` (A,24,3), `opp` (12,) from the labels group, and
   `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
   stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
@@ -264,6 +267,9 @@ class NavDataset(torch.utils.data.Dataset):
         depth, invalid = self._sanitise(self._rows(h["depth"], frames))
         poses = self.poses[frames]
         goal_world = self._goals(items)
+        if "none" in self.cfg.model.goal_kinds:  # no goal (NaN) for a share of the items: exploration
+            goal_world = np.where((self._rng.random(len(items)) < self.cfg.stage1.nogoal_share)[:, None], np.nan,
+                                  goal_world)
         scene = self.scenes[self.episode[items]]
         goal = np.stack([world_to_robot(g, p) for g, p in zip(goal_world, poses)])
         traj = self._rows(h["traj"], frames).astype(np.float64)

@@ -91,11 +91,12 @@ def unsafe_fraction(traj_world: np.ndarray, tree, d_safe: float) -> np.ndarray:
 
 
 def critic_from_unsafe(unsafe, traj, goal_xy, lambda_c: float, lambda_g: float) -> np.ndarray:
-    """Critic score from unsafe fractions (...), waypoints (..., W, 2+) and goal (..., 2) in one frame."""
+    """Critic score from unsafe fractions (...), waypoints (..., W, 2+) and goal (..., 2) in one frame; where the
+    goal is NaN (no goal: exploration) the score is safety alone."""
     traj = np.asarray(traj, dtype=np.float64)
     goal = np.asarray(goal_xy, dtype=np.float64)
     gain = np.linalg.norm(goal - traj[..., 0, :2], axis=-1) - np.linalg.norm(goal - traj[..., -1, :2], axis=-1)
-    return -lambda_c * np.asarray(unsafe) + lambda_g * gain
+    return -lambda_c * np.asarray(unsafe) + lambda_g * np.where(np.isnan(gain), 0.0, gain)
 
 
 def critic_scores(traj_world, tree, goal_xy, d_safe: float, lambda_c: float = 5.0, lambda_g: float = 0.1) -> np.ndarray:

@@ -21,7 +21,7 @@ import torch
 
 from navcmpo.errors import NavcmpoError
 from navcmpo.export.manifest import KIND, MANIFEST, require_onnx, weights_sha256
-from navcmpo.models.policy import PlanResult, rank
+from navcmpo.models.policy import PlanResult, check_goals, nogoal_scores, rank
 
 
 def read_manifest(export_dir) -> dict:
@@ -124,6 +124,7 @@ class OnnxPlanner:
         K, hold = self.settings["candidates"], self.settings["hold_turn"] if hold_turn is None else hold_turn
         fallback = self.cfg.plan.fallback if fallback is None else fallback
         t0 = time.perf_counter()
+        check_goals(np.asarray(obs["goal"], np.float64), self.cfg.model.goal_kinds)
         feeds = {}
         for name in self.obs_names:
             if obs.get(name) is None:
@@ -154,6 +155,7 @@ class OnnxPlanner:
                 steps_ms.append(1e3 * (time.perf_counter() - ts))
             cands, scores = self._run("score", {"z": z, "memory": memory, "goal_token": goal})
         t2 = time.perf_counter()
+        scores = nogoal_scores(cands, scores, np.asarray(obs["goal"], np.float64))
         index = rank(cands, scores, last_turn if hold else None)
         best = cands[np.arange(B), index]
         turn = np.zeros(B, bool)

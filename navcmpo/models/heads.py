@@ -129,13 +129,18 @@ class GoalEmbedding(nn.Module):
     (sim.odometry): an MLP of (x, y, cos yaw, sin yaw) added to it, its output layer zero at
     initialisation. Images alone cannot tell a robot pressed against a wall beside it from one driving
     freely, nor where its earlier frames were taken.
+
+    With `nogoal` (model.goal_kinds has none) a goal of NaN means no goal (exploration): its token is a
+    learned one in the goal's place (NavDP puts a zero token there), the odometry still added. A policy
+    trained for point goals only is never given NaN (NavPolicy.plan refuses it).
     """
 
     LIMIT = 10.0
 
-    def __init__(self, d: int, odometry: int = 0):
+    def __init__(self, d: int, odometry: int = 0, nogoal: bool = False):
         super().__init__()
         self.lin = nn.Linear(3, d)
+        self.none_token = nn.Parameter(torch.zeros(d)) if nogoal else None
         self.odometry = int(odometry)
         self.odom = _mlp(4 * self.odometry, d, d) if self.odometry else None
         if self.odom is not None:
@@ -147,8 +152,13 @@ class GoalEmbedding(nn.Module):
         return goal.float().clamp(-cls.LIMIT, cls.LIMIT)
 
     def forward(self, goal: torch.Tensor, odom: torch.Tensor | None = None) -> torch.Tensor:
-        g = self.clip(goal)
-        token = self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1))
+        if self.none_token is not None:
+            has = torch.isfinite(goal).all(1, keepdim=True)
+            g = self.clip(torch.where(has, goal, torch.zeros_like(goal)))
+            token = torch.where(has, self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1)), self.none_token)
+        else:
+            g = self.clip(goal)
+            token = self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1))
         if self.odom is not None:
             if odom is None or tuple(odom.shape[1:]) != (self.odometry, 3):
                 got = "none" if odom is None else tuple(odom.shape)

@@ -86,7 +86,7 @@ class NavPolicy(nn.Module):
         channels = trajectory.channels(self.representation)
         self.generator = make_generator(cfg.generator, self._velocity, W, channels)
         self.obs_encoder = ObservationEncoder(cfg)
-        self.goal_embed = GoalEmbedding(d, cfg.sim.odometry)
+        self.goal_embed = GoalEmbedding(d, cfg.sim.odometry, nogoal="none" in cfg.model.goal_kinds)
         self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels)
         # NavDP's critic shares the generator's decoder; a forked critic (Stage 2) has its own copy
         self.critic_decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels) \
@@ -182,8 +182,11 @@ class NavPolicy(nn.Module):
             sampled = self._sampled_critic_loss(batch, cond, scorer)
             critic = critic + sampled
             terms["critic_samples"] = sampled.item()
-        # the goal in units of the 10 m clip: metres squared would dominate the total loss and the grad clip
-        aux = F.mse_loss(self.aux_head(cond.goal), GoalEmbedding.clip(batch["goal"]) / GoalEmbedding.LIMIT)
+        # the goal in units of the 10 m clip: metres squared would dominate the total loss and the grad clip;
+        # items without a goal (NaN, model.goal_kinds with none) have nothing to regress
+        has = torch.isfinite(batch["goal"]).all(1)
+        aux = F.mse_loss(self.aux_head(cond.goal[has]), GoalEmbedding.clip(batch["goal"][has]) / GoalEmbedding.LIMIT) \
+            if bool(has.any()) else cond.goal.sum() * 0.0
         total = total + s1.w_critic * critic + s1.w_aux * aux
         terms.update(critic=critic.item(), aux=aux.item(), loss=total.item())
         return total, terms
@@ -275,6 +278,8 @@ class NavPolicy(nn.Module):
         timings: dict = {"generate_steps": []}
         clock = _Clock(dev, profile)
 
+        goal = np.asarray(_tensor(obs["goal"], "cpu"), dtype=np.float64)
+        check_goals(goal, self.cfg.model.goal_kinds)
         cond = self.encode_obs(obs) if cond is None else cond
         timings["encode"] = clock.lap()
         B = cond.memory.shape[0]
@@ -304,10 +309,10 @@ class NavPolicy(nn.Module):
         total = clock.lap()
         timings["cgtr"] = cgtr_ms[0]
         timings["generate"] = total - cgtr_ms[0]
-        scores = self.critic(z, critic_mem).view(B, K)
         cands = self.denormalize(z).view(B, K, z.shape[1], 3)
         cands_np = cands.cpu().numpy()  # the result's copy, also what the turn hysteresis reads
-        scores_np = scores.cpu().numpy()
+        scores_np = nogoal_scores(cands_np, self.critic(z, critic_mem).view(B, K).cpu().numpy(), goal)
+        scores = torch.as_tensor(scores_np, device=dev)
         index = torch.as_tensor(rank(cands_np, scores_np, last_turn if res["hold_turn"] else None), device=dev)
         best = cands[torch.arange(B, device=dev), index]
         if chain is not None:
@@ -322,6 +327,29 @@ class NavPolicy(nn.Module):
         self.train(was_training)
         return PlanResult(best.cpu().numpy(), cands_np, scores_np, timings if profile else {},
                           turn.cpu().numpy(), index.cpu().numpy(), chain, extra)
+
+
+NOGOAL_SHORT_M, NOGOAL_SHORT_PENALTY = 1.0, -10.0  # NavDP's no-goal rule
+
+
+def check_goals(goal: np.ndarray, kinds) -> None:
+    """ValueError where a goal (B, 2) is missing (NaN: no goal) for a policy trained for point goals only."""
+    if "none" not in kinds and not np.isfinite(goal).all():
+        raise ValueError("a goal is missing (NaN), and this policy is trained for point goals only "
+                         f"(model.goal_kinds {list(kinds)}); no-goal planning needs a checkpoint trained with "
+                         "--set 'model.goal_kinds=[point, none]'")
+
+
+def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """The critic scores (B, K) to rank, where an environment has no goal (NaN) with NavDP's rule: candidates
+    (B, K, W, 3) shorter than 1 m get -10 (exploring means moving; a critic of safety alone favours standing)."""
+    nogoal = ~np.isfinite(np.asarray(goal)).all(1)
+    if not nogoal.any():
+        return scores
+    xy = np.asarray(cands)[..., :2]
+    length = np.linalg.norm(xy[..., 0, :], axis=-1) + np.linalg.norm(np.diff(xy, axis=-2), axis=-1).sum(-1)
+    penalty = np.where(length < NOGOAL_SHORT_M, NOGOAL_SHORT_PENALTY, 0.0)
+    return np.where(nogoal[:, None], scores + penalty, scores).astype(scores.dtype)
 
 
 def rank(cands: np.ndarray, scores: np.ndarray, last_turn=None) -> np.ndarray:

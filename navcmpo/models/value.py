@@ -21,7 +21,7 @@ class ValueNet(nn.Module):
         super().__init__()
         d = cfg.model.d_model
         self.obs_encoder = ObservationEncoder(cfg)
-        self.goal_embed = GoalEmbedding(d, cfg.sim.odometry)
+        self.goal_embed = GoalEmbedding(d, cfg.sim.odometry, nogoal="none" in cfg.model.goal_kinds)
         self.head = nn.Sequential(nn.Linear(2 * d, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
                                   nn.Linear(hidden, 1))
 

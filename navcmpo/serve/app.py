@@ -4,12 +4,15 @@
     POST /navigator_reset_env  JSON {env_id} -> {"algo"}
     POST /pointgoal_step       multipart image, depth, goal_data [, pose_data, seed, session]
                                -> {trajectory, all_trajectory, all_values}
-    POST /nogoal_step, /imagegoal_step, /pixelgoal_step  -> 501: this policy plans to point goals only
+    POST /nogoal_step          multipart image, depth [, pose_data, seed, session] -> the same reply; a
+                               checkpoint not trained without goals (model.goal_kinds) answers 422
+    POST /imagegoal_step, /pixelgoal_step  -> 501: navcmpo does not train image or pixel goals
     GET  /health               checkpoint id, method, input size, plan settings, sessions, served config
 
 Every error is a JSON reply {"error": one line}: a 4xx for a request at fault
 (400 malformed, 401 token, 403 Host or Origin, 404/405 route, 409 state, 413
-too large, 429 too many sessions, 431 headers too large) after which the next
+too large, 422 a task the checkpoint is not trained for, 429 too many sessions, 431
+headers too large) after which the next
 good request is served; a 500 only for a fault of the server, whose traceback
 goes to the server's log, never to the client. With a token, every request
 must carry `Authorization: Bearer TOKEN` (compared in constant time). The
@@ -34,6 +37,8 @@ import logging
 import threading
 import time
 
+import numpy as np
+
 from navcmpo.errors import NavcmpoError
 from navcmpo.serve.protocol import (
     MAX_JSON_CHARS,
@@ -50,7 +55,7 @@ from navcmpo.serve.protocol import (
 from navcmpo.serve.service import session_name
 
 TOKEN_ENV = "NAVCMPO_SERVE_TOKEN"
-UNSUPPORTED = {"nogoal_step": "no-goal exploration", "imagegoal_step": "image goals", "pixelgoal_step": "pixel goals"}
+UNSUPPORTED = {"imagegoal_step": "image goals", "pixelgoal_step": "pixel goals"}
 MAX_BYTES = 32 * 2**20
 MAX_HEADER_BYTES = 16 * 1024  # a half-open request's headers buffered per connection at most
 INBUF_BYTES = 64 * 1024  # a body beyond this is spooled to a temporary file, not held in memory
@@ -209,17 +214,20 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
         doc = json_body()
         return reply(json.dumps(service.reset_env(doc, session_of(doc.get("session")))))
 
-    @app.post("/pointgoal_step")
-    def pointgoal_step():
+    def step(goal: bool):
         t0 = time.perf_counter()
         req = flask.request
+        if not goal and "none" not in service.cfg.model.goal_kinds:
+            raise ProtocolError(f"/nogoal_step: this checkpoint is trained for point goals only (model.goal_kinds "
+                                f"{service.cfg.model.goal_kinds}); serve one trained with "
+                                "--set 'model.goal_kinds=[point, none]', or use /pointgoal_step", 422)
         session = session_of(req.form.get("session"))
         batch, generation = service.require_reset(session)
         for part in ("image", "depth"):
             if part not in req.files:
                 raise ProtocolError(f"{part}: missing; send multipart files image (RGB) and depth")
         rgb, depth = decode_frames(req.files["image"].read(), req.files["depth"].read(), batch, max_pixels)
-        goals = parse_goal(req.form.get("goal_data"), batch)
+        goals = parse_goal(req.form.get("goal_data"), batch) if goal else np.full((batch, 2), np.nan)
         poses = parse_pose(req.form.get("pose_data"), batch)
         seed = parse_seed(req.form.get("seed"))
         decode_ms = 1e3 * (time.perf_counter() - t0)
@@ -227,10 +235,18 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
         doc["timings_ms"]["decode"] = decode_ms
         return reply(finite_json(doc))
 
+    @app.post("/pointgoal_step")
+    def pointgoal_step():
+        return step(goal=True)
+
+    @app.post("/nogoal_step")
+    def nogoal_step():
+        return step(goal=False)
+
     for route, what in UNSUPPORTED.items():
         def unsupported(route=route, what=what):
-            return error(f"/{route} is not supported by this policy: it plans to point goals ({what} are not "
-                         "an input of NavCMPO); use /pointgoal_step", 501)
+            return error(f"/{route} is not supported by this policy: it plans to point goals and without a goal "
+                         f"({what} are not an input of navcmpo's policies); use /pointgoal_step or /nogoal_step", 501)
 
         app.add_url_rule(f"/{route}", route, unsupported, methods=["POST"])
 

@@ -117,6 +117,30 @@ def test_a_built_stores_grid_is_back_projected_with_the_camera_it_records(labell
     assert differs
 
 
+def test_a_share_of_the_items_has_no_goal_where_the_policy_trains_without_one(make_store, tiny_cfg):
+    """model.goal_kinds [point, none]: about stage1.nogoal_share of the items have a NaN goal and critic labels
+    of safety alone; a point-goal config gives every item a goal."""
+    from navcmpo.data.labels import critic_from_unsafe
+
+    path, cfg = _labelled(make_store, tiny_cfg)
+    nogoal = cfg.model_copy(update={"model": cfg.model.model_copy(update={"goal_kinds": ["point", "none"]}),
+                                    "stage1": cfg.stage1.model_copy(update={"nogoal_share": 0.5})})
+    ds, ref = NavDataset(path, nogoal), NavDataset(path, cfg)
+    ds.reseed(3)
+    ref.reseed(3)
+    items, plain = ds.__getitems__(list(range(60))), ref.__getitems__(list(range(60)))
+    none = [it for it in items if not torch.isfinite(it["goal"]).all()]
+    assert 15 <= len(none) <= 45
+    for it in none:
+        assert not torch.isfinite(it["goal_world"]).any()
+        f = int(it["frame"])
+        want = -ds.lambda_c * ds.unsafe_expert[f]
+        assert float(it["critic_expert"]) == pytest.approx(want, abs=1e-5)
+        np.testing.assert_allclose(it["critic_aug"].numpy(), -ds.lambda_c * ds.unsafe_aug[f], atol=1e-5)
+    assert all(torch.isfinite(it["goal"]).all() for it in plain)
+    assert critic_from_unsafe(0.25, np.zeros((24, 2)), [np.nan, np.nan], 5.0, 0.1) == pytest.approx(-1.25)
+
+
 def test_later_goals_come_from_the_same_episode(make_store, tiny_cfg):
     path, cfg = _labelled(make_store, tiny_cfg)
     ds = NavDataset(path, cfg, episodes=[1], later_goal_prob=1.0)

@@ -11,9 +11,9 @@ from navcmpo.config import load_config
 from navcmpo.errors import NavcmpoError
 
 # a small chain keeps the export quick: 2 MeanFlow steps (CGTR before the second), 4 candidates; the policy
-# reads odometry and the local grid, so every input of the encoder graph is exported
+# reads odometry and the local grid and plans without a goal too, so every input of the encoder graph is exported
 SETS = ["generator.method_steps={navcmp: 2}", "plan.candidates=4", "sim.odometry=2", "sim.memory=2",
-        "sim.memory_cells=16"]
+        "sim.memory_cells=16", "model.goal_kinds=[point, none]"]
 STATS = {"delta_mean": [0.1, 0.0, 0.0], "delta_std": [0.02, 0.02, 0.05]}
 
 
@@ -76,6 +76,10 @@ def test_a_batch_planned_by_onnx_runtime_is_pytorchs_plan(exported):
     assert set(b.timings_ms) >= {"encode", "generate", "rank"}
     with pytest.raises(NavcmpoError, match="plans with steps 2, asked for 3"):
         onnx_planner.plan(obs, steps=3)
+    obs["goal"][1] = np.nan  # no goal for the second environment: the learned token, NavDP's short-plan rule
+    a, b = policy.plan(obs, seed=9), onnx_planner.plan(obs, seed=9)
+    np.testing.assert_allclose(b.candidates[..., :2], a.candidates[..., :2], atol=1e-4, rtol=0)
+    np.testing.assert_allclose(b.scores, a.scores, atol=1e-4, rtol=0)
 
 
 def test_eval_with_onnx_runtime_drives_the_same_episodes_as_pytorch(exported, tmp_path):

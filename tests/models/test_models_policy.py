@@ -238,3 +238,32 @@ def test_a_memory_policy_reads_its_grid_and_says_when_it_is_missing():
         a = policy.plan({**obs, "grid": batch["grid"]}, seed=0).scores
         b = policy.plan({**obs, "grid": torch.zeros_like(batch["grid"])}, seed=0).scores
         assert not np.allclose(a, b)
+
+
+def test_a_nogoal_policy_plans_without_a_goal_and_a_point_goal_policy_refuses():
+    """With model.goal_kinds [point, none] a NaN goal is no goal: it trains (the learned token gets a gradient,
+    the auxiliary goal loss skips it) and plans, with NavDP's -10 for candidates shorter than 1 m; a policy
+    trained for point goals only names the missing training."""
+    from navcmpo.models.policy import NOGOAL_SHORT_PENALTY, nogoal_scores
+
+    policy, cfg = _policy("navcmp", "model.goal_kinds=[point, none]")
+    batch = synthetic_batch(cfg, 4)
+    batch["goal"][:2] = float("nan")
+    loss, terms = policy.compute_loss(batch)
+    assert torch.isfinite(loss) and np.isfinite(terms["aux"])
+    loss.backward()
+    assert policy.goal_embed.none_token.grad.abs().sum() > 0
+    obs = {k: batch[k] for k in ("rgb", "depth", "goal")}
+    res = policy.plan(obs, seed=0)
+    assert np.isfinite(res.trajectory).all() and np.isfinite(res.scores).all()
+    # the rule itself: a 0.5 m candidate loses 10 without a goal, nothing with one
+    cands = np.zeros((2, 2, 24, 3))
+    cands[:, 0, :, 0] = np.linspace(0.02, 0.5, 24)
+    cands[:, 1, :, 0] = np.linspace(0.1, 2.4, 24)
+    scores = np.zeros((2, 2), np.float32)
+    out = nogoal_scores(cands, scores, np.array([[np.nan, np.nan], [3.0, 0.0]]))
+    np.testing.assert_array_equal(out, [[NOGOAL_SHORT_PENALTY, 0.0], [0.0, 0.0]])
+
+    point_only, _ = _policy("navcmp")
+    with pytest.raises(ValueError, match=r"trained for point goals only .*model.goal_kinds=\[point, none\]"):
+        point_only.plan(obs, seed=0)

@@ -26,19 +26,34 @@ def _cv2_imencode(array: np.ndarray, ext: str) -> bytes:
     return buf.getvalue()
 
 
-def navdp_pointgoal_step(url, point_goals, rgb_images, depth_images):
-    """NavDP's client: frames stacked along rows, RGB JPEG, depth x 10000 as uint16 PNG, goal_data JSON."""
+def _navdp_files(rgb_images, depth_images) -> dict:
+    """NavDP's client: frames stacked along rows, RGB JPEG, depth x 10000 as uint16 PNG."""
     concat_images = np.concatenate([img for img in rgb_images], axis=0)
     concat_depths = np.concatenate([img for img in depth_images], axis=0)
     depth_image = np.clip(concat_depths * 10000.0, 0, 65535.0).astype(np.uint16)
-    files = {"image": ("image.jpg", _cv2_imencode(concat_images, ".jpg"), "image/jpeg"),
-             "depth": ("depth.png", _cv2_imencode(depth_image, ".png"), "image/png")}
-    data = {"goal_data": json.dumps({"goal_x": point_goals[:, 0].tolist(), "goal_y": point_goals[:, 1].tolist()}),
-            "depth_time": time.time(), "rgb_time": time.time()}
-    response = requests.post(f"{url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT)
+    return {"image": ("image.jpg", _cv2_imencode(concat_images, ".jpg"), "image/jpeg"),
+            "depth": ("depth.png", _cv2_imencode(depth_image, ".png"), "image/png")}
+
+
+def _navdp_reply(response):
     assert response.status_code == 200, response.text
     reply = json.loads(response.text)
     return np.array(reply["trajectory"]), np.array(reply["all_trajectory"]), np.array(reply["all_values"])
+
+
+def navdp_pointgoal_step(url, point_goals, rgb_images, depth_images):
+    """NavDP's client's pointgoal_step: the frames and goal_data JSON."""
+    data = {"goal_data": json.dumps({"goal_x": point_goals[:, 0].tolist(), "goal_y": point_goals[:, 1].tolist()}),
+            "depth_time": time.time(), "rgb_time": time.time()}
+    return _navdp_reply(requests.post(f"{url}/pointgoal_step", files=_navdp_files(rgb_images, depth_images),
+                                      data=data, timeout=TIMEOUT))
+
+
+def navdp_nogoal_step(url, rgb_images, depth_images):
+    """NavDP's client's nogoal_step: the frames only."""
+    data = {"depth_time": time.time(), "rgb_time": time.time()}
+    return _navdp_reply(requests.post(f"{url}/nogoal_step", files=_navdp_files(rgb_images, depth_images),
+                                      data=data, timeout=TIMEOUT))
 
 
 def navdp_reset(url, intrinsic, stop_threshold=-0.5, batch_size=1):
@@ -117,9 +132,11 @@ def test_turn_in_place_is_navdps_fallback():
 
 
 def test_unsupported_goal_kinds_say_so(server):
-    for route in ("nogoal_step", "imagegoal_step", "pixelgoal_step"):
+    for route in ("imagegoal_step", "pixelgoal_step"):
         r = requests.post(f"{server.url}/{route}", timeout=TIMEOUT)
         assert r.status_code == 501 and "not supported by this policy" in r.json()["error"]
+    r = requests.post(f"{server.url}/nogoal_step", timeout=TIMEOUT)  # a checkpoint trained for point goals only
+    assert r.status_code == 422 and "model.goal_kinds=[point, none]" in r.json()["error"]
 
 
 def test_health_names_the_checkpoint(server, service):

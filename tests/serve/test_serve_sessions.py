@@ -11,7 +11,7 @@ from navcmpo.serve.app import SESSION_HEADER, BackgroundServer, create_app
 from navcmpo.serve.protocol import ProtocolError, step_request
 from navcmpo.sim.history import FrameHistory, PlanOdometry
 
-from .test_serve_protocol import _frames, navdp_pointgoal_step, navdp_reset
+from .test_serve_protocol import _frames, navdp_nogoal_step, navdp_pointgoal_step, navdp_reset
 
 TIMEOUT = 30
 
@@ -228,3 +228,30 @@ def test_a_memory_policy_is_served_its_local_grid_from_the_frames_and_poses_it_i
     service.reset_env({"env_id": 0}, "g")
     service.step(rgb, np.zeros((1, 64, 64), np.float32), np.array([[3.0, 0.0]]), seed=0, session="g")
     assert grids[-1].sum() == 0  # the reset environment forgot what it saw
+
+
+def test_a_nogoal_checkpoint_answers_navdps_nogoal_step(tmp_path):
+    """NavDP's client posts /nogoal_step with the stacked JPEG frames and the 16-bit depth PNG and no goal_data:
+    a checkpoint trained with model.goal_kinds [point, none] answers with trajectories, NavDP's reply keys and
+    shapes; its point-goal route keeps working."""
+    import torch
+
+    from navcmpo.config import load_config
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from navcmpo.serve import load_service
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["model.goal_kinds=[point, none]"])
+    torch.manual_seed(0)
+    service = load_service(save_checkpoint(tmp_path / "n", build_policy(cfg, STATS).eval(), cfg, STATS))
+    B, K = 2, service.plan["candidates"]
+    rng = np.random.default_rng(0)
+    with BackgroundServer(create_app(service), "127.0.0.1", 0) as srv:
+        assert navdp_reset(srv.url, np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]]), -3.0, B) == "navcmpo-navcmp"
+        for _ in range(2):
+            traj, all_traj, values = navdp_nogoal_step(srv.url, *_frames(rng, B, 48, 64))
+            assert traj.shape == (B, 24, 3) and all_traj.shape == (B, K, 24, 3) and values.shape == (B, K)
+            assert np.isfinite(traj).all() and np.isfinite(values).all()
+        traj, _, _ = navdp_pointgoal_step(srv.url, np.array([[2.0, 0.0], [3.0, 1.0]]), *_frames(rng, B, 48, 64))
+        assert traj.shape == (B, 24, 3)
