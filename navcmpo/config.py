@@ -155,7 +155,7 @@ class ModelConfig(Section):
         "scaled_xy", description="what the generator models (navcmpo.models.trajectory); pooled_deltas = before v0.2")
     goal_kinds: list[Literal["point", "none"]] = Field(
         default_factory=lambda: ["point"], description="the goals the policy is trained for: point goals, and with "
-        "none also no goal (exploration: a learned token in the goal's place, stage1.nogoal_share of each batch)")
+        "none also no goal (exploration: a learned token in the goal's place for stage1.nogoal_share of the items)")
 
     @model_validator(mode="after")
     def _check_goals(self) -> "ModelConfig":
@@ -214,7 +214,7 @@ class Stage1Config(Section):
     lr_end_factor: float = Field(0.1, gt=0, le=1)
     grad_clip: float = Field(1.0, gt=0)
     ema_decay: float = Field(0.0, ge=0, lt=1, description="0 disables EMA")
-    nogoal_share: float = Field(0.25, ge=0, lt=1, description="share of each batch trained without a goal where "
+    nogoal_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained without a goal where "
                                 "model.goal_kinds has none (its critic labels score safety only)")
     ckpt_every: int = Field(500, ge=1)
     log_every: int = Field(10, ge=1)

@@ -76,7 +76,9 @@ def open_loop(policy, store, frames: int = 256, candidates: int = 16, near: int 
     from navcmpo.train.critic_targets import TrueScorer
 
     policy.eval()
-    ds = NavDataset(store, policy.cfg, later_goal_prob=0.0)
+    # every frame with its episode goal (a no-goal policy's loader would drop a share of them)
+    cfg = policy.cfg.model_copy(update={"stage1": policy.cfg.stage1.model_copy(update={"nogoal_share": 0.0})})
+    ds = NavDataset(store, cfg, later_goal_prob=0.0)
     scorer = TrueScorer(store, ds.labels_attrs)
     picked = _frames(ds, frames, seed)
     rows = {k: [] for k in ("err_chosen", "err_best", "opp_min", "turn", "rho", "unsafe_chosen", "unsafe_mean",

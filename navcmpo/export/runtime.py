@@ -163,7 +163,8 @@ class OnnxPlanner:
             from navcmpo.models.policy import turn_in_place
 
             turn = scores.max(1) < fallback
-            home = turn_in_place(torch.as_tensor(np.asarray(obs["goal"], np.float32)), best.shape[1]).numpy()
+            home = turn_in_place(torch.as_tensor(np.asarray(obs["goal"], np.float32)), best.shape[1],
+                                 plans=torch.as_tensor(best)).numpy()
             best = np.where(turn[:, None, None], home, best)
         t3 = time.perf_counter()
         timings = {"encode": 1e3 * (t1 - t0), "generate": 1e3 * (t2 - t1) - cgtr_ms, "cgtr": cgtr_ms,

@@ -153,7 +153,7 @@ class GoalEmbedding(nn.Module):
 
     def forward(self, goal: torch.Tensor, odom: torch.Tensor | None = None) -> torch.Tensor:
         if self.none_token is not None:
-            has = torch.isfinite(goal).all(1, keepdim=True)
+            has = ~torch.isnan(goal).any(1, keepdim=True)
             g = self.clip(torch.where(has, goal, torch.zeros_like(goal)))
             token = torch.where(has, self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1)), self.none_token)
         else:

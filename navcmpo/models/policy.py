@@ -55,10 +55,15 @@ class PlanResult:
     details: dict | None = None
 
 
-def turn_in_place(goal: torch.Tensor, waypoints: int, spacing: float = 0.1) -> torch.Tensor:
+def turn_in_place(goal: torch.Tensor, waypoints: int, spacing: float = 0.1,
+                  plans: torch.Tensor | None = None) -> torch.Tensor:
     """(B, 2) goals -> (B, W, 3) waypoints straight out to the goal's side: the tracker turns on the spot
-    (the target is beyond its turn-in-place angle) for the planning interval."""
-    side = torch.where(goal[:, 1] >= 0, 1.0, -1.0)[:, None]
+    (the target is beyond its turn-in-place angle) for the planning interval. Without a goal (NaN) the side
+    the plan (B, W, 3) `plans` leans to (its mean y, NavDP's server rule), else the left."""
+    y = goal[:, 1]
+    if plans is not None:
+        y = torch.where(torch.isnan(y), plans[..., 1].mean(1).to(y.dtype), y)
+    side = torch.where(torch.isnan(y) | (y >= 0), 1.0, -1.0)[:, None]
     s = spacing * torch.arange(1, waypoints + 1, device=goal.device, dtype=goal.dtype)[None]
     y = side * s
     return torch.stack([torch.zeros_like(y), y, (side * math.pi / 2).expand_as(y)], dim=-1)
@@ -184,7 +189,7 @@ class NavPolicy(nn.Module):
             terms["critic_samples"] = sampled.item()
         # the goal in units of the 10 m clip: metres squared would dominate the total loss and the grad clip;
         # items without a goal (NaN, model.goal_kinds with none) have nothing to regress
-        has = torch.isfinite(batch["goal"]).all(1)
+        has = ~torch.isnan(batch["goal"]).any(1)
         aux = F.mse_loss(self.aux_head(cond.goal[has]), GoalEmbedding.clip(batch["goal"][has]) / GoalEmbedding.LIMIT) \
             if bool(has.any()) else cond.goal.sum() * 0.0
         total = total + s1.w_critic * critic + s1.w_aux * aux
@@ -321,7 +326,7 @@ class NavPolicy(nn.Module):
         turn = torch.zeros(B, dtype=torch.bool, device=dev)
         if fallback is not None:
             turn = scores.max(1).values < fallback
-            home = turn_in_place(_tensor(obs["goal"], dev).float(), best.shape[1])
+            home = turn_in_place(_tensor(obs["goal"], dev).float(), best.shape[1], plans=best)
             best = torch.where(turn[:, None, None], home, best)
         timings["rank"] = clock.lap()
         self.train(was_training)
@@ -334,7 +339,7 @@ NOGOAL_SHORT_M, NOGOAL_SHORT_PENALTY = 1.0, -10.0  # NavDP's no-goal rule
 
 def check_goals(goal: np.ndarray, kinds) -> None:
     """ValueError where a goal (B, 2) is missing (NaN: no goal) for a policy trained for point goals only."""
-    if "none" not in kinds and not np.isfinite(goal).all():
+    if "none" not in kinds and np.isnan(goal).any():
         raise ValueError("a goal is missing (NaN), and this policy is trained for point goals only "
                          f"(model.goal_kinds {list(kinds)}); no-goal planning needs a checkpoint trained with "
                          "--set 'model.goal_kinds=[point, none]'")
@@ -342,13 +347,13 @@ def check_goals(goal: np.ndarray, kinds) -> None:
 
 def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """The critic scores (B, K) to rank, where an environment has no goal (NaN) with NavDP's rule: candidates
-    (B, K, W, 3) shorter than 1 m get -10 (exploring means moving; a critic of safety alone favours standing)."""
-    nogoal = ~np.isfinite(np.asarray(goal)).all(1)
+    (B, K, W, 3) whose last waypoint lies less than 1 m from the robot get -10 (exploring means moving away;
+    a critic of safety alone favours standing)."""
+    nogoal = np.isnan(np.asarray(goal)).any(1)
     if not nogoal.any():
         return scores
-    xy = np.asarray(cands)[..., :2]
-    length = np.linalg.norm(xy[..., 0, :], axis=-1) + np.linalg.norm(np.diff(xy, axis=-2), axis=-1).sum(-1)
-    penalty = np.where(length < NOGOAL_SHORT_M, NOGOAL_SHORT_PENALTY, 0.0)
+    reach = np.linalg.norm(np.asarray(cands)[..., -1, :2], axis=-1)
+    penalty = np.where(reach < NOGOAL_SHORT_M, NOGOAL_SHORT_PENALTY, 0.0)
     return np.where(nogoal[:, None], scores + penalty, scores).astype(scores.dtype)
 
 

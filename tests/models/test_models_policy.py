@@ -256,13 +256,23 @@ def test_a_nogoal_policy_plans_without_a_goal_and_a_point_goal_policy_refuses():
     obs = {k: batch[k] for k in ("rgb", "depth", "goal")}
     res = policy.plan(obs, seed=0)
     assert np.isfinite(res.trajectory).all() and np.isfinite(res.scores).all()
-    # the rule itself: a 0.5 m candidate loses 10 without a goal, nothing with one
-    cands = np.zeros((2, 2, 24, 3))
+    # the rule itself: a plan ending 0.5 m out, or one that drives 2 m and comes back, loses 10 without a goal
+    cands = np.zeros((2, 3, 24, 3))
     cands[:, 0, :, 0] = np.linspace(0.02, 0.5, 24)
     cands[:, 1, :, 0] = np.linspace(0.1, 2.4, 24)
-    scores = np.zeros((2, 2), np.float32)
+    cands[:, 2, :, 0] = np.r_[np.linspace(0.1, 1.0, 12), np.linspace(0.9, 0.1, 12)]
+    scores = np.zeros((2, 3), np.float32)
     out = nogoal_scores(cands, scores, np.array([[np.nan, np.nan], [3.0, 0.0]]))
-    np.testing.assert_array_equal(out, [[NOGOAL_SHORT_PENALTY, 0.0], [0.0, 0.0]])
+    P = NOGOAL_SHORT_PENALTY
+    np.testing.assert_array_equal(out, [[P, 0.0, P], [0.0, 0.0, 0.0]])
+    assert out.dtype == scores.dtype
+    # the fallback turns in place to the side the plan leans to where there is no goal
+    from navcmpo.models.policy import turn_in_place
+
+    plans = torch.zeros(2, 24, 3)
+    plans[0, :, 1], plans[1, :, 1] = -0.3, 0.3
+    home = turn_in_place(torch.tensor([[np.nan, np.nan], [1.0, -2.0]]), 24, plans=plans)
+    assert home[0, -1, 1] < 0 and home[1, -1, 1] < 0  # the plan's right; the goal's right
 
     point_only, _ = _policy("navcmp")
     with pytest.raises(ValueError, match=r"trained for point goals only .*model.goal_kinds=\[point, none\]"):
