@@ -32,7 +32,8 @@ def mixtures(stage1: Path, stage2: Path, out: Path) -> dict[str, Path]:
     s2, cfg2 = load_policy(stage2)
     if s2.critic_decoder is None:
         raise SystemExit(f"error: {stage2} has no forked critic; give a Stage 2 checkpoint (stage2.critic_fork)")
-    w1, w2 = s1.state_dict(), s2.state_dict()
+    # copies: a state dict holds the parameters themselves, which load_state_dict below overwrites
+    w1, w2 = ({k: v.clone() for k, v in m.state_dict().items()} for m in (s1, s2))
     moved = [k for k in w1 if k.startswith(("obs_encoder.", "goal_embed.")) and not torch.equal(w1[k], w2[k])]
     if moved:
         raise SystemExit(f"error: {stage2} fine-tuned the encoders ({moved[0]}): its critic reads other features "
