@@ -62,15 +62,20 @@ def fit_image(img: np.ndarray, h: int, w: int, nearest: bool = False) -> np.ndar
         return img
     from PIL import Image
 
-    H0, W0 = img.shape[:2]
-    s = min(h / H0, w / W0)
-    nh, nw = max(1, round(H0 * s)), max(1, round(W0 * s))
+    s, nh, nw, top, left = fit_geometry(img.shape[:2], h, w)
     resample = Image.NEAREST if nearest else Image.BILINEAR
     small = np.asarray(Image.fromarray(img).resize((nw, nh), resample))
     out = np.zeros((h, w, *img.shape[2:]), dtype=img.dtype)
-    top, left = (h - nh) // 2, (w - nw) // 2
     out[top:top + nh, left:left + nw] = small
     return out
+
+
+def fit_geometry(sent_hw: tuple[int, int], h: int, w: int) -> tuple[float, int, int, int, int]:
+    """How fit_image places an (H0, W0) image in (h, w): (scale, scaled height, scaled width, top, left)."""
+    H0, W0 = sent_hw
+    s = min(h / H0, w / W0)
+    nh, nw = max(1, round(H0 * s)), max(1, round(W0 * s))
+    return s, nh, nw, (h - nh) // 2, (w - nw) // 2
 
 
 def turn_in_place(traj: np.ndarray) -> np.ndarray:
@@ -209,9 +214,7 @@ class PlanningService:
         h, w = self.input_hw
         if intrinsic is None:
             return DepthCamera.of(self.robot, h, w, camera_forward=self.camera_forward)
-        H0, W0 = sent_hw
-        scale = min(h / H0, w / W0)
-        top, left = (h - max(1, round(H0 * scale))) // 2, (w - max(1, round(W0 * scale))) // 2
+        scale, _, _, top, left = fit_geometry(sent_hw, h, w)
         K = np.array(intrinsic, dtype=np.float64)
         K[:2] *= scale
         K[0, 2] += left
