@@ -419,8 +419,13 @@ class ReproduceConfig(Section):
 
 
 class EvalConfig(Section):
-    """`navcmpo eval`: the point-goal benchmark."""
+    """`navcmpo eval`: the point-goal benchmark, or no-goal exploration on its episodes."""
 
+    task: Literal["pointgoal", "nogoal"] = Field(
+        "pointgoal", description="pointgoal: reach the episode's goal (SR, SPL); nogoal: explore from the episode's "
+        "start without a goal until contact, stuck or sim.max_episode_s (time survived, area explored)")
+    explore_cell: float = Field(0.1, gt=0, description="nogoal: the world cells (metres) the area explored counts "
+                                "when a depth reading falls in them")
     families: list[str] = Field(default_factory=lambda: list(FAMILIES))
     episodes: int = Field(10, ge=1, description="episodes per family")
     scenes_per_family: int = Field(3, ge=1)

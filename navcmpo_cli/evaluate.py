@@ -40,7 +40,8 @@ def _progress(record: dict, done: int, total: int) -> None:
 
 @handle_errors
 def eval_command(
-    policy: str = typer.Option(..., "--policy", help="A checkpoint directory, `expert` (privileged planner), `straight`, or a planning server's URL (http://HOST:PORT, any server of NavDP's protocol)."),
+    policy: str = typer.Option(..., "--policy", help="A checkpoint directory, `expert` (privileged planner), `straight`, `random-turn` (straight, turning on the spot to a random side when depth shows an obstacle ahead), or a planning server's URL (http://HOST:PORT, any server of NavDP's protocol)."),
+    task: Optional[str] = typer.Option(None, "--task", help="pointgoal (default: SR, SPL) or nogoal: explore from each episode's start without its goal until contact, stuck or the time limit (time survived, area explored); needs a checkpoint trained with model.goal_kinds [point, none]."),
     scene: Optional[str] = typer.Option(None, "--scene", help="cluttered-easy, cluttered-hard, home, commercial, a comma list of them, or all (default: the config's eval.families)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per family."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the episode sets and the policy noise."),
@@ -76,16 +77,16 @@ def eval_command(
     dry_run: bool = DryRunOpt,
     overwrite: bool = OverwriteOpt,
 ) -> None:
-    """Point-goal benchmark in PyBullet: SR, SPL, collisions per scene family, for a checkpoint, expert or straight.
+    """Point-goal benchmark in PyBullet: SR, SPL, collisions per scene family, for a checkpoint, expert, straight or random-turn.
 
-    With --scene-file (and no --scene) only those files are evaluated, --episodes episodes each (family custom)."""
+    --task nogoal: the same episodes' starts without goals (time survived, area explored). With --scene-file (and no --scene) only those files are evaluated, --episodes episodes each (family custom)."""
     from navcmpo.errors import NavcmpoError
     from navcmpo.config import check_families
 
     if episodes is not None and episodes < 1:
         raise NavcmpoError(f"--episodes {episodes}: need at least 1 episode per family")
     families = check_families(scene.split(",")) if scene else ([] if scene_file else None)
-    cfg = resolve_config(preset, config, sets, {"eval": {"families": families, "episodes": episodes, "seed": seed,
+    cfg = resolve_config(preset, config, sets, {"eval": {"task": task, "families": families, "episodes": episodes, "seed": seed,
                                                          "robot": robot, "workers": workers, "odometry": odometry,
                                                          "runtime": runtime, "export": export and str(export)},
                                                 "scene_files": scene_file_values(scene_file, up, scale, floor,
@@ -105,6 +106,8 @@ def eval_command(
         typer.echo(f"note: {', '.join(given)} ignored: `{policy}` is not a learned policy", err=True)
     others = [read_json(path, "navcmpo.eval_summary") for path in table_with or []]
     if sweep:
+        if cfg.eval.task != "pointgoal":
+            raise NavcmpoError("--sweep plots success rates: run it on point goals (without --task nogoal)")
         if record:
             raise NavcmpoError("--record records one evaluation; run it without --sweep")
         from navcmpo.eval.sweep import run_sweep

@@ -1,4 +1,5 @@
-"""Agents the benchmark drives: `expert`, `straight`, a checkpoint's NavPolicy, a planning server (http_agent.py).
+"""Agents the benchmark drives: `expert`, `straight`, `random-turn`, a checkpoint's NavPolicy, a planning server
+(http_agent.py).
 
 An agent has `reset(seed)` (called at the start of every episode) and
 `act(obs, env) -> (W,3)` float32 robot-frame trajectory (W = env's action length). `last_ms` is the
@@ -15,7 +16,7 @@ import time
 import numpy as np
 
 
-REFERENCE_AGENTS = ("expert", "straight")
+REFERENCE_AGENTS = ("expert", "straight", "random-turn")
 
 
 class Agent(abc.ABC):
@@ -49,7 +50,7 @@ class ExpertAgent(Agent):
 
 
 class StraightAgent(Agent):
-    """Drives straight at the goal, blind to obstacles: the benchmark's floor."""
+    """Drives straight at the goal, blind to obstacles: the benchmark's floor (without a goal: straight ahead)."""
 
     name = "straight"
 
@@ -58,6 +59,48 @@ class StraightAgent(Agent):
 
         lc = env.cfg.labels
         return straight_trajectory(np.asarray(obs["goal"], dtype=np.float64).reshape(2), lc.spacing, lc.waypoints)
+
+
+class RandomTurnAgent(Agent):
+    """`straight` that turns away from what its depth camera shows ahead: where a depth reading at obstacle
+    height (sim.memory_heights) lies within AHEAD_M of the body's front, in a corridor as wide as the body,
+    it turns on the spot to a side drawn at random (seeded per episode) and keeps that side until the way
+    ahead is clear. The reactive baseline of the no-goal task; on point goals a goal-seeking bug algorithm."""
+
+    name = "random-turn"
+    AHEAD_M = 0.5  # look-ahead beyond the body's radius
+    MARGIN_M = 0.05  # corridor half-width beyond the body's radius
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.side = 0  # 0: not turning; 1 left, -1 right
+        self.camera = None
+
+    def blocked(self, depth: np.ndarray, env) -> bool:
+        from navcmpo.sim.memory import DepthCamera, back_project
+
+        if self.camera is None:
+            self.camera = DepthCamera.of(env.robot, *depth.shape)
+        pts = back_project(depth, self.camera, env.cfg.sim)
+        r, (low, high) = env.robot.radius, env.cfg.sim.memory_heights
+        near = ((pts[:, 0] > 0) & (pts[:, 0] < r + self.AHEAD_M) & (np.abs(pts[:, 1]) < r + self.MARGIN_M)
+                & (pts[:, 2] >= low) & (pts[:, 2] <= high))
+        return bool(near.any())
+
+    def _plan(self, obs: dict, env) -> np.ndarray:
+        from navcmpo.sim.expert import straight_trajectory, turn_trajectory
+
+        lc = env.cfg.labels
+        if not self.blocked(obs["depth"], env):
+            self.side = 0
+            return straight_trajectory(np.asarray(obs["goal"], dtype=np.float64).reshape(2), lc.spacing, lc.waypoints)
+        if self.side == 0:
+            self.side = 1 if self.rng.random() < 0.5 else -1
+        return turn_trajectory(self.side, lc.spacing, lc.waypoints)
 
 
 ODOMETRY_MODES = ("true", "estimated", "none")

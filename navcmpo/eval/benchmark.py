@@ -44,7 +44,8 @@ def _max_steps(cfg) -> int:
     return int(math.ceil(cfg.sim.max_episode_s / cfg.sim.plan_interval_s)) + 10
 
 
-def _record(spec: EpisodeSpec, info: dict, steps: int, step_ms: list[float], path, termination: str, reason: str) -> dict:
+def _record(spec: EpisodeSpec, info: dict, steps: int, step_ms: list[float], path, termination: str, reason: str,
+            area: float | None = None) -> dict:
     success = termination == "success"
     path = np.asarray(path, dtype=np.float64).reshape(-1, 3) if path is not None and len(path) else np.asarray([spec.start])
     geo = float(info.get("geodesic_length", spec.geodesic_length)) if info else spec.geodesic_length
@@ -59,6 +60,8 @@ def _record(spec: EpisodeSpec, info: dict, steps: int, step_ms: list[float], pat
         "termination": termination, "outcome": "error" if termination == "error" else "", "reason": reason,
         "step_ms": step_ms,
         "planning_ms": float(np.median(step_ms)) if step_ms else float("nan"), "path": path,
+        "time_s": float(info.get("time", 0.0)) if info else 0.0,
+        **({"area_m2": float(area)} if area is not None else {}),  # the no-goal task's
     }
 
 
@@ -70,25 +73,37 @@ class EpisodeError(Exception):
         self.record = record
 
 
-def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None, recorder=None) -> dict:
+def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None, recorder=None,
+                task: str = "pointgoal", explore_cell: float = 0.1) -> dict:
     """Drive one episode to its end; returns its record (see navcmpo.eval.results).
+
+    task "nogoal": the episode's start without its goal (NavEnv's no-goal task); the record's area_m2 is the
+    area its camera saw (navcmpo.eval.exploration, cells of `explore_cell` metres), NaN for point goals.
 
     scene_spec: a hand-made SceneSpec to run in instead of the generated scene (spec.family, spec.scene).
     recorder: a navcmpo.eval.recording.EvalRecorder, told every planning step and the end (it changes nothing).
     Raises EpisodeError with the steps, path and counts so far when anything inside raises.
     """
-    options = {"scene": (spec.family, spec.scene), "start": np.asarray(spec.start), "goal": np.asarray(spec.goal)}
+    options = {"scene": (spec.family, spec.scene), "start": np.asarray(spec.start), "goal": np.asarray(spec.goal),
+               "task": task}
     if scene_spec is not None:
         options["spec"] = scene_spec
     info: dict = {}
     step_ms: list[float] = []
     started = False
+    explored = None
     try:
         obs, info = env.reset(seed=spec.seed, options=options)
         started = True
+        if task == "nogoal":
+            from navcmpo.eval.exploration import ExploredArea
+
+            explored = ExploredArea(env.robot, env.h, env.w, env.cfg.sim, explore_cell)
         agent.reset(spec.seed)
         termination = None
         for _ in range(max_steps):
+            if explored is not None:
+                explored.add(obs["depth"], env.pose)
             action = agent.act(obs, env)
             step_ms.append(agent.last_ms)
             if recorder is not None:
@@ -99,10 +114,14 @@ def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None, 
                 break
     except Exception as exc:  # an episode that raises is a result, not the end of the run
         path = env.path if started else None
-        record = _record(spec, info, len(step_ms), step_ms, path, "error", _reason(exc))
+        area = explored.area_m2 if explored is not None else None
+        record = _record(spec, info, len(step_ms), step_ms, path, "error", _reason(exc), area)
         _finish(recorder, env, record)
         raise EpisodeError(record) from exc
-    record = _record(spec, info, len(step_ms), step_ms, env.path, termination or "timeout", "")
+    if explored is not None:
+        explored.add(obs["depth"], env.pose)  # what the last step showed
+    record = _record(spec, info, len(step_ms), step_ms, env.path, termination or "timeout", "",
+                     explored.area_m2 if explored is not None else None)
     record["outcome"] = end_outcome(record["termination"], env.geometry, env.robot, env.pose)
     _finish(recorder, env, record)
     return record
@@ -142,13 +161,16 @@ class _Worker:
                 from navcmpo.sim.scenes import SceneSpec
 
                 scene = SceneSpec.from_json(spec.scene_spec)
-            return run_episode(self.env, self.agent, spec, self.max_steps, scene, self._recorder(spec))
+            ev = self.cfg.eval
+            return run_episode(self.env, self.agent, spec, self.max_steps, scene, self._recorder(spec), ev.task,
+                               ev.explore_cell)
         except EpisodeError as exc:
             self.close()  # the env may be half-way through a step: start the next episode in a fresh one
             return exc.record
         except Exception as exc:  # the env could not even be built
             self.close()
-            return _record(spec, {}, 0, [], None, "error", _reason(exc))
+            return _record(spec, {}, 0, [], None, "error", _reason(exc),
+                           0.0 if self.cfg.eval.task == "nogoal" else None)
 
     def _recorder(self, spec: EpisodeSpec):
         """An EvalRecorder where `spec` is to be recorded (the agent then keeps its plan's details), else None."""
@@ -321,13 +343,14 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
     workers = workers or ev.workers
     check_backend(cfg.cluster)
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
+    check_task(ev.task, policy, ckpt_cfg)
     warn_other_robot(agent, ckpt_cfg, robot)
     env_cfg = env_config(cfg, ckpt_cfg)
     files = prepare_scene_files(env_cfg, scene_cache or Path.cwd() / CACHE_DIR, get_robot(robot))
     if not families and not files:
         raise NavcmpoError("nothing to evaluate: no scene families (eval.families) and no scene files; "
                            "pass --scene or --scene-file")
-    meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed),
+    meta = {"policy": policy, "method": agent.method, "robot": robot, "seed": int(seed), "task": ev.task,
             "families": families + ([CUSTOM] if files else []),
             "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry, cfg.cluster),
             "scene_specs": {(CUSTOM, s.seed): s.to_json() for s in files}}  # for the maps
@@ -370,6 +393,21 @@ def record_paths(specs: list[EpisodeSpec], record: tuple[Path, int] | None) -> d
 
     folder, n = Path(record[0]), int(record[1])
     return {s.index: str(folder / rrd_name(s.index, s.family)) for s in specs[:n]}
+
+
+def check_task(task: str, policy: str, ckpt_cfg) -> None:
+    """A one-line NavcmpoError where `policy` cannot run `task` (eval.task)."""
+    from navcmpo.errors import NavcmpoError
+
+    if task != "nogoal":
+        return
+    if policy == "expert":
+        raise NavcmpoError("--task nogoal: the expert plans to the episode's goal; compare a no-goal policy with "
+                           "straight or random-turn")
+    if ckpt_cfg is not None and "none" not in ckpt_cfg.model.goal_kinds:
+        raise NavcmpoError(f"--task nogoal: {policy} is trained for point goals only (model.goal_kinds "
+                           f"{ckpt_cfg.model.goal_kinds}); train one with --set 'model.goal_kinds=[point, none]' "
+                           "(`navcmpo train stage1 --init` it from this checkpoint)")
 
 
 def warn_other_robot(agent, ckpt_cfg, robot: str) -> None:

@@ -113,11 +113,15 @@ class HttpAgent(Agent):
         files, data = step_request(obs["rgb"][-1][None], obs["depth"][None], np.asarray(obs["goal"])[None],
                                    self.codec, seed=seed, now=time.time(),
                                    poses=np.asarray(env.pose)[None] if self.send_poses else None)
-        doc = self._post("pointgoal_step", files=files, data=data)
+        route = "pointgoal_step"
+        if not np.isfinite(obs["goal"]).all():  # the no-goal task (eval.task nogoal): NavDP's exploration route
+            route = "nogoal_step"
+            data.pop("goal_data")
+        doc = self._post(route, files=files, data=data)
         try:
             traj = np.asarray(doc["trajectory"], dtype=np.float64).reshape(-1, 24, 3)[0].copy()
         except (KeyError, ValueError, TypeError) as exc:
-            raise NavcmpoError(f"{self.base}/pointgoal_step: the reply holds no (1, 24, 3) trajectory") from exc
+            raise NavcmpoError(f"{self.base}/{route}: the reply holds no (1, 24, 3) trajectory") from exc
         traj[:, 0] += self.robot.camera_forward  # the server's frame starts at the camera
         return traj
 

@@ -37,7 +37,7 @@ def _median(values: Sequence[float]) -> float | None:
     return float(np.median(values)) if len(values) else None
 
 
-TERMINATIONS = ("success", "stuck", "timeout", "error")
+TERMINATIONS = ("success", "stuck", "timeout", "collision", "error")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -87,7 +87,47 @@ def paired_difference(records_a: Sequence[dict], records_b: Sequence[dict]) -> d
             "both": int((sa & sb).sum()), "neither": int((~sa & ~sb).sum())}
 
 
-def summarize(records: Iterable[dict]) -> dict:
+def mean_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, lo, hi): Student's t-interval of the mean ((mean, mean, mean) for fewer than 2 values)."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        return 0.0, 0.0, 0.0
+    mean = float(v.mean())
+    if len(v) < 2:
+        return mean, mean, mean
+    half = float(stats.t.ppf(0.5 + level / 2, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+    return mean, mean - half, mean + half
+
+
+def exploration_stats(records: Sequence[dict]) -> dict:
+    """The no-goal task's figures over episodes: mean time survived (s) and area explored (m^2), each with its
+    95% t-interval; an episode that raised counts 0 for both."""
+    time_s = [r["time_s"] if r["termination"] != "error" else 0.0 for r in records]
+    area = [r.get("area_m2", 0.0) if r["termination"] != "error" else 0.0 for r in records]
+    t, tlo, thi = mean_interval(time_s)
+    a, alo, ahi = mean_interval(area)
+    return {"time_s": t, "time_s_ci95": [tlo, thi], "area_m2": a, "area_m2_ci95": [alo, ahi]}
+
+
+def paired_ratio(records_a: Sequence[dict], records_b: Sequence[dict], key: str = "area_m2") -> dict:
+    """The no-goal task's A against B on the same episodes: {mean_a, mean_b, ratio (of the means), diff, lo, hi}
+    with [lo, hi] the 95% t-interval of the paired per-episode difference of `key`."""
+    from navcmpo.errors import NavcmpoError
+
+    if not same_episodes(records_a, records_b):
+        raise NavcmpoError("the two runs are not the same episodes; evaluate both with the same --scene, "
+                           "--episodes and --seed")
+    a = np.array([r.get(key, 0.0) for r in records_a], dtype=np.float64)
+    b = np.array([r.get(key, 0.0) for r in records_b], dtype=np.float64)
+    d, lo, hi = mean_interval(a - b)
+    return {"mean_a": float(a.mean()), "mean_b": float(b.mean()),
+            "ratio": float(a.mean() / b.mean()) if b.mean() > 0 else float("inf"), "diff": d, "lo": lo, "hi": hi,
+            "n": len(a)}
+
+
+def summarize(records: Iterable[dict], task: str = "pointgoal") -> dict:
     """Rates over a set of episodes -> {sr, sr_ci95, spl, spl_straight, collisions_per_episode, episodes,
     latency_ms, errors, terminations}.
 
@@ -102,10 +142,14 @@ def summarize(records: Iterable[dict]) -> dict:
     n = len(records)
     steps = [t for r in records for t in r.get("step_ms", [])]
     ends = {t: sum(r["termination"] == t for r in records) for t in TERMINATIONS}
+    explore = {}
+    if task == "nogoal":
+        explore = exploration_stats(records)
     if n == 0:
         return {"sr": 0.0, "sr_ci95": [0.0, 1.0], "spl": 0.0, "spl_straight": 0.0, "collisions_per_episode": 0.0,
-                "episodes": 0, "latency_ms": None, "errors": 0, "terminations": ends, "outcomes": None}
+                "episodes": 0, "latency_ms": None, "errors": 0, "terminations": ends, "outcomes": None, **explore}
     return {
+        **explore,
         "sr": float(np.mean([bool(r["success"]) for r in records])),
         "spl": float(np.mean([r["spl"] for r in records])),
         "spl_straight": float(np.mean([r["spl_straight"] for r in records])),
@@ -119,7 +163,7 @@ def summarize(records: Iterable[dict]) -> dict:
     }
 
 
-def summarize_families(records: Sequence[dict], families: Sequence[str]) -> tuple[dict, dict]:
+def summarize_families(records: Sequence[dict], families: Sequence[str], task: str = "pointgoal") -> tuple[dict, dict]:
     """Per-family summaries and their average.
 
     The average of the rates is the mean over families (as the paper's "Average"
@@ -128,9 +172,10 @@ def summarize_families(records: Sequence[dict], families: Sequence[str]) -> tupl
     steps and `sr_ci95` the interval of the pooled rate (the average's own
     when every family has the same number of episodes).
     """
-    per = {f: summarize(r for r in records if r["family"] == f) for f in families}
+    per = {f: summarize((r for r in records if r["family"] == f), task) for f in families}
     present = [s for s in per.values() if s["episodes"] > 0]
-    avg = summarize(records)
-    for key in ("sr", "spl", "spl_straight", "collisions_per_episode"):
+    avg = summarize(records, task)
+    means = ("sr", "spl", "spl_straight", "collisions_per_episode") + (("time_s", "area_m2") if task == "nogoal" else ())
+    for key in means:
         avg[key] = float(np.mean([s[key] for s in present])) if present else 0.0
     return per, avg

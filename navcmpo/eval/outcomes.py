@@ -6,14 +6,15 @@ A stuck episode is told apart at its final pose: `stuck_ahead` where 5 cm straig
 contact rule (navcmpo.sim.control.step_unicycle) and the heading line meets an obstacle within 1 m (the
 ESDF drops below 5 cm along it); `stuck_side` where it is blocked with no obstacle on the heading line
 within 1 m: what holds the robot is beside its body, outside a forward camera's view; `stuck_free` where
-nothing blocks it (it stopped or dithered in free space). Other endings keep their termination.
+nothing blocks it (it stopped or dithered in free space). Other endings keep their termination (collision:
+the no-goal task's end at the first contact).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-OUTCOMES = ("success", "stuck_side", "stuck_ahead", "stuck_free", "timeout", "error")
+OUTCOMES = ("success", "stuck_side", "stuck_ahead", "stuck_free", "timeout", "collision", "error")
 AHEAD_M = 1.0  # how far the heading line is searched for what blocks the robot
 TOUCH_M = 0.05  # an ESDF below this on the line: an obstacle there
 

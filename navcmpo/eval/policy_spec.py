@@ -1,4 +1,4 @@
-"""What a `--policy` names: `expert`, `straight`, a checkpoint directory or a planning server's URL.
+"""What a `--policy` names: `expert`, `straight`, `random-turn`, a checkpoint directory or a planning server's URL.
 
     load_agent(spec, cfg=None, plan=None) -> (agent, checkpoint config or None)
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from navcmpo.errors import NavcmpoError
-from navcmpo.eval.agents import REFERENCE_AGENTS, Agent, ExpertAgent, PolicyAgent, StraightAgent
+from navcmpo.eval.agents import REFERENCE_AGENTS, Agent, ExpertAgent, PolicyAgent, RandomTurnAgent, StraightAgent
 
 
 def is_checkpoint_spec(spec: str) -> bool:
@@ -19,7 +19,7 @@ def is_checkpoint_spec(spec: str) -> bool:
 
 
 def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, object | None]:
-    """`expert`, `straight`, a checkpoint directory or a server URL -> (agent, checkpoint config or None).
+    """`expert`, `straight`, `random-turn`, a checkpoint directory or a server URL -> (agent, checkpoint config or None).
     A checkpoint plans with PyTorch, or with ONNX Runtime on its export where cfg.eval.runtime is onnx.
 
     A path that is not a checkpoint gives one line naming what is missing (from load_policy).
@@ -28,15 +28,17 @@ def load_agent(spec: str, cfg=None, plan: dict | None = None) -> tuple[Agent, ob
         return ExpertAgent(), None
     if spec == "straight":
         return StraightAgent(), None
+    if spec == "random-turn":
+        return RandomTurnAgent(), None
     from navcmpo.eval.http_agent import is_http_spec, load_http_agent
 
     if is_http_spec(spec):
         return load_http_agent(spec, cfg, plan)
     path = Path(spec)
     if not path.exists():
-        raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert or straight")
+        raise NavcmpoError(f"--policy {spec}: no such checkpoint directory; pass a checkpoint dir, expert, straight or random-turn")
     if not path.is_dir():
-        raise NavcmpoError(f"--policy {spec}: not a directory; pass a checkpoint dir, expert or straight")
+        raise NavcmpoError(f"--policy {spec}: not a directory; pass a checkpoint dir, expert, straight or random-turn")
     from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
 
     policy, ckpt_cfg = load_policy(path, device="cpu")

@@ -7,7 +7,10 @@ world xy, `success` bool, `spl`, `spl_straight`, `geodesic_length`,
 `path_length`, `straight_length`, `collisions` int, `steps` int,
 `termination` str (success|timeout|stuck|error), `outcome` str (navcmpo.eval.outcomes: the termination
 with stuck split into stuck_side|stuck_ahead|stuck_free; "" in files from before it), `reason` str ("" unless
-error), `planning_ms` (median per step), `step_ms` list (E_i,), `path` (P,3).
+error), `planning_ms` (median per step), `step_ms` list (E_i,), `path` (P,3), `time_s` (the episode's
+simulated duration; not in files from before the tasks) and, in the no-goal task's, `area_m2` (the area
+explored). The no-goal task's episodes end with termination collision (at the first contact)
+too; its summary carries `task` "nogoal" and the time and area statistics (navcmpo.eval.metrics).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ EVAL_KIND = "navcmpo.eval"
 SUMMARY_KIND = "navcmpo.eval_summary"
 _FLOAT_KEYS = ("spl", "spl_straight", "geodesic_length", "path_length", "straight_length", "planning_ms")
 _INT_KEYS = ("scene", "collisions", "steps")
+_TASK_KEYS = ("time_s", "area_m2")  # floats, optional in older files
 _STR_KEYS = ("family", "termination", "reason")
 
 
@@ -40,7 +44,7 @@ def write_results(path: str | Path, records: list[dict], meta: dict, config: dic
     import h5py
 
     attrs = {"policy": meta["policy"], "method": meta.get("method") or "", "robot": meta["robot"],
-             "seed": int(meta["seed"]), "families": ",".join(meta["families"])}
+             "seed": int(meta["seed"]), "families": ",".join(meta["families"]), "task": meta.get("task", "pointgoal")}
     # run settings that are set (HDF5 attributes hold no None): steps, candidates, cgtr, eta, workers, threads
     attrs.update({f"settings_{k}": v for k, v in (meta.get("settings") or {}).items() if v is not None})
     if meta.get("evaluation_key"):
@@ -56,6 +60,9 @@ def write_results(path: str | Path, records: list[dict], meta: dict, config: dic
             ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=np.float64).reshape(-1))
         for key in _INT_KEYS:
             ep.create_dataset(key, data=np.array([r[key] for r in records], dtype=np.int64).reshape(-1))
+        for key in _TASK_KEYS:
+            if any(key in r for r in records):
+                ep.create_dataset(key, data=np.array([r.get(key, np.nan) for r in records], dtype=np.float64).reshape(-1))
         ep.create_dataset("success", data=np.array([bool(r["success"]) for r in records], dtype=bool).reshape(-1))
         ep.create_dataset("start", data=np.array([r["start"] for r in records], dtype=np.float64).reshape(-1, 3))
         ep.create_dataset("goal", data=np.array([r["goal"] for r in records], dtype=np.float64).reshape(-1, 2))
@@ -76,6 +83,7 @@ def read_results(path: str | Path) -> tuple[list[dict], dict]:
         names = [k for k in (*_STR_KEYS, "scene_name", "outcome") if k in ep]  # older files lack the last two
         cols = {k: [v.decode() if isinstance(v, bytes) else str(v) for v in ep[k][()]] for k in names}
         cols.update({k: ep[k][()].tolist() for k in (*_FLOAT_KEYS, *_INT_KEYS)})
+        cols.update({k: ep[k][()].tolist() for k in _TASK_KEYS if k in ep})
         cols["success"] = ep["success"][()].tolist()
         starts, goals = ep["start"][()], ep["goal"][()]
         records = []
@@ -84,6 +92,7 @@ def read_results(path: str | Path) -> tuple[list[dict], dict]:
             r.update(start=starts[i], goal=goals[i], path=f["paths"][str(i)][()], step_ms=f["step_ms"][str(i)][()].tolist())
             records.append(r)
     attrs["method"] = attrs.get("method") or None
+    attrs["task"] = attrs.get("task") or "pointgoal"
     attrs["families"] = [s for s in str(attrs.get("families", "")).split(",") if s]
     return records, attrs
 
@@ -94,7 +103,8 @@ def build_summary(records: list[dict], meta: dict, config: dict | None = None, p
     With `config`, the lineage keys id (that of the results file), state and parents are added;
     no creation time, so two runs of the same evaluation give the same document (latency aside).
     """
-    per, avg = summarize_families(records, meta["families"])
+    task = meta.get("task", "pointgoal")
+    per, avg = summarize_families(records, meta["families"], task)
     lineage = {}
     if config is not None:
         parents = list(parents or [])
@@ -106,6 +116,7 @@ def build_summary(records: list[dict], meta: dict, config: dict | None = None, p
         "method": meta.get("method"),
         "robot": meta["robot"],
         "seed": int(meta["seed"]),
+        "task": task,
         "families": per,
         "average": avg,
         "settings": meta.get("settings", {}),
@@ -128,6 +139,8 @@ def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
     Columns are the union of the summaries' families ("-" where a summary has none).
     """
     families = list(dict.fromkeys(f for s in summaries for f in s["families"]))
+    if any(s.get("task") == "nogoal" for s in summaries):
+        return _exploration_rows(summaries, families)
     header = ["Method", *[f"{f} SR / SPL" for f in families], "Average SR / SPL", "SR 95% CI", "Stuck",
               "side / ahead / free", "Inference (ms)"]
     rows = []
@@ -143,10 +156,36 @@ def table_rows(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
         cells.append(f"{ends['stuck']}/{avg['episodes']}" if ends else "-")
         kinds = avg.get("outcomes")  # what held the stuck ones (navcmpo.eval.outcomes)
         cells.append(f"{kinds['stuck_side']} / {kinds['stuck_ahead']} / {kinds['stuck_free']}" if kinds else "-")
+        cells.append(_latency(s))
+        rows.append(cells)
+    return header, rows
 
-        latency = "-" if avg["latency_ms"] is None else f"{avg['latency_ms']:.1f}"
-        if (s.get("settings") or {}).get("latency") == "http_round_trip":
-            latency += " (HTTP round trip)"
-        cells.append(latency)
+
+def _latency(s: dict) -> str:
+    latency = "-" if s["average"]["latency_ms"] is None else f"{s['average']['latency_ms']:.1f}"
+    if (s.get("settings") or {}).get("latency") == "http_round_trip":
+        latency += " (HTTP round trip)"
+    return latency
+
+
+def _exploration_rows(summaries: list[dict], families: list[str]) -> tuple[list[str], list[list[str]]]:
+    """The no-goal task's table: time survived (s) / area explored (m^2) per family and on average, their
+    intervals, how the episodes ended (collision / stuck / timeout), latency."""
+    header = ["Method", *[f"{f} time / area" for f in families], "Average time (s) / area (m2)", "time 95% CI",
+              "area 95% CI", "collision / stuck / timeout", "Inference (ms)"]
+    rows = []
+    for s in summaries:
+        if s.get("task") != "nogoal":
+            raise ArtifactError(f"{s.get('label') or s['policy']} is a {s.get('task', 'pointgoal')} evaluation; "
+                                "a no-goal table takes no-goal evaluations only (--table-with)")
+        cells = [s.get("label") or s["method"] or s["policy"]]
+        for f in families:
+            fam = s["families"].get(f)
+            cells.append(f"{fam['time_s']:.0f} / {fam['area_m2']:.1f}" if fam and fam["episodes"] else "-")
+        avg = s["average"]
+        ends = avg["terminations"]
+        cells += [f"{avg['time_s']:.1f} / {avg['area_m2']:.1f}",
+                  "{:.1f}-{:.1f}".format(*avg["time_s_ci95"]), "{:.1f}-{:.1f}".format(*avg["area_m2_ci95"]),
+                  f"{ends['collision']} / {ends['stuck']} / {ends['timeout']}", _latency(s)]
         rows.append(cells)
     return header, rows

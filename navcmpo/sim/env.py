@@ -19,6 +19,9 @@ through a gap; these weights make a success from any state return more than a fa
 (navcmpo.sim.mesh_scenes) instead of a generated one; a reset without a scene keeps the one loaded.
 Episodes end on success (within cfg.sim.success_radius; terminated), when stuck
 (moved < stuck_distance over stuck_window_s; terminated) or at the time limit (truncated).
+`reset(options={"task": "nogoal"})` runs the episode without a goal (NavDP's exploration task): `goal` is
+NaN in every observation, there is no success, and the episode ends at the first blocked control step
+(termination "collision", as InternNav's no-goal evaluation ends on contact), stuck or at the time limit.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from navcmpo.sim.robots import get_robot
 from navcmpo.sim.scenes import SceneSpec, generate_scene
 
 REWARD_TERMS = ("progress", "clearance", "collision", "success", "stuck")  # info["reward_terms"], unweighted
+TASKS = ("pointgoal", "nogoal")  # reset(options={"task": ...})
 GOAL_LIMIT = 1000.0  # metres; a finite bound for the goal's observation space
 
 
@@ -74,6 +78,7 @@ class NavEnv(gym.Env):
         self._spec_json = None  # the scene now loaded, so the same spec is not rebuilt every episode
         self.pose = np.zeros(3)
         self.goal = np.zeros(2)
+        self.task = "pointgoal"
 
     # ------------------------------------------------------------ scene and episode
     def load_scene(self, family: str, seed: int) -> None:
@@ -98,6 +103,9 @@ class NavEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         options = options or {}
+        self.task = options.get("task", "pointgoal")
+        if self.task not in TASKS:
+            raise ValueError(f"task {self.task!r}; valid: {', '.join(TASKS)}")
         if "spec" in options:
             self.load_spec(options["spec"])
         elif "scene" in options or self._spec_json is None:
@@ -143,8 +151,8 @@ class NavEnv(gym.Env):
     # ------------------------------------------------------------ observation
     def _observe(self) -> dict:
         rgb, depth = self.renderer.render(self.pose, self.robot, self.t)
-        obs = {"rgb": self._history.push(rgb), "depth": depth,
-               "goal": world_to_robot(self.goal, self.pose).astype(np.float32)}
+        goal = world_to_robot(self.goal, self.pose) if self.task == "pointgoal" else np.full(2, np.nan)
+        obs = {"rgb": self._history.push(rgb), "depth": depth, "goal": goal.astype(np.float32)}
         if self._odometry is not None:
             obs["odom"] = self._odometry.push(self.pose)
         if self._memory is not None:
@@ -168,7 +176,7 @@ class NavEnv(gym.Env):
         self._plan_poses.append(self.pose.copy())
         geo = self._geodesic_to_goal(self.pose)
         dist = float(np.linalg.norm(self.goal - self.pose[:2]))
-        termination = self._termination(dist)
+        termination = self._termination(dist, hits)
         esdf, radius = float(self.geometry.esdf_at(self.pose[:2])), self.robot.radius
         terms = {"progress": self._last_geo - geo,
                  "clearance": float(np.clip((self.d_safe - esdf) / max(self.d_safe - radius, 1e-6), 0.0, 1.0)),
@@ -178,11 +186,14 @@ class NavEnv(gym.Env):
         reward = float(sum(self.reward_weights[k] * v for k, v in terms.items()))
         obs = self._observe()
         truncated = termination == "timeout"
-        return obs, reward, termination in ("success", "stuck"), truncated, self._info(hits > 0, terms, termination)
+        return obs, reward, termination in ("success", "stuck", "collision"), truncated, self._info(hits > 0, terms, termination)
 
-    def _termination(self, dist: float) -> str | None:
+    def _termination(self, dist: float, hits: int) -> str | None:
         sim = self.cfg.sim
-        if dist < sim.success_radius:
+        if self.task == "nogoal":
+            if hits:
+                return "collision"
+        elif dist < sim.success_radius:
             return "success"
         window = int(round(sim.stuck_window_s / sim.plan_interval_s))
         if len(self._plan_poses) > window:

@@ -117,7 +117,17 @@ def _nearest_index(path: np.ndarray, xy: np.ndarray) -> int:
 
 
 def straight_trajectory(goal_robot, spacing: float, n: int) -> np.ndarray:
-    """(n, 3) float32 straight line from the robot to a robot-frame goal (the `straight` baseline)."""
+    """(n, 3) float32 straight line from the robot to a robot-frame goal (the `straight` baseline); without a
+    goal (NaN) straight ahead, n waypoints long."""
     goal = np.asarray(goal_robot, dtype=np.float64)[:2]
+    if not np.isfinite(goal).all():
+        goal = np.array([spacing * n, 0.0])
     line = np.stack([np.zeros(2), goal])
     return resample_arclength(line, spacing=spacing, n=n, start_yaw=0.0).astype(np.float32)
+
+
+def turn_trajectory(side: int, spacing: float, n: int) -> np.ndarray:
+    """(n, 3) float32 waypoints straight out to the left (side 1) or right (-1): the tracker turns on the spot
+    for the planning interval (the target is beyond its turn-in-place angle)."""
+    y = np.sign(side) * spacing * np.arange(1, n + 1)
+    return np.stack([np.zeros(n), y, np.full(n, np.sign(side) * np.pi / 2)], 1).astype(np.float32)

@@ -277,13 +277,20 @@ def _init_from(policy, cfg, init: Path) -> dict:
     if ck_cfg.model.critic_fork and not cfg.model.critic_fork:
         raise NavcmpoError(f"--init {init} has a forked critic (its own decoder), which cannot be shared back; "
                            "set model.critic_fork=true")
-    if ck_cfg.generator.method != cfg.generator.method or ck_cfg.model != cfg.model:
+    # a point-goal checkpoint may start a run that adds no-goal planning: only its none token is new
+    new_kinds = set(cfg.model.goal_kinds) - set(ck_cfg.model.goal_kinds)
+    same_model = ck_cfg.model.model_copy(update={"goal_kinds": cfg.model.goal_kinds}) == cfg.model \
+        and set(ck_cfg.model.goal_kinds) <= set(cfg.model.goal_kinds)
+    if ck_cfg.generator.method != cfg.generator.method or not same_model:
         raise NavcmpoError(f"--init {init}: a {ck_cfg.generator.method} checkpoint of another model config cannot start "
                            f"this {cfg.generator.method} run; use the same --method and --preset")
     if mismatch := observation_mismatch(ck_cfg.sim, cfg.sim):
         raise NavcmpoError(f"--init {init} reads other observations ({mismatch}): "
                            "give this run the checkpoint's sim settings (--set sim.KEY=VALUE) or train without --init")
-    policy.load_state_dict(source.state_dict())
+    missing, unexpected = policy.load_state_dict(source.state_dict(), strict=False)
+    if unexpected or any(not k.endswith("none_token") for k in missing) or (missing and not new_kinds):
+        raise NavcmpoError(f"--init {init}: its weights do not fit this network (missing {missing[:3]}, unexpected "
+                           f"{unexpected[:3]}); use the same --method and --preset")
     return parent_ref(str(init), doc), dict(doc["stats"])
 
 

@@ -60,7 +60,7 @@ def test_wilson_interval_and_termination_counts():
     recs = [{"success": t == "success", "spl": 1.0 if t == "success" else 0.0, "spl_straight": 0.0, "collisions": 0,
              "termination": t, "family": "home"} for t in ["success", "stuck", "stuck", "timeout"]]
     s = summarize(recs)
-    assert s["terminations"] == {"success": 1, "stuck": 2, "timeout": 1, "error": 0}
+    assert s["terminations"] == {"success": 1, "stuck": 2, "timeout": 1, "collision": 0, "error": 0}
     assert s["sr_ci95"] == list(wilson_interval(1, 4))
 
 

@@ -151,3 +151,19 @@ def test_critic_learns_scores_of_generated_samples(labelled_tiny, tmp_path):
                        labelled_tiny, tmp_path / "s", progress=False)
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert all(np.isfinite(r["critic_samples"]) and r["critic_samples"] >= 0 for r in rows)
+
+
+def test_a_point_goal_checkpoint_starts_a_run_that_adds_no_goal_planning(labelled_tiny, tmp_path):
+    first = train_stage1(_cfg("navcmp", "stage1.iters=2"), labelled_tiny, tmp_path / "a", progress=False)
+    both = _cfg("navcmp", "stage1.iters=1", "stage1.lr=1e-12", "model.goal_kinds=[point, none]")
+    second = train_stage1(both, labelled_tiny, tmp_path / "b", init=first, progress=False)
+    a, _ = load_policy(first)
+    b, cfg = load_policy(second)
+    assert cfg.model.goal_kinds == ["point", "none"] and b.goal_embed.none_token is not None
+    old = a.state_dict()
+    for name, value in b.state_dict().items():  # every weight but the new token is the init's
+        if not name.endswith("none_token"):
+            torch.testing.assert_close(value, old[name], atol=1e-6, rtol=0, msg=name)
+    # the other way round drops a trained goal kind: refused
+    with pytest.raises(NavcmpoError, match="cannot start this navcmp run"):
+        train_stage1(_cfg("navcmp", "stage1.iters=1"), labelled_tiny, tmp_path / "c", init=second, progress=False)

@@ -1,0 +1,127 @@
+"""The no-goal task (`navcmpo eval --task nogoal`): the env without goals, the area explored, the random-turn
+baseline, the results and summary it writes, and what is refused."""
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from navcmpo.config import load_config
+from navcmpo.errors import NavcmpoError
+from navcmpo.eval.agents import RandomTurnAgent, StraightAgent
+from navcmpo.eval.benchmark import run_episode
+from navcmpo.eval.episodes import EpisodeSpec
+from navcmpo_cli.main import app
+from tests.eval.test_eval_episodes_runner import _wall_scene
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def nogoal_ckpt(tmp_path_factory):
+    """A random-weight tiny navcmp checkpoint trained (in its config) for point goals and none."""
+    import torch
+
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["model.goal_kinds=[point, none]"])
+    torch.manual_seed(0)
+    return save_checkpoint(tmp_path_factory.mktemp("nogoal") / "ckpt", build_policy(cfg, STATS).eval(), cfg, STATS)
+
+
+def _episode(env, agent, task="nogoal", steps=60):
+    spec = _wall_scene()  # a 12 x 8 m room, a wall across x = 6 from y = 0 to 4.5, the robot at (3, 2) facing it
+    ep = EpisodeSpec(0, "home", spec.seed, 0, (3.0, 2.0, 0.0), (9.0, 2.0), float("nan"), 5)
+    return run_episode(env, agent, ep, steps, scene_spec=spec, task=task)
+
+
+def test_straight_ends_at_the_wall_and_random_turn_turns_away(tiny_cfg):
+    from navcmpo.sim.env import NavEnv
+
+    spec = _wall_scene()
+    env = NavEnv(tiny_cfg, robot="dingo", family=spec.family, scene_seed=spec.seed)
+    try:
+        obs, _ = env.reset(options={"spec": spec, "start": np.array([3.0, 2.0, 0.0]), "goal": np.array([3.5, 2.0]),
+                                    "task": "nogoal"})
+        assert np.isnan(obs["goal"]).all()
+        _, _, terminated, _, info = env.step(np.zeros((tiny_cfg.labels.waypoints, 3), np.float32))
+        assert info["termination"] is None and not terminated  # within the success radius, but no goal to reach
+        straight = _episode(env, StraightAgent())
+        turning = _episode(env, RandomTurnAgent())
+        pointgoal = _episode(env, StraightAgent(), task="pointgoal")
+        with pytest.raises(ValueError, match="task 'explore'"):
+            env.reset(options={"task": "explore"})
+    finally:
+        env.close()
+    assert straight["termination"] == "collision" and not straight["success"]
+    assert 2.0 < straight["time_s"] < 15.0 and straight["path_length"] == pytest.approx(2.4, abs=0.5)
+    assert straight["area_m2"] > 1.0
+    # the reactive baseline sees the wall, turns and goes on: longer alive, more seen
+    assert turning["time_s"] > straight["time_s"] + 5 and turning["area_m2"] > straight["area_m2"]
+    # point goals keep their ending (blocked at the wall, no collision ending) and have no area
+    assert pointgoal["termination"] != "collision" and "area_m2" not in pointgoal
+
+
+def test_the_area_counts_each_seen_cell_once(tiny_cfg):
+    from navcmpo.eval.exploration import ExploredArea
+    from navcmpo.sim.robots import get_robot
+
+    area = ExploredArea(get_robot("dingo"), 32, 32, tiny_cfg.sim, cell=0.1)
+    depth = np.full((32, 32), 2.0, np.float32)
+    area.add(np.zeros((32, 32), np.float32), np.zeros(3))  # no readings: nothing seen
+    assert area.area_m2 == 0.0
+    area.add(depth, np.zeros(3))
+    once = area.area_m2
+    area.add(depth, np.zeros(3))
+    assert once > 0.0 and area.area_m2 == once  # the same view again adds nothing
+    area.add(depth, np.array([0.0, 0.0, np.pi]))  # facing back: new cells
+    assert area.area_m2 > 1.5 * once
+
+
+def test_eval_nogoal_writes_time_and_area_and_a_table(tmp_path, nogoal_ckpt):
+    from navcmpo.artifacts import read_json
+    from navcmpo.eval.metrics import paired_ratio
+    from navcmpo.eval.results import read_results
+
+    outs = {}
+    for name, policy in [("straight", "straight"), ("turn", "random-turn"), ("policy", str(nogoal_ckpt))]:
+        out = tmp_path / f"{name}.h5"
+        args = ["eval", "--task", "nogoal", "--policy", policy, "--preset", "tiny", "--scene", "cluttered-easy",
+                "--episodes", "2", "--out", str(out)]
+        if name == "policy":
+            args += ["--table-with", str(tmp_path / "straight.json")]
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+        outs[name] = out
+    assert "Average time (s) / area (m2)" in result.output and "collision / stuck / timeout" in result.output
+    summary = read_json(tmp_path / "policy.json", "navcmpo.eval_summary")
+    avg = summary["average"]
+    assert summary["task"] == "nogoal" and avg["sr"] == 0.0
+    assert 0 < avg["time_s"] <= 30.0 and avg["area_m2"] > 0 and avg["area_m2_ci95"][0] <= avg["area_m2"]
+    records, attrs = read_results(outs["policy"])
+    assert attrs["task"] == "nogoal" and all(r["termination"] in ("collision", "stuck", "timeout") for r in records)
+    assert np.mean([r["time_s"] for r in records]) == pytest.approx(avg["time_s"])
+    ratio = paired_ratio(records, read_results(outs["straight"])[0])
+    assert ratio["n"] == 2 and ratio["mean_b"] > 0 and ratio["lo"] <= ratio["diff"] <= ratio["hi"]
+    # a point-goal summary does not join a no-goal table
+    point = runner.invoke(app, ["eval", "--policy", "straight", "--preset", "tiny", "--scene", "cluttered-easy",
+                                "--episodes", "1", "--out", str(tmp_path / "p.h5"), "--table-with",
+                                str(tmp_path / "policy.json")])
+    assert point.exit_code != 0 and "no-goal table takes no-goal evaluations only" in point.output
+
+
+def test_what_cannot_explore_is_refused_before_running(tmp_path, odometry_ckpt):
+    from navcmpo.eval.benchmark import prepare_benchmark
+
+    cfg = load_config("tiny", overrides=["eval.task=nogoal"])
+    with pytest.raises(NavcmpoError, match="the expert plans to the episode's goal"):
+        prepare_benchmark(cfg, "expert")
+    with pytest.raises(NavcmpoError, match=r"trained for point goals only .*model.goal_kinds=\[point, none\]"):
+        prepare_benchmark(cfg, str(odometry_ckpt))
+    result = runner.invoke(app, ["eval", "--task", "explore", "--policy", "straight", "--preset", "tiny",
+                                 "--out", str(tmp_path / "r.h5")])
+    assert result.exit_code == 2 and "eval.task" in result.output and not (tmp_path / "r.h5").exists()
+    # the point-goal evaluation key is that of the runs before tasks; a no-goal one differs
+    point = prepare_benchmark(load_config("tiny"), "straight").meta["evaluation_key"]
+    assert prepare_benchmark(cfg, "straight").meta["evaluation_key"] != point
