@@ -435,6 +435,11 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
         for policy, name in [*zip(checkpoints, methods), ("expert", "expert"), ("straight", "straight")]:
             report.summaries.append(evaluate_step(cfg, policy, name, out, log, progress))
             report.names.append(name)
+        if "none" in cfg.model.goal_kinds:  # no-goal exploration on the same episodes' starts
+            ncfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={"task": "nogoal"})})
+            for policy, name in [*zip(checkpoints, methods), ("straight", "straight"), ("random-turn", "random-turn")]:
+                report.summaries.append(evaluate_step(ncfg, policy, f"{name}-nogoal", out, log, progress))
+                report.names.append(f"{name}-nogoal")
         if cfg.quickstart.stage2 and "navcmp" in methods:
             for name, summary in _adapt(cfg, Path(checkpoints[methods.index("navcmp")]), out, log, progress):
                 report.names.append(name)

@@ -66,8 +66,12 @@ def quickstart_command(
     from navcmpo.quickstart import run_quickstart
 
     report = run_quickstart(cfg, out, methods=names, init=init, log=lambda s: typer.echo(s, err=True))
-    header, rows = table_rows([{**s, "label": name} for s, name in zip(report.summaries, report.names)])
-    echo_table(rows, header)
+    labelled = [{**s, "label": name} for s, name in zip(report.summaries, report.names)]
+    for task in ("pointgoal", "nogoal"):  # one table per task: their columns differ
+        rows_of = [s for s in labelled if s.get("task", "pointgoal") == task]
+        if rows_of:
+            header, rows = table_rows(rows_of)
+            echo_table(rows, header)
     if report.profile:
         typer.echo("")
         echo_table([[p["name"], p["steps"], p["candidates"], "on" if p["cgtr"] else "off", f"{p['median_ms']:.1f}",

@@ -13,7 +13,8 @@ FAST = ["--preset", "tiny", "--set", "stage1.iters=3", "--set", "stage1.ckpt_eve
 def test_quickstart_runs_and_resumes(tmp_path):
     runner = CliRunner()
     out = tmp_path / "qs"
-    result = runner.invoke(app, ["quickstart", "--out", str(out), *FAST])
+    args = [*FAST, "--set", "model.goal_kinds=[point, none]"]  # no-goal exploration too: its three rows
+    result = runner.invoke(app, ["quickstart", "--out", str(out), *args])
     assert result.exit_code == 0, result.output
     for name in ["episodes.zarr/labels", "ckpt_navcmp_r0/model.safetensors", "agg_navcmp_r1.zarr/labels",
                  "ckpt_navcmp_r1/model.safetensors", "eval_navcmp.h5", "eval_expert.json", "eval_straight.json",
@@ -22,7 +23,10 @@ def test_quickstart_runs_and_resumes(tmp_path):
     assert "expert" in result.output and "straight" in result.output
     results = read_json(out / "results.json", "navcmpo.quickstart")
     summaries = results["summaries"]
-    assert set(summaries) == {"navcmp", "expert", "straight", "navcmp-go2", "navcmpo-go2"} and results["preset"] == "tiny"
+    assert set(summaries) == {"navcmp", "expert", "straight", "navcmp-go2", "navcmpo-go2", "navcmp-nogoal",
+                              "straight-nogoal", "random-turn-nogoal"} and results["preset"] == "tiny"
+    nogoal = summaries["navcmp-nogoal"]
+    assert nogoal["task"] == "nogoal" and nogoal["policy"] == str(out / "ckpt_navcmp_r1") and nogoal["average"]["area_m2"] > 0
     assert summaries["navcmp"]["policy"] == str(out / "ckpt_navcmp_r1")  # the last round is evaluated
     # the rounds' critic also learns on generated samples (aggregate.round_critic_samples), round 0's does not
     trained = {r: read_json(out / f"ckpt_navcmp_r{r}" / "config.json", "navcmpo.checkpoint")["config"]["stage1"]
@@ -34,13 +38,13 @@ def test_quickstart_runs_and_resumes(tmp_path):
     assert summaries["navcmpo-go2"]["method"] == "navcmpo" and summaries["navcmpo-go2"]["robot"] == "go2"
     assert summaries["navcmpo-go2"]["parents"][0]["path"] == str(out / "ckpt_navcmpo_go2")
     _check_report(out, runner)
-    again = runner.invoke(app, ["quickstart", "--out", str(out), *FAST])
+    again = runner.invoke(app, ["quickstart", "--out", str(out), *args])
     assert again.exit_code == 0, again.output
-    assert again.output.count("kept") == 13
-    changed = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "seed=5"])
+    assert again.output.count("kept") == 16
+    changed = runner.invoke(app, ["quickstart", "--out", str(out), *args, "--set", "seed=5"])
     assert changed.exit_code == 2 and "another preset or data config" in changed.output
     # a kept evaluation is kept only where it is the same evaluation (policy, episodes, planner settings)
-    other_plan = runner.invoke(app, ["quickstart", "--out", str(out), *FAST, "--set", "eval.episodes=2"])
+    other_plan = runner.invoke(app, ["quickstart", "--out", str(out), *args, "--set", "eval.episodes=2"])
     assert other_plan.exit_code == 2 and "made with other settings: episodes_per_family 1 (wanted 2)" in other_plan.output
 
 
@@ -50,13 +54,14 @@ def _check_report(out, runner):
 
     text = (out / "report.md").read_text()
     for heading in ("## Results", "## Learning curve of the navcmp DAgger rounds", "## Episodes: a success and a",
-                    "## go2: Stage 1 against its Stage 2 fine-tune", "## Planning latency"):
+                    "## go2: Stage 1 against its Stage 2 fine-tune", "## Planning latency", "## No goal: exploration"):
         assert heading in text, heading
     images = [t for t in links(text) if t.endswith(".png")]
     assert {"report/rounds_navcmp.png", "report/latency.png", "report/stage2_go2.png"} <= set(images)
     assert any(t.startswith("report/episode_") for t in images) and link_errors(out / "report.md") == []
     assert all((out / t).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for t in images)
     assert "| navcmp | " in text and "| navcmpo-go2 | " in text and "Paired over the same 1 episodes" in text
+    assert "| random-turn-nogoal | " in text and "navcmp-nogoal: area " in text and "over 1 starts" in text
     (out / "report.md").unlink()
     rewritten = runner.invoke(app, ["report", str(out)])
     assert rewritten.exit_code == 0, rewritten.output

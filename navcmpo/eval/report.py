@@ -48,6 +48,7 @@ def write_report(directory: str | Path) -> Path:
         lines += _rounds_section(d, method, results["summaries"].get(method))
     if methods:
         lines += _maps_section(d, methods[0])
+    lines += _exploration_section(d, results)
     lines += _adaptation_section(d, results["summaries"])
     if results.get("profile"):
         lines += _latency_section(d, results["profile"])
@@ -74,11 +75,37 @@ def _md_table(header: list[str], rows: list[list]) -> list[str]:
 def _results_section(results: dict) -> list[str]:
     from navcmpo.eval.results import table_rows
 
-    summaries = results["summaries"]
+    summaries = {n: s for n, s in results["summaries"].items() if s.get("task", "pointgoal") == "pointgoal"}
     header, rows = table_rows([{**s, "label": name} for name, s in summaries.items()])
     return ["## Results", "", *_md_table(header, rows),
             "SR / SPL in % per scene family and their mean; SR 95% CI: Wilson interval of the pooled SR; Stuck: "
             "episodes that ended stuck; Inference: median planning time per step (ms).", ""]
+
+
+def _exploration_section(d: Path, results: dict) -> list[str]:
+    """The no-goal task's table (summaries named NAME-nogoal) and each policy's area against straight's on the
+    same starts."""
+    from navcmpo.eval.metrics import paired_ratio
+    from navcmpo.eval.results import table_rows
+
+    summaries = {n: s for n, s in results["summaries"].items() if s.get("task") == "nogoal"}
+    if not summaries:
+        return []
+    header, rows = table_rows([{**s, "label": name} for name, s in summaries.items()])
+    out = ["## No goal: exploration", "", *_md_table(header, rows),
+           "The benchmark's starts without their goals, until the first contact, stuck or the time limit: mean "
+           "time survived (s) and area explored (m2, the 0.1 m cells the depth camera saw), each with its 95% "
+           "t-interval.", ""]
+    straight, _ = _eval_records(d, "straight-nogoal")
+    for name in summaries:
+        if name == "straight-nogoal" or straight is None:
+            continue
+        records, _ = _eval_records(d, name)
+        if records is not None:
+            p = paired_ratio(records, straight)
+            out += [f"{name}: area {p['mean_a']:.1f} m2 against straight's {p['mean_b']:.1f} ({p['ratio']:.2f}x); "
+                    f"paired difference {p['diff']:+.1f} m2 [{p['lo']:+.1f}, {p['hi']:+.1f}] over {p['n']} starts.", ""]
+    return out
 
 
 # ---------------------------------------------------------------- the DAgger rounds
