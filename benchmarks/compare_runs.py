@@ -5,7 +5,9 @@
 Both results files must hold the same episode set (same families, episodes and seed, e.g. one checkpoint
 with and without --no-cgtr). Prints the SR of each, the difference A - B with Newcombe's interval (the
 runs treated as independent, which is conservative for paired episodes), and the paired counts:
-episodes only A solved, only B solved, both.
+episodes only A solved, only B solved, both. Two runs of the no-goal task (`eval --task nogoal`) are compared
+on the area explored and the time survived instead: each mean, the ratio of the areas, and the paired
+per-start differences with their 95% t-intervals.
 """
 
 from __future__ import annotations
@@ -25,16 +27,32 @@ def main() -> None:
     from navcmpo.eval.metrics import paired_difference
     from navcmpo.eval.results import read_results
 
-    (ra, _), (rb, _) = read_results(args.a), read_results(args.b)
+    (ra, attrs_a), (rb, attrs_b) = read_results(args.a), read_results(args.b)
+    la, lb = args.label_a or args.a, args.label_b or args.b
+    if attrs_a["task"] != attrs_b["task"]:
+        raise SystemExit(f"error: {la} is a {attrs_a['task']} run and {lb} a {attrs_b['task']} run; compare runs of "
+                         "one task")
     try:
+        if attrs_a["task"] == "nogoal":
+            return _exploration(ra, rb, la, lb)
         c = paired_difference(ra, rb)
     except NavcmpoError as exc:
         raise SystemExit(f"error: {exc}") from None
     n, a, b = c["n"], c["only_a"] + c["both"], c["only_b"] + c["both"]
-    la, lb = args.label_a or args.a, args.label_b or args.b
     print(f"{la}: SR {100 * c['sr_a']:.1f}% ({a}/{n});  {lb}: SR {100 * c['sr_b']:.1f}% ({b}/{n})")
     print(f"difference {la} - {lb}: {100 * c['diff']:+.1f} points, 95% interval [{100 * c['lo']:+.1f}, {100 * c['hi']:+.1f}]")
     print(f"paired: only {la} {c['only_a']}, only {lb} {c['only_b']}, both {c['both']}, neither {c['neither']}")
+
+
+def _exploration(ra, rb, la: str, lb: str) -> None:
+    from navcmpo.eval.metrics import paired_ratio
+
+    area, time_s = paired_ratio(ra, rb, "area_m2"), paired_ratio(ra, rb, "time_s")
+    print(f"{la}: area {area['mean_a']:.1f} m2, time {time_s['mean_a']:.1f} s;  {lb}: area {area['mean_b']:.1f} m2, "
+          f"time {time_s['mean_b']:.1f} s  ({area['n']} starts)")
+    print(f"area {la} / {lb}: {area['ratio']:.2f}x; difference {area['diff']:+.1f} m2, 95% interval "
+          f"[{area['lo']:+.1f}, {area['hi']:+.1f}]")
+    print(f"time survived {la} - {lb}: {time_s['diff']:+.1f} s, 95% interval [{time_s['lo']:+.1f}, {time_s['hi']:+.1f}]")
 
 
 if __name__ == "__main__":

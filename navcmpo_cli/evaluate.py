@@ -105,6 +105,10 @@ def eval_command(
     if given and not is_checkpoint_spec(policy):
         typer.echo(f"note: {', '.join(given)} ignored: `{policy}` is not a learned policy", err=True)
     others = [read_json(path, "navcmpo.eval_summary") for path in table_with or []]
+    for path, other in zip(table_with or [], others):  # before the run: one table holds one task's columns
+        if other.get("task", "pointgoal") != cfg.eval.task:
+            raise NavcmpoError(f"--table-with {path} is a {other.get('task', 'pointgoal')} evaluation; this run is "
+                               f"{cfg.eval.task}: give summaries of the same task")
     if sweep:
         if cfg.eval.task != "pointgoal":
             raise NavcmpoError("--sweep plots success rates: run it on point goals (without --task nogoal)")

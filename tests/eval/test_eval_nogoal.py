@@ -104,11 +104,27 @@ def test_eval_nogoal_writes_time_and_area_and_a_table(tmp_path, nogoal_ckpt):
     assert np.mean([r["time_s"] for r in records]) == pytest.approx(avg["time_s"])
     ratio = paired_ratio(records, read_results(outs["straight"])[0])
     assert ratio["n"] == 2 and ratio["mean_b"] > 0 and ratio["lo"] <= ratio["diff"] <= ratio["hi"]
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "compare_runs.py"
+    cmp = subprocess.run([sys.executable, str(script), str(outs["turn"]), str(outs["straight"]), "--label-a", "turn",
+                          "--label-b", "straight"], capture_output=True, text=True)
+    assert cmp.returncode == 0, cmp.stderr
+    assert "area turn / straight: " in cmp.stdout and "time survived turn - straight: " in cmp.stdout
     # a point-goal summary does not join a no-goal table
     point = runner.invoke(app, ["eval", "--policy", "straight", "--preset", "tiny", "--scene", "cluttered-easy",
                                 "--episodes", "1", "--out", str(tmp_path / "p.h5"), "--table-with",
                                 str(tmp_path / "policy.json")])
-    assert point.exit_code != 0 and "no-goal table takes no-goal evaluations only" in point.output
+    assert point.exit_code == 2 and "is a nogoal evaluation; this run is pointgoal" in point.output
+    assert not (tmp_path / "p.h5").exists()  # refused before running
+    point = runner.invoke(app, ["eval", "--policy", "straight", "--preset", "tiny", "--scene", "cluttered-easy",
+                                "--episodes", "1", "--out", str(tmp_path / "p.h5")])
+    assert point.exit_code == 0, point.output
+    mixed = subprocess.run([sys.executable, str(script), str(outs["turn"]), str(tmp_path / "p.h5")],
+                           capture_output=True, text=True)
+    assert mixed.returncode != 0 and "compare runs of one task" in mixed.stderr
 
 
 def test_what_cannot_explore_is_refused_before_running(tmp_path, odometry_ckpt):
