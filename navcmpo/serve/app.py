@@ -6,7 +6,9 @@
                                -> {trajectory, all_trajectory, all_values}
     POST /nogoal_step          multipart image, depth [, pose_data, seed, session] -> the same reply; a
                                checkpoint not trained without goals (model.goal_kinds) answers 422
-    POST /imagegoal_step, /pixelgoal_step  -> 501: navcmpo does not train image or pixel goals
+    POST /pixelgoal_step       multipart as /pointgoal_step, goal_data = pixels {goal_x: [u], goal_y: [v]} of the
+                               frames: each back-projected with its depth to a point goal (navcmpo.serve.service)
+    POST /imagegoal_step       -> 501: navcmpo does not train image goals
     GET  /health               checkpoint id, method, input size, plan settings, sessions, served config
 
 Every error is a JSON reply {"error": one line}: a 4xx for a request at fault
@@ -55,7 +57,7 @@ from navcmpo.serve.protocol import (
 from navcmpo.serve.service import session_name
 
 TOKEN_ENV = "NAVCMPO_SERVE_TOKEN"
-UNSUPPORTED = {"imagegoal_step": "image goals", "pixelgoal_step": "pixel goals"}
+UNSUPPORTED = {"imagegoal_step": "image goals"}
 MAX_BYTES = 32 * 2**20
 MAX_HEADER_BYTES = 16 * 1024  # a half-open request's headers buffered per connection at most
 INBUF_BYTES = 64 * 1024  # a body beyond this is spooled to a temporary file, not held in memory
@@ -214,7 +216,7 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
         doc = json_body()
         return reply(json.dumps(service.reset_env(doc, session_of(doc.get("session")))))
 
-    def step(goal: bool):
+    def step(goal: bool, pixels: bool = False):
         t0 = time.perf_counter()
         req = flask.request
         if not goal and "none" not in service.cfg.model.goal_kinds:
@@ -228,6 +230,8 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
                 raise ProtocolError(f"{part}: missing; send multipart files image (RGB) and depth")
         rgb, depth = decode_frames(req.files["image"].read(), req.files["depth"].read(), batch, max_pixels)
         goals = parse_goal(req.form.get("goal_data"), batch) if goal else np.full((batch, 2), np.nan)
+        if pixels:
+            goals = service.pixel_goals(depth, goals, session)
         poses = parse_pose(req.form.get("pose_data"), batch)
         seed = parse_seed(req.form.get("seed"))
         decode_ms = 1e3 * (time.perf_counter() - t0)
@@ -243,10 +247,15 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
     def nogoal_step():
         return step(goal=False)
 
+    @app.post("/pixelgoal_step")
+    def pixelgoal_step():
+        return step(goal=True, pixels=True)
+
     for route, what in UNSUPPORTED.items():
         def unsupported(route=route, what=what):
-            return error(f"/{route} is not supported by this policy: it plans to point goals and without a goal "
-                         f"({what} are not an input of navcmpo's policies); use /pointgoal_step or /nogoal_step", 501)
+            return error(f"/{route} is not supported by this policy: it plans to point goals (and pixel goals "
+                         f"through their depth) and without a goal ({what} are not an input of navcmpo's policies); "
+                         "use /pointgoal_step, /pixelgoal_step or /nogoal_step", 501)
 
         app.add_url_rule(f"/{route}", route, unsupported, methods=["POST"])
 

@@ -48,6 +48,7 @@ from navcmpo.sim.memory import DepthCamera, DepthMemory
 MAX_BATCH = 256
 MAX_ENVS = 256  # environments of all sessions together
 MAX_SESSIONS = 16
+PIXEL_WINDOW = 2  # a pixel goal's depth: the median valid reading within this many pixels
 SESSION_IDLE_S = 600.0
 DEFAULT_SESSION = ""
 SESSION_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
@@ -220,6 +221,34 @@ class PlanningService:
         K[0, 2] += left
         K[1, 2] += top
         return DepthCamera.of(self.robot, h, w, K, camera_forward=self.camera_forward)
+
+    def pixel_goals(self, depth: np.ndarray, pixels: np.ndarray, session: str = DEFAULT_SESSION) -> np.ndarray:
+        """/pixelgoal_step's goals: pixels (B, 2) (u column, v row) of the sent depth frames (B, H, W) metres ->
+        (B, 2) base-frame point goals, each the median valid depth within PIXEL_WINDOW px of its pixel
+        back-projected with the client's camera matrix from its reset (else the serving robot's camera for
+        frames of that size), the camera `camera_forward` ahead of the base."""
+        b, h, w = depth.shape
+        with self.lock:
+            intrinsic = self._get(session).intrinsic
+        camera = DepthCamera.of(self.robot, h, w, intrinsic, camera_forward=self.camera_forward)
+        lo, hi = self.cfg.sim.depth_min, self.cfg.sim.depth_max
+        goals = np.zeros((b, 2))
+        for i, (u, v) in enumerate(pixels):
+            if not (0 <= u < w and 0 <= v < h):
+                raise ProtocolError(f"goal_data: pixel ({u:g}, {v:g}) of environment {i} lies outside its {w} x {h} "
+                                    "image; send goal_x in [0, width) and goal_y in [0, height)")
+            r, c = int(v), int(u)
+            patch = depth[i, max(r - PIXEL_WINDOW, 0):r + PIXEL_WINDOW + 1, max(c - PIXEL_WINDOW, 0):c + PIXEL_WINDOW + 1]
+            valid = patch[(patch >= lo) & (patch <= hi)]
+            if valid.size == 0:
+                raise ProtocolError(f"goal_data: no depth reading in [{lo:g}, {hi:g}] m within {PIXEL_WINDOW} px of "
+                                    f"pixel ({u:g}, {v:g}) of environment {i}; aim the goal at a surface the depth "
+                                    "camera sees", 422)
+            K = camera.K
+            ray = np.array([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], 1.0])
+            point = camera.base_to_camera[:3, :3] @ (float(np.median(valid)) * ray) + camera.base_to_camera[:3, 3]
+            goals[i] = point[:2]
+        return goals
 
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,

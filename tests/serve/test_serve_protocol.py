@@ -132,9 +132,8 @@ def test_turn_in_place_is_navdps_fallback():
 
 
 def test_unsupported_goal_kinds_say_so(server):
-    for route in ("imagegoal_step", "pixelgoal_step"):
-        r = requests.post(f"{server.url}/{route}", timeout=TIMEOUT)
-        assert r.status_code == 501 and "not supported by this policy" in r.json()["error"]
+    r = requests.post(f"{server.url}/imagegoal_step", timeout=TIMEOUT)
+    assert r.status_code == 501 and "not supported by this policy" in r.json()["error"]
     r = requests.post(f"{server.url}/nogoal_step", timeout=TIMEOUT)  # a checkpoint trained for point goals only
     assert r.status_code == 422 and "model.goal_kinds=[point, none]" in r.json()["error"]
 
@@ -184,3 +183,50 @@ def test_an_odometry_policy_is_served_with_the_poses_it_was_trained_on():
         files, data = step_request(rgb, depth[..., 0], goal, "lossless", poses=np.array([[0.0, np.nan, 0.0]]))
         r = requests.post(f"{server.url}/pointgoal_step", files=files, data=data, timeout=TIMEOUT)
         assert r.status_code == 400 and "pose_data" in r.json()["error"] and "NaN" in r.json()["error"]
+
+
+def test_a_pixel_goal_is_the_point_its_depth_shows(server, service):
+    """NavDP's client's pixelgoal_step (goal_data = pixel u, v): the reply is the point-goal plan to the pixel
+    back-projected with its depth and the client's camera matrix."""
+    from navcmpo.sim.memory import DepthCamera
+
+    K = np.array([[40.0, 0, 32], [0, 40.0, 18], [0, 0, 1]])  # 64 x 36 frames
+    rng = np.random.default_rng(3)
+    rgb, _ = _frames(rng, 1, 36, 64)
+    depth = np.full((1, 36, 64, 1), 2.0, np.float32)
+    pixel = np.array([[31.5, 17.5]])  # the principal point: the optical axis, 2 m out
+
+    def plan(route, goal):
+        navdp_reset(server.url, K, -1e9, 1)
+        files, data = step_request(rgb, depth[..., 0], goal, "lossless", seed=5)
+        r = requests.post(f"{server.url}/{route}", files=files, data=data, timeout=TIMEOUT)
+        assert r.status_code == 200, r.text
+        return np.array(r.json()["trajectory"])
+
+    T = DepthCamera.of(service.robot, 36, 64, K, camera_forward=service.camera_forward).base_to_camera
+    point = T[:2, 3] + 2.0 * T[:2, 2]
+    assert point[0] > 1.0 and abs(point[1]) < 1e-9
+    np.testing.assert_allclose(plan("pixelgoal_step", pixel), plan("pointgoal_step", point[None]), atol=1e-6)
+    # NavDP's own encoding (JPEG, 16-bit depth PNG) gets trajectories too
+    navdp_reset(server.url, K, -0.5, 1)
+    data = {"goal_data": json.dumps({"goal_x": [10], "goal_y": [30]}), "depth_time": time.time(), "rgb_time": time.time()}
+    traj, all_traj, values = _navdp_reply(requests.post(f"{server.url}/pixelgoal_step", data=data, timeout=TIMEOUT,
+                                                        files=_navdp_files(rgb, depth)))
+    assert traj.shape == (1, 24, 3) and all_traj.shape[:2] == values.shape == (1, service.health()["plan"]["candidates"])
+
+
+@pytest.mark.parametrize("goal_data, depth_value, status, fragment", [
+    ({"goal_x": [64], "goal_y": [3]}, 2.0, 400, "lies outside its 64 x 36 image"),
+    ({"goal_x": [5], "goal_y": [-1]}, 2.0, 400, "lies outside"),
+    ({"goal_x": [5, 6], "goal_y": [3, 4]}, 2.0, 400, "2 values for batch_size 1"),
+    ({"goal_x": [5], "goal_y": [3]}, 0.0, 422, "no depth reading"),
+])
+def test_bad_pixel_goals_get_a_4xx_and_change_nothing(server, service, goal_data, depth_value, status, fragment):
+    navdp_reset(server.url, np.array([[40.0, 0, 32], [0, 40.0, 18], [0, 0, 1]]), -0.5, 1)
+    served = service.steps_served
+    rgb, _ = _frames(np.random.default_rng(0), 1, 36, 64)
+    data = {"goal_data": json.dumps(goal_data)}
+    r = requests.post(f"{server.url}/pixelgoal_step", data=data, timeout=TIMEOUT,
+                      files=_navdp_files(rgb, np.full((1, 36, 64, 1), depth_value, np.float32)))
+    assert r.status_code == status and fragment in r.json()["error"], r.text
+    assert service.steps_served == served
