@@ -78,7 +78,7 @@ def run_episode(env, agent, spec: EpisodeSpec, max_steps: int, scene_spec=None, 
     """Drive one episode to its end; returns its record (see navcmpo.eval.results).
 
     task "nogoal": the episode's start without its goal (NavEnv's no-goal task); the record's area_m2 is the
-    area its camera saw (navcmpo.eval.exploration, cells of `explore_cell` metres), NaN for point goals.
+    area its camera saw (navcmpo.eval.exploration, cells of `explore_cell` metres); point goals have none.
 
     scene_spec: a hand-made SceneSpec to run in instead of the generated scene (spec.family, spec.scene).
     recorder: a navcmpo.eval.recording.EvalRecorder, told every planning step and the end (it changes nothing).
