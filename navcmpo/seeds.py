@@ -21,7 +21,6 @@ Layout of OUT (every finished step kept, so a rerun continues where it stopped):
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -33,15 +32,10 @@ KIND = "navcmpo.seeds"
 
 def t_interval(values: list[float], level: float = 0.95) -> tuple[float, float, float]:
     """(mean, lo, hi): Student's t-interval of the mean of `values` (None bounds for fewer than two)."""
-    from scipy import stats
+    from navcmpo.eval.metrics import mean_interval
 
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, None, None
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    half = stats.t.ppf(0.5 + level / 2, n - 1) * sd / math.sqrt(n)
-    return mean, mean - half, mean + half
+    mean, lo, hi = mean_interval(values, level)
+    return (mean, None, None) if len(values) < 2 else (mean, lo, hi)
 
 
 def run_seeds(cfg, init, out, seeds: list[int], *, log: Callable[[str], None] | None = print,
