@@ -55,7 +55,8 @@ def plot_episode_map(out: str | Path, occupancy: np.ndarray, origin, resolution:
         mark = "" if success is None else (" (ok)" if success.get(label) else " (fail)")
         ax.plot(path[:, 0], path[:, 1], color=colour, lw=1.8, label=f"{label}{mark}")
     ax.plot(start[0], start[1], "o", color="tab:green", ms=8, mec="k", label="start")
-    ax.plot(goal[0], goal[1], "*", color="gold", ms=14, mec="k", label="goal")
+    if goal is not None:  # None: an episode of the no-goal task
+        ax.plot(goal[0], goal[1], "*", color="gold", ms=14, mec="k", label="goal")
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -146,18 +147,24 @@ def plot_results_maps(out_dir: str | Path, runs: dict[str, list[dict]], cfg, rob
             spec = SceneSpec.from_json(scenes[key]) if scenes and key in scenes else generate_scene(*key)
             cache = {key: scene_geometry(spec, resolution=cfg.sim.grid_resolution)}
         geometry = cache[key]
+        nogoal = "area_m2" in rec  # the no-goal task: no goal, no shortest path; each path says how it ended
         paths, ok = {}, {}
         for label in labels:
             match = _matching(runs[label], rec)
+            if match is not None and nogoal:
+                label = (f"{label} ({match['termination']} at {match['time_s']:.0f} s, "
+                         f"{match.get('area_m2', 0.0):.0f} m2 seen)")
             if match is not None:
                 paths[label], ok[label] = np.asarray(match["path"]), bool(match["success"])
-        reference = plan_path(geometry, np.asarray(rec["start"])[:2], np.asarray(rec["goal"])[:2], radius,
-                              cfg.sim.expert_margin)
+        reference = None if nogoal else plan_path(geometry, np.asarray(rec["start"])[:2],
+                                                  np.asarray(rec["goal"])[:2], radius, cfg.sim.expert_margin)
         name = rec.get("scene_name") or f"scene {rec['scene']}"
-        title = f"{rec['family']} {name} episode {rec['index']}  geodesic {rec['geodesic_length']:.1f} m"
+        title = (f"{rec['family']} {name} episode {rec['index']}  "
+                 + ("no goal" if nogoal else f"geodesic {rec['geodesic_length']:.1f} m"))
         out = Path(out_dir) / f"episode_{int(rec['index']):04d}_{rec['family']}.png"
         written.append(plot_episode_map(out, geometry.occupancy, geometry.origin, geometry.resolution, paths,
-                                        rec["start"], rec["goal"], reference=reference, title=title, success=ok))
+                                        rec["start"], None if nogoal else rec["goal"], reference=reference,
+                                        title=title, success=None if nogoal else ok))
     return written
 
 

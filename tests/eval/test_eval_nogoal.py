@@ -90,11 +90,12 @@ def test_eval_nogoal_writes_time_and_area_and_a_table(tmp_path, nogoal_ckpt):
         args = ["eval", "--task", "nogoal", "--policy", policy, "--preset", "tiny", "--scene", "cluttered-easy",
                 "--episodes", "2", "--out", str(out)]
         if name == "policy":
-            args += ["--table-with", str(tmp_path / "straight.json")]
+            args += ["--table-with", str(tmp_path / "straight.json"), "--plot", str(tmp_path / "maps")]
         result = runner.invoke(app, args)
         assert result.exit_code == 0, result.output
         outs[name] = out
     assert "Average time (s) / area (m2)" in result.output and "collision / stuck / timeout" in result.output
+    assert len(list((tmp_path / "maps").glob("episode_*.png"))) == 2  # maps without a goal
     summary = read_json(tmp_path / "policy.json", "navcmpo.eval_summary")
     avg = summary["average"]
     assert summary["task"] == "nogoal" and avg["sr"] == 0.0
