@@ -11,17 +11,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from navcmpo.frames import robot_to_world
+
 
 class ExploredArea:
     def __init__(self, robot, height: int, width: int, sim, cell: float = 0.1) -> None:
-        from navcmpo.sim.memory import DepthCamera
+        from navcmpo.sim.memory import DepthCamera, pixel_rays
 
         cam = DepthCamera.of(robot, height, width)
         v, u = np.mgrid[0:height, 0:width]
-        K = cam.K
-        rays = np.stack([(u.reshape(-1) + 0.5 - K[0, 2]) / K[0, 0], (v.reshape(-1) + 0.5 - K[1, 2]) / K[1, 1],
-                         np.ones(height * width)], 1)
-        self._rays = rays @ cam.base_to_camera[:3, :3].T  # base frame, per metre of depth
+        self._rays = pixel_rays(cam, u, v)  # every pixel, row-major as depth.reshape(-1), per metre of depth
         self._origin = cam.base_to_camera[:3, 3]
         self._range = (sim.depth_min, sim.depth_max)
         self.cell = float(cell)
@@ -32,11 +31,8 @@ class ExploredArea:
         d = np.asarray(depth, dtype=np.float64).reshape(-1)
         with np.errstate(invalid="ignore"):
             ok = (d >= self._range[0]) & (d <= self._range[1])
-        pts = d[ok, None] * self._rays[ok] + self._origin
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        x = pose[0] + c * pts[:, 0] - s * pts[:, 1]
-        y = pose[1] + s * pts[:, 0] + c * pts[:, 1]
-        cells = np.unique(np.stack([np.floor(x / self.cell), np.floor(y / self.cell)], 1).astype(np.int64), axis=0)
+        xy = robot_to_world(d[ok, None] * self._rays[ok, :2] + self._origin[:2], pose)
+        cells = np.unique(np.floor(xy / self.cell).astype(np.int64), axis=0)
         self._cells.update(map(tuple, cells.tolist()))
 
     @property

@@ -43,7 +43,7 @@ import numpy as np
 from navcmpo.serve.protocol import ProtocolError, integer, number
 from navcmpo.sim.control import turn_side
 from navcmpo.sim.history import FrameHistory, PlanOdometry
-from navcmpo.sim.memory import DepthCamera, DepthMemory
+from navcmpo.sim.memory import DepthCamera, DepthMemory, pixel_rays
 
 MAX_BATCH = 256
 MAX_ENVS = 256  # environments of all sessions together
@@ -244,9 +244,7 @@ class PlanningService:
                 raise ProtocolError(f"goal_data: no depth reading in [{lo:g}, {hi:g}] m within {PIXEL_WINDOW} px of "
                                     f"pixel ({u:g}, {v:g}) of environment {i}; aim the goal at a surface the depth "
                                     "camera sees", 422)
-            K = camera.K
-            ray = np.array([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], 1.0])
-            point = camera.base_to_camera[:3, :3] @ (float(np.median(valid)) * ray) + camera.base_to_camera[:3, 3]
+            point = float(np.median(valid)) * pixel_rays(camera, u, v)[0] + camera.base_to_camera[:3, 3]
             goals[i] = point[:2]
         return goals
 

@@ -20,6 +20,7 @@ prior map, only this episode's own sensing, and the server builds it from the fr
     DepthMemory(cfg.sim, camera).push(depth, pose) -> (2, G, G) float32     per step, env/server/agent
     local_grid(depths, rel_poses, camera, sim) -> (2, G, G) float32            from stored frames (loader)
     back_project(depth, camera, sim) -> (N, 3) base-frame points               what one frame contributes
+    pixel_rays(camera, u, v) -> (P, 3) base-frame rays per metre of depth      through given pixels
 """
 
 from __future__ import annotations
@@ -54,13 +55,20 @@ class DepthCamera:
         return cls(np.asarray(robot.intrinsics(height, width) if K is None else K, dtype=np.float64), T)
 
 
+def pixel_rays(camera: DepthCamera, u, v) -> np.ndarray:
+    """Rays (P, 3) in the base frame, per metre of depth, through pixels (column u, row v) (P,) (pixel i covers
+    [i, i + 1)): a depth d at the pixel is the base-frame point d * ray + the camera's position."""
+    u, v = np.asarray(u, dtype=np.float64).reshape(-1), np.asarray(v, dtype=np.float64).reshape(-1)
+    K = camera.K
+    rays_cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(u))], 1)
+    return rays_cam @ camera.base_to_camera[:3, :3].T
+
+
 def _pixel_rays(camera: DepthCamera, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     """Pixel indices (P,) of the sampled pixels and their rays (P, 3) in the base frame per metre of depth."""
     v, u = np.mgrid[PIXEL_STRIDE // 2:h:PIXEL_STRIDE, PIXEL_STRIDE // 2:w:PIXEL_STRIDE]
     u, v = u.reshape(-1), v.reshape(-1)
-    K = camera.K
-    rays_cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(u))], 1)
-    return v * w + u, rays_cam @ camera.base_to_camera[:3, :3].T
+    return v * w + u, pixel_rays(camera, u, v)
 
 
 def back_project(depth: np.ndarray, camera: DepthCamera, sim) -> np.ndarray:

@@ -206,7 +206,8 @@ def test_a_pixel_goal_is_the_point_its_depth_shows(server, service):
     T = DepthCamera.of(service.robot, 36, 64, K, camera_forward=service.camera_forward).base_to_camera
     point = T[:2, 3] + 2.0 * T[:2, 2]
     assert point[0] > 1.0 and abs(point[1]) < 1e-9
-    np.testing.assert_allclose(plan("pixelgoal_step", pixel), plan("pointgoal_step", point[None]), atol=1e-6)
+    # the same plan (0.1 mm: float32 rounding of the goal on another CPU cannot break it; another goal would)
+    np.testing.assert_allclose(plan("pixelgoal_step", pixel), plan("pointgoal_step", point[None]), atol=1e-4)
     # NavDP's own encoding (JPEG, 16-bit depth PNG) gets trajectories too
     navdp_reset(server.url, K, -0.5, 1)
     data = {"goal_data": json.dumps({"goal_x": [10], "goal_y": [30]}), "depth_time": time.time(), "rgb_time": time.time()}

@@ -111,6 +111,12 @@ def test_near_frames_are_repeated_in_every_epoch():
     assert epoch == [0, 1, 1, 1, 2, 3, 4, 4]
 
 
+def _assert_weights(got: dict, want: dict) -> None:
+    """Every tensor of `got` is `want`'s of that name (a 1e-12 learning rate's update is far below 1e-6)."""
+    for name, value in got.items():
+        torch.testing.assert_close(value, want[name], atol=1e-6, rtol=0, msg=name)
+
+
 def test_init_starts_from_a_checkpoint_of_the_same_network_only(labelled_tiny, tmp_path):
     from navcmpo.models.checkpoint import load_policy, read_checkpoint_meta
 
@@ -119,8 +125,8 @@ def test_init_starts_from_a_checkpoint_of_the_same_network_only(labelled_tiny, t
     second = train_stage1(zero, labelled_tiny, tmp_path / "b", init=first, progress=False)
     a, _ = load_policy(first)
     b, _ = load_policy(second)
-    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
-        torch.testing.assert_close(pa, pb, atol=1e-6, rtol=0, msg=name)
+    assert list(a.state_dict()) == list(b.state_dict())
+    _assert_weights(b.state_dict(), a.state_dict())
     assert str(first) in [p["path"] for p in read_checkpoint_meta(second)["parents"]]
     with pytest.raises(NavcmpoError, match="cannot start this navdp run"):
         train_stage1(_cfg("navdp", "stage1.iters=1"), labelled_tiny, tmp_path / "c", init=first, progress=False)
@@ -136,9 +142,7 @@ def test_a_shared_critic_checkpoint_starts_a_forked_critic_run_as_its_copy(label
     a, _ = load_policy(first)
     f, cfg = load_policy(forked)
     assert cfg.model.critic_fork and f.critic_decoder is not None
-    shared = a.decoder.state_dict()
-    for name, value in f.critic_decoder.state_dict().items():  # the critic's own decoder starts as the shared one
-        torch.testing.assert_close(value, shared[name], atol=1e-6, rtol=0, msg=name)
+    _assert_weights(f.critic_decoder.state_dict(), a.decoder.state_dict())  # the critic's own decoder: a copy
     # a forked critic cannot be shared back
     with pytest.raises(NavcmpoError, match="set model.critic_fork=true"):
         train_stage1(_cfg("navcmp", "stage1.iters=1"), labelled_tiny, tmp_path / "s", init=forked, progress=False)
@@ -160,10 +164,8 @@ def test_a_point_goal_checkpoint_starts_a_run_that_adds_no_goal_planning(labelle
     a, _ = load_policy(first)
     b, cfg = load_policy(second)
     assert cfg.model.goal_kinds == ["point", "none"] and b.goal_embed.none_token is not None
-    old = a.state_dict()
-    for name, value in b.state_dict().items():  # every weight but the new token is the init's
-        if not name.endswith("none_token"):
-            torch.testing.assert_close(value, old[name], atol=1e-6, rtol=0, msg=name)
+    new = {k: v for k, v in b.state_dict().items() if not k.endswith("none_token")}
+    _assert_weights(new, a.state_dict())  # every weight but the new token is the init's
     # the other way round drops a trained goal kind: refused
     with pytest.raises(NavcmpoError, match="cannot start this navcmp run"):
         train_stage1(_cfg("navcmp", "stage1.iters=1"), labelled_tiny, tmp_path / "c", init=second, progress=False)
