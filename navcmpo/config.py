@@ -153,15 +153,17 @@ class ModelConfig(Section):
     dropout: float = Field(0.0, ge=0, lt=1)
     trajectory: Literal["scaled_xy", "pooled_deltas"] = Field(
         "scaled_xy", description="what the generator models (navcmpo.models.trajectory); pooled_deltas = before v0.2")
-    goal_kinds: list[Literal["point", "none"]] = Field(
-        default_factory=lambda: ["point"], description="the goals the policy is trained for: point goals, and with "
-        "none also no goal (exploration: a learned token in the goal's place for stage1.nogoal_share of the items)")
+    goal_kinds: list[Literal["point", "none", "image"]] = Field(
+        default_factory=lambda: ["point"], description="the goals the policy is trained for: point goals; with none "
+        "also no goal (exploration: a learned token in the goal's place for stage1.nogoal_share of the items); with "
+        "image also image goals (a later frame of the same episode, encoded with the current frame, for "
+        "stage1.image_share of the items)")
 
     @model_validator(mode="after")
     def _check_goals(self) -> "ModelConfig":
         if "point" not in self.goal_kinds or len(set(self.goal_kinds)) != len(self.goal_kinds):
-            raise ValueError(f"model.goal_kinds {self.goal_kinds}: give point, and none for no-goal exploration, "
-                             "each once, e.g. [point, none]")
+            raise ValueError(f"model.goal_kinds {self.goal_kinds}: give point, and none for no-goal exploration or "
+                             "image for image goals, each once, e.g. [point, none, image]")
         return self
 
 
@@ -216,6 +218,9 @@ class Stage1Config(Section):
     ema_decay: float = Field(0.0, ge=0, lt=1, description="0 disables EMA")
     nogoal_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained without a goal where "
                                 "model.goal_kinds has none (its critic labels score safety only)")
+    image_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained with an image goal where "
+                               "model.goal_kinds has image: the RGB frame of a later frame of the same expert-driven "
+                               "episode, at least one trajectory horizon along its path (its point goal hidden)")
     ckpt_every: int = Field(500, ge=1)
     log_every: int = Field(10, ge=1)
     num_workers: int = Field(0, ge=0)
@@ -419,11 +424,12 @@ class ReproduceConfig(Section):
 
 
 class EvalConfig(Section):
-    """`navcmpo eval`: the point-goal benchmark, or no-goal exploration on its episodes."""
+    """`navcmpo eval`: the point-goal benchmark, its episodes with image goals, or no-goal exploration from their starts."""
 
-    task: Literal["pointgoal", "nogoal"] = Field(
-        "pointgoal", description="pointgoal: reach the episode's goal (SR, SPL); nogoal: explore from the episode's "
-        "start without a goal until contact, stuck or sim.max_episode_s (time survived, area explored)")
+    task: Literal["pointgoal", "imagegoal", "nogoal"] = Field(
+        "pointgoal", description="pointgoal: reach the episode's goal (SR, SPL); imagegoal: reach it given only the "
+        "image a camera at the goal sees, facing the way the expert arrives (SR, SPL); nogoal: explore from the "
+        "episode's start without a goal until contact, stuck or sim.max_episode_s (time survived, area explored)")
     explore_cell: float = Field(0.1, gt=0, description="nogoal: the world cells (metres) the area explored counts "
                                 "when a depth reading falls in them")
     families: list[str] = Field(default_factory=lambda: list(FAMILIES))

@@ -41,7 +41,7 @@ def _progress(record: dict, done: int, total: int) -> None:
 @handle_errors
 def eval_command(
     policy: str = typer.Option(..., "--policy", help="A checkpoint directory, `expert` (privileged planner), `straight`, `random-turn` (straight, turning on the spot to a random side when depth shows an obstacle ahead), or a planning server's URL (http://HOST:PORT, any server of NavDP's protocol)."),
-    task: Optional[str] = typer.Option(None, "--task", help="pointgoal (default: SR, SPL) or nogoal: explore from each episode's start without its goal until contact, stuck or the time limit (time survived, area explored); needs a checkpoint trained with model.goal_kinds [point, none]."),
+    task: Optional[str] = typer.Option(None, "--task", help="pointgoal (default: SR, SPL); imagegoal: the same episodes, the goal given as the image a camera at the goal sees, facing the way the expert arrives (SR, SPL; a checkpoint trained with image in model.goal_kinds); or nogoal: explore from each episode's start without its goal until contact, stuck or the time limit (time survived, area explored; none in model.goal_kinds)."),
     scene: Optional[str] = typer.Option(None, "--scene", help="cluttered-easy, cluttered-hard, home, commercial, a comma list of them, or all (default: the config's eval.families)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per family."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the episode sets and the policy noise."),
@@ -111,7 +111,7 @@ def eval_command(
                                f"{cfg.eval.task}: give summaries of the same task")
     if sweep:
         if cfg.eval.task != "pointgoal":
-            raise NavcmpoError("--sweep plots success rates: run it on point goals (without --task nogoal)")
+            raise NavcmpoError(f"--sweep plots point-goal success rates: run it without --task {cfg.eval.task}")
         if record:
             raise NavcmpoError("--record records one evaluation; run it without --sweep")
         from navcmpo.eval.sweep import run_sweep

@@ -16,6 +16,12 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   With "none" in cfg.model.goal_kinds a share cfg.stage1.nogoal_share of the items has no goal: `goal` and
   `goal_world` NaN, their critic labels safety alone (NavDP trains its no-goal branch on the same
   trajectories).
+  With "image" in cfg.model.goal_kinds a share cfg.stage1.image_share of the items, among those that can
+  take a later goal, has an image goal: `goal_image` (H,W,3) float32 is the RGB of a later frame drawn as
+  for later goals (NavDP's image goals are later frames of the same trajectory), `goal_image_xy` (2,) the
+  position it was taken at in the robot frame of f (the auxiliary head's target), `goal` NaN, and the critic
+  labels and `goal_world` are those of that position. Items without an image goal have both NaN (so that a
+  batch can mix goal kinds: NavPolicy.encode).
 - `traj` (24,3), `traj_aug` (A,24,3), `opp` (12,) from the labels group, and
   `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
   stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
@@ -222,6 +228,13 @@ class NavDataset(torch.utils.data.Dataset):
         j = lo + np.floor(self._rng.random(len(items)) * np.maximum(hi - lo, 1)).astype(np.int64)
         return np.where(later[:, None], self.poses[np.where(later, j, 0), :2], self.goals[self.episode[items]])
 
+    def _image_goals(self, items: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((B,) bool items that take an image goal, (B,) the later frame each of those shows)."""
+        lo, hi = self.later_lo[items], self.later_hi[items]
+        take = (lo < hi) & (self._rng.random(len(items)) < self.cfg.stage1.image_share)
+        j = lo + np.floor(self._rng.random(len(items)) * np.maximum(hi - lo, 1)).astype(np.int64)
+        return take, np.where(take, j, 0)
+
     def _sanitise(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(B,H,W) depth -> the same with invalid values 0, and (B,) counts of values made invalid."""
         sim = self.cfg.sim
@@ -267,9 +280,14 @@ class NavDataset(torch.utils.data.Dataset):
         depth, invalid = self._sanitise(self._rows(h["depth"], frames))
         poses = self.poses[frames]
         goal_world = self._goals(items)
-        if "none" in self.cfg.model.goal_kinds:  # no goal (NaN) for a share of the items: exploration
-            goal_world = np.where((self._rng.random(len(items)) < self.cfg.stage1.nogoal_share)[:, None], np.nan,
-                                  goal_world)
+        kinds = self.cfg.model.goal_kinds
+        image = np.zeros(len(items), dtype=bool)
+        if "image" in kinds:  # the position of the later frame the goal image shows
+            image, shown = self._image_goals(items)
+            goal_world = np.where(image[:, None], self.poses[shown, :2], goal_world)
+        if "none" in kinds:  # no goal (NaN) for a share of the other items: exploration
+            none = ~image & (self._rng.random(len(items)) < self.cfg.stage1.nogoal_share)
+            goal_world = np.where(none[:, None], np.nan, goal_world)
         scene = self.scenes[self.episode[items]]
         goal = np.stack([world_to_robot(g, p) for g, p in zip(goal_world, poses)])
         traj = self._rows(h["traj"], frames).astype(np.float64)
@@ -281,11 +299,20 @@ class NavDataset(torch.utils.data.Dataset):
         if self.cfg.sim.odometry:
             odom = poses_to_robot(self.poses[self.odom_frames[items]], poses[:, None]).astype(np.float32)
         grid = self._grids(h, items, poses) if self.cfg.sim.memory else None
+        goal_image = image_xy = None
+        if "image" in kinds:
+            goal_image = np.full((len(items), *h["rgb"].shape[1:]), np.nan, dtype=np.float32)
+            if image.any():
+                goal_image[image] = self._rows(h["rgb"], shown[image])
+            image_xy = np.where(image[:, None], goal, np.nan).astype(np.float32)
+            goal = np.where(image[:, None], np.nan, goal)  # the point goal hidden: the image is the goal
         f32 = torch.float32
         return [
             {
                 **({"odom": torch.from_numpy(odom[b])} if odom is not None else {}),
                 **({"grid": torch.from_numpy(grid[b])} if grid is not None else {}),
+                **({"goal_image": torch.from_numpy(goal_image[b]), "goal_image_xy": torch.from_numpy(image_xy[b])}
+                   if goal_image is not None else {}),
                 "rgb": torch.from_numpy(rgb[b]),
                 "depth": torch.from_numpy(depth[b]),
                 "goal": torch.as_tensor(goal[b], dtype=f32),

@@ -343,7 +343,7 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
     workers = workers or ev.workers
     check_backend(cfg.cluster)
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
-    check_task(ev.task, policy, ckpt_cfg)
+    check_task(ev.task, policy, ckpt_cfg, ev.runtime)
     warn_other_robot(agent, ckpt_cfg, robot)
     env_cfg = env_config(cfg, ckpt_cfg)
     files = prepare_scene_files(env_cfg, scene_cache or Path.cwd() / CACHE_DIR, get_robot(robot))
@@ -395,10 +395,19 @@ def record_paths(specs: list[EpisodeSpec], record: tuple[Path, int] | None) -> d
     return {s.index: str(folder / rrd_name(s.index, s.family)) for s in specs[:n]}
 
 
-def check_task(task: str, policy: str, ckpt_cfg) -> None:
+def check_task(task: str, policy: str, ckpt_cfg, runtime: str = "torch") -> None:
     """A one-line NavcmpoError where `policy` cannot run `task` (eval.task)."""
     from navcmpo.errors import NavcmpoError
 
+    if task == "imagegoal":
+        if ckpt_cfg is not None and "image" not in ckpt_cfg.model.goal_kinds:
+            raise NavcmpoError(f"--task imagegoal: {policy} is not trained for image goals (model.goal_kinds "
+                               f"{ckpt_cfg.model.goal_kinds}); train one with --set "
+                               "'model.goal_kinds=[point, none, image]' (`navcmpo train stage1 --init` it from this "
+                               "checkpoint)")
+        if ckpt_cfg is not None and runtime != "torch":
+            raise NavcmpoError("--task imagegoal: the ONNX export plans point goals and none; use --runtime torch")
+        return
     if task != "nogoal":
         return
     if policy == "expert":

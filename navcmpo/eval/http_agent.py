@@ -110,13 +110,13 @@ class HttpAgent(Agent):
 
         seed = step_seed(self.seed, self.step)
         self.step += 1
+        image = obs.get("goal_image")
         files, data = step_request(obs["rgb"][-1][None], obs["depth"][None], np.asarray(obs["goal"])[None],
                                    self.codec, seed=seed, now=time.time(),
-                                   poses=np.asarray(env.pose)[None] if self.send_poses else None)
-        route = "pointgoal_step"
-        if not np.isfinite(obs["goal"]).all():  # the no-goal task (eval.task nogoal): NavDP's exploration route
-            route = "nogoal_step"
-            data.pop("goal_data")
+                                   poses=np.asarray(env.pose)[None] if self.send_poses else None,
+                                   goal_images=None if image is None else np.asarray(image)[None])
+        # eval.task imagegoal and nogoal (no point goal): NavDP's image-goal and exploration routes
+        route = "imagegoal_step" if image is not None else "pointgoal_step" if "goal_data" in data else "nogoal_step"
         doc = self._post(route, files=files, data=data)
         try:
             traj = np.asarray(doc["trajectory"], dtype=np.float64).reshape(-1, 24, 3)[0].copy()

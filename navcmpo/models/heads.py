@@ -1,4 +1,4 @@
-"""Fusion into the condition h, the point-goal token, and the heads on top.
+"""Fusion into the condition h, the goal token (a point, an image or none), and the heads on top.
 
 NavDP-style: RGB-history and depth tokens (learnable positional embeddings),
 and with sim.memory the local grid's tokens (navcmpo.sim.memory: what this
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from navcmpo.models.encoders import build_image_encoders
+from navcmpo.models.encoders import CompactEncoder, build_image_encoders
 from navcmpo.models.layers import DecoderBlock, TimeEmbedding
 from navcmpo.sim.memory import CHANNELS as GRID_CHANNELS
 
@@ -131,8 +131,10 @@ class GoalEmbedding(nn.Module):
     freely, nor where its earlier frames were taken.
 
     With `nogoal` (model.goal_kinds has none) a goal of NaN means no goal (exploration): its token is a
-    learned one in the goal's place (NavDP puts a zero token there), the odometry still added. A policy
-    trained for point goals only is never given NaN (NavPolicy.plan refuses it).
+    learned one in the goal's place (NavDP puts a zero token there), the odometry still added. An image goal
+    (model.goal_kinds has image) is a token of ImageGoalEncoder, passed as `image` (B, D) with `image_mask`
+    (B,) bool, the items that take it (their point goal NaN). A policy trained for point goals only is never
+    given NaN (NavPolicy.plan refuses it).
     """
 
     LIMIT = 10.0
@@ -151,7 +153,8 @@ class GoalEmbedding(nn.Module):
     def clip(cls, goal: torch.Tensor) -> torch.Tensor:
         return goal.float().clamp(-cls.LIMIT, cls.LIMIT)
 
-    def forward(self, goal: torch.Tensor, odom: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, goal: torch.Tensor, odom: torch.Tensor | None = None, image: torch.Tensor | None = None,
+                image_mask: torch.Tensor | None = None) -> torch.Tensor:
         if self.none_token is not None:
             has = ~torch.isnan(goal).any(1, keepdim=True)
             g = self.clip(torch.where(has, goal, torch.zeros_like(goal)))
@@ -159,6 +162,8 @@ class GoalEmbedding(nn.Module):
         else:
             g = self.clip(goal)
             token = self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1))
+        if image is not None:
+            token = torch.where(image_mask[:, None], image, token)
         if self.odom is not None:
             if odom is None or tuple(odom.shape[1:]) != (self.odometry, 3):
                 got = "none" if odom is None else tuple(odom.shape)
@@ -168,6 +173,40 @@ class GoalEmbedding(nn.Module):
             feats = torch.cat([xy, torch.cos(o[..., 2:]), torch.sin(o[..., 2:])], dim=-1).flatten(1)
             token = token + self.odom(feats)
         return token.unsqueeze(1)
+
+
+class ImageGoalEncoder(nn.Module):
+    """Goal image and the current frame, (B, H, W, 3) uint8 each -> the goal token (B, D).
+
+    As NavDP's image goal: the two images stacked as 6 channels into one encoder and pooled to one token, so
+    the token can say where the goal view lies relative to what the robot sees now. A compact CNN (the
+    cnn_pool stem) whatever the observation encoder is: the token is one vector, not a feature map.
+    """
+
+    def __init__(self, d: int, width: int):
+        super().__init__()
+        self.net = CompactEncoder(6, width, d, "cnn_pool")
+        self.out = nn.Linear(d, d)
+
+    @staticmethod
+    def _prep(x: torch.Tensor) -> torch.Tensor:
+        return x.movedim(-1, -3).float() / 127.5 - 1.0
+
+    def forward(self, goal_image: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([self._prep(goal_image), self._prep(rgb)], dim=1)
+        return self.out(self.net(x).mean(1))
+
+
+def image_goal_rows(goal_image: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(images with the missing ones zero, (B,) bool mask of the items that take their image goal): the items
+    whose point goal is missing (NaN) and whose goal image is given. `goal_image` (B, H, W, 3) is uint8 (every
+    item has one) or float with NaN in the items that have none (a training batch mixing goal kinds)."""
+    mask = torch.isnan(goal).any(1)
+    if goal_image.is_floating_point():
+        given = ~torch.isnan(goal_image).flatten(1).any(1)
+        goal_image = torch.nan_to_num(goal_image, nan=0.0)
+        mask = mask & given
+    return goal_image, mask
 
 
 class TrajectoryDecoder(nn.Module):

@@ -30,15 +30,17 @@ from navcmpo.models.heads import (
     AuxGoalHead,
     Condition,
     GoalEmbedding,
+    ImageGoalEncoder,
     ObservationEncoder,
     OPPHead,
     TrajectoryDecoder,
+    image_goal_rows,
 )
 
 
 # NavPolicy.encode's arguments, in order, as observation dicts name them (`odom` only with sim.odometry,
-# `grid` only with sim.memory)
-INPUT_KEYS = ("rgb", "depth", "goal", "odom", "grid")
+# `grid` only with sim.memory, `goal_image` only for image goals)
+INPUT_KEYS = ("rgb", "depth", "goal", "odom", "grid", "goal_image")
 
 
 @dataclass
@@ -92,6 +94,7 @@ class NavPolicy(nn.Module):
         self.generator = make_generator(cfg.generator, self._velocity, W, channels)
         self.obs_encoder = ObservationEncoder(cfg)
         self.goal_embed = GoalEmbedding(d, cfg.sim.odometry, nogoal="none" in cfg.model.goal_kinds)
+        self.image_goal_enc = ImageGoalEncoder(d, cfg.model.encoder_width) if "image" in cfg.model.goal_kinds else None
         self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels)
         # NavDP's critic shares the generator's decoder; a forked critic (Stage 2) has its own copy
         self.critic_decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels) \
@@ -123,10 +126,21 @@ class NavPolicy(nn.Module):
 
     # ---- networks --------------------------------------------------------
     def encode(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor,
-               odom: torch.Tensor | None = None, grid: torch.Tensor | None = None) -> Condition:
+               odom: torch.Tensor | None = None, grid: torch.Tensor | None = None,
+               goal_image: torch.Tensor | None = None) -> Condition:
         """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0,
-        grid (B, 2, G, G) where sim.memory > 0 -> Condition."""
-        return Condition(self.obs_encoder(rgb, depth, grid), self.goal_embed(goal, odom))
+        grid (B, 2, G, G) where sim.memory > 0, goal_image (B, H, W, 3) for image goals (uint8, or float with
+        NaN in the items without one: heads.image_goal_rows) -> Condition. An item's goal is its point where
+        given, else its goal image where given, else none."""
+        image = mask = None
+        if goal_image is not None:
+            if self.image_goal_enc is None:
+                raise ValueError(f"this policy is not trained for image goals (model.goal_kinds "
+                                 f"{self.cfg.model.goal_kinds}); train one with "
+                                 "--set 'model.goal_kinds=[point, none, image]'")
+            goal_image, mask = image_goal_rows(goal_image, goal)
+            image = self.image_goal_enc(goal_image, rgb[:, -1])
+        return Condition(self.obs_encoder(rgb, depth, grid), self.goal_embed(goal, odom, image, mask))
 
     def encode_obs(self, obs: dict) -> Condition:
         """encode() of a batched observation dict (numpy or torch): its INPUT_KEYS, odom and grid where present."""
@@ -188,9 +202,12 @@ class NavPolicy(nn.Module):
             critic = critic + sampled
             terms["critic_samples"] = sampled.item()
         # the goal in units of the 10 m clip: metres squared would dominate the total loss and the grad clip;
-        # items without a goal (NaN, model.goal_kinds with none) have nothing to regress
-        has = ~torch.isnan(batch["goal"]).any(1)
-        aux = F.mse_loss(self.aux_head(cond.goal[has]), GoalEmbedding.clip(batch["goal"][has]) / GoalEmbedding.LIMIT) \
+        # an image goal's target is where its frame was taken; items without a goal have nothing to regress
+        target = batch["goal"]
+        if batch.get("goal_image_xy") is not None:
+            target = torch.where(torch.isnan(target), batch["goal_image_xy"].to(target), target)
+        has = ~torch.isnan(target).any(1)
+        aux = F.mse_loss(self.aux_head(cond.goal[has]), GoalEmbedding.clip(target[has]) / GoalEmbedding.LIMIT) \
             if bool(has.any()) else cond.goal.sum() * 0.0
         total = total + s1.w_critic * critic + s1.w_aux * aux
         terms.update(critic=critic.item(), aux=aux.item(), loss=total.item())
@@ -284,7 +301,8 @@ class NavPolicy(nn.Module):
         clock = _Clock(dev, profile)
 
         goal = np.asarray(_tensor(obs["goal"], "cpu"), dtype=np.float64)
-        check_goals(goal, self.cfg.model.goal_kinds)
+        image_rows = goal_image_rows(obs, goal)
+        check_goals(goal, self.cfg.model.goal_kinds, image_rows)
         cond = self.encode_obs(obs) if cond is None else cond
         timings["encode"] = clock.lap()
         B = cond.memory.shape[0]
@@ -316,7 +334,7 @@ class NavPolicy(nn.Module):
         timings["generate"] = total - cgtr_ms[0]
         cands = self.denormalize(z).view(B, K, z.shape[1], 3)
         cands_np = cands.cpu().numpy()  # the result's copy, also what the turn hysteresis reads
-        scores_np = nogoal_scores(cands_np, self.critic(z, critic_mem).view(B, K).cpu().numpy(), goal)
+        scores_np = nogoal_scores(cands_np, self.critic(z, critic_mem).view(B, K).cpu().numpy(), goal, image_rows)
         scores = torch.as_tensor(scores_np, device=dev)
         index = torch.as_tensor(rank(cands_np, scores_np, last_turn if res["hold_turn"] else None), device=dev)
         best = cands[torch.arange(B, device=dev), index]
@@ -337,19 +355,39 @@ class NavPolicy(nn.Module):
 NOGOAL_SHORT_M, NOGOAL_SHORT_PENALTY = 1.0, -10.0  # NavDP's no-goal rule
 
 
-def check_goals(goal: np.ndarray, kinds) -> None:
-    """ValueError where a goal (B, 2) is missing (NaN: no goal) for a policy trained for point goals only."""
-    if "none" not in kinds and np.isnan(goal).any():
+def goal_image_rows(obs: dict, goal: np.ndarray) -> np.ndarray | None:
+    """(B,) bool: the environments of a batched observation that plan to their goal image (heads.image_goal_rows),
+    or None where it has no `goal_image`."""
+    if obs.get("goal_image") is None:
+        return None
+    image = _tensor(obs["goal_image"], "cpu")
+    return image_goal_rows(image, torch.as_tensor(goal))[1].numpy()
+
+
+def check_goals(goal: np.ndarray, kinds, image_rows: np.ndarray | None = None) -> None:
+    """ValueError where a goal (B, 2) is missing (NaN: no goal) for a policy trained for point goals only, or an
+    image goal (`image_rows` (B,) bool) is given to one trained without them."""
+    nogoal = np.isnan(goal).any(1)
+    if image_rows is not None:
+        if image_rows.any() and "image" not in kinds:
+            raise ValueError(f"an image goal is given, and this policy is not trained for image goals "
+                             f"(model.goal_kinds {list(kinds)}); train one with "
+                             "--set 'model.goal_kinds=[point, none, image]'")
+        nogoal = nogoal & ~image_rows
+    if "none" not in kinds and nogoal.any():
         raise ValueError("a goal is missing (NaN), and this policy is trained for point goals only "
                          f"(model.goal_kinds {list(kinds)}); no-goal planning needs a checkpoint trained with "
                          "--set 'model.goal_kinds=[point, none]'")
 
 
-def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """The critic scores (B, K) to rank, where an environment has no goal (NaN) with NavDP's rule: candidates
-    (B, K, W, 3) whose last waypoint lies less than 1 m from the robot get -10 (exploring means moving away;
-    a critic of safety alone favours standing)."""
+def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray,
+                  image_rows: np.ndarray | None = None) -> np.ndarray:
+    """The critic scores (B, K) to rank, where an environment has no goal (NaN, and no goal image: `image_rows`)
+    with NavDP's rule: candidates (B, K, W, 3) whose last waypoint lies less than 1 m from the robot get -10
+    (exploring means moving away; a critic of safety alone favours standing)."""
     nogoal = np.isnan(np.asarray(goal)).any(1)
+    if image_rows is not None:
+        nogoal = nogoal & ~np.asarray(image_rows, dtype=bool)
     if not nogoal.any():
         return scores
     reach = np.linalg.norm(np.asarray(cands)[..., -1, :2], axis=-1)

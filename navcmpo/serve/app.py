@@ -8,7 +8,9 @@
                                checkpoint not trained without goals (model.goal_kinds) answers 422
     POST /pixelgoal_step       multipart as /pointgoal_step, goal_data = pixels {goal_x: [u], goal_y: [v]} of the
                                frames: each back-projected with its depth to a point goal (navcmpo.serve.service)
-    POST /imagegoal_step       -> 501: navcmpo does not train image goals
+    POST /imagegoal_step       multipart as /nogoal_step plus file goal (the B goal images stacked as image is):
+                               the same reply; a checkpoint not trained for image goals answers 422
+    POST /navdp_step_ip_mixgoal -> 501: a point and an image goal at once are not an input of navcmpo's policies
     GET  /health               checkpoint id, method, input size, plan settings, sessions, served config
 
 Every error is a JSON reply {"error": one line}: a 4xx for a request at fault
@@ -48,6 +50,7 @@ from navcmpo.serve.protocol import (
     SESSION_HEADER,
     ProtocolError,
     decode_frames,
+    decode_rgb,
     finite_json,
     load_json,
     parse_goal,
@@ -57,7 +60,7 @@ from navcmpo.serve.protocol import (
 from navcmpo.serve.service import session_name
 
 TOKEN_ENV = "NAVCMPO_SERVE_TOKEN"
-UNSUPPORTED = {"imagegoal_step": "image goals"}
+UNSUPPORTED = {"navdp_step_ip_mixgoal": "a point and an image goal together"}
 MAX_BYTES = 32 * 2**20
 MAX_HEADER_BYTES = 16 * 1024  # a half-open request's headers buffered per connection at most
 INBUF_BYTES = 64 * 1024  # a body beyond this is spooled to a temporary file, not held in memory
@@ -216,10 +219,17 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
         doc = json_body()
         return reply(json.dumps(service.reset_env(doc, session_of(doc.get("session")))))
 
-    def step(goal: bool, pixels: bool = False):
+    def step(goal: bool, pixels: bool = False, image: bool = False):
         t0 = time.perf_counter()
         req = flask.request
-        if not goal and "none" not in service.cfg.model.goal_kinds:
+        kinds = service.cfg.model.goal_kinds
+        if image and "image" not in kinds:
+            raise ProtocolError(f"/imagegoal_step: this checkpoint is not trained for image goals (model.goal_kinds "
+                                f"{kinds}); serve one trained with --set 'model.goal_kinds=[point, none, image]'", 422)
+        if image and not service.plans_images:
+            raise ProtocolError("/imagegoal_step: the ONNX runtime plans point goals and none; serve image goals "
+                                "with --runtime torch", 422)
+        if not goal and not image and "none" not in kinds:
             raise ProtocolError(f"/nogoal_step: this checkpoint is trained for point goals only (model.goal_kinds "
                                 f"{service.cfg.model.goal_kinds}); serve one trained with "
                                 "--set 'model.goal_kinds=[point, none]', or use /pointgoal_step", 422)
@@ -230,12 +240,19 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
                 raise ProtocolError(f"{part}: missing; send multipart files image (RGB) and depth")
         rgb, depth = decode_frames(req.files["image"].read(), req.files["depth"].read(), batch, max_pixels)
         goals = parse_goal(req.form.get("goal_data"), batch) if goal else np.full((batch, 2), np.nan)
+        goal_images = None
+        if image:
+            if "goal" not in req.files:
+                raise ProtocolError("goal: missing; send the goal images as multipart file goal (JPEG or PNG, the B "
+                                    "images stacked vertically as image is)")
+            goal_images = decode_rgb(req.files["goal"].read(), batch, max_pixels)
         if pixels:
             goals = service.pixel_goals(depth, goals, session)
         poses = parse_pose(req.form.get("pose_data"), batch)
         seed = parse_seed(req.form.get("seed"))
         decode_ms = 1e3 * (time.perf_counter() - t0)
-        doc = service.step(rgb, depth, goals, seed=seed, poses=poses, session=session, generation=generation)
+        doc = service.step(rgb, depth, goals, seed=seed, poses=poses, session=session, generation=generation,
+                           goal_images=goal_images)
         doc["timings_ms"]["decode"] = decode_ms
         return reply(finite_json(doc))
 
@@ -251,11 +268,15 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
     def pixelgoal_step():
         return step(goal=True, pixels=True)
 
+    @app.post("/imagegoal_step")
+    def imagegoal_step():
+        return step(goal=False, image=True)
+
     for route, what in UNSUPPORTED.items():
         def unsupported(route=route, what=what):
-            return error(f"/{route} is not supported by this policy: it plans to point goals (and pixel goals "
-                         f"through their depth) and without a goal ({what} are not an input of navcmpo's policies); "
-                         "use /pointgoal_step, /pixelgoal_step or /nogoal_step", 501)
+            return error(f"/{route} is not supported by this policy: it plans to a point goal (a pixel goal through "
+                         f"its depth), an image goal or none ({what} are not an input of navcmpo's policies); "
+                         "use /pointgoal_step, /pixelgoal_step, /imagegoal_step or /nogoal_step", 501)
 
         app.add_url_rule(f"/{route}", route, unsupported, methods=["POST"])
 

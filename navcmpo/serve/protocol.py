@@ -100,16 +100,22 @@ def pose_field(poses: np.ndarray) -> str:
 
 
 def step_request(rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, codec: str = "navdp",
-                 seed: int | None = None, now: float = 0.0, poses: np.ndarray | None = None) -> tuple[dict, dict]:
+                 seed: int | None = None, now: float = 0.0, poses: np.ndarray | None = None,
+                 goal_images: np.ndarray | None = None) -> tuple[dict, dict]:
     """(files, form fields) of a /pointgoal_step request for B environments, as NavDP's client builds it,
-    with our pose_data where `poses` (B, 3) are given (NavDP's servers ignore the field)."""
+    with our pose_data where `poses` (B, 3) are given (NavDP's servers ignore the field); with `goal_images`
+    (B, H, W, 3) those of an /imagegoal_step request (the file goal, encoded as image is; no goal_data)."""
     if codec not in CODECS:
         raise ValueError(f"unknown codec {codec!r}; valid: {', '.join(CODECS)}")
     ext, mime = ("jpg", "image/jpeg") if codec == "navdp" else ("png", "image/png")
     dext, dmime = ("png", "image/png") if codec == "navdp" else ("tiff", "image/tiff")
     files = {"image": (f"image.{ext}", encode_rgb(rgb, codec), mime),
              "depth": (f"depth.{dext}", encode_depth(depth, codec), dmime)}
-    data = {"goal_data": goal_field(goals), "depth_time": str(now), "rgb_time": str(now)}
+    data = {"depth_time": str(now), "rgb_time": str(now)}
+    if goal_images is not None:
+        files["goal"] = (f"goal.{ext}", encode_rgb(goal_images, codec), mime)
+    elif np.isfinite(goals).all():
+        data["goal_data"] = goal_field(goals)
     if seed is not None:
         data["seed"] = str(int(seed))
     if poses is not None:

@@ -135,6 +135,8 @@ class PlanningService:
         self.sessions: dict[str, Session] = {}
         self.steps_served = 0
         self._generation = 0
+        # PyTorch's planner encodes goal images; an ONNX export's graphs take point goals and none
+        self.plans_images = getattr(policy, "image_goal_enc", None) is not None
 
     # ---- sessions --------------------------------------------------------
     def _expire(self, now: float) -> None:
@@ -251,9 +253,10 @@ class PlanningService:
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,
              poses: np.ndarray | None = None, session: str = DEFAULT_SESSION,
-             generation: int | None = None) -> dict:
+             generation: int | None = None, goal_images: np.ndarray | None = None) -> dict:
         """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2), poses (B, 3) the bases' odometry poses
-        (None: estimated from this session's replies; unused without sim.odometry or sim.memory) -> the reply
+        (None: estimated from this session's replies; unused without sim.odometry or sim.memory), goal_images
+        (B, H', W', 3) uint8 for image goals (goals NaN; fitted to the input size as the frames are) -> the reply
         document,
         plus timings_ms {fit (resizing), wait (for another request's planning), plan} that NavDP's clients ignore.
 
@@ -264,6 +267,8 @@ class PlanningService:
         t_fit = time.perf_counter()
         rgb = np.stack([fit_image(f, h, w) for f in rgb])
         depth = np.stack([fit_image(f, h, w, nearest=True) for f in depth])
+        if goal_images is not None:
+            goal_images = np.stack([fit_image(f, h, w) for f in goal_images])
         t_wait = time.perf_counter()
         fit_ms = 1e3 * (t_wait - t_fit)
         with self.lock:
@@ -275,6 +280,8 @@ class PlanningService:
                                     f"(batch_size {B}) while it was decoded", 409)
             history = np.stack([hist.push(frame) for hist, frame in zip(s.histories, rgb)])
             obs = {"rgb": history, "depth": depth, "goal": goals.astype(np.float32)}
+            if goal_images is not None:
+                obs["goal_image"] = goal_images
             if s.odometry:
                 given = [None] * B if poses is None else poses
                 odom = np.stack([odo.observe(p) for odo, p in zip(s.odometry, given)])

@@ -22,6 +22,9 @@ Episodes end on success (within cfg.sim.success_radius; terminated), when stuck
 `reset(options={"task": "nogoal"})` runs the episode without a goal (NavDP's exploration task): `goal` is
 NaN in every observation, there is no success, and the episode ends at the first blocked control step
 (termination "collision", as InternNav's no-goal evaluation ends on contact), stuck or at the time limit.
+`reset(options={"task": "imagegoal"})` runs it to the same goal given as an image: `goal` is NaN and
+`goal_image` (H, W, 3) uint8 is what the robot's camera sees standing at the goal, facing the way the
+expert's shortest path arrives (`goal_view_pose`); it ends as a point-goal episode does.
 """
 
 from __future__ import annotations
@@ -44,7 +47,8 @@ from navcmpo.sim.robots import get_robot
 from navcmpo.sim.scenes import SceneSpec, generate_scene
 
 REWARD_TERMS = ("progress", "clearance", "collision", "success", "stuck")  # info["reward_terms"], unweighted
-TASKS = ("pointgoal", "nogoal")  # reset(options={"task": ...})
+TASKS = ("pointgoal", "imagegoal", "nogoal")  # reset(options={"task": ...})
+ARRIVAL_M = 0.5  # the goal image faces along the expert path's last half metre
 GOAL_LIMIT = 1000.0  # metres; a finite bound for the goal's observation space
 
 
@@ -126,6 +130,9 @@ class NavEnv(gym.Env):
         self._plan_poses = [self.pose.copy()]
         self._last_geo = self.geodesic_length
         self.expert_path = None
+        self.goal_image = None
+        if self.task == "imagegoal":
+            self.goal_image, _ = self.renderer.render(self.goal_view_pose(), self.robot, 0.0)
         self._history = FrameHistory(self.cfg.sim.rgb_history, self.cfg.sim.history_stride)
         self._odometry = PoseHistory(self.cfg.sim.odometry) if self.cfg.sim.odometry else None
         self._memory = DepthMemory(self.cfg.sim, DepthCamera.of(self.robot, self.h, self.w)) \
@@ -153,6 +160,8 @@ class NavEnv(gym.Env):
         rgb, depth = self.renderer.render(self.pose, self.robot, self.t)
         goal = world_to_robot(self.goal, self.pose) if self.task == "pointgoal" else np.full(2, np.nan)
         obs = {"rgb": self._history.push(rgb), "depth": depth, "goal": goal.astype(np.float32)}
+        if self.goal_image is not None:
+            obs["goal_image"] = self.goal_image
         if self._odometry is not None:
             obs["odom"] = self._odometry.push(self.pose)
         if self._memory is not None:
@@ -211,6 +220,18 @@ class NavEnv(gym.Env):
                 "collided": bool(collided), "path_length": float(self.path_length),
                 "reward_terms": {k: float(v) for k, v in terms.items()}, "termination": termination,
                 "geodesic_length": float(self.geodesic_length), "scene": self.scene, "time": float(self.t)}
+
+    def goal_view_pose(self) -> np.ndarray:
+        """(x, y, yaw): the goal, facing the way the expert's shortest path from the start arrives there (along
+        its last ARRIVAL_M metres; the start's bearing where no path is found)."""
+        path = plan_path(self.geometry, self.pose[:2], self.goal, self.robot.radius, self.cfg.sim.expert_margin)
+        tail = self.pose[:2]
+        if path is not None and len(path) > 1:
+            pts = np.asarray(path, dtype=np.float64)[:, :2]
+            back = np.cumsum(np.linalg.norm(np.diff(pts[::-1], axis=0), axis=1))
+            tail = pts[::-1][1:][min(int(np.searchsorted(back, ARRIVAL_M)), len(back) - 1)]
+        d = self.goal - tail
+        return np.array([self.goal[0], self.goal[1], float(np.arctan2(d[1], d[0]))])
 
     # ------------------------------------------------------------ privileged expert
     def expert_action(self) -> np.ndarray:

@@ -277,7 +277,7 @@ def _init_from(policy, cfg, init: Path) -> dict:
     if ck_cfg.model.critic_fork and not cfg.model.critic_fork:
         raise NavcmpoError(f"--init {init} has a forked critic (its own decoder), which cannot be shared back; "
                            "set model.critic_fork=true")
-    # a point-goal checkpoint may start a run that adds no-goal planning: only its none token is new
+    # a checkpoint may start a run that adds goal kinds: only their weights (none token, image encoder) are new
     new_kinds = set(cfg.model.goal_kinds) - set(ck_cfg.model.goal_kinds)
     same_model = ck_cfg.model.model_copy(update={"goal_kinds": cfg.model.goal_kinds}) == cfg.model \
         and set(ck_cfg.model.goal_kinds) <= set(cfg.model.goal_kinds)
@@ -288,7 +288,8 @@ def _init_from(policy, cfg, init: Path) -> dict:
         raise NavcmpoError(f"--init {init} reads other observations ({mismatch}): "
                            "give this run the checkpoint's sim settings (--set sim.KEY=VALUE) or train without --init")
     missing, unexpected = policy.load_state_dict(source.state_dict(), strict=False)
-    if unexpected or any(not k.endswith("none_token") for k in missing) or (missing and not new_kinds):
+    new = ("goal_embed.none_token" if "none" in new_kinds else None, "image_goal_enc." if "image" in new_kinds else None)
+    if unexpected or any(not any(n and k.startswith(n) for n in new) for k in missing):
         raise NavcmpoError(f"--init {init}: its weights do not fit this network (missing {missing[:3]}, unexpected "
                            f"{unexpected[:3]}); use the same --method and --preset")
     return parent_ref(str(init), doc), dict(doc["stats"])

@@ -132,10 +132,12 @@ def test_turn_in_place_is_navdps_fallback():
 
 
 def test_unsupported_goal_kinds_say_so(server):
-    r = requests.post(f"{server.url}/imagegoal_step", timeout=TIMEOUT)
+    r = requests.post(f"{server.url}/navdp_step_ip_mixgoal", timeout=TIMEOUT)
     assert r.status_code == 501 and "not supported by this policy" in r.json()["error"]
     r = requests.post(f"{server.url}/nogoal_step", timeout=TIMEOUT)  # a checkpoint trained for point goals only
     assert r.status_code == 422 and "model.goal_kinds=[point, none]" in r.json()["error"]
+    r = requests.post(f"{server.url}/imagegoal_step", timeout=TIMEOUT)
+    assert r.status_code == 422 and "model.goal_kinds=[point, none, image]" in r.json()["error"]
 
 
 def test_health_names_the_checkpoint(server, service):

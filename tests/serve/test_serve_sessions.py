@@ -255,3 +255,49 @@ def test_a_nogoal_checkpoint_answers_navdps_nogoal_step(tmp_path):
             assert np.isfinite(traj).all() and np.isfinite(values).all()
         traj, _, _ = navdp_pointgoal_step(srv.url, np.array([[2.0, 0.0], [3.0, 1.0]]), *_frames(rng, B, 48, 64))
         assert traj.shape == (B, 24, 3)
+
+
+def test_an_image_goal_checkpoint_answers_navdps_imagegoal_step(tmp_path):
+    """NavDP's client's imagegoal_step: the frames plus file goal (the goal images stacked as a JPEG). The reply
+    is the in-process plan to the goal image fitted to the checkpoint's input; without the file a 400."""
+    import torch
+
+    from navcmpo.config import load_config
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from navcmpo.serve import load_service
+    from navcmpo.serve.protocol import step_request
+    from navcmpo.serve.service import fit_image
+    from navcmpo.sim.history import FrameHistory
+    from tests.synthetic import STATS
+
+    from .test_serve_protocol import TIMEOUT, _cv2_imencode, _navdp_files, _navdp_reply
+
+    cfg = load_config("tiny", overrides=["model.goal_kinds=[point, none, image]"])
+    torch.manual_seed(0)
+    service = load_service(save_checkpoint(tmp_path / "i", build_policy(cfg, STATS).eval(), cfg, STATS))
+    h, w = service.input_hw
+    rng = np.random.default_rng(0)
+    with BackgroundServer(create_app(service), "127.0.0.1", 0) as srv:
+        navdp_reset(srv.url, np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]]), -1e9, 2)
+        rgb, depth = _frames(rng, 2, 48, 64)
+        goal = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
+        files = {**_navdp_files(rgb, depth), "goal": ("goal.jpg", _cv2_imencode(np.concatenate(goal), ".jpg"),
+                                                      "image/jpeg")}
+        traj, all_traj, values = _navdp_reply(requests.post(f"{srv.url}/imagegoal_step", files=files, timeout=TIMEOUT,
+                                                            data={"depth_time": 0, "rgb_time": 0}))
+        assert traj.shape == (2, 24, 3) and all_traj.shape[:2] == values.shape == (2, service.plan["candidates"])
+        navdp_reset(srv.url, np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]]), -1e9, 1)
+        rgb, depth = _frames(rng, 1, h, w)
+        files, data = step_request(rgb, depth[..., 0], np.full((1, 2), np.nan), "lossless", seed=4,
+                                   goal_images=goal[:1])
+        reply = requests.post(f"{srv.url}/imagegoal_step", files=files, data=data, timeout=TIMEOUT).json()
+        history = FrameHistory(cfg.sim.rgb_history, cfg.sim.history_stride)
+        want = service.policy.plan({"rgb": history.push(rgb[0])[None], "depth": depth[..., 0],
+                                    "goal": np.full((1, 2), np.nan, np.float32),
+                                    "goal_image": fit_image(goal[0], h, w)[None]}, seed=4)
+        shift = np.array([service.camera_forward, 0.0, 0.0])
+        np.testing.assert_allclose(np.array(reply["trajectory"]), want.trajectory - shift, atol=1e-6)
+        files.pop("goal")
+        r = requests.post(f"{srv.url}/imagegoal_step", files=files, data=data, timeout=TIMEOUT)
+        assert r.status_code == 400 and "goal: missing" in r.json()["error"]
