@@ -440,6 +440,11 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
             for policy, name in [*zip(checkpoints, methods), ("straight", "straight"), ("random-turn", "random-turn")]:
                 report.summaries.append(evaluate_step(ncfg, policy, f"{name}-nogoal", out, log, progress))
                 report.names.append(f"{name}-nogoal")
+        if "image" in cfg.model.goal_kinds:  # the same episodes, each goal given as the view from it
+            icfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={"task": "imagegoal"})})
+            for policy, name in [*zip(checkpoints, methods), ("random-turn", "random-turn")]:
+                report.summaries.append(evaluate_step(icfg, policy, f"{name}-imagegoal", out, log, progress))
+                report.names.append(f"{name}-imagegoal")
         if cfg.quickstart.stage2 and "navcmp" in methods:
             for name, summary in _adapt(cfg, Path(checkpoints[methods.index("navcmp")]), out, log, progress):
                 report.names.append(name)

@@ -79,7 +79,7 @@ def eval_command(
 ) -> None:
     """Point-goal benchmark in PyBullet: SR, SPL, collisions per scene family, for a checkpoint, expert, straight or random-turn.
 
-    --task nogoal: the same episodes' starts without goals (time survived, area explored). With --scene-file (and no --scene) only those files are evaluated, --episodes episodes each (family custom)."""
+    --task imagegoal: the same episodes, each goal given as the view from it. --task nogoal: the same episodes' starts without goals (time survived, area explored). With --scene-file (and no --scene) only those files are evaluated, --episodes episodes each (family custom)."""
     from navcmpo.errors import NavcmpoError
     from navcmpo.config import check_families
 

@@ -48,6 +48,7 @@ def write_report(directory: str | Path) -> Path:
         lines += _rounds_section(d, method, results["summaries"].get(method))
     if methods:
         lines += _maps_section(d, methods[0])
+    lines += _imagegoal_section(results)
     lines += _exploration_section(d, results)
     lines += _adaptation_section(d, results["summaries"])
     if results.get("profile"):
@@ -80,6 +81,20 @@ def _results_section(results: dict) -> list[str]:
     return ["## Results", "", *_md_table(header, rows),
             "SR / SPL in % per scene family and their mean; SR 95% CI: Wilson interval of the pooled SR; Stuck: "
             "episodes that ended stuck; Inference: median planning time per step (ms).", ""]
+
+
+def _imagegoal_section(results: dict) -> list[str]:
+    """The image-goal task's table (summaries named NAME-imagegoal): the point-goal episodes, each goal given as
+    the view from it."""
+    from navcmpo.eval.results import table_rows
+
+    summaries = {n: s for n, s in results["summaries"].items() if s.get("task") == "imagegoal"}
+    if not summaries:
+        return []
+    header, rows = table_rows([{**s, "label": name} for name, s in summaries.items()])
+    return ["## Image goals", "", *_md_table(header, rows),
+            "The benchmark's episodes, each goal given as the image the robot's camera sees standing at it, facing "
+            "the way the expert arrives (no point goal); columns as above. random-turn cannot read the image.", ""]
 
 
 def _exploration_section(d: Path, results: dict) -> list[str]:

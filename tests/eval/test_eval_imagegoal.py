@@ -149,3 +149,17 @@ def test_eval_imagegoal_runs_and_refuses_what_cannot_plan_to_images(tmp_path, im
         prepare_benchmark(cfg, str(odometry_ckpt))
     expert = prepare_benchmark(cfg, "expert")  # the privileged planner knows the goal: the upper bound
     assert expert.meta["evaluation_key"] != prepare_benchmark(load_config("tiny"), "expert").meta["evaluation_key"]
+
+
+def test_imagegoal_over_http_reproduces_the_in_process_records(image_ckpt):
+    from navcmpo.eval.benchmark import run_benchmark
+    from navcmpo.serve import load_service
+    from navcmpo.serve.app import BackgroundServer, create_app
+    from tests.eval.test_eval_http import SHORT, _comparable
+
+    cfg = load_config("tiny", values={**SHORT, "eval": {**SHORT["eval"], "task": "imagegoal"}})
+    ref = run_benchmark(cfg, str(image_ckpt))
+    with BackgroundServer(create_app(load_service(image_ckpt)), "127.0.0.1", 0) as srv:
+        served = run_benchmark(cfg, f"{srv.url}/?codec=lossless")  # the agent posts /imagegoal_step
+    assert [_comparable(r) for r in served.records] == [_comparable(r) for r in ref.records]
+    assert ref.meta["task"] == served.meta["task"] == "imagegoal"
