@@ -155,13 +155,12 @@ class GoalEmbedding(nn.Module):
 
     def forward(self, goal: torch.Tensor, odom: torch.Tensor | None = None, image: torch.Tensor | None = None,
                 image_mask: torch.Tensor | None = None) -> torch.Tensor:
+        # a missing goal (NaN) enters the linear layer as zero: NaN there would reach its weights' gradients
+        has = ~torch.isnan(goal).any(1, keepdim=True)
+        g = self.clip(torch.where(has, goal, torch.zeros_like(goal)))
+        token = self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1))
         if self.none_token is not None:
-            has = ~torch.isnan(goal).any(1, keepdim=True)
-            g = self.clip(torch.where(has, goal, torch.zeros_like(goal)))
-            token = torch.where(has, self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1)), self.none_token)
-        else:
-            g = self.clip(goal)
-            token = self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1))
+            token = torch.where(has, token, self.none_token)
         if image is not None:
             token = torch.where(image_mask[:, None], image, token)
         if self.odom is not None:

@@ -83,6 +83,29 @@ def test_image_items_show_a_later_frame_and_hide_its_point(labelled_tiny):
     assert "goal_image" not in plain[0]
 
 
+def test_a_batch_mixing_image_and_point_goals_trains_every_weight_finitely(labelled_tiny):
+    import torch
+    from torch.utils.data import default_collate
+
+    from navcmpo.data.dataset import NavDataset
+    from navcmpo.models.policy import build_policy
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["model.goal_kinds=[point, image]", "stage1.image_share=0.5"])
+    ds = NavDataset(labelled_tiny, cfg)
+    ds.reseed(1)
+    batch = default_collate(ds.__getitems__(list(range(0, len(ds), 3))[:32]))
+    assert torch.isnan(batch["goal"]).any() and torch.isfinite(batch["goal"]).any()
+    torch.manual_seed(0)
+    policy = build_policy(cfg, STATS)
+    loss, terms = policy.compute_loss(batch)
+    loss.backward()
+    assert np.isfinite(terms["loss"]) and terms["aux"] > 0
+    grads = {n: p.grad for n, p in policy.named_parameters() if p.grad is not None}
+    assert all(torch.isfinite(g).all() for g in grads.values())  # the hidden points' NaN reaches no gradient
+    assert grads["image_goal_enc.out.weight"].abs().sum() > 0 and grads["goal_embed.lin.weight"].abs().sum() > 0
+
+
 def test_the_policy_plans_to_its_goal_image(image_ckpt, odometry_ckpt):
     import torch
 
