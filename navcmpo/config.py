@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator, model_validator
 
 from navcmpo.errors import ConfigError
 from navcmpo.methods import METHODS, Method
@@ -159,12 +159,14 @@ class ModelConfig(Section):
         "image also image goals (a later frame of the same episode, encoded with the current frame, for "
         "stage1.image_share of the items)")
 
-    @model_validator(mode="after")
-    def _check_goals(self) -> "ModelConfig":
-        if "point" not in self.goal_kinds or len(set(self.goal_kinds)) != len(self.goal_kinds):
-            raise ValueError(f"model.goal_kinds {self.goal_kinds}: give point, and none for no-goal exploration or "
-                             "image for image goals, each once, e.g. [point, none, image]")
-        return self
+    @field_validator("goal_kinds")
+    @classmethod
+    def _check_goals(cls, kinds: list[str]) -> list[str]:
+        if "point" not in kinds or len(set(kinds)) != len(kinds):
+            raise ValueError(f"model.goal_kinds {kinds}: give point, and none for no-goal exploration or image for "
+                             "image goals, each once, e.g. [point, none, image]")
+        # one order, so that the same kinds are the same recipe (and network) however they were listed
+        return [k for k in ("point", "none", "image") if k in kinds]
 
 
 class GeneratorConfig(Section):
@@ -219,8 +221,9 @@ class Stage1Config(Section):
     nogoal_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained without a goal where "
                                 "model.goal_kinds has none (its critic labels score safety only)")
     image_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained with an image goal where "
-                               "model.goal_kinds has image: the RGB frame of a later frame of the same expert-driven "
-                               "episode, at least one trajectory horizon along its path (its point goal hidden)")
+                               "model.goal_kinds has image, among the items that have a later frame of the same "
+                               "expert-driven episode at least one trajectory horizon along its path and were not "
+                               "drawn without a goal: that frame's RGB, its point goal hidden")
     ckpt_every: int = Field(500, ge=1)
     log_every: int = Field(10, ge=1)
     num_workers: int = Field(0, ge=0)

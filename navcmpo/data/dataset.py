@@ -16,8 +16,8 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   With "none" in cfg.model.goal_kinds a share cfg.stage1.nogoal_share of the items has no goal: `goal` and
   `goal_world` NaN, their critic labels safety alone (NavDP trains its no-goal branch on the same
   trajectories).
-  With "image" in cfg.model.goal_kinds a share cfg.stage1.image_share of the items, among those that can
-  take a later goal, has an image goal: `goal_image` (H,W,3) float32 is the RGB of a later frame drawn as
+  With "image" in cfg.model.goal_kinds a share cfg.stage1.image_share of the items that can take a later
+  goal and have not been drawn without one has an image goal: `goal_image` (H,W,3) float32 is the RGB of a later frame drawn as
   for later goals (NavDP's image goals are later frames of the same trajectory), `goal_image_xy` (2,) the
   position it was taken at in the robot frame of f (the auxiliary head's target), `goal` NaN, and the critic
   labels and `goal_world` are those of that position. Items without an image goal have both NaN (so that a
@@ -281,13 +281,15 @@ class NavDataset(torch.utils.data.Dataset):
         poses = self.poses[frames]
         goal_world = self._goals(items)
         kinds = self.cfg.model.goal_kinds
+        none = np.zeros(len(items), dtype=bool)
+        if "none" in kinds:  # no goal (NaN) for a share of the items: exploration
+            none = self._rng.random(len(items)) < self.cfg.stage1.nogoal_share
         image = np.zeros(len(items), dtype=bool)
-        if "image" in kinds:  # the position of the later frame the goal image shows
+        if "image" in kinds:  # of the others, the position of the later frame the goal image shows
             image, shown = self._image_goals(items)
+            image &= ~none
             goal_world = np.where(image[:, None], self.poses[shown, :2], goal_world)
-        if "none" in kinds:  # no goal (NaN) for a share of the other items: exploration
-            none = ~image & (self._rng.random(len(items)) < self.cfg.stage1.nogoal_share)
-            goal_world = np.where(none[:, None], np.nan, goal_world)
+        goal_world = np.where(none[:, None], np.nan, goal_world)
         scene = self.scenes[self.episode[items]]
         goal = np.stack([world_to_robot(g, p) for g, p in zip(goal_world, poses)])
         traj = self._rows(h["traj"], frames).astype(np.float64)

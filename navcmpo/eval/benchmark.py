@@ -342,8 +342,10 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
     plan = {k: v for k, v in (plan or {}).items() if v is not None}
     workers = workers or ev.workers
     check_backend(cfg.cluster)
+    if ev.task == "imagegoal" and ev.runtime != "torch" and not is_http_spec(policy):  # before an export is asked for
+        raise NavcmpoError("--task imagegoal: the ONNX export plans point goals and none; use --runtime torch")
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
-    check_task(ev.task, policy, ckpt_cfg, ev.runtime)
+    check_task(ev.task, policy, ckpt_cfg, getattr(agent, "health", None))
     warn_other_robot(agent, ckpt_cfg, robot)
     env_cfg = env_config(cfg, ckpt_cfg)
     files = prepare_scene_files(env_cfg, scene_cache or Path.cwd() / CACHE_DIR, get_robot(robot))
@@ -395,8 +397,9 @@ def record_paths(specs: list[EpisodeSpec], record: tuple[Path, int] | None) -> d
     return {s.index: str(folder / rrd_name(s.index, s.family)) for s in specs[:n]}
 
 
-def check_task(task: str, policy: str, ckpt_cfg, runtime: str = "torch") -> None:
-    """A one-line NavcmpoError where `policy` cannot run `task` (eval.task)."""
+def check_task(task: str, policy: str, ckpt_cfg, health: dict | None = None) -> None:
+    """A one-line NavcmpoError where `policy` cannot run `task` (eval.task); `health`: a planning server's
+    /health, which says whether it plans goal images."""
     from navcmpo.errors import NavcmpoError
 
     if task == "imagegoal":
@@ -405,8 +408,9 @@ def check_task(task: str, policy: str, ckpt_cfg, runtime: str = "torch") -> None
                                f"{ckpt_cfg.model.goal_kinds}); train one with --set "
                                "'model.goal_kinds=[point, none, image]' (`navcmpo train stage1 --init` it from this "
                                "checkpoint)")
-        if ckpt_cfg is not None and runtime != "torch":
-            raise NavcmpoError("--task imagegoal: the ONNX export plans point goals and none; use --runtime torch")
+        if health is not None and health.get("plans_images") is False:
+            raise NavcmpoError(f"--task imagegoal: the server at {policy} plans point goals and none (an ONNX "
+                               "runtime); serve the checkpoint with --runtime torch")
         return
     if task != "nogoal":
         return

@@ -20,6 +20,7 @@ they were planned at.
     map/expert, map/augmented   step    (stores) the expert trajectory and the labels' augmented ones (critic score)
     map/opp/predicted, map/opp/label    outlines through the OPP sectors' distances: prediction, label
     camera/rgb, camera/depth    step    the current frame (depth in metres)
+    camera/goal_image           static  the image-goal task's goal image
     plan/score/{chosen,max,min}, plan/scores (bar chart), plan/cgtr_shift_m, plan/latency_ms
     opp/predicted, opp/label (bar charts), opp/error_m; episode/goal_distance_m; episode/end (text)
 
@@ -283,6 +284,8 @@ class EvalRecorder:
         rec, lc = self.rec, self.cfg.labels
         rec.time(self.steps, env.t)
         rec.images(np.asarray(obs["rgb"])[-1], obs["depth"])
+        if self.steps == 0 and obs.get("goal_image") is not None:
+            rec.log("camera/goal_image", rec.rr.Image(np.asarray(obs["goal_image"], dtype=np.uint8)), static=True)
         rec.robot(env.pose, env.path)
         rec.scalar("episode/goal_distance_m", np.linalg.norm(env.goal - env.pose[:2]))
         rec.scalar("plan/latency_ms", agent.last_ms)

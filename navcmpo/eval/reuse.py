@@ -70,7 +70,9 @@ def evaluation_key(env_cfg, policy: str, meta: dict, files: list) -> str | None:
             "sim": recipe_config(config["sim"]), "labels": recipe_config(config["labels"]),
             "scene_files": scene_files}
     if meta.get("task", "pointgoal") != "pointgoal":  # point-goal keys stay those of the runs made before tasks
-        blob["task"] = {"task": meta["task"], "explore_cell": env_cfg.eval.explore_cell}
+        blob["task"] = {"task": meta["task"]}
+        if meta["task"] == "nogoal":
+            blob["task"]["explore_cell"] = env_cfg.eval.explore_cell
     return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

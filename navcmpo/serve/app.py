@@ -245,7 +245,7 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
             if "goal" not in req.files:
                 raise ProtocolError("goal: missing; send the goal images as multipart file goal (JPEG or PNG, the B "
                                     "images stacked vertically as image is)")
-            goal_images = decode_rgb(req.files["goal"].read(), batch, max_pixels)
+            goal_images = decode_rgb(req.files["goal"].read(), batch, max_pixels, what="goal")
         if pixels:
             goals = service.pixel_goals(depth, goals, session)
         poses = parse_pose(req.form.get("pose_data"), batch)

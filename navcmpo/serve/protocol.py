@@ -114,7 +114,10 @@ def step_request(rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, codec: s
     data = {"depth_time": str(now), "rgb_time": str(now)}
     if goal_images is not None:
         files["goal"] = (f"goal.{ext}", encode_rgb(goal_images, codec), mime)
-    elif np.isfinite(goals).all():
+    elif not np.isnan(goals).all():  # a point goal per environment (NaN in all of them: /nogoal_step)
+        if np.isnan(goals).any():
+            raise ValueError("goals: some environments have a point goal and some none (NaN); one request serves "
+                             "one goal kind")
         data["goal_data"] = goal_field(goals)
     if seed is not None:
         data["seed"] = str(int(seed))
@@ -130,9 +133,10 @@ MAX_JSON_CHARS = 256 * 1024  # a JSON body or field; 256 goals take about 13 KB
 MAX_JSON_DEPTH = 4  # the protocol's deepest document is 3 ({"intrinsic": [[...]]})
 MAX_DIGITS = 18  # an integer literal with more digits is refused before it becomes a Python int
 COORD_LIMIT = 1.0e6  # metres (and radians): a goal or pose beyond it is a 400, not a NaN plan
-FORMATS = {"image": ("JPEG", "PNG"), "depth": ("PNG", "TIFF")}  # NavDP's encodings and our lossless ones
+FORMATS = {"image": ("JPEG", "PNG"), "goal": ("JPEG", "PNG"), "depth": ("PNG", "TIFF")}  # NavDP's encodings and our lossless ones
 DEPTH_MODES = {"PNG": ("I;16", "I;16B", "I;16L", "I"), "TIFF": ("F",)}
 _WANT = {"image": "a JPEG or PNG of the RGB frames stacked vertically",
+         "goal": "a JPEG or PNG of the goal images stacked vertically",
          "depth": "a 16-bit PNG (0.1 mm units) or a float32 TIFF (metres) of the depth frames stacked vertically"}
 
 
@@ -171,10 +175,10 @@ def _unstack(a: np.ndarray, batch: int, what: str) -> np.ndarray:
     return a.reshape(batch, a.shape[0] // batch, *a.shape[1:])
 
 
-def _rgb_array(img, batch: int) -> np.ndarray:
-    _load(img, "image")
+def _rgb_array(img, batch: int, what: str = "image") -> np.ndarray:
+    _load(img, what)
     rgb = np.asarray(img.convert("RGB"))[..., ::-1]
-    return np.ascontiguousarray(_unstack(rgb, batch, "image"))
+    return np.ascontiguousarray(_unstack(rgb, batch, what))
 
 
 def _depth_array(img, batch: int) -> np.ndarray:
@@ -189,9 +193,10 @@ def _depth_array(img, batch: int) -> np.ndarray:
     return _unstack(d, batch, "depth")
 
 
-def decode_rgb(data: bytes, batch: int, max_pixels: int = MAX_PIXELS) -> np.ndarray:
-    """A JPEG or PNG -> (B, H, W, 3) uint8 in the client's array order (the file's channels swapped back)."""
-    return _rgb_array(_open(data, "image", max_pixels), batch)
+def decode_rgb(data: bytes, batch: int, max_pixels: int = MAX_PIXELS, what: str = "image") -> np.ndarray:
+    """A JPEG or PNG -> (B, H, W, 3) uint8 in the client's array order (the file's channels swapped back);
+    `what` names the multipart file in errors (image, or goal for goal images)."""
+    return _rgb_array(_open(data, what, max_pixels), batch, what)
 
 
 def decode_depth(data: bytes, batch: int, max_pixels: int = MAX_PIXELS) -> np.ndarray:

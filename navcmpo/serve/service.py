@@ -325,6 +325,7 @@ class PlanningService:
                           "history_stride": self.cfg.sim.history_stride, "odometry": self.cfg.sim.odometry,
                           "memory": self.cfg.sim.memory},
                 "plan": self.plan, "camera_forward": self.camera_forward, "robot": self.robot.name,
+                "goal_kinds": list(self.cfg.model.goal_kinds), "plans_images": self.plans_images,
                 "batch_size": default.batch if default else None, "steps_served": self.steps_served,
                 "sessions": {"open": sessions, "environments": envs, "max_sessions": self.max_sessions,
                              "max_environments": self.max_envs, "idle_s": self.session_idle_s},

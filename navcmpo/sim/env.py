@@ -222,8 +222,9 @@ class NavEnv(gym.Env):
                 "geodesic_length": float(self.geodesic_length), "scene": self.scene, "time": float(self.t)}
 
     def goal_view_pose(self) -> np.ndarray:
-        """(x, y, yaw): the goal, facing the way the expert's shortest path from the start arrives there (along
-        its last ARRIVAL_M metres; the start's bearing where no path is found)."""
+        """(x, y, yaw): the goal, facing the way the expert's shortest path from the robot's pose arrives there
+        (along its last ARRIVAL_M metres; the bearing from the pose where no path is found). The image-goal
+        task renders its goal image there at reset, from the start."""
         path = plan_path(self.geometry, self.pose[:2], self.goal, self.robot.radius, self.cfg.sim.expert_margin)
         tail = self.pose[:2]
         if path is not None and len(path) > 1:

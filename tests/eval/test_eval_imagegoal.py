@@ -60,14 +60,19 @@ def test_image_items_show_a_later_frame_and_hide_its_point(labelled_tiny):
     from navcmpo.data.dataset import NavDataset
     from navcmpo.frames import world_to_robot
 
-    cfg = load_config("tiny", overrides=[KINDS, "stage1.image_share=0.9"])
+    cfg = load_config("tiny", overrides=[KINDS, "stage1.image_share=0.9", "stage1.nogoal_share=0.2"])
     ds = NavDataset(labelled_tiny, cfg)
     ds.reseed(0)
     items = ds.__getitems__(list(range(len(ds))))
-    image = [it for it in items if np.isfinite(it["goal_image"].numpy()).all()]
+    taken = np.array([np.isfinite(it["goal_image"].numpy()).all() for it in items])
+    image = [it for it, t in zip(items, taken) if t]
     root = zarr.open_group(str(labelled_tiny), mode="r")
     rgb, poses = np.asarray(root["frames/rgb"][:]), np.asarray(root["frames/pose"][:])[:, :3]
-    assert 0.5 * len(items) < len(image) < len(items)  # only items with a later frame along the path take one
+    # only items with a later frame along the path take one: 0.9 of those not drawn without a goal (0.2)
+    eligible = ds.later_lo < ds.later_hi
+    assert not (taken & ~eligible).any() and 0.55 * eligible.sum() < taken.sum() < 0.85 * eligible.sum()
+    nogoal = np.array([np.isnan(it["goal"].numpy()).all() for it in items]) & ~taken
+    assert 0.1 * len(items) < nogoal.sum() < 0.3 * len(items)  # the no-goal share is stage1.nogoal_share
     for it in image:
         where = it["goal_world"].numpy()
         shown = int(np.argmin(np.linalg.norm(poses[:, :2] - where, axis=1)))
@@ -170,6 +175,13 @@ def test_eval_imagegoal_runs_and_refuses_what_cannot_plan_to_images(tmp_path, im
     cfg = load_config("tiny", overrides=["eval.task=imagegoal"])
     with pytest.raises(NavcmpoError, match=r"not trained for image goals .*goal_kinds=\[point, none, image\]"):
         prepare_benchmark(cfg, str(odometry_ckpt))
+    onnx = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={"runtime": "onnx"})})
+    with pytest.raises(NavcmpoError, match="use --runtime torch"):  # before it asks for an export
+        prepare_benchmark(onnx, str(image_ckpt))
+    from navcmpo.eval.benchmark import check_task
+
+    with pytest.raises(NavcmpoError, match="serve the checkpoint with --runtime torch"):  # a server on ONNX
+        check_task("imagegoal", "http://robot:8888", None, {"plans_images": False})
     expert = prepare_benchmark(cfg, "expert")  # the privileged planner knows the goal: the upper bound
     assert expert.meta["evaluation_key"] != prepare_benchmark(load_config("tiny"), "expert").meta["evaluation_key"]
 

@@ -298,6 +298,13 @@ def test_an_image_goal_checkpoint_answers_navdps_imagegoal_step(tmp_path):
                                     "goal_image": fit_image(goal[0], h, w)[None]}, seed=4)
         shift = np.array([service.camera_forward, 0.0, 0.0])
         np.testing.assert_allclose(np.array(reply["trajectory"]), want.trajectory - shift, atol=1e-6)
+        health = requests.get(f"{srv.url}/health", timeout=TIMEOUT).json()
+        assert health["plans_images"] and health["goal_kinds"] == ["point", "none", "image"]
+        files["goal"] = ("goal.jpg", b"not an image", "image/jpeg")
+        r = requests.post(f"{srv.url}/imagegoal_step", files=files, data=data, timeout=TIMEOUT)
+        assert r.status_code == 400 and r.json()["error"].startswith("goal: not a JPEG or PNG image"), r.text
         files.pop("goal")
         r = requests.post(f"{srv.url}/imagegoal_step", files=files, data=data, timeout=TIMEOUT)
         assert r.status_code == 400 and "goal: missing" in r.json()["error"]
+    with pytest.raises(ValueError, match="one request serves one goal kind"):
+        step_request(rgb, depth[..., 0], np.array([[1.0, 0.0], [np.nan, np.nan]]))
