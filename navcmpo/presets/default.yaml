@@ -59,9 +59,14 @@ stage2:
   value_warmup_iters: 2
   value_warmup_ev: 0.3
   value_warmup_max: 6
-  # the learning curve: 48 validation episodes in the training scenes at 0 (Stage 1's weights), 10 and 20
-  # iterations; OUT/best is the best of them, which the quickstart evaluates
-  val_every: 10
+  # the actor's step and BC's weight: with 1e-4 and 0.1 go2 gained +26 to +28 points on three seeds
+  # (3e-5 and 1.0: +0 to +18; docs/results.md, "Stage 2")
+  lr_actor: 1.0e-4
+  w_bc: 0.1
+  # the learning curve: 48 validation episodes in the training scenes at 0 (Stage 1's weights) and every 5
+  # iterations (checkpoints 5 iterations apart validate far apart); OUT/best is the best, which the quickstart
+  # evaluates
+  val_every: 5
   val_episodes: 48
   ckpt_every: 5
   critic_candidates: null
