@@ -221,19 +221,18 @@ class NavDataset(torch.utils.data.Dataset):
         self._open()
         self._rng = np.random.default_rng(seed)
 
-    def _goals(self, items: np.ndarray) -> np.ndarray:
-        """(B,) item indices -> (B,2) goals in the world frame (episode goal or a later frame's position)."""
+    def _later_frames(self, items: np.ndarray, prob: float) -> tuple[np.ndarray, np.ndarray]:
+        """((B,) bool: the items that take a later frame, with chance `prob` where they have one; (B,) the frame
+        each of those takes, drawn uniformly among its later frames, 0 for the others)."""
         lo, hi = self.later_lo[items], self.later_hi[items]
-        later = (lo < hi) & (self._rng.random(len(items)) < self.later_goal_prob)
-        j = lo + np.floor(self._rng.random(len(items)) * np.maximum(hi - lo, 1)).astype(np.int64)
-        return np.where(later[:, None], self.poses[np.where(later, j, 0), :2], self.goals[self.episode[items]])
-
-    def _image_goals(self, items: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """((B,) bool items that take an image goal, (B,) the later frame each of those shows)."""
-        lo, hi = self.later_lo[items], self.later_hi[items]
-        take = (lo < hi) & (self._rng.random(len(items)) < self.cfg.stage1.image_share)
+        take = (lo < hi) & (self._rng.random(len(items)) < prob)
         j = lo + np.floor(self._rng.random(len(items)) * np.maximum(hi - lo, 1)).astype(np.int64)
         return take, np.where(take, j, 0)
+
+    def _goals(self, items: np.ndarray) -> np.ndarray:
+        """(B,) item indices -> (B,2) goals in the world frame (episode goal or a later frame's position)."""
+        later, j = self._later_frames(items, self.later_goal_prob)
+        return np.where(later[:, None], self.poses[j, :2], self.goals[self.episode[items]])
 
     def _sanitise(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(B,H,W) depth -> the same with invalid values 0, and (B,) counts of values made invalid."""
@@ -286,7 +285,7 @@ class NavDataset(torch.utils.data.Dataset):
             none = self._rng.random(len(items)) < self.cfg.stage1.nogoal_share
         image = np.zeros(len(items), dtype=bool)
         if "image" in kinds:  # of the others, the position of the later frame the goal image shows
-            image, shown = self._image_goals(items)
+            image, shown = self._later_frames(items, self.cfg.stage1.image_share)
             image &= ~none
             goal_world = np.where(image[:, None], self.poses[shown, :2], goal_world)
         goal_world = np.where(none[:, None], np.nan, goal_world)

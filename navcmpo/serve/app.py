@@ -61,6 +61,9 @@ from navcmpo.serve.service import session_name
 
 TOKEN_ENV = "NAVCMPO_SERVE_TOKEN"
 UNSUPPORTED = {"navdp_step_ip_mixgoal": "a point and an image goal together"}
+# a step route's goal kind: what a 422 calls it, and the training that gives it
+GOAL_KIND_NAMES = {"none": "planning without a goal", "image": "image goals"}
+GOAL_KIND_FIX = {"none": "[point, none]", "image": "[point, none, image]"}
 MAX_BYTES = 32 * 2**20
 MAX_HEADER_BYTES = 16 * 1024  # a half-open request's headers buffered per connection at most
 INBUF_BYTES = 64 * 1024  # a body beyond this is spooled to a temporary file, not held in memory
@@ -222,17 +225,14 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
     def step(goal: bool, pixels: bool = False, image: bool = False):
         t0 = time.perf_counter()
         req = flask.request
-        kinds = service.cfg.model.goal_kinds
-        if image and "image" not in kinds:
-            raise ProtocolError(f"/imagegoal_step: this checkpoint is not trained for image goals (model.goal_kinds "
-                                f"{kinds}); serve one trained with --set 'model.goal_kinds=[point, none, image]'", 422)
+        kind = "point" if goal else "image" if image else "none"
+        if kind not in service.cfg.model.goal_kinds:
+            raise ProtocolError(f"{req.path}: this checkpoint is not trained for {GOAL_KIND_NAMES[kind]} "
+                                f"(model.goal_kinds {service.cfg.model.goal_kinds}); serve one trained with "
+                                f"--set 'model.goal_kinds={GOAL_KIND_FIX[kind]}', or use /pointgoal_step", 422)
         if image and not service.plans_images:
             raise ProtocolError("/imagegoal_step: the ONNX runtime plans point goals and none; serve image goals "
                                 "with --runtime torch", 422)
-        if not goal and not image and "none" not in kinds:
-            raise ProtocolError(f"/nogoal_step: this checkpoint is trained for point goals only (model.goal_kinds "
-                                f"{service.cfg.model.goal_kinds}); serve one trained with "
-                                "--set 'model.goal_kinds=[point, none]', or use /pointgoal_step", 422)
         session = session_of(req.form.get("session"))
         batch, generation = service.require_reset(session)
         for part in ("image", "depth"):

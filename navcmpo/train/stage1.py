@@ -261,6 +261,10 @@ def _repeats(cfg, dataset) -> np.ndarray | None:
     return np.where(dataset.obstacle_distance < s1.near_distance, s1.near_repeat, 1)
 
 
+# the weights a goal kind adds to the network (their name prefixes): new in a run that adds the kind to its --init
+NEW_WEIGHTS = {"none": "goal_embed.none_token", "image": "image_goal_enc."}
+
+
 def _init_from(policy, cfg, init: Path) -> dict:
     """Load the weights of checkpoint `init` into `policy` after checking it is the same network.
 
@@ -288,8 +292,8 @@ def _init_from(policy, cfg, init: Path) -> dict:
         raise NavcmpoError(f"--init {init} reads other observations ({mismatch}): "
                            "give this run the checkpoint's sim settings (--set sim.KEY=VALUE) or train without --init")
     missing, unexpected = policy.load_state_dict(source.state_dict(), strict=False)
-    new = ("goal_embed.none_token" if "none" in new_kinds else None, "image_goal_enc." if "image" in new_kinds else None)
-    if unexpected or any(not any(n and k.startswith(n) for n in new) for k in missing):
+    new = tuple(NEW_WEIGHTS[k] for k in new_kinds)
+    if unexpected or any(not k.startswith(new) for k in missing):
         raise NavcmpoError(f"--init {init}: its weights do not fit this network (missing {missing[:3]}, unexpected "
                            f"{unexpected[:3]}); use the same --method and --preset")
     return parent_ref(str(init), doc), dict(doc["stats"])

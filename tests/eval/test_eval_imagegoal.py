@@ -138,7 +138,8 @@ def test_the_policy_plans_to_its_goal_image(image_ckpt, odometry_ckpt):
         cond = policy.encode_obs(mixed)
         alone = policy.encode_obs({k: v[:1] for k, v in obs.items()})
         point = policy.encode_obs({k: v[1:] for k, v in mixed.items() if k != "goal_image"})
-    assert torch.allclose(cond.goal[:1], alone.goal, atol=1e-6) and torch.allclose(cond.goal[1:], point.goal, atol=1e-6)
+    # 1e-4: batch sizes may round differently on another CPU; another goal kind differs by far more
+    assert torch.allclose(cond.goal[:1], alone.goal, atol=1e-4) and torch.allclose(cond.goal[1:], point.goal, atol=1e-4)
     old, _ = load_policy(odometry_ckpt)  # trained for point goals only
     with pytest.raises(ValueError, match="not trained for image goals"):
         old.plan({**obs, "odom": np.zeros((2, old.cfg.sim.odometry, 3), np.float32)}, seed=0)
