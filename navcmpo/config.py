@@ -153,20 +153,21 @@ class ModelConfig(Section):
     dropout: float = Field(0.0, ge=0, lt=1)
     trajectory: Literal["scaled_xy", "pooled_deltas"] = Field(
         "scaled_xy", description="what the generator models (navcmpo.models.trajectory); pooled_deltas = before v0.2")
-    goal_kinds: list[Literal["point", "none", "image"]] = Field(
+    goal_kinds: list[Literal["point", "none", "image", "pixel"]] = Field(
         default_factory=lambda: ["point"], description="the goals the policy is trained for: point goals; with none "
         "also no goal (exploration: a learned token in the goal's place for stage1.nogoal_share of the items); with "
         "image also image goals (a later frame of the same episode, encoded with the current frame, for "
-        "stage1.image_share of the items)")
+        "stage1.image_share of the items); with pixel also pixel goals (where a later position of the same "
+        "episode lies in the current frame, a mask read with the depth, for stage1.pixel_share of the items)")
 
     @field_validator("goal_kinds")
     @classmethod
     def _check_goals(cls, kinds: list[str]) -> list[str]:
         if "point" not in kinds or len(set(kinds)) != len(kinds):
-            raise ValueError(f"model.goal_kinds {kinds}: give point, and none for no-goal exploration or image for "
-                             "image goals, each once, e.g. [point, none, image]")
+            raise ValueError(f"model.goal_kinds {kinds}: give point, and none for no-goal exploration, image for "
+                             "image goals or pixel for pixel goals, each once, e.g. [point, none, image, pixel]")
         # one order, so that the same kinds are the same recipe (and network) however they were listed
-        return [k for k in ("point", "none", "image") if k in kinds]
+        return [k for k in ("point", "none", "image", "pixel") if k in kinds]
 
 
 class GeneratorConfig(Section):
@@ -224,6 +225,11 @@ class Stage1Config(Section):
                                "model.goal_kinds has image, among the items that have a later frame of the same "
                                "expert-driven episode at least one trajectory horizon along its path and were not "
                                "drawn without a goal: that frame's RGB, its point goal hidden")
+    pixel_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained with a pixel goal where "
+                               "model.goal_kinds has pixel, among the items that have a later frame and were "
+                               "drawn with neither no goal nor an image goal: that frame's position on the floor "
+                               "projected into the current frame (off-screen: the edge it lies beyond), its point "
+                               "goal hidden")
     ckpt_every: int = Field(500, ge=1)
     log_every: int = Field(10, ge=1)
     num_workers: int = Field(0, ge=0)
@@ -427,11 +433,12 @@ class ReproduceConfig(Section):
 
 
 class EvalConfig(Section):
-    """`navcmpo eval`: the point-goal benchmark, its episodes with image goals, or no-goal exploration from their starts."""
+    """`navcmpo eval`: the point-goal benchmark, its episodes with image or pixel goals, or no-goal exploration from their starts."""
 
-    task: Literal["pointgoal", "imagegoal", "nogoal"] = Field(
+    task: Literal["pointgoal", "imagegoal", "pixelgoal", "nogoal"] = Field(
         "pointgoal", description="pointgoal: reach the episode's goal (SR, SPL); imagegoal: reach it given only the "
-        "image a camera at the goal sees, facing the way the expert arrives (SR, SPL); nogoal: explore from the "
+        "image a camera at the goal sees, facing the way the expert arrives (SR, SPL); pixelgoal: reach it given only "
+        "where it lies in each frame (navcmpo.sim.memory.pixel_goal; SR, SPL); nogoal: explore from the "
         "episode's start without a goal until contact, stuck or sim.max_episode_s (time survived, area explored)")
     explore_cell: float = Field(0.1, gt=0, description="nogoal: the world cells (metres) the area explored counts "
                                 "when a depth reading falls in them")

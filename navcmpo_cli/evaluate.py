@@ -41,7 +41,7 @@ def _progress(record: dict, done: int, total: int) -> None:
 @handle_errors
 def eval_command(
     policy: str = typer.Option(..., "--policy", help="A checkpoint directory, `expert` (privileged planner), `straight`, `random-turn` (straight, turning on the spot to a random side when depth shows an obstacle ahead), or a planning server's URL (http://HOST:PORT, any server of NavDP's protocol)."),
-    task: Optional[str] = typer.Option(None, "--task", help="pointgoal (default: SR, SPL); imagegoal: the same episodes, the goal given as the image a camera at the goal sees, facing the way the expert arrives (SR, SPL; a checkpoint trained with image in model.goal_kinds); or nogoal: explore from each episode's start without its goal until contact, stuck or the time limit (time survived, area explored; none in model.goal_kinds)."),
+    task: Optional[str] = typer.Option(None, "--task", help="pointgoal (default: SR, SPL); imagegoal: the same episodes, the goal given as the image a camera at the goal sees, facing the way the expert arrives (SR, SPL; a checkpoint trained with image in model.goal_kinds); pixelgoal: the same episodes, the goal given as where it lies in each frame, at the image's edge when out of view (SR, SPL; pixel in model.goal_kinds); or nogoal: explore from each episode's start without its goal until contact, stuck or the time limit (time survived, area explored; none in model.goal_kinds)."),
     scene: Optional[str] = typer.Option(None, "--scene", help="cluttered-easy, cluttered-hard, home, commercial, a comma list of them, or all (default: the config's eval.families)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per family."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the episode sets and the policy noise."),
@@ -79,7 +79,7 @@ def eval_command(
 ) -> None:
     """Point-goal benchmark in PyBullet: SR, SPL, collisions per scene family, for a checkpoint, expert, straight or random-turn.
 
-    --task imagegoal: the same episodes, each goal given as the view from it. --task nogoal: the same episodes' starts without goals (time survived, area explored). With --scene-file (and no --scene) only those files are evaluated, --episodes episodes each (family custom)."""
+    --task imagegoal: the same episodes, each goal given as the view from it; --task pixelgoal: as where it lies in each frame. --task nogoal: the same episodes' starts without goals (time survived, area explored). With --scene-file (and no --scene) only those files are evaluated, --episodes episodes each (family custom)."""
     from navcmpo.errors import NavcmpoError
     from navcmpo.config import check_families
 

@@ -22,6 +22,11 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   position it was taken at in the robot frame of f (the auxiliary head's target), `goal` NaN, and the critic
   labels and `goal_world` are those of that position. Items without an image goal have both NaN (so that a
   batch can mix goal kinds: NavPolicy.encode).
+  With "pixel" in cfg.model.goal_kinds a share cfg.stage1.pixel_share of the items that can take a later goal
+  and have neither no goal nor an image goal has a pixel goal: `goal_pixel` (2,) float32 is where the later
+  frame's position on the floor lies in the item's depth frame (navcmpo.sim.memory.pixel_goal with the
+  episode's camera: off-screen, the edge it lies beyond), `goal_pixel_xy` (2,) that position in the robot
+  frame, `goal` NaN; items without one have both NaN.
 - `traj` (24,3), `traj_aug` (A,24,3), `opp` (12,) from the labels group, and
   `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
   stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
@@ -54,7 +59,7 @@ import torch
 from navcmpo.data.labels import critic_from_unsafe, episode_bounds
 from navcmpo.errors import NavcmpoError
 from navcmpo.frames import arc_length, poses_to_robot, world_to_robot
-from navcmpo.sim.memory import DepthCamera, local_grid
+from navcmpo.sim.memory import DepthCamera, local_grid, pixel_goal
 
 
 # what an item reads per frame: key -> path in the store
@@ -149,7 +154,7 @@ class NavDataset(torch.utils.data.Dataset):
         # (M,) metres from each item's pose to the nearest obstacle (its closest OPP sector)
         self.obstacle_distance = np.asarray(labels["opp"][:], dtype=np.float32)[self.index].min(axis=1)
         self._windows(episode, float(attrs.get("waypoints", 24)) * float(attrs.get("spacing", 0.1)), expert_driven)
-        self.cameras = _episode_cameras(root, cfg) if cfg.sim.memory else None
+        self.cameras = _episode_cameras(root, cfg) if cfg.sim.memory or "pixel" in cfg.model.goal_kinds else None
         self._handles = None
         self._pid = None
         self._rng = None
@@ -288,6 +293,11 @@ class NavDataset(torch.utils.data.Dataset):
             image, shown = self._later_frames(items, self.cfg.stage1.image_share)
             image &= ~none
             goal_world = np.where(image[:, None], self.poses[shown, :2], goal_world)
+        pixel = np.zeros(len(items), dtype=bool)
+        if "pixel" in kinds:  # of the rest, a later frame's position, marked where the current frame shows it
+            pixel, marked = self._later_frames(items, self.cfg.stage1.pixel_share)
+            pixel &= ~none & ~image
+            goal_world = np.where(pixel[:, None], self.poses[marked, :2], goal_world)
         goal_world = np.where(none[:, None], np.nan, goal_world)
         scene = self.scenes[self.episode[items]]
         goal = np.stack([world_to_robot(g, p) for g, p in zip(goal_world, poses)])
@@ -307,6 +317,14 @@ class NavDataset(torch.utils.data.Dataset):
                 goal_image[image] = self._rows(h["rgb"], shown[image])
             image_xy = np.where(image[:, None], goal, np.nan).astype(np.float32)
             goal = np.where(image[:, None], np.nan, goal)  # the point goal hidden: the image is the goal
+        goal_pixel = pixel_xy = None
+        if "pixel" in kinds:
+            h_img, w_img = depth.shape[1:]
+            goal_pixel = np.full((len(items), 2), np.nan, dtype=np.float32)
+            for b in np.flatnonzero(pixel):
+                goal_pixel[b] = pixel_goal(self.cameras[int(self.episode[items[b]])], goal[b], h_img, w_img)
+            pixel_xy = np.where(pixel[:, None], goal, np.nan).astype(np.float32)
+            goal = np.where(pixel[:, None], np.nan, goal)
         f32 = torch.float32
         return [
             {
@@ -314,6 +332,8 @@ class NavDataset(torch.utils.data.Dataset):
                 **({"grid": torch.from_numpy(grid[b])} if grid is not None else {}),
                 **({"goal_image": torch.from_numpy(goal_image[b]), "goal_image_xy": torch.from_numpy(image_xy[b])}
                    if goal_image is not None else {}),
+                **({"goal_pixel": torch.from_numpy(goal_pixel[b]), "goal_pixel_xy": torch.from_numpy(pixel_xy[b])}
+                   if goal_pixel is not None else {}),
                 "rgb": torch.from_numpy(rgb[b]),
                 "depth": torch.from_numpy(depth[b]),
                 "goal": torch.as_tensor(goal[b], dtype=f32),

@@ -342,8 +342,8 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
     plan = {k: v for k, v in (plan or {}).items() if v is not None}
     workers = workers or ev.workers
     check_backend(cfg.cluster)
-    if ev.task == "imagegoal" and ev.runtime != "torch" and not is_http_spec(policy):  # before an export is asked for
-        raise NavcmpoError("--task imagegoal: the ONNX export plans point goals and none; use --runtime torch")
+    if ev.task in GIVEN_TASKS and ev.runtime != "torch" and not is_http_spec(policy):  # before an export is asked for
+        raise NavcmpoError(f"--task {ev.task}: the ONNX export plans point goals and none; use --runtime torch")
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
     check_task(ev.task, policy, ckpt_cfg, getattr(agent, "health", None))
     warn_other_robot(agent, ckpt_cfg, robot)
@@ -397,17 +397,24 @@ def record_paths(specs: list[EpisodeSpec], record: tuple[Path, int] | None) -> d
     return {s.index: str(folder / rrd_name(s.index, s.family)) for s in specs[:n]}
 
 
+GIVEN_TASKS = {"imagegoal": "image", "pixelgoal": "pixel"}  # the tasks whose goal is given as a goal kind
+
+
 def check_task(task: str, policy: str, ckpt_cfg, health: dict | None = None) -> None:
     """A one-line NavcmpoError where `policy` cannot run `task` (eval.task); `health`: a planning server's
     /health, which says whether it plans goal images."""
     from navcmpo.errors import NavcmpoError
 
-    if task == "imagegoal":
-        if ckpt_cfg is not None and "image" not in ckpt_cfg.model.goal_kinds:
-            raise NavcmpoError(f"--task imagegoal: {policy} is not trained for image goals (model.goal_kinds "
+    if task in GIVEN_TASKS:
+        kind = GIVEN_TASKS[task]
+        if ckpt_cfg is not None and kind not in ckpt_cfg.model.goal_kinds:
+            raise NavcmpoError(f"--task {task}: {policy} is not trained for {kind} goals (model.goal_kinds "
                                f"{ckpt_cfg.model.goal_kinds}); train one with --set "
-                               "'model.goal_kinds=[point, none, image]' (`navcmpo train stage1 --init` it from this "
-                               "checkpoint)")
+                               f"'model.goal_kinds=[point, none, {kind}]' (`navcmpo train stage1 --init` it from "
+                               "this checkpoint)")
+        if task == "pixelgoal" and is_http_spec(policy):
+            raise NavcmpoError(f"--task pixelgoal: a planning server takes pixels inside the frame only, and this "
+                               f"task's goal leaves it; evaluate the checkpoint {policy} serves directly")
         if health is not None and health.get("plans_images") is False:
             raise NavcmpoError(f"--task imagegoal: the server at {policy} plans point goals and none (an ONNX "
                                "runtime); serve the checkpoint with --runtime torch")

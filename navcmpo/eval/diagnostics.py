@@ -76,9 +76,9 @@ def open_loop(policy, store, frames: int = 256, candidates: int = 16, near: int 
     from navcmpo.train.critic_targets import TrueScorer
 
     policy.eval()
-    # every frame with its episode goal (a no-goal or image-goal policy's loader would replace a share of them)
-    cfg = policy.cfg.model_copy(update={"stage1": policy.cfg.stage1.model_copy(update={"nogoal_share": 0.0,
-                                                                                       "image_share": 0.0})})
+    # every frame with its episode goal (a no-goal, image- or pixel-goal policy's loader would replace a share)
+    shares = dict.fromkeys(("nogoal_share", "image_share", "pixel_share"), 0.0)
+    cfg = policy.cfg.model_copy(update={"stage1": policy.cfg.stage1.model_copy(update=shares)})
     ds = NavDataset(store, cfg, later_goal_prob=0.0)
     scorer = TrueScorer(store, ds.labels_attrs)
     picked = _frames(ds, frames, seed)

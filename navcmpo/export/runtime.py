@@ -124,9 +124,10 @@ class OnnxPlanner:
         K, hold = self.settings["candidates"], self.settings["hold_turn"] if hold_turn is None else hold_turn
         fallback = self.cfg.plan.fallback if fallback is None else fallback
         t0 = time.perf_counter()
-        if obs.get("goal_image") is not None:  # the export's graphs encode point goals and none
-            raise NavcmpoError("the ONNX planner plans to point goals or none, not to goal images; plan image goals "
-                               "with --runtime torch")
+        for key, what in (("goal_image", "goal images"), ("goal_pixel", "pixel goals")):
+            if obs.get(key) is not None:  # the export's graphs encode point goals and none
+                raise NavcmpoError(f"the ONNX planner plans to point goals or none, not to {what}; plan {what} "
+                                   "with --runtime torch")
         check_goals(np.asarray(obs["goal"], np.float64), self.cfg.model.goal_kinds)
         feeds = {}
         for name in self.obs_names:

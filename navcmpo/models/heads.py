@@ -131,10 +131,10 @@ class GoalEmbedding(nn.Module):
     freely, nor where its earlier frames were taken.
 
     With `nogoal` (model.goal_kinds has none) a goal of NaN means no goal (exploration): its token is a
-    learned one in the goal's place (NavDP puts a zero token there), the odometry still added. An image goal
-    (model.goal_kinds has image) is a token of ImageGoalEncoder, passed as `image` (B, D) with `image_mask`
-    (B,) bool, the items that take it (their point goal NaN). A policy trained for point goals only is never
-    given NaN (NavPolicy.plan refuses it).
+    learned one in the goal's place (NavDP puts a zero token there), the odometry still added. An image or a
+    pixel goal (model.goal_kinds has image, pixel) is a token of ImageGoalEncoder or PixelGoalEncoder, passed
+    in `given` as (token (B, D), mask (B,) bool: the items that take it, their point goal NaN). A policy
+    trained for point goals only is never given NaN (NavPolicy.plan refuses it).
     """
 
     LIMIT = 10.0
@@ -153,16 +153,16 @@ class GoalEmbedding(nn.Module):
     def clip(cls, goal: torch.Tensor) -> torch.Tensor:
         return goal.float().clamp(-cls.LIMIT, cls.LIMIT)
 
-    def forward(self, goal: torch.Tensor, odom: torch.Tensor | None = None, image: torch.Tensor | None = None,
-                image_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, goal: torch.Tensor, odom: torch.Tensor | None = None,
+                given: tuple[tuple[torch.Tensor, torch.Tensor], ...] = ()) -> torch.Tensor:
         # a missing goal (NaN) enters the linear layer as zero: NaN there would reach its weights' gradients
         has = ~torch.isnan(goal).any(1, keepdim=True)
         g = self.clip(torch.where(has, goal, torch.zeros_like(goal)))
         token = self.lin(torch.cat([g, torch.ones_like(g[:, :1])], dim=1))
         if self.none_token is not None:
             token = torch.where(has, token, self.none_token)
-        if image is not None:
-            token = torch.where(image_mask[:, None], image, token)
+        for other, mask in given:
+            token = torch.where(mask[:, None], other, token)
         if self.odom is not None:
             if odom is None or tuple(odom.shape[1:]) != (self.odometry, 3):
                 got = "none" if odom is None else tuple(odom.shape)
@@ -196,16 +196,54 @@ class ImageGoalEncoder(nn.Module):
         return self.out(self.net(x).mean(1))
 
 
-def image_goal_rows(goal_image: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(images with the missing ones zero, (B,) bool mask of the items that take their image goal): the items
-    whose point goal is missing (NaN) and whose goal image is given. `goal_image` (B, H, W, 3) is uint8 (every
-    item has one) or float with NaN in the items that have none (a training batch mixing goal kinds)."""
+class PixelGoalEncoder(nn.Module):
+    """Pixel goal (B, 2) (u column, v row of the current frame; navcmpo.sim.memory.pixel_goal) and the current
+    depth (B, H, W) metres -> the goal token (B, D).
+
+    As NavDP's pixel goal: a mask of the pixel (pixel_goal_mask: a square patch, or the edge strip of an
+    off-screen target), here read together with the depth so that the token can say how far the marked surface
+    is. The cnn_pool stem's 4 x 4 tokens are flattened, not averaged: where the mask lies is the bearing.
+    """
+
+    def __init__(self, d: int, width: int, depth_max: float):
+        super().__init__()
+        self.depth_max = float(depth_max)
+        self.net = CompactEncoder(2, width, d, "cnn_pool")
+        self.out = nn.Linear(16 * d, d)
+
+    def forward(self, pixel: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        h, w = depth.shape[-2:]
+        d = depth.float()
+        d = torch.where((d > 0) & (d <= self.depth_max), d / self.depth_max, torch.zeros_like(d))
+        x = torch.stack([pixel_goal_mask(pixel, h, w).to(d), d], dim=1)
+        return self.out(self.net(x).flatten(1))
+
+
+def pixel_goal_mask(pixel: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(B, 2) pixel goals -> (B, H, W) float masks: 1 on the (2r+1)-pixel square around (u, v), r = W // 32
+    (NavDP: 20 x 20 px of 640), or on the r+1 columns of the edge where u is off-screen (u < 0: left, u >= W:
+    right); all 0 for a NaN row."""
+    r = max(w // 32, 1)
+    u, v = pixel[:, 0, None, None].float(), pixel[:, 1, None, None].float()
+    cols = torch.arange(w, device=pixel.device, dtype=torch.float32)[None, None, :]
+    rows = torch.arange(h, device=pixel.device, dtype=torch.float32)[None, :, None]
+    patch = ((cols - torch.floor(u)).abs() <= r) & ((rows - torch.floor(v)).abs() <= r)
+    left, right = (u < 0) & (cols <= r), (u >= w) & (cols >= w - 1 - r)
+    onscreen = (u >= 0) & (u < w)
+    mask = (onscreen & patch) | left.expand(-1, h, -1) | right.expand(-1, h, -1)
+    return mask.float()
+
+
+def given_goal_rows(given: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(the given goals with the missing ones zero, (B,) bool mask of the items that take them): the items whose
+    point goal is missing (NaN) and whose image or pixel goal is given. `given` (B, ...) is uint8 (every item has
+    one) or float with NaN in the items that have none (a training batch mixing goal kinds)."""
     mask = torch.isnan(goal).any(1)
-    if goal_image.is_floating_point():
-        given = ~torch.isnan(goal_image).flatten(1).any(1)
-        goal_image = torch.nan_to_num(goal_image, nan=0.0)
-        mask = mask & given
-    return goal_image, mask
+    if given.is_floating_point():
+        has = ~torch.isnan(given).flatten(1).any(1)
+        given = torch.nan_to_num(given, nan=0.0)
+        mask = mask & has
+    return given, mask
 
 
 class TrajectoryDecoder(nn.Module):

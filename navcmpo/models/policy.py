@@ -33,14 +33,18 @@ from navcmpo.models.heads import (
     ImageGoalEncoder,
     ObservationEncoder,
     OPPHead,
+    PixelGoalEncoder,
     TrajectoryDecoder,
-    image_goal_rows,
+    given_goal_rows,
 )
 
 
 # NavPolicy.encode's arguments, in order, as observation dicts name them (`odom` only with sim.odometry,
-# `grid` only with sim.memory, `goal_image` only for image goals)
-INPUT_KEYS = ("rgb", "depth", "goal", "odom", "grid", "goal_image")
+# `grid` only with sim.memory, `goal_image` only for image goals, `goal_pixel` only for pixel goals)
+INPUT_KEYS = ("rgb", "depth", "goal", "odom", "grid", "goal_image", "goal_pixel")
+# the goal kinds given instead of a point goal: the observation key, the policy's encoder, the kinds to train
+GIVEN_GOALS = {"image": ("goal_image", "image_goal_enc", "[point, none, image]"),
+               "pixel": ("goal_pixel", "pixel_goal_enc", "[point, none, pixel]")}
 
 
 @dataclass
@@ -94,7 +98,10 @@ class NavPolicy(nn.Module):
         self.generator = make_generator(cfg.generator, self._velocity, W, channels)
         self.obs_encoder = ObservationEncoder(cfg)
         self.goal_embed = GoalEmbedding(d, cfg.sim.odometry, nogoal="none" in cfg.model.goal_kinds)
-        self.image_goal_enc = ImageGoalEncoder(d, cfg.model.encoder_width) if "image" in cfg.model.goal_kinds else None
+        kinds = cfg.model.goal_kinds
+        self.image_goal_enc = ImageGoalEncoder(d, cfg.model.encoder_width) if "image" in kinds else None
+        self.pixel_goal_enc = PixelGoalEncoder(d, cfg.model.encoder_width, cfg.sim.depth_max) \
+            if "pixel" in kinds else None
         self.decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels)
         # NavDP's critic shares the generator's decoder; a forked critic (Stage 2) has its own copy
         self.critic_decoder = TrajectoryDecoder(cfg.model, self.generator.n_times, W, channels) \
@@ -127,20 +134,23 @@ class NavPolicy(nn.Module):
     # ---- networks --------------------------------------------------------
     def encode(self, rgb: torch.Tensor, depth: torch.Tensor, goal: torch.Tensor,
                odom: torch.Tensor | None = None, grid: torch.Tensor | None = None,
-               goal_image: torch.Tensor | None = None) -> Condition:
+               goal_image: torch.Tensor | None = None, goal_pixel: torch.Tensor | None = None) -> Condition:
         """rgb (B, N, H, W, 3) uint8, depth (B, H, W), goal (B, 2), odom (B, P, 3) where sim.odometry = P > 0,
         grid (B, 2, G, G) where sim.memory > 0, goal_image (B, H, W, 3) for image goals (uint8, or float with
-        NaN in the items without one: heads.image_goal_rows) -> Condition. An item's goal is its point where
-        given, else its goal image where given, else none."""
-        image = mask = None
-        if goal_image is not None:
-            if self.image_goal_enc is None:
-                raise ValueError(f"this policy is not trained for image goals (model.goal_kinds "
-                                 f"{self.cfg.model.goal_kinds}); train one with "
-                                 "--set 'model.goal_kinds=[point, none, image]'")
-            goal_image, mask = image_goal_rows(goal_image, goal)
-            image = self.image_goal_enc(goal_image, rgb[:, -1])
-        return Condition(self.obs_encoder(rgb, depth, grid), self.goal_embed(goal, odom, image, mask))
+        NaN in the items without one: heads.given_goal_rows), goal_pixel (B, 2) for pixel goals (u, v of the
+        current frame, NaN in the items without one) -> Condition. An item's goal is its point where given, else
+        its goal image or pixel where given, else none."""
+        given = []
+        for kind, value, inputs in (("image", goal_image, lambda g: (g, rgb[:, -1])),
+                                    ("pixel", goal_pixel, lambda g: (g, depth))):
+            if value is None:
+                continue
+            encoder = getattr(self, GIVEN_GOALS[kind][1])
+            if encoder is None:
+                raise ValueError(not_trained(kind, self.cfg.model.goal_kinds))
+            value, mask = given_goal_rows(value, goal)
+            given.append((encoder(*inputs(value)), mask))
+        return Condition(self.obs_encoder(rgb, depth, grid), self.goal_embed(goal, odom, tuple(given)))
 
     def encode_obs(self, obs: dict) -> Condition:
         """encode() of a batched observation dict (numpy or torch): its INPUT_KEYS, odom and grid where present."""
@@ -202,10 +212,12 @@ class NavPolicy(nn.Module):
             critic = critic + sampled
             terms["critic_samples"] = sampled.item()
         # the goal in units of the 10 m clip: metres squared would dominate the total loss and the grad clip;
-        # an image goal's target is where its frame was taken; items without a goal have nothing to regress
+        # an image goal's target is where its frame was taken, a pixel goal's the point it marks; items without
+        # a goal have nothing to regress
         target = batch["goal"]
-        if batch.get("goal_image_xy") is not None:
-            target = torch.where(torch.isnan(target), batch["goal_image_xy"].to(target), target)
+        for key in ("goal_image_xy", "goal_pixel_xy"):
+            if batch.get(key) is not None:
+                target = torch.where(torch.isnan(target), batch[key].to(target), target)
         has = ~torch.isnan(target).any(1)
         aux = F.mse_loss(self.aux_head(cond.goal[has]), GoalEmbedding.clip(target[has]) / GoalEmbedding.LIMIT) \
             if bool(has.any()) else cond.goal.sum() * 0.0
@@ -301,8 +313,8 @@ class NavPolicy(nn.Module):
         clock = _Clock(dev, profile)
 
         goal = np.asarray(_tensor(obs["goal"], "cpu"), dtype=np.float64)
-        image_rows = goal_image_rows(obs, goal)
-        check_goals(goal, self.cfg.model.goal_kinds, image_rows)
+        given = given_rows(obs, goal)
+        check_goals(goal, self.cfg.model.goal_kinds, given)
         cond = self.encode_obs(obs) if cond is None else cond
         timings["encode"] = clock.lap()
         B = cond.memory.shape[0]
@@ -334,7 +346,7 @@ class NavPolicy(nn.Module):
         timings["generate"] = total - cgtr_ms[0]
         cands = self.denormalize(z).view(B, K, z.shape[1], 3)
         cands_np = cands.cpu().numpy()  # the result's copy, also what the turn hysteresis reads
-        scores_np = nogoal_scores(cands_np, self.critic(z, critic_mem).view(B, K).cpu().numpy(), goal, image_rows)
+        scores_np = nogoal_scores(cands_np, self.critic(z, critic_mem).view(B, K).cpu().numpy(), goal, given)
         scores = torch.as_tensor(scores_np, device=dev)
         index = torch.as_tensor(rank(cands_np, scores_np, last_turn if res["hold_turn"] else None), device=dev)
         best = cands[torch.arange(B, device=dev), index]
@@ -355,25 +367,27 @@ class NavPolicy(nn.Module):
 NOGOAL_SHORT_M, NOGOAL_SHORT_PENALTY = 1.0, -10.0  # NavDP's no-goal rule
 
 
-def goal_image_rows(obs: dict, goal: np.ndarray) -> np.ndarray | None:
-    """(B,) bool: the environments of a batched observation that plan to their goal image (heads.image_goal_rows),
-    or None where it has no `goal_image`."""
-    if obs.get("goal_image") is None:
-        return None
-    image = _tensor(obs["goal_image"], "cpu")
-    return image_goal_rows(image, torch.as_tensor(goal))[1].numpy()
+def not_trained(kind: str, kinds) -> str:
+    """The one-line refusal of an image or pixel goal given to a policy trained without that kind."""
+    return (f"an {kind} goal is given, and this policy is not trained for {kind} goals (model.goal_kinds "
+            f"{list(kinds)}); train one with --set 'model.goal_kinds={GIVEN_GOALS[kind][2]}'")
 
 
-def check_goals(goal: np.ndarray, kinds, image_rows: np.ndarray | None = None) -> None:
+def given_rows(obs: dict, goal: np.ndarray) -> dict[str, np.ndarray]:
+    """{kind: (B,) bool} the environments of a batched observation that plan to their goal image or pixel
+    (heads.given_goal_rows), for the kinds the observation carries."""
+    return {kind: given_goal_rows(_tensor(obs[key], "cpu"), torch.as_tensor(goal))[1].numpy()
+            for kind, (key, _, _) in GIVEN_GOALS.items() if obs.get(key) is not None}
+
+
+def check_goals(goal: np.ndarray, kinds, given: dict[str, np.ndarray] | None = None) -> None:
     """ValueError where a goal (B, 2) is missing (NaN: no goal) for a policy trained for point goals only, or an
-    image goal (`image_rows` (B,) bool) is given to one trained without them."""
+    image or pixel goal (`given`: given_rows) is given to one trained without that kind."""
     nogoal = np.isnan(goal).any(1)
-    if image_rows is not None:
-        if image_rows.any() and "image" not in kinds:
-            raise ValueError(f"an image goal is given, and this policy is not trained for image goals "
-                             f"(model.goal_kinds {list(kinds)}); train one with "
-                             "--set 'model.goal_kinds=[point, none, image]'")
-        nogoal = nogoal & ~image_rows
+    for kind, rows in (given or {}).items():
+        if rows.any() and kind not in kinds:
+            raise ValueError(not_trained(kind, kinds))
+        nogoal = nogoal & ~rows
     if "none" not in kinds and nogoal.any():
         raise ValueError("a goal is missing (NaN), and this policy is trained for point goals only "
                          f"(model.goal_kinds {list(kinds)}); no-goal planning needs a checkpoint trained with "
@@ -381,13 +395,14 @@ def check_goals(goal: np.ndarray, kinds, image_rows: np.ndarray | None = None) -
 
 
 def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray,
-                  image_rows: np.ndarray | None = None) -> np.ndarray:
-    """The critic scores (B, K) to rank, where an environment has no goal (NaN, and no goal image: `image_rows`)
+                  given: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """The critic scores (B, K) to rank, where an environment has no goal (NaN, and no image or pixel goal:
+    `given`, given_rows)
     with NavDP's rule: candidates (B, K, W, 3) whose last waypoint lies less than 1 m from the robot get -10
     (exploring means moving away; a critic of safety alone favours standing)."""
     nogoal = np.isnan(np.asarray(goal)).any(1)
-    if image_rows is not None:
-        nogoal = nogoal & ~np.asarray(image_rows, dtype=bool)
+    for rows in (given or {}).values():
+        nogoal = nogoal & ~np.asarray(rows, dtype=bool)
     if not nogoal.any():
         return scores
     reach = np.linalg.norm(np.asarray(cands)[..., -1, :2], axis=-1)

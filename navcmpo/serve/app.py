@@ -7,7 +7,8 @@
     POST /nogoal_step          multipart image, depth [, pose_data, seed, session] -> the same reply; a
                                checkpoint not trained without goals (model.goal_kinds) answers 422
     POST /pixelgoal_step       multipart as /pointgoal_step, goal_data = pixels {goal_x: [u], goal_y: [v]} of the
-                               frames: each back-projected with its depth to a point goal (navcmpo.serve.service)
+                               frames: a checkpoint trained for pixel goals reads them (model.goal_kinds has
+                               pixel); else each is back-projected with its depth to a point goal (PlanningService)
     POST /imagegoal_step       multipart as /nogoal_step plus file goal (the B goal images stacked as image is):
                                the same reply; a checkpoint not trained for image goals answers 422
     POST /navdp_step_ip_mixgoal -> 501: a point and an image goal at once are not an input of navcmpo's policies
@@ -246,13 +247,16 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
                 raise ProtocolError("goal: missing; send the goal images as multipart file goal (JPEG or PNG, the B "
                                     "images stacked vertically as image is)")
             goal_images = decode_rgb(req.files["goal"].read(), batch, max_pixels, what="goal")
-        if pixels:
+        goal_pixels = None
+        if pixels and service.plans_pixels:  # the network reads the pixel (a mask), as NavDP's pixel goal
+            goal_pixels, goals = goals, np.full((batch, 2), np.nan)
+        elif pixels:  # else the point its depth shows
             goals = service.pixel_goals(depth, goals, session)
         poses = parse_pose(req.form.get("pose_data"), batch)
         seed = parse_seed(req.form.get("seed"))
         decode_ms = 1e3 * (time.perf_counter() - t0)
         doc = service.step(rgb, depth, goals, seed=seed, poses=poses, session=session, generation=generation,
-                           goal_images=goal_images)
+                           goal_images=goal_images, goal_pixels=goal_pixels)
         doc["timings_ms"]["decode"] = decode_ms
         return reply(finite_json(doc))
 
@@ -274,7 +278,7 @@ def create_app(service, token: str | None = None, max_bytes: int = MAX_BYTES, *,
 
     for route, what in UNSUPPORTED.items():
         def unsupported(route=route, what=what):
-            return error(f"/{route} is not supported by this policy: it plans to a point goal (a pixel goal through "
+            return error(f"/{route} is not supported by this policy: it plans to a point goal (a pixel goal as a mask or through "
                          f"its depth), an image goal or none ({what} are not an input of navcmpo's policies); "
                          "use /pointgoal_step, /pixelgoal_step, /imagegoal_step or /nogoal_step", 501)
 

@@ -79,6 +79,14 @@ def fit_geometry(sent_hw: tuple[int, int], h: int, w: int) -> tuple[float, int, 
     return s, nh, nw, (h - nh) // 2, (w - nw) // 2
 
 
+def check_pixels(pixels: np.ndarray, h: int, w: int) -> None:
+    """A 400 where a pixel goal (B, 2) (u column, v row) lies outside its h x w frame."""
+    for i, (u, v) in enumerate(np.asarray(pixels, dtype=np.float64)):
+        if not (0 <= u < w and 0 <= v < h):
+            raise ProtocolError(f"goal_data: pixel ({u:g}, {v:g}) of environment {i} lies outside its {w} x {h} "
+                                "image; send goal_x in [0, width) and goal_y in [0, height)")
+
+
 def turn_in_place(traj: np.ndarray) -> np.ndarray:
     """NavDP's server answer when no candidate clears the client's stop threshold: x = 0, y = the sign of the
     mean lateral offset (W, 3). Kept as NavDP answers its clients; in-process planning has its own option,
@@ -135,8 +143,10 @@ class PlanningService:
         self.sessions: dict[str, Session] = {}
         self.steps_served = 0
         self._generation = 0
-        # PyTorch's planner encodes goal images; an ONNX export's graphs take point goals and none
+        # PyTorch's planner encodes goal images and pixel goals where trained for them; an ONNX export's graphs
+        # take point goals and none (a pixel goal is then back-projected with its depth: pixel_goals)
         self.plans_images = getattr(policy, "image_goal_enc", None) is not None
+        self.plans_pixels = getattr(policy, "pixel_goal_enc", None) is not None
 
     # ---- sessions --------------------------------------------------------
     def _expire(self, now: float) -> None:
@@ -230,15 +240,13 @@ class PlanningService:
         back-projected with the client's camera matrix from its reset (else the serving robot's camera for
         frames of that size), the camera `camera_forward` ahead of the base."""
         b, h, w = depth.shape
+        check_pixels(pixels, h, w)
         with self.lock:
             intrinsic = self._get(session).intrinsic
         camera = DepthCamera.of(self.robot, h, w, intrinsic, camera_forward=self.camera_forward)
         lo, hi = self.cfg.sim.depth_min, self.cfg.sim.depth_max
         goals = np.zeros((b, 2))
         for i, (u, v) in enumerate(pixels):
-            if not (0 <= u < w and 0 <= v < h):
-                raise ProtocolError(f"goal_data: pixel ({u:g}, {v:g}) of environment {i} lies outside its {w} x {h} "
-                                    "image; send goal_x in [0, width) and goal_y in [0, height)")
             r, c = int(v), int(u)
             patch = depth[i, max(r - PIXEL_WINDOW, 0):r + PIXEL_WINDOW + 1, max(c - PIXEL_WINDOW, 0):c + PIXEL_WINDOW + 1]
             valid = patch[(patch >= lo) & (patch <= hi)]
@@ -253,11 +261,13 @@ class PlanningService:
     # ---- planning --------------------------------------------------------
     def step(self, rgb: np.ndarray, depth: np.ndarray, goals: np.ndarray, seed: int | None = None,
              poses: np.ndarray | None = None, session: str = DEFAULT_SESSION,
-             generation: int | None = None, goal_images: np.ndarray | None = None) -> dict:
+             generation: int | None = None, goal_images: np.ndarray | None = None,
+             goal_pixels: np.ndarray | None = None) -> dict:
         """rgb (B, H, W, 3) uint8, depth (B, H, W) metres, goals (B, 2), poses (B, 3) the bases' odometry poses
         (None: estimated from this session's replies; unused without sim.odometry or sim.memory), goal_images
-        (B, H', W', 3) uint8 for image goals (goals NaN; fitted to the input size as the frames are) -> the reply
-        document,
+        (B, H', W', 3) uint8 for image goals (goals NaN; fitted to the input size as the frames are),
+        goal_pixels (B, 2) pixels (u, v) of the sent frames for a policy trained for pixel goals (goals NaN;
+        moved as the frames are fitted) -> the reply document,
         plus timings_ms {fit (resizing), wait (for another request's planning), plan} that NavDP's clients ignore.
 
         `generation` is that of the reset the request was decoded for: a reset in between is a conflict.
@@ -269,6 +279,10 @@ class PlanningService:
         depth = np.stack([fit_image(f, h, w, nearest=True) for f in depth])
         if goal_images is not None:
             goal_images = np.stack([fit_image(f, h, w) for f in goal_images])
+        if goal_pixels is not None:  # pixel u covers [u, u + 1): its centre is moved as fit_image moves the frame
+            check_pixels(goal_pixels, *sent_hw)
+            scale, _, _, top, left = fit_geometry(sent_hw, h, w)
+            goal_pixels = ((np.asarray(goal_pixels, np.float64) + 0.5) * scale + [left, top]).astype(np.float32)
         t_wait = time.perf_counter()
         fit_ms = 1e3 * (t_wait - t_fit)
         with self.lock:
@@ -282,6 +296,8 @@ class PlanningService:
             obs = {"rgb": history, "depth": depth, "goal": goals.astype(np.float32)}
             if goal_images is not None:
                 obs["goal_image"] = goal_images
+            if goal_pixels is not None:
+                obs["goal_pixel"] = goal_pixels
             if s.odometry:
                 given = [None] * B if poses is None else poses
                 odom = np.stack([odo.observe(p) for odo, p in zip(s.odometry, given)])
@@ -326,6 +342,7 @@ class PlanningService:
                           "memory": self.cfg.sim.memory},
                 "plan": self.plan, "camera_forward": self.camera_forward, "robot": self.robot.name,
                 "goal_kinds": list(self.cfg.model.goal_kinds), "plans_images": self.plans_images,
+                "pixel_goals": "network" if self.plans_pixels else "depth",
                 "batch_size": default.batch if default else None, "steps_served": self.steps_served,
                 "sessions": {"open": sessions, "environments": envs, "max_sessions": self.max_sessions,
                              "max_environments": self.max_envs, "idle_s": self.session_idle_s},

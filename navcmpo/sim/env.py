@@ -25,6 +25,9 @@ NaN in every observation, there is no success, and the episode ends at the first
 `reset(options={"task": "imagegoal"})` runs it to the same goal given as an image: `goal` is NaN and
 `goal_image` (H, W, 3) uint8 is what the robot's camera sees standing at the goal, facing the way the
 expert's shortest path arrives (`goal_view_pose`); it ends as a point-goal episode does.
+`reset(options={"task": "pixelgoal"})` gives the same goal as a pixel: `goal` is NaN and `goal_pixel` (2,)
+float32 is where the goal on the floor lies in the current frame, recomputed every step as NavDP's pixel-goal
+client re-sends the target's pixel (navcmpo.sim.memory.pixel_goal: off-screen, the edge it lies beyond).
 """
 
 from __future__ import annotations
@@ -42,12 +45,12 @@ from navcmpo.sim.geometry import SceneGeometry
 from navcmpo.sim.mesh_scenes import scene_geometry
 from navcmpo.sim.history import FrameHistory, PoseHistory
 from navcmpo.sim.memory import CHANNELS as GRID_CHANNELS
-from navcmpo.sim.memory import DepthCamera, DepthMemory
+from navcmpo.sim.memory import DepthCamera, DepthMemory, pixel_goal
 from navcmpo.sim.robots import get_robot
 from navcmpo.sim.scenes import SceneSpec, generate_scene
 
 REWARD_TERMS = ("progress", "clearance", "collision", "success", "stuck")  # info["reward_terms"], unweighted
-TASKS = ("pointgoal", "imagegoal", "nogoal")  # reset(options={"task": ...})
+TASKS = ("pointgoal", "imagegoal", "pixelgoal", "nogoal")  # reset(options={"task": ...})
 ARRIVAL_M = 0.5  # the goal image faces along the expert path's last half metre
 GOAL_LIMIT = 1000.0  # metres; a finite bound for the goal's observation space
 
@@ -135,8 +138,8 @@ class NavEnv(gym.Env):
             self.goal_image, _ = self.renderer.render(self.goal_view_pose(), self.robot, 0.0)
         self._history = FrameHistory(self.cfg.sim.rgb_history, self.cfg.sim.history_stride)
         self._odometry = PoseHistory(self.cfg.sim.odometry) if self.cfg.sim.odometry else None
-        self._memory = DepthMemory(self.cfg.sim, DepthCamera.of(self.robot, self.h, self.w)) \
-            if self.cfg.sim.memory else None
+        self._camera = DepthCamera.of(self.robot, self.h, self.w)
+        self._memory = DepthMemory(self.cfg.sim, self._camera) if self.cfg.sim.memory else None
         obs = self._observe()
         return obs, self._info(False, dict.fromkeys(REWARD_TERMS, 0.0), None)
 
@@ -162,6 +165,8 @@ class NavEnv(gym.Env):
         obs = {"rgb": self._history.push(rgb), "depth": depth, "goal": goal.astype(np.float32)}
         if self.goal_image is not None:
             obs["goal_image"] = self.goal_image
+        if self.task == "pixelgoal":
+            obs["goal_pixel"] = pixel_goal(self._camera, world_to_robot(self.goal, self.pose), self.h, self.w)
         if self._odometry is not None:
             obs["odom"] = self._odometry.push(self.pose)
         if self._memory is not None:

@@ -21,6 +21,7 @@ prior map, only this episode's own sensing, and the server builds it from the fr
     local_grid(depths, rel_poses, camera, sim) -> (2, G, G) float32            from stored frames (loader)
     back_project(depth, camera, sim) -> (N, 3) base-frame points               what one frame contributes
     pixel_rays(camera, u, v) -> (P, 3) base-frame rays per metre of depth      through given pixels
+    pixel_goal(camera, xy, h, w) -> (2,) the pixel (u, v) of a floor point     a pixel goal (off-screen: the edge)
 """
 
 from __future__ import annotations
@@ -62,6 +63,23 @@ def pixel_rays(camera: DepthCamera, u, v) -> np.ndarray:
     K = camera.K
     rays_cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(u))], 1)
     return rays_cam @ camera.base_to_camera[:3, :3].T
+
+
+def pixel_goal(camera: DepthCamera, xy, h: int, w: int) -> np.ndarray:
+    """The pixel goal (u column, v row) of the floor point `xy` (2,) in the base frame, for an h x w image: where
+    the camera sees it, or, off-screen, u = -1 (left of the image) or w (right), v clamped to the rows. A point
+    behind the camera is off-screen on the side it lies (NavDP draws an edge strip there). Occlusion is not
+    checked: the pixel is where the point would be seen."""
+    T = camera.base_to_camera
+    p = np.array([xy[0], xy[1], 0.0], dtype=np.float64) - T[:3, 3]
+    x, y, z = p @ T[:3, :3]  # the camera's optical frame
+    if z > 1e-6:
+        K = camera.K
+        u, v = K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]
+    else:
+        u, v = (-np.inf if xy[1] > 0 else np.inf), float(h) / 2  # base y > 0 is left
+    u = -1.0 if u < 0 else float(w) if u >= w else u
+    return np.array([u, min(max(v, 0.0), h - 1e-3)], dtype=np.float32)
 
 
 def _pixel_rays(camera: DepthCamera, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:

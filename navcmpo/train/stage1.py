@@ -262,7 +262,7 @@ def _repeats(cfg, dataset) -> np.ndarray | None:
 
 
 # the weights a goal kind adds to the network (their name prefixes): new in a run that adds the kind to its --init
-NEW_WEIGHTS = {"none": "goal_embed.none_token", "image": "image_goal_enc."}
+NEW_WEIGHTS = {"none": "goal_embed.none_token", "image": "image_goal_enc.", "pixel": "pixel_goal_enc."}
 
 
 def _init_from(policy, cfg, init: Path) -> dict:
@@ -281,7 +281,7 @@ def _init_from(policy, cfg, init: Path) -> dict:
     if ck_cfg.model.critic_fork and not cfg.model.critic_fork:
         raise NavcmpoError(f"--init {init} has a forked critic (its own decoder), which cannot be shared back; "
                            "set model.critic_fork=true")
-    # a checkpoint may start a run that adds goal kinds: only their weights (none token, image encoder) are new
+    # a checkpoint may start a run that adds goal kinds: only their weights (none token, image or pixel encoder) are new
     new_kinds = set(cfg.model.goal_kinds) - set(ck_cfg.model.goal_kinds)
     same_model = ck_cfg.model.model_copy(update={"goal_kinds": cfg.model.goal_kinds}) == cfg.model \
         and set(ck_cfg.model.goal_kinds) <= set(cfg.model.goal_kinds)
