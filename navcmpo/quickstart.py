@@ -398,6 +398,7 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
 
     `init`: a checkpoint whose weights round 0 fine-tunes (one method, the checkpoint's)."""
     from navcmpo.artifacts import write_json
+    from navcmpo.eval.benchmark import GIVEN_TASKS
 
     t0 = time.perf_counter()
     log = elapsed_log(log, t0)
@@ -440,11 +441,13 @@ def run_quickstart(cfg, out: str | Path, *, methods: tuple[str, ...] = ("navcmp"
             for policy, name in [*zip(checkpoints, methods), ("straight", "straight"), ("random-turn", "random-turn")]:
                 report.summaries.append(evaluate_step(ncfg, policy, f"{name}-nogoal", out, log, progress))
                 report.names.append(f"{name}-nogoal")
-        if "image" in cfg.model.goal_kinds:  # the same episodes, each goal given as the view from it
-            icfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={"task": "imagegoal"})})
+        for task, kind in GIVEN_TASKS.items():  # the same episodes, each goal given as the view from it, or its pixel
+            if kind not in cfg.model.goal_kinds:
+                continue
+            tcfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={"task": task})})
             for policy, name in [*zip(checkpoints, methods), ("random-turn", "random-turn")]:
-                report.summaries.append(evaluate_step(icfg, policy, f"{name}-imagegoal", out, log, progress))
-                report.names.append(f"{name}-imagegoal")
+                report.summaries.append(evaluate_step(tcfg, policy, f"{name}-{task}", out, log, progress))
+                report.names.append(f"{name}-{task}")
         if cfg.quickstart.stage2 and "navcmp" in methods:
             for name, summary in _adapt(cfg, Path(checkpoints[methods.index("navcmp")]), out, log, progress):
                 report.names.append(name)

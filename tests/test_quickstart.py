@@ -13,7 +13,7 @@ FAST = ["--preset", "tiny", "--set", "stage1.iters=3", "--set", "stage1.ckpt_eve
 def test_quickstart_runs_and_resumes(tmp_path):
     runner = CliRunner()
     out = tmp_path / "qs"
-    args = [*FAST, "--set", "model.goal_kinds=[point, none, image]"]  # no-goal and image-goal rows too
+    args = [*FAST, "--set", "model.goal_kinds=[point, none, image, pixel]"]  # no-goal, image- and pixel-goal rows too
     result = runner.invoke(app, ["quickstart", "--out", str(out), *args])
     assert result.exit_code == 0, result.output
     for name in ["episodes.zarr/labels", "ckpt_navcmp_r0/model.safetensors", "agg_navcmp_r1.zarr/labels",
@@ -24,9 +24,10 @@ def test_quickstart_runs_and_resumes(tmp_path):
     results = read_json(out / "results.json", "navcmpo.quickstart")
     summaries = results["summaries"]
     assert set(summaries) == {"navcmp", "expert", "straight", "navcmp-go2", "navcmpo-go2", "navcmp-nogoal",
-                              "straight-nogoal", "random-turn-nogoal", "navcmp-imagegoal", "random-turn-imagegoal"} \
+                              "straight-nogoal", "random-turn-nogoal", "navcmp-imagegoal", "random-turn-imagegoal",
+                              "navcmp-pixelgoal", "random-turn-pixelgoal"} \
         and results["preset"] == "tiny"
-    assert summaries["navcmp-imagegoal"]["task"] == "imagegoal"
+    assert summaries["navcmp-imagegoal"]["task"] == "imagegoal" and summaries["navcmp-pixelgoal"]["task"] == "pixelgoal"
     nogoal = summaries["navcmp-nogoal"]
     assert nogoal["task"] == "nogoal" and nogoal["policy"] == str(out / "ckpt_navcmp_r1") and nogoal["average"]["area_m2"] > 0
     assert summaries["navcmp"]["policy"] == str(out / "ckpt_navcmp_r1")  # the last round is evaluated
@@ -42,7 +43,7 @@ def test_quickstart_runs_and_resumes(tmp_path):
     _check_report(out, runner)
     again = runner.invoke(app, ["quickstart", "--out", str(out), *args])
     assert again.exit_code == 0, again.output
-    assert again.output.count("kept") == 18
+    assert again.output.count("kept") == 20
     changed = runner.invoke(app, ["quickstart", "--out", str(out), *args, "--set", "seed=5"])
     assert changed.exit_code == 2 and "another preset or data config" in changed.output
     # a kept evaluation is kept only where it is the same evaluation (policy, episodes, planner settings)
@@ -57,7 +58,7 @@ def _check_report(out, runner):
     text = (out / "report.md").read_text()
     for heading in ("## Results", "## Learning curve of the navcmp DAgger rounds", "## Episodes: a success and a",
                     "## go2: Stage 1 against its Stage 2 fine-tune", "## Planning latency", "## No goal: exploration",
-                    "## Image goals"):
+                    "## Image goals", "## Pixel goals"):
         assert heading in text, heading
     images = [t for t in links(text) if t.endswith(".png")]
     assert {"report/rounds_navcmp.png", "report/latency.png", "report/stage2_go2.png"} <= set(images)
@@ -65,6 +66,7 @@ def _check_report(out, runner):
     assert all((out / t).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for t in images)
     assert "| navcmp | " in text and "| navcmpo-go2 | " in text and "Paired over the same 1 episodes" in text
     assert "| navcmp-imagegoal | " in text and "| random-turn-imagegoal | " in text
+    assert "| navcmp-pixelgoal | " in text and "| random-turn-pixelgoal | " in text
     assert "| random-turn-nogoal | " in text and "navcmp-nogoal: area " in text and "over 1 starts" in text
     (out / "report.md").unlink()
     rewritten = runner.invoke(app, ["report", str(out)])

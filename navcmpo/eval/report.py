@@ -48,7 +48,7 @@ def write_report(directory: str | Path) -> Path:
         lines += _rounds_section(d, method, results["summaries"].get(method))
     if methods:
         lines += _maps_section(d, methods[0])
-    lines += _imagegoal_section(results)
+    lines += _given_goal_sections(results)
     lines += _exploration_section(d, results)
     lines += _adaptation_section(d, results["summaries"])
     if results.get("profile"):
@@ -83,18 +83,26 @@ def _results_section(results: dict) -> list[str]:
             "episodes that ended stuck; Inference: median planning time per step (ms).", ""]
 
 
-def _imagegoal_section(results: dict) -> list[str]:
-    """The image-goal task's table (summaries named NAME-imagegoal): the point-goal episodes, each goal given as
-    the view from it."""
+GIVEN_GOAL_SECTIONS = {  # task: (heading, what each episode's goal is given as)
+    "imagegoal": ("Image goals", "the image the robot's camera sees standing at it, facing the way the expert "
+                  "arrives (no point goal); columns as above. random-turn cannot read the image."),
+    "pixelgoal": ("Pixel goals", "where it lies on the floor in each frame, at the image's edge when out of view "
+                  "(no point goal); columns as above. random-turn cannot read the pixel."),
+}
+
+
+def _given_goal_sections(results: dict) -> list[str]:
+    """The image- and pixel-goal tasks' tables (summaries named NAME-imagegoal, NAME-pixelgoal): the point-goal
+    episodes, each goal given another way."""
     from navcmpo.eval.results import table_rows
 
-    summaries = {n: s for n, s in results["summaries"].items() if s.get("task") == "imagegoal"}
-    if not summaries:
-        return []
-    header, rows = table_rows([{**s, "label": name} for name, s in summaries.items()])
-    return ["## Image goals", "", *_md_table(header, rows),
-            "The benchmark's episodes, each goal given as the image the robot's camera sees standing at it, facing "
-            "the way the expert arrives (no point goal); columns as above. random-turn cannot read the image.", ""]
+    lines = []
+    for task, (heading, given) in GIVEN_GOAL_SECTIONS.items():
+        summaries = {n: s for n, s in results["summaries"].items() if s.get("task") == task}
+        if summaries:
+            header, rows = table_rows([{**s, "label": name} for name, s in summaries.items()])
+            lines += [f"## {heading}", "", *_md_table(header, rows), f"The benchmark's episodes, each goal given as {given}", ""]
+    return lines
 
 
 def _exploration_section(d: Path, results: dict) -> list[str]:
