@@ -202,20 +202,23 @@ class PixelGoalEncoder(nn.Module):
 
     As NavDP's pixel goal: a mask of the pixel (pixel_goal_mask: a square patch, or the edge strip of an
     off-screen target), here read together with the depth so that the token can say how far the marked surface
-    is. The cnn_pool stem's 4 x 4 tokens are flattened, not averaged: where the mask lies is the bearing.
+    is, and with two coordinate channels (column and row in [-1, 1]): where the mask lies is the bearing and,
+    on the floor, the distance. The cnn_pool stem's 4 x 4 tokens are flattened, not averaged.
     """
 
     def __init__(self, d: int, width: int, depth_max: float):
         super().__init__()
         self.depth_max = float(depth_max)
-        self.net = CompactEncoder(2, width, d, "cnn_pool")
+        self.net = CompactEncoder(4, width, d, "cnn_pool")
         self.out = nn.Linear(16 * d, d)
 
     def forward(self, pixel: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-        h, w = depth.shape[-2:]
+        b, h, w = depth.shape
         d = depth.float()
         d = torch.where((d > 0) & (d <= self.depth_max), d / self.depth_max, torch.zeros_like(d))
-        x = torch.stack([pixel_goal_mask(pixel, h, w).to(d), d], dim=1)
+        rows = torch.linspace(-1.0, 1.0, h, device=d.device)[:, None].expand(h, w)
+        cols = torch.linspace(-1.0, 1.0, w, device=d.device)[None, :].expand(h, w)
+        x = torch.stack([pixel_goal_mask(pixel, h, w).to(d), d, cols.expand(b, h, w), rows.expand(b, h, w)], dim=1)
         return self.out(self.net(x).flatten(1))
 
 
