@@ -157,8 +157,8 @@ class ModelConfig(Section):
         default_factory=lambda: ["point"], description="the goals the policy is trained for: point goals; with none "
         "also no goal (exploration: a learned token in the goal's place for stage1.nogoal_share of the items); with "
         "image also image goals (a later frame of the same episode, encoded with the current frame, for "
-        "stage1.image_share of the items); with pixel also pixel goals (where a later position of the same "
-        "episode lies in the current frame, a mask read with the depth, for stage1.pixel_share of the items)")
+        "stage1.image_share of the items); with pixel also pixel goals (where the goal lies in the current frame, a "
+        "mask read with the depth, for stage1.pixel_share of the items)")
 
     @field_validator("goal_kinds")
     @classmethod
@@ -226,10 +226,9 @@ class Stage1Config(Section):
                                "expert-driven episode at least one trajectory horizon along its path and were not "
                                "drawn without a goal: that frame's RGB, its point goal hidden")
     pixel_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained with a pixel goal where "
-                               "model.goal_kinds has pixel, among the items that have a later frame and were "
-                               "drawn with neither no goal nor an image goal: that frame's position on the floor "
-                               "projected into the current frame (off-screen: the edge it lies beyond), its point "
-                               "goal hidden")
+                               "model.goal_kinds has pixel, among the items drawn with neither no goal nor an "
+                               "image goal: its goal (the episode's or a later frame's) on the floor projected into "
+                               "the current frame (off-screen: the edge it lies beyond), its point goal hidden")
     ckpt_every: int = Field(500, ge=1)
     log_every: int = Field(10, ge=1)
     num_workers: int = Field(0, ge=0)

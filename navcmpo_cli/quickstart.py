@@ -67,7 +67,9 @@ def quickstart_command(
 
     report = run_quickstart(cfg, out, methods=names, init=init, log=lambda s: typer.echo(s, err=True))
     labelled = [{**s, "label": name} for s, name in zip(report.summaries, report.names)]
-    for task in ("pointgoal", "imagegoal", "nogoal"):  # one table per task
+    from navcmpo.eval.benchmark import GIVEN_TASKS
+
+    for task in ("pointgoal", *GIVEN_TASKS, "nogoal"):  # one table per task
         rows_of = [s for s in labelled if s.get("task", "pointgoal") == task]
         if rows_of:
             header, rows = table_rows(rows_of)

@@ -22,11 +22,12 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   position it was taken at in the robot frame of f (the auxiliary head's target), `goal` NaN, and the critic
   labels and `goal_world` are those of that position. Items without an image goal have both NaN (so that a
   batch can mix goal kinds: NavPolicy.encode).
-  With "pixel" in cfg.model.goal_kinds a share cfg.stage1.pixel_share of the items that can take a later goal
-  and have neither no goal nor an image goal has a pixel goal: `goal_pixel` (2,) float32 is where the later
-  frame's position on the floor lies in the item's depth frame (navcmpo.sim.memory.pixel_goal with the
-  episode's camera: off-screen, the edge it lies beyond), `goal_pixel_xy` (2,) that position in the robot
-  frame, `goal` NaN; items without one have both NaN.
+  With "pixel" in cfg.model.goal_kinds a share cfg.stage1.pixel_share of the items with neither no goal nor
+  an image goal has its goal (the episode's or a later frame's, drawn as above) as a pixel: `goal_pixel` (2,)
+  float32 is where the goal on the floor lies in the item's depth frame (navcmpo.sim.memory.pixel_goal with the
+  episode's camera: off-screen, the edge it lies beyond), `goal_pixel_xy` (2,) the goal in the robot frame,
+  `goal` NaN; items without one have both NaN. Every item can take one, the last metres before an episode's
+  goal and the episodes a policy drove included.
 - `traj` (24,3), `traj_aug` (A,24,3), `opp` (12,) from the labels group, and
   `critic_expert` (), `critic_aug` (A,) recomputed for the sampled goal from the
   stored unsafe fractions: s = -lambda_c * unsafe + lambda_g * (|g - tau_1| - |g - tau_W|).
@@ -294,10 +295,8 @@ class NavDataset(torch.utils.data.Dataset):
             image &= ~none
             goal_world = np.where(image[:, None], self.poses[shown, :2], goal_world)
         pixel = np.zeros(len(items), dtype=bool)
-        if "pixel" in kinds:  # of the rest, a later frame's position, marked where the current frame shows it
-            pixel, marked = self._later_frames(items, self.cfg.stage1.pixel_share)
-            pixel &= ~none & ~image
-            goal_world = np.where(pixel[:, None], self.poses[marked, :2], goal_world)
+        if "pixel" in kinds:  # of the rest, the goal marked where the current frame shows it
+            pixel = (self._rng.random(len(items)) < self.cfg.stage1.pixel_share) & ~none & ~image
         goal_world = np.where(none[:, None], np.nan, goal_world)
         scene = self.scenes[self.episode[items]]
         goal = np.stack([world_to_robot(g, p) for g, p in zip(goal_world, poses)])

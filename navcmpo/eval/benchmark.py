@@ -20,7 +20,7 @@ import numpy as np
 from navcmpo.config import check_families
 from navcmpo.eval.policy_spec import is_checkpoint_spec, load_agent
 from navcmpo.eval.episodes import EpisodeSpec, benchmark_episodes
-from navcmpo.eval.http_agent import is_http_spec
+from navcmpo.eval.http_agent import PIXEL_OVER_HTTP, is_http_spec
 from navcmpo.eval.metrics import spl
 from navcmpo.eval.outcomes import end_outcome
 from navcmpo.methods import resolve_plan
@@ -344,6 +344,8 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
     check_backend(cfg.cluster)
     if ev.task in GIVEN_TASKS and ev.runtime != "torch" and not is_http_spec(policy):  # before an export is asked for
         raise NavcmpoError(f"--task {ev.task}: the ONNX export plans point goals and none; use --runtime torch")
+    if ev.task == "pixelgoal" and is_http_spec(policy):  # before the server is asked
+        raise NavcmpoError(PIXEL_OVER_HTTP.format(policy=policy))
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
     check_task(ev.task, policy, ckpt_cfg, getattr(agent, "health", None))
     warn_other_robot(agent, ckpt_cfg, robot)
@@ -413,8 +415,7 @@ def check_task(task: str, policy: str, ckpt_cfg, health: dict | None = None) -> 
                                f"'model.goal_kinds=[point, none, {kind}]' (`navcmpo train stage1 --init` it from "
                                "this checkpoint)")
         if task == "pixelgoal" and is_http_spec(policy):
-            raise NavcmpoError(f"--task pixelgoal: a planning server takes pixels inside the frame only, and this "
-                               f"task's goal leaves it; evaluate the checkpoint {policy} serves directly")
+            raise NavcmpoError(PIXEL_OVER_HTTP.format(policy=policy))
         if health is not None and health.get("plans_images") is False:
             raise NavcmpoError(f"--task imagegoal: the server at {policy} plans point goals and none (an ONNX "
                                "runtime); serve the checkpoint with --runtime torch")

@@ -31,6 +31,10 @@ import numpy as np
 from navcmpo.errors import NavcmpoError
 from navcmpo.eval.agents import Agent, step_seed
 
+# NavDP's /pixelgoal_step takes pixels inside the frame; the pixel-goal task's goal leaves it
+PIXEL_OVER_HTTP = ("--task pixelgoal: {policy}: a planning server takes pixels inside the frame only, and this "
+                   "task's goal leaves the frame; evaluate the served checkpoint's directory (--policy CKPT)")
+
 NO_STOP = -1.0e9  # a stop threshold below any critic value: the server never turns in place
 
 
@@ -108,6 +112,8 @@ class HttpAgent(Agent):
     def _plan(self, obs: dict, env) -> np.ndarray:
         from navcmpo.serve.protocol import step_request
 
+        if obs.get("goal_pixel") is not None:  # eval refuses the task first; NaN goal_data would post nogoal_step
+            raise NavcmpoError(PIXEL_OVER_HTTP.format(policy=self.base))
         seed = step_seed(self.seed, self.step)
         self.step += 1
         image = obs.get("goal_image")

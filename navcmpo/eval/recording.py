@@ -21,6 +21,7 @@ they were planned at.
     map/opp/predicted, map/opp/label    outlines through the OPP sectors' distances: prediction, label
     camera/rgb, camera/depth    step    the current frame (depth in metres)
     camera/goal_image           static  the image-goal task's goal image
+    camera/rgb/goal_pixel       step    the pixel-goal task's pixel on the frame (at the edge when out of view)
     plan/score/{chosen,max,min}, plan/scores (bar chart), plan/cgtr_shift_m, plan/latency_ms
     opp/predicted, opp/label (bar charts), opp/error_m; episode/goal_distance_m; episode/end (text)
 
@@ -286,6 +287,10 @@ class EvalRecorder:
         rec.images(np.asarray(obs["rgb"])[-1], obs["depth"])
         if self.steps == 0 and obs.get("goal_image") is not None:
             rec.log("camera/goal_image", rec.rr.Image(np.asarray(obs["goal_image"], dtype=np.uint8)), static=True)
+        if obs.get("goal_pixel") is not None:  # an off-screen goal (u = -1 or W) drawn on the edge it lies beyond
+            h, w = np.asarray(obs["depth"]).shape
+            u, v = np.clip(np.asarray(obs["goal_pixel"], dtype=np.float64), 0, [w - 0.5, h - 0.5])
+            rec.log("camera/rgb/goal_pixel", rec.rr.Points2D([[u, v]], radii=1.5, colors=[[255, 40, 40]]))
         rec.robot(env.pose, env.path)
         rec.scalar("episode/goal_distance_m", np.linalg.norm(env.goal - env.pose[:2]))
         rec.scalar("plan/latency_ms", agent.last_ms)

@@ -224,8 +224,8 @@ class PixelGoalEncoder(nn.Module):
 
 def pixel_goal_mask(pixel: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """(B, 2) pixel goals -> (B, H, W) float masks: 1 on the (2r+1)-pixel square around (u, v), r = W // 32
-    (NavDP: 20 x 20 px of 640), or on the r+1 columns of the edge where u is off-screen (u < 0: left, u >= W:
-    right); all 0 for a NaN row."""
+    (5 x 5 px of 64: NavDP marks 20 x 20 of 640, which at 64 px would be 2 x 2), or on the r+1 columns of the
+    edge where u is off-screen (u < 0: left, u >= W: right); all 0 for a NaN row."""
     r = max(w // 32, 1)
     u, v = pixel[:, 0, None, None].float(), pixel[:, 1, None, None].float()
     cols = torch.arange(w, device=pixel.device, dtype=torch.float32)[None, None, :]

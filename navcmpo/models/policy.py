@@ -369,7 +369,7 @@ NOGOAL_SHORT_M, NOGOAL_SHORT_PENALTY = 1.0, -10.0  # NavDP's no-goal rule
 
 def not_trained(kind: str, kinds) -> str:
     """The one-line refusal of an image or pixel goal given to a policy trained without that kind."""
-    return (f"an {kind} goal is given, and this policy is not trained for {kind} goals (model.goal_kinds "
+    return (f"{'an' if kind == 'image' else 'a'} {kind} goal is given, and this policy is not trained for {kind} goals (model.goal_kinds "
             f"{list(kinds)}); train one with --set 'model.goal_kinds={GIVEN_GOALS[kind][2]}'")
 
 
@@ -384,7 +384,10 @@ def check_goals(goal: np.ndarray, kinds, given: dict[str, np.ndarray] | None = N
     """ValueError where a goal (B, 2) is missing (NaN: no goal) for a policy trained for point goals only, or an
     image or pixel goal (`given`: given_rows) is given to one trained without that kind."""
     nogoal = np.isnan(goal).any(1)
-    for kind, rows in (given or {}).items():
+    given = given or {}
+    if len(given) > 1 and np.logical_and.reduce(list(given.values())).any():
+        raise ValueError("an environment is given both a goal image and a pixel goal; give each one goal kind")
+    for kind, rows in given.items():
         if rows.any() and kind not in kinds:
             raise ValueError(not_trained(kind, kinds))
         nogoal = nogoal & ~rows

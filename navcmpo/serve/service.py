@@ -279,10 +279,11 @@ class PlanningService:
         depth = np.stack([fit_image(f, h, w, nearest=True) for f in depth])
         if goal_images is not None:
             goal_images = np.stack([fit_image(f, h, w) for f in goal_images])
-        if goal_pixels is not None:  # pixel u covers [u, u + 1): its centre is moved as fit_image moves the frame
+        if goal_pixels is not None:  # the pixel's centre (it covers [u, u + 1)) moved as fit_image moves the frame
             check_pixels(goal_pixels, *sent_hw)
             scale, _, _, top, left = fit_geometry(sent_hw, h, w)
-            goal_pixels = ((np.asarray(goal_pixels, np.float64) + 0.5) * scale + [left, top]).astype(np.float32)
+            centre = np.floor(np.asarray(goal_pixels, np.float64)) + 0.5  # as pixel_goals reads int(u), int(v)
+            goal_pixels = (centre * scale + [left, top]).astype(np.float32)
         t_wait = time.perf_counter()
         fit_ms = 1e3 * (t_wait - t_fit)
         with self.lock:

@@ -69,7 +69,9 @@ def pixel_goal(camera: DepthCamera, xy, h: int, w: int) -> np.ndarray:
     """The pixel goal (u column, v row) of the floor point `xy` (2,) in the base frame, for an h x w image: where
     the camera sees it, or, off-screen, u = -1 (left of the image) or w (right), v clamped to the rows. A point
     behind the camera is off-screen on the side it lies (NavDP draws an edge strip there). Occlusion is not
-    checked: the pixel is where the point would be seen."""
+    checked: the pixel is where the point would be seen. A NaN point (no goal) gives NaN."""
+    if not np.isfinite(np.asarray(xy, dtype=np.float64)).all():
+        return np.full(2, np.nan, dtype=np.float32)
     T = camera.base_to_camera
     p = np.array([xy[0], xy[1], 0.0], dtype=np.float64) - T[:3, 3]
     x, y, z = p @ T[:3, :3]  # the camera's optical frame

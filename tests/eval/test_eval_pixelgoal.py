@@ -47,7 +47,46 @@ def test_a_floor_point_lies_where_the_camera_sees_it_and_off_screen_at_its_edge(
     assert pixel_goal(camera, (0.5, 3.0), h, w)[0] == -1  # far to the left: the left edge
     assert pixel_goal(camera, (0.5, -3.0), h, w)[0] == w  # far to the right: the right edge
     assert pixel_goal(camera, (-2.0, 0.3), h, w)[0] == -1 and pixel_goal(camera, (-2.0, -0.3), h, w)[0] == w
-    assert 0 <= pixel_goal(camera, (0.3, 0.0), h, w)[1] < h  # below the view: the bottom row
+    assert np.floor(pixel_goal(camera, (0.3, 0.0), h, w)[1]) == h - 1  # below the view: the bottom row
+    assert np.isnan(pixel_goal(camera, (np.nan, np.nan), h, w)).all()  # no goal: no pixel
+
+
+@pytest.mark.parametrize("robot", ["dingo", "go2"])
+def test_the_pixel_is_where_the_renderer_draws_a_pole_standing_on_the_point(robot):
+    """pixel_goal against PyBullet's camera: a thin pole on the floor point appears in the columns around u."""
+    from navcmpo.sim.camera import Renderer
+    from navcmpo.sim.memory import DepthCamera, pixel_goal
+    from navcmpo.sim.robots import get_robot
+    from navcmpo.sim.scenes import SceneSpec
+
+    side = 0.06
+
+    def pole(x, y):
+        return {"kind": "box", "center": [x, y], "size": [side, side], "yaw": 0.0, "height": 1.0,
+                "color": [0.9, 0.1, 0.1], "role": "obstacle"}
+
+    h, w = 120, 160
+    body = get_robot(robot)
+    camera = DepthCamera.of(body, h, w)
+    renderer = Renderer(h, w, 0.05, 60.0)
+    try:
+        renderer.set_scene(SceneSpec("home", 1, (-1.0, -5.0, 9.0, 5.0), [pole(50.0, 50.0)]))
+        _, empty = renderer.render(np.zeros(3), body, None)
+        for x, y in [(2.0, 0.0), (2.5, 0.6), (3.0, -0.8), (1.5, 0.3)]:
+            renderer.set_scene(SceneSpec("home", 1, (-1.0, -5.0, 9.0, 5.0), [pole(x, y)]))
+            _, depth = renderer.render(np.zeros(3), body, None)
+            drawn = np.abs(depth - empty) > 0.02
+            bottom = np.flatnonzero(drawn.any(1)).max()
+            cols = np.flatnonzero(drawn[bottom - 2])  # the pole's foot, seen from above its base
+            # where its base's corners lie (the camera sees a side face too, off the axis)
+            corners = np.array([pixel_goal(camera, (x + dx, y + dy), h, w) for dx in (-side / 2, side / 2)
+                                for dy in (-side / 2, side / 2)])
+            assert abs((cols.min() + cols.max() + 1) / 2 - (corners[:, 0].min() + corners[:, 0].max()) / 2) < 1.0
+            assert abs(bottom + 1 - corners[:, 1].max()) < 1.5  # its foot's lowest pixel row
+            u, v = pixel_goal(camera, (x, y), h, w)
+            assert corners[:, 0].min() < u < corners[:, 0].max() and 0 < v < h
+    finally:
+        renderer.close()
 
 
 def test_the_mask_is_a_patch_or_the_edge_strip_of_an_off_screen_goal():
@@ -79,15 +118,14 @@ def test_pixel_items_mark_a_later_position_and_hide_its_point(labelled_tiny):
     ds.reseed(0)
     items = ds.__getitems__(list(range(len(ds))))
     taken = np.array([np.isfinite(it["goal_pixel"].numpy()).all() for it in items])
-    eligible = ds.later_lo < ds.later_hi
-    assert not (taken & ~eligible).any() and 0.55 * eligible.sum() < taken.sum() < 0.85 * eligible.sum()
+    # 0.9 of the items not drawn without a goal (0.2), those without a later frame (an episode's last metres) too
+    assert 0.6 * len(items) < taken.sum() < 0.85 * len(items)
+    assert (taken & (ds.later_lo >= ds.later_hi)).any()
     root = zarr.open_group(str(labelled_tiny), mode="r")
     h, w = root["frames/depth"].shape[1:]
     camera = DepthCamera.of(get_robot(cfg.data.robot), h, w)
-    poses = np.asarray(root["frames/pose"][:])[:, :3]
     for it in (it for it, t in zip(items, taken) if t):
         where = it["goal_world"].numpy()
-        assert np.min(np.linalg.norm(poses[:, :2] - where, axis=1)) < 1e-9  # a frame's position
         xy = world_to_robot(where, it["pose"].numpy())
         assert np.isnan(it["goal"].numpy()).all()
         assert it["goal_pixel_xy"].numpy() == pytest.approx(xy, abs=1e-4)
@@ -147,8 +185,11 @@ def test_the_policy_plans_to_its_pixel(pixel_ckpt, odometry_ckpt):
         alone = policy.encode_obs({k: v[:1] for k, v in obs.items()})
         point = policy.encode_obs({k: v[1:] for k, v in mixed.items() if k != "goal_pixel"})
     assert torch.allclose(cond.goal[:1], alone.goal, atol=1e-4) and torch.allclose(cond.goal[1:], point.goal, atol=1e-4)
+    both = dict(obs, goal_image=rng.integers(0, 255, (2, h, w, 3), dtype=np.uint8))
+    with pytest.raises(ValueError, match="both a goal image and a pixel goal"):
+        policy.plan(both, seed=0)
     old, _ = load_policy(odometry_ckpt)  # trained for point goals only
-    with pytest.raises(ValueError, match=r"not trained for pixel goals .*goal_kinds=\[point, none, pixel\]"):
+    with pytest.raises(ValueError, match=r"a pixel goal is given, .*goal_kinds=\[point, none, pixel\]"):
         old.plan({**obs, "odom": np.zeros((2, old.cfg.sim.odometry, 3), np.float32)}, seed=0)
 
 
@@ -211,6 +252,8 @@ def test_eval_pixelgoal_runs_and_refuses_what_cannot_plan_to_pixels(tmp_path, pi
         prepare_benchmark(onnx, str(pixel_ckpt))
     with pytest.raises(NavcmpoError, match="takes pixels inside the frame only"):
         check_task("pixelgoal", "http://robot:8888", None, {"plans_images": True})
+    with pytest.raises(NavcmpoError, match="takes pixels inside the frame only"):  # before it connects
+        prepare_benchmark(cfg, "http://127.0.0.1:9")
     keys = {prepare_benchmark(load_config("tiny", overrides=[f"eval.task={t}"]), "expert").meta["evaluation_key"]
             for t in ("pointgoal", "imagegoal", "pixelgoal")}
     assert len(keys) == 3  # its episodes are their own evaluation
@@ -230,10 +273,14 @@ def test_a_pixel_goal_checkpoint_reads_navdps_pixel_as_its_mask(pixel_ckpt):
     rng = np.random.default_rng(0)
     rgb, depth = _frames(rng, 1, 2 * h, 2 * w)  # twice the input: the pixel's centre halves
     with BackgroundServer(create_app(service), "127.0.0.1", 0) as srv:
-        navdp_reset(srv.url, np.array([[60.0, 0, w], [0, 60.0, h], [0, 0, 1]]), -1e9, 1)
-        files, data = step_request(rgb, depth[..., 0], np.array([[9.0, 2 * h - 7.0]]), "lossless", seed=4)
-        reply = requests.post(f"{srv.url}/pixelgoal_step", files=files, data=data, timeout=TIMEOUT)
+        replies = []
+        for pixel in ([9.0, 2 * h - 7.0], [9.7, 2 * h - 6.2]):  # a fractional pixel is the pixel it falls in
+            navdp_reset(srv.url, np.array([[60.0, 0, w], [0, 60.0, h], [0, 0, 1]]), -1e9, 1)
+            files, data = step_request(rgb, depth[..., 0], np.array([pixel]), "lossless", seed=4)
+            replies.append(requests.post(f"{srv.url}/pixelgoal_step", files=files, data=data, timeout=TIMEOUT))
+        reply = replies[0]
         assert reply.status_code == 200, reply.text
+        assert replies[1].json()["trajectory"] == reply.json()["trajectory"]
         history = FrameHistory(service.cfg.sim.rgb_history, service.cfg.sim.history_stride)
         from navcmpo.serve.service import fit_image
 
