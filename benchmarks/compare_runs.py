@@ -5,7 +5,8 @@
 Both results files must hold the same episode set (same families, episodes and seed, e.g. one checkpoint
 with and without --no-cgtr). Prints the SR of each, the difference A - B with Newcombe's interval (the
 runs treated as independent, which is conservative for paired episodes), and the paired counts:
-episodes only A solved, only B solved, both. Two runs of the no-goal task (`eval --task nogoal`) are compared
+episodes only A solved, only B solved, both. The point-, image- and pixel-goal tasks run the same episodes to the
+same goals and compare with each other (the goal given one way against another). Two runs of the no-goal task (`eval --task nogoal`) are compared
 on the area explored and the time survived instead: each mean, the ratio of the areas, and the paired
 per-start differences with their 95% t-intervals.
 """
@@ -29,9 +30,9 @@ def main() -> None:
 
     (ra, attrs_a), (rb, attrs_b) = read_results(args.a), read_results(args.b)
     la, lb = args.label_a or args.a, args.label_b or args.b
-    if attrs_a["task"] != attrs_b["task"]:
+    if (attrs_a["task"] == "nogoal") != (attrs_b["task"] == "nogoal"):  # a goal given as a point, image or pixel
         raise SystemExit(f"error: {la} is a {attrs_a['task']} run and {lb} a {attrs_b['task']} run; compare runs of "
-                         "one task")
+                         "one task, or of two ways of giving the same goals (pointgoal, imagegoal, pixelgoal)")
     try:
         if attrs_a["task"] == "nogoal":
             return _exploration(ra, rb, la, lb)

@@ -244,6 +244,18 @@ def test_eval_pixelgoal_runs_and_refuses_what_cannot_plan_to_pixels(tmp_path, pi
     records, attrs = read_results(out)
     assert summary["task"] == attrs["task"] == "pixelgoal" and len(records) == 2
     assert all(r["termination"] in ("success", "stuck", "timeout") for r in records)
+    # the same episodes' goals given as points: the two runs compare, paired
+    point = runner.invoke(app, ["eval", "--policy", str(pixel_ckpt), "--preset", "tiny", "--scene", "cluttered-easy",
+                                "--episodes", "2", "--out", str(tmp_path / "point.h5")])
+    assert point.exit_code == 0, point.output
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "compare_runs.py"
+    cmp = subprocess.run([sys.executable, str(script), str(out), str(tmp_path / "point.h5")], capture_output=True,
+                         text=True)
+    assert cmp.returncode == 0 and "paired: only" in cmp.stdout, cmp.stderr
     cfg = load_config("tiny", overrides=["eval.task=pixelgoal"])
     with pytest.raises(NavcmpoError, match=r"not trained for pixel goals .*goal_kinds=\[point, none, pixel\]"):
         prepare_benchmark(cfg, str(odometry_ckpt))
