@@ -225,6 +225,9 @@ class Stage1Config(Section):
                                "model.goal_kinds has image, among the items that have a later frame of the same "
                                "expert-driven episode at least one trajectory horizon along its path and were not "
                                "drawn without a goal: that frame's RGB, its point goal hidden")
+    image_near: float | None = Field(None, gt=0, description="metres along the expert's path from which an image "
+                                     "goal's later frame is drawn; None = one trajectory horizon, as later point "
+                                     "goals (the last metres before a goal then never take an image goal)")
     pixel_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained with a pixel goal where "
                                "model.goal_kinds has pixel, among the items drawn with neither no goal nor an "
                                "image goal: its goal (the episode's or a later frame's) on the floor projected into "

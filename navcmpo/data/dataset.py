@@ -18,7 +18,8 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   trajectories).
   With "image" in cfg.model.goal_kinds a share cfg.stage1.image_share of the items that can take a later
   goal and have not been drawn without one has an image goal: `goal_image` (H,W,3) float32 is the RGB of a later frame drawn as
-  for later goals (NavDP's image goals are later frames of the same trajectory), `goal_image_xy` (2,) the
+  for later goals (NavDP's image goals are later frames of the same trajectory; with cfg.stage1.image_near from
+  that many metres along the path instead of one horizon), `goal_image_xy` (2,) the
   position it was taken at in the robot frame of f (the auxiliary head's target), `goal` NaN, and the critic
   labels and `goal_world` are those of that position. Items without an image goal have both NaN (so that a
   batch can mix goal kinds: NavPolicy.encode).
@@ -196,6 +197,9 @@ class NavDataset(torch.utils.data.Dataset):
         cum = arc_length(self.poses, episode)
         self.later_lo = np.searchsorted(cum, cum[self.index] + horizon, side="left")
         self.later_hi = np.where(expert_driven[self.episode], ends[self.index], self.later_lo)
+        near = self.cfg.stage1.image_near  # image goals may start nearer than the horizon: the last metres too
+        self.image_lo = self.later_lo if near is None else np.searchsorted(cum, cum[self.index] + near, side="left")
+        self.image_hi = np.where(expert_driven[self.episode], ends[self.index], self.image_lo)
 
     @property
     def stats(self) -> dict:
@@ -227,10 +231,11 @@ class NavDataset(torch.utils.data.Dataset):
         self._open()
         self._rng = np.random.default_rng(seed)
 
-    def _later_frames(self, items: np.ndarray, prob: float) -> tuple[np.ndarray, np.ndarray]:
+    def _later_frames(self, items: np.ndarray, prob: float, image: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """((B,) bool: the items that take a later frame, with chance `prob` where they have one; (B,) the frame
-        each of those takes, drawn uniformly among its later frames, 0 for the others)."""
-        lo, hi = self.later_lo[items], self.later_hi[items]
+        each of those takes, drawn uniformly among its later frames (`image`: from stage1.image_near along the
+        path), 0 for the others)."""
+        lo, hi = (self.image_lo[items], self.image_hi[items]) if image else (self.later_lo[items], self.later_hi[items])
         take = (lo < hi) & (self._rng.random(len(items)) < prob)
         j = lo + np.floor(self._rng.random(len(items)) * np.maximum(hi - lo, 1)).astype(np.int64)
         return take, np.where(take, j, 0)
@@ -291,7 +296,7 @@ class NavDataset(torch.utils.data.Dataset):
             none = self._rng.random(len(items)) < self.cfg.stage1.nogoal_share
         image = np.zeros(len(items), dtype=bool)
         if "image" in kinds:  # of the others, the position of the later frame the goal image shows
-            image, shown = self._later_frames(items, self.cfg.stage1.image_share)
+            image, shown = self._later_frames(items, self.cfg.stage1.image_share, image=True)
             image &= ~none
             goal_world = np.where(image[:, None], self.poses[shown, :2], goal_world)
         pixel = np.zeros(len(items), dtype=bool)

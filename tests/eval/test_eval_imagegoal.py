@@ -88,6 +88,22 @@ def test_image_items_show_a_later_frame_and_hide_its_point(labelled_tiny):
     assert "goal_image" not in plain[0]
 
 
+def test_image_near_draws_image_goals_from_the_last_metres_too(labelled_tiny):
+    from navcmpo.data.dataset import NavDataset
+
+    far = NavDataset(labelled_tiny, load_config("tiny", overrides=[KINDS]))
+    near = NavDataset(labelled_tiny, load_config("tiny", overrides=[KINDS, "stage1.image_near=0.5"]))
+    assert np.array_equal(far.image_lo, far.later_lo)  # unset: one trajectory horizon, as later point goals
+    assert (near.image_lo <= far.later_lo).all() and (near.image_lo < far.later_lo).any()
+    # items within a horizon of their episode's end now have image frames to draw
+    assert ((near.image_lo < near.image_hi) & (far.later_lo >= far.later_hi)).any()
+    near.reseed(0)
+    ok = near.image_lo < near.image_hi
+    items = np.flatnonzero(ok)
+    taken, shown = near._later_frames(items, 1.0, image=True)
+    assert taken.all() and (shown >= near.image_lo[items]).all() and (shown < near.image_hi[items]).all()
+
+
 def test_a_batch_mixing_image_and_point_goals_trains_every_weight_finitely(labelled_tiny):
     import torch
     from torch.utils.data import default_collate
