@@ -161,18 +161,21 @@ def test_the_policy_plans_to_its_goal_image(image_ckpt, odometry_ckpt):
         old.plan({**obs, "odom": np.zeros((2, old.cfg.sim.odometry, 3), np.float32)}, seed=0)
 
 
-def test_stage1_init_adds_image_goals_to_a_point_goal_checkpoint(labelled_tiny, tmp_path):
+@pytest.mark.parametrize("kind", ["image", "pixel"])
+def test_stage1_init_adds_a_goal_kind_to_a_point_goal_checkpoint(labelled_tiny, tmp_path, kind):
+    """Only the new kind's encoder and the no-goal token start fresh; every other weight is the init's."""
     from navcmpo.models.checkpoint import load_policy
     from navcmpo.train.stage1 import train_stage1
     from tests.train.test_stage1_train import _assert_weights, _cfg
 
     first = train_stage1(_cfg("navcmp", "stage1.iters=1"), labelled_tiny, tmp_path / "a", progress=False)
-    second = train_stage1(_cfg("navcmp", "stage1.iters=1", "stage1.lr=1e-12", KINDS), labelled_tiny, tmp_path / "b",
-                          init=first, progress=False)
+    second = train_stage1(_cfg("navcmp", "stage1.iters=1", "stage1.lr=1e-12", f"model.goal_kinds=[point, none, {kind}]"),
+                          labelled_tiny, tmp_path / "b", init=first, progress=False)
     a, _ = load_policy(first)
     b, cfg = load_policy(second)
-    assert cfg.model.goal_kinds == ["point", "none", "image"] and b.image_goal_enc is not None
-    new = ("goal_embed.none_token", "image_goal_enc.")
+    encoder = f"{kind}_goal_enc"
+    assert cfg.model.goal_kinds == ["point", "none", kind] and getattr(b, encoder) is not None
+    new = ("goal_embed.none_token", f"{encoder}.")
     _assert_weights({k: v for k, v in b.state_dict().items() if not k.startswith(new)}, a.state_dict())
 
 

@@ -216,21 +216,6 @@ def test_the_env_gives_the_goals_pixel_every_step(tiny_cfg):
     assert obs["goal_pixel"] == pytest.approx(want) and not np.allclose(obs["goal_pixel"], first)
 
 
-def test_stage1_init_adds_pixel_goals_to_a_point_goal_checkpoint(labelled_tiny, tmp_path):
-    from navcmpo.models.checkpoint import load_policy
-    from navcmpo.train.stage1 import train_stage1
-    from tests.train.test_stage1_train import _assert_weights, _cfg
-
-    first = train_stage1(_cfg("navcmp", "stage1.iters=1"), labelled_tiny, tmp_path / "a", progress=False)
-    second = train_stage1(_cfg("navcmp", "stage1.iters=1", "stage1.lr=1e-12", KINDS), labelled_tiny, tmp_path / "b",
-                          init=first, progress=False)
-    a, _ = load_policy(first)
-    b, cfg = load_policy(second)
-    assert cfg.model.goal_kinds == ["point", "none", "pixel"] and b.pixel_goal_enc is not None
-    new = ("goal_embed.none_token", "pixel_goal_enc.")
-    _assert_weights({k: v for k, v in b.state_dict().items() if not k.startswith(new)}, a.state_dict())
-
-
 def test_eval_pixelgoal_runs_and_refuses_what_cannot_plan_to_pixels(tmp_path, pixel_ckpt, odometry_ckpt):
     from navcmpo.artifacts import read_json
     from navcmpo.eval.benchmark import check_task, prepare_benchmark
