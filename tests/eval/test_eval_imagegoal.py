@@ -104,7 +104,8 @@ def test_image_near_draws_image_goals_from_the_last_metres_too(labelled_tiny):
     assert taken.all() and (shown >= near.image_lo[items]).all() and (shown < near.image_hi[items]).all()
 
 
-def test_a_batch_mixing_image_and_point_goals_trains_every_weight_finitely(labelled_tiny):
+@pytest.mark.parametrize("kind", ["image", "pixel"])
+def test_a_batch_mixing_a_goal_kind_and_point_goals_trains_every_weight_finitely(labelled_tiny, kind):
     import torch
     from torch.utils.data import default_collate
 
@@ -112,7 +113,7 @@ def test_a_batch_mixing_image_and_point_goals_trains_every_weight_finitely(label
     from navcmpo.models.policy import build_policy
     from tests.synthetic import STATS
 
-    cfg = load_config("tiny", overrides=["model.goal_kinds=[point, image]", "stage1.image_share=0.5"])
+    cfg = load_config("tiny", overrides=[f"model.goal_kinds=[point, {kind}]", f"stage1.{kind}_share=0.5"])
     ds = NavDataset(labelled_tiny, cfg)
     ds.reseed(1)
     batch = default_collate(ds.__getitems__(list(range(0, len(ds), 3))[:32]))
@@ -124,7 +125,7 @@ def test_a_batch_mixing_image_and_point_goals_trains_every_weight_finitely(label
     assert np.isfinite(terms["loss"]) and terms["aux"] > 0
     grads = {n: p.grad for n, p in policy.named_parameters() if p.grad is not None}
     assert all(torch.isfinite(g).all() for g in grads.values())  # the hidden points' NaN reaches no gradient
-    assert grads["image_goal_enc.out.weight"].abs().sum() > 0 and grads["goal_embed.lin.weight"].abs().sum() > 0
+    assert grads[f"{kind}_goal_enc.out.weight"].abs().sum() > 0 and grads["goal_embed.lin.weight"].abs().sum() > 0
 
 
 def test_the_policy_plans_to_its_goal_image(image_ckpt, odometry_ckpt):

@@ -138,29 +138,6 @@ def test_pixel_items_mark_a_later_position_and_hide_its_point(labelled_tiny):
     assert "goal_pixel" not in plain[0]
 
 
-def test_a_batch_mixing_pixel_and_point_goals_trains_every_weight_finitely(labelled_tiny):
-    import torch
-    from torch.utils.data import default_collate
-
-    from navcmpo.data.dataset import NavDataset
-    from navcmpo.models.policy import build_policy
-    from tests.synthetic import STATS
-
-    cfg = load_config("tiny", overrides=["model.goal_kinds=[point, pixel]", "stage1.pixel_share=0.5"])
-    ds = NavDataset(labelled_tiny, cfg)
-    ds.reseed(1)
-    batch = default_collate(ds.__getitems__(list(range(0, len(ds), 3))[:32]))
-    assert torch.isnan(batch["goal"]).any() and torch.isfinite(batch["goal"]).any()
-    torch.manual_seed(0)
-    policy = build_policy(cfg, STATS)
-    loss, terms = policy.compute_loss(batch)
-    loss.backward()
-    assert np.isfinite(terms["loss"]) and terms["aux"] > 0
-    grads = {n: p.grad for n, p in policy.named_parameters() if p.grad is not None}
-    assert all(torch.isfinite(g).all() for g in grads.values())
-    assert grads["pixel_goal_enc.out.weight"].abs().sum() > 0 and grads["goal_embed.lin.weight"].abs().sum() > 0
-
-
 def test_the_policy_plans_to_its_pixel(pixel_ckpt, odometry_ckpt):
     import torch
 
