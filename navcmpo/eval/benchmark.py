@@ -344,8 +344,7 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
     check_backend(cfg.cluster)
     if ev.task in GIVEN_TASKS and ev.runtime != "torch" and not is_http_spec(policy):  # before an export is asked for
         raise NavcmpoError(f"--task {ev.task}: the ONNX export plans point goals and none; use --runtime torch")
-    if ev.task == "pixelgoal" and is_http_spec(policy):  # before the server is asked
-        raise NavcmpoError(PIXEL_OVER_HTTP.format(policy=policy))
+    check_task(ev.task, policy, None)  # what the task alone refuses, before a checkpoint or server is asked
     agent, ckpt_cfg = load_agent(policy, cfg, plan)  # fails fast on a bad checkpoint
     check_task(ev.task, policy, ckpt_cfg, getattr(agent, "health", None))
     warn_other_robot(agent, ckpt_cfg, robot)

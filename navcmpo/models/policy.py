@@ -140,17 +140,20 @@ class NavPolicy(nn.Module):
         NaN in the items without one: heads.given_goal_rows), goal_pixel (B, 2) for pixel goals (u, v of the
         current frame, NaN in the items without one) -> Condition. An item's goal is its point where given, else
         its goal image or pixel where given, else none."""
-        given = []
-        for kind, value, inputs in (("image", goal_image, lambda g: (g, rgb[:, -1])),
-                                    ("pixel", goal_pixel, lambda g: (g, depth))):
-            if value is None:
-                continue
-            encoder = getattr(self, GIVEN_GOALS[kind][1])
-            if encoder is None:
-                raise ValueError(not_trained(kind, self.cfg.model.goal_kinds))
-            value, mask = given_goal_rows(value, goal)
-            given.append((encoder(*inputs(value)), mask))
+        given = []  # (token, mask) of each goal kind given instead of a point: read with the newest RGB, or depth
+        if goal_image is not None:
+            given.append(self._given_goal("image", goal_image, goal, rgb[:, -1]))
+        if goal_pixel is not None:
+            given.append(self._given_goal("pixel", goal_pixel, goal, depth))
         return Condition(self.obs_encoder(rgb, depth, grid), self.goal_embed(goal, odom, tuple(given)))
+
+    def _given_goal(self, kind: str, value: torch.Tensor, goal: torch.Tensor, frame: torch.Tensor):
+        """(the goal token of an image or pixel goal (B, D), (B,) the items that take it)."""
+        encoder = getattr(self, GIVEN_GOALS[kind][1])
+        if encoder is None:
+            raise ValueError(not_trained(kind, self.cfg.model.goal_kinds))
+        value, mask = given_goal_rows(value, goal)
+        return encoder(value, frame), mask
 
     def encode_obs(self, obs: dict) -> Condition:
         """encode() of a batched observation dict (numpy or torch): its INPUT_KEYS, odom and grid where present."""

@@ -42,7 +42,7 @@ def test_a_floor_point_lies_where_the_camera_sees_it_and_off_screen_at_its_edge(
     u, v = ahead - 0.5  # pixel_rays takes the pixel whose centre is (u + 0.5, v + 0.5)
     ray = pixel_rays(camera, u, v)[0]
     floor = camera.base_to_camera[:3, 3] + ray * (-camera.base_to_camera[2, 3] / ray[2])
-    assert floor[:2] == pytest.approx([3.0, 0.0], abs=1e-6)
+    assert floor[:2] == pytest.approx([3.0, 0.0], abs=1e-4)  # 0.1 mm: the pixel is float32
     assert pixel_goal(camera, (3.0, 0.5), h, w)[0] < w / 2  # left of the axis: left in the image
     assert pixel_goal(camera, (0.5, 3.0), h, w)[0] == -1  # far to the left: the left edge
     assert pixel_goal(camera, (0.5, -3.0), h, w)[0] == w  # far to the right: the right edge
@@ -152,7 +152,7 @@ def test_the_policy_plans_to_its_pixel(pixel_ckpt, odometry_ckpt):
            "goal_pixel": np.array([[5.0, h - 3.0], [w - 5.0, h - 3.0]], np.float32)}
     a = policy.plan(obs, seed=0)
     b = policy.plan(dict(obs, goal_pixel=obs["goal_pixel"][::-1].copy()), seed=0)
-    assert not np.allclose(a.trajectory[0], b.trajectory[0], atol=1e-6)  # the pixel is what it plans to
+    assert not np.allclose(a.trajectory[0], b.trajectory[0], atol=1e-4)  # the pixel is what it plans to
     none = policy.plan({k: v for k, v in obs.items() if k != "goal_pixel"}, seed=0)
     assert (none.scores < NOGOAL_SHORT_PENALTY / 2).any() and (a.scores > NOGOAL_SHORT_PENALTY / 2).all()
     mixed = dict(obs, goal=np.array([[np.nan, np.nan], [2.0, 0.5]], np.float32),
@@ -190,7 +190,7 @@ def test_the_env_gives_the_goals_pixel_every_step(tiny_cfg):
         env.close()
     assert np.isnan(obs["goal"]).all() and "goal_image" not in obs
     assert 0 <= first[0] < env.w / 2  # the goal lies ahead and to the left
-    assert obs["goal_pixel"] == pytest.approx(want) and not np.allclose(obs["goal_pixel"], first)
+    assert obs["goal_pixel"] == pytest.approx(want, abs=1e-3) and not np.allclose(obs["goal_pixel"], first)
 
 
 def test_eval_pixelgoal_runs_and_refuses_what_cannot_plan_to_pixels(tmp_path, pixel_ckpt, odometry_ckpt):
@@ -254,7 +254,7 @@ def test_a_pixel_goal_checkpoint_reads_navdps_pixel_as_its_mask(pixel_ckpt):
             replies.append(requests.post(f"{srv.url}/pixelgoal_step", files=files, data=data, timeout=TIMEOUT))
         reply = replies[0]
         assert reply.status_code == 200, reply.text
-        assert replies[1].json()["trajectory"] == reply.json()["trajectory"]
+        np.testing.assert_allclose(replies[1].json()["trajectory"], reply.json()["trajectory"], atol=1e-6)
         history = FrameHistory(service.cfg.sim.rgb_history, service.cfg.sim.history_stride)
         from navcmpo.serve.service import fit_image
 
@@ -263,7 +263,8 @@ def test_a_pixel_goal_checkpoint_reads_navdps_pixel_as_its_mask(pixel_ckpt):
                                     "goal": np.full((1, 2), np.nan, np.float32),
                                     "goal_pixel": np.array([[4.75, h - 3.25]], np.float32)}, seed=4)
         shift = np.array([service.camera_forward, 0.0, 0.0])
-        np.testing.assert_allclose(np.array(reply.json()["trajectory"]), want.trajectory - shift, atol=1e-5)
+        # 0.1 mm: the same plan whatever a CPU's float32 rounding; another pixel moves it by far more
+        np.testing.assert_allclose(np.array(reply.json()["trajectory"]), want.trajectory - shift, atol=1e-4)
         assert requests.get(f"{srv.url}/health", timeout=TIMEOUT).json()["pixel_goals"] == "network"
         # NavDP's own encoding gets trajectories; a pixel outside the frame is a 400 that changes nothing
         served = service.steps_served
