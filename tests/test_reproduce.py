@@ -62,6 +62,18 @@ def test_reproduce_writes_the_tables_and_figures_of_two_methods(tmp_path):
     assert doc["command"] in md and "Commit:" in md and "Machine:" in md and "![" in md
     for name in [*tables["main"], *(n for n, _ in tables["ablations"] + tables["stage2"])]:
         assert f"| {name}" in md, name
+    # every table row has its header's cells, and each row's average SR / SPL sits under that header
+    for table in md.split("\n\n"):
+        lines = [ln for ln in table.splitlines() if ln.startswith("|")]
+        if not lines:
+            continue
+        head = [h.strip() for h in lines[0].strip("|").split("|")]
+        for ln in lines[2:]:
+            row = [v.strip() for v in ln.strip("|").split("|")]
+            assert len(row) == len(head), (head, row)
+            if "Average SR / SPL" in head:
+                avg = cells[row[0].split(" (")[0]]["summary"]["average"]
+                assert row[head.index("Average SR / SPL")] == f"{100 * avg['sr']:.1f} / {100 * avg['spl']:.1f}", row
     # "better" only where the interval excludes 0, and each comparison's verdict is on its row
     assert len(doc["comparisons"]) == 2 + 3 + 3  # navcmp - mp1, - straight; 3 ablations; 3 Stage 2 pairs
     for c in doc["comparisons"]:

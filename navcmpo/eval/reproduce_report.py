@@ -168,15 +168,16 @@ def _ablations(doc: dict, key: str, title: str) -> list[str]:
         return []
     names = [n for n, _ in rows_of]
     against = {c["a"]: c for c in doc["comparisons"] if c["a"] in names}
-    _, rows = _summary_rows(doc, names)
+    header, rows = _summary_rows(doc, names)
+    first = header.index("Average SR / SPL")  # the summary's columns from the average on, whichever follow it
     out_rows = []
     for (name, what), row in zip(rows_of, rows):
         c = against.get(name)
-        out_rows.append([name, what, *row[-4:], c["b"] if c else "-", *(_diff_cells(c) if c else ["-"] * 4),
+        out_rows.append([name, what, *row[first:], c["b"] if c else "-", *(_diff_cells(c) if c else ["-"] * 4),
                          PAPER_ABLATIONS.get(name.removesuffix(f"-{doc['recipe'].get('stage2_robot')}"), "-")])
-    return [f"### {title}", "", *_md(["Variant", "What", "Average SR / SPL", "SR 95% CI", "Stuck", "Planning (ms)",
-                                      "against", "SR diff (points)", "95% interval", "only variant / only other",
-                                      "verdict", "Paper avg SR"], out_rows), ""]
+    return [f"### {title}", "", *_md(["Variant", "What", *header[first:], "against", "SR diff (points)",
+                                      "95% interval", "only variant / only other", "verdict", "Paper avg SR"],
+                                     out_rows), ""]
 
 
 def _sweep_md(doc: dict) -> list[str]:
