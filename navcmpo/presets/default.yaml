@@ -102,9 +102,10 @@ profile:
   threads: 1
 reproduce:
   # `navcmpo reproduce --budget quick`: every method (and navcmp without OPP) trains the quickstart's chain
-  # smaller, 1200 iterations + 3 DAgger rounds of 96 episodes x 600 (the quickstart's 1800 + 4 x 900 take
-  # about 14 minutes a method), so that 5 chains (55 min), 11 learned-policy evaluations of 100 episodes
-  # (1-3 min each), expert, straight and the profile took 75 minutes from a fresh clone on 2 idle cores
+  # smaller, 1200 iterations + 3 DAgger rounds of 96 episodes x 600 (the quickstart's 1800 + 4 x 900 with
+  # their rollouts take about 20 minutes a method), so that 5 chains (50-55 min), 11 learned-policy evaluations
+  # of 100 episodes (1-3 min each), expert, straight and the profile took 70-75 minutes from a fresh clone on 2
+  # idle cores
   # (docs/tutorials/reproduce.md, per step); steps 3, eta 0.2 and 0.8 are left out (the full budget has them)
   iters: 1200
   rounds: 3
