@@ -11,6 +11,10 @@ sim:
   # the policy reads its last 8 poses (4 s of odometry): the same chain reached 78% SR (stuck 19) against
   # 62% (stuck 38) without them; the stuck robots were mostly pinned by a wall beside them, out of view (README)
   odometry: 8
+  # a local grid of what the last 9 planning steps' depth showed around the body, placed with that odometry:
+  # on two data-and-training seeds dingo 79/80% against 76/72% without it, go2 (no Stage 2) 79/68% against
+  # 34/35%; side-pinned stuck 10/12 against 15/13 (docs/results.md, "What the robot saw")
+  memory: 8
 data:
   num_scenes: 8
   episodes_per_scene: 8
