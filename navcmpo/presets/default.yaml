@@ -1,4 +1,4 @@
-# CPU quickstart: about 22 minutes on 2 idle cores, 17.5 of them the Stage 1 chain and its evals (README).
+# CPU quickstart: about 41 minutes on 2 idle cores, 26 of them the Stage 1 chain and its evals (docs/results.md).
 # Expert data alone (256 episodes, 2000 iterations) reached 17-22% average SR (straight: 15%); the DAgger
 # rounds' learning curve is in the README.
 sim:
