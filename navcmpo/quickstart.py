@@ -163,10 +163,11 @@ def _resume(ckpt: Path, iters: int) -> bool | None:
 
 
 def _train(cfg, episodes: Path, ckpt: Path, log, init: Path | None = None) -> None:
-    from navcmpo.train.stage1 import train_stage1
+    from navcmpo.train.stage1 import check_same_training, train_stage1
 
     resume = _resume(ckpt, cfg.stage1.iters)
     if resume is None:
+        check_same_training(cfg, ckpt)
         _say(log, f"[train stage1] {cfg.generator.method}: {ckpt} has {cfg.stage1.iters} iterations, kept")
         return
     _say(log, f"[train stage1] {cfg.generator.method} on {episodes.name} -> {ckpt}{' (resuming)' if resume else ''}")

@@ -46,6 +46,9 @@ def test_quickstart_runs_and_resumes(tmp_path):
     assert again.output.count("kept") == 20
     changed = runner.invoke(app, ["quickstart", "--out", str(out), *args, "--set", "seed=5"])
     assert changed.exit_code == 2 and "another preset or data config" in changed.output
+    # a kept checkpoint is kept only for the network it was trained as (the data store alone does not say)
+    net = runner.invoke(app, ["quickstart", "--out", str(out), *args, "--set", "model.decoder_layers=5"])
+    assert net.exit_code == 2 and "ckpt_navcmp_r0 was trained with another model config" in net.output, net.output
     # a kept evaluation is kept only where it is the same evaluation (policy, episodes, planner settings)
     other_plan = runner.invoke(app, ["quickstart", "--out", str(out), *args, "--set", "eval.episodes=2"])
     assert other_plan.exit_code == 2 and "made with other settings: episodes_per_family 1 (wanted 2)" in other_plan.output

@@ -63,8 +63,8 @@ stage2:
   value_warmup_iters: 2
   value_warmup_ev: 0.3
   value_warmup_max: 6
-  # the actor's step and BC's weight: with 1e-4 and 0.1 go2 gained +26 to +28 points on three seeds
-  # (3e-5 and 1.0: +0 to +18; docs/results.md, "Stage 2")
+  # the actor's step and BC's weight: with 1e-4 and 0.1 go2 gained +26 to +28 points on three seeds from a
+  # checkpoint without the grid (3e-5 and 1.0: +0 to +18); +0 to +6 from the grid's (docs/results.md, "Stage 2")
   lr_actor: 1.0e-4
   w_bc: 0.1
   # the learning curve: 48 validation episodes in the training scenes at 0 (Stage 1's weights) and every 5
@@ -109,7 +109,7 @@ reproduce:
   # smaller, 1200 iterations + 3 DAgger rounds of 96 episodes x 600 (the quickstart's 1800 + 4 x 900 with
   # their rollouts take about 20 minutes a method), so that 5 chains (50-55 min), 11 learned-policy evaluations
   # of 100 episodes (1-3 min each), expert, straight and the profile took 70-75 minutes from a fresh clone on 2
-  # idle cores (docs/tutorials/reproduce.md, per step); steps 3, eta 0.2 and 0.8 are left out (the full budget
+  # idle cores, without the grid (docs/tutorials/reproduce.md, per step); steps 3, eta 0.2 and 0.8 are left out (the full budget
   # has them)
   iters: 1200
   rounds: 3

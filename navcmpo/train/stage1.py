@@ -126,19 +126,25 @@ def prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
         f.unlink()
 
 
-def check_resume(cfg, out: Path) -> dict:
-    """The stored trainer state of `out`, after checking it was trained with the same method, preset, model."""
+def check_same_training(cfg, out: Path) -> None:
+    """Refuse to continue or keep the checkpoint `out` for `cfg` when it was trained with another method, preset,
+    model or observations (a chain that keeps finished steps must not keep another recipe's)."""
     doc = checkpoint.read_checkpoint_meta(out)
     old = doc["config"]
     if doc["method"] != cfg.generator.method or old.get("preset") != cfg.preset:
-        raise NavcmpoError(f"{out} holds a {doc['method']} checkpoint of preset {old.get('preset')}; cannot resume it "
-                           f"as {cfg.generator.method}/{cfg.preset}: use the same --method and --preset or a new --out")
+        raise NavcmpoError(f"{out} holds a {doc['method']} checkpoint of preset {old.get('preset')}, not "
+                           f"{cfg.generator.method}/{cfg.preset}: use the same --method and --preset or a new --out")
     stored = checkpoint.stored_config(doc, out)
     if stored.model != cfg.model or stored.labels.waypoints != cfg.labels.waypoints:
-        raise NavcmpoError(f"{out} was trained with another model config; resume with the same config or use a new --out")
+        raise NavcmpoError(f"{out} was trained with another model config; use the same config or a new --out")
     if mismatch := observation_mismatch(stored.sim, cfg.sim):
         raise NavcmpoError(f"{out} was trained on other observations ({mismatch}); "
-                           "resume with the checkpoint's sim settings or use a new --out")
+                           "use the checkpoint's sim settings (--set sim.KEY=VALUE) or a new --out")
+
+
+def check_resume(cfg, out: Path) -> dict:
+    """The stored trainer state of `out`, after checking it was trained with the same method, preset, model."""
+    check_same_training(cfg, out)
     state = checkpoint.load_trainer_state(out)
     if state is None:
         raise NavcmpoError(f"{out} has no trainer state; it cannot be resumed, train into a new --out")

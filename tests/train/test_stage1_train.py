@@ -85,7 +85,7 @@ def test_bad_input_fails_before_training(tiny_store, labelled_tiny, tmp_path):
     with pytest.raises(NavcmpoError, match="holds 32x32 images but the config expects 48x48"):
         train_stage1(_cfg("navcmp", "sim.image_height=48", "sim.image_width=48"), labelled_tiny, tmp_path / "b", progress=False)
     out = train_stage1(_cfg("navdp", "stage1.iters=2", "stage1.ckpt_every=1"), labelled_tiny, tmp_path / "c", progress=False)
-    with pytest.raises(NavcmpoError, match="holds a navdp checkpoint of preset tiny; cannot resume it as navcmp"):
+    with pytest.raises(NavcmpoError, match="holds a navdp checkpoint of preset tiny, not navcmp/tiny"):
         train_stage1(_cfg("navcmp", "stage1.iters=4"), labelled_tiny, out, resume=True, progress=False)
     with pytest.raises(NavcmpoError, match="already holds a checkpoint; pass --resume"):
         train_stage1(_cfg("navdp", "stage1.iters=2"), labelled_tiny, out, progress=False)
