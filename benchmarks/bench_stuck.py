@@ -1,6 +1,6 @@
 """How the stuck episodes of an eval run ended. Prints figures only.
 
-    python benchmarks/bench_stuck.py RESULTS.h5 [--plans 30] [--low 15]
+    python benchmarks/bench_stuck.py RESULTS.h5 [--plans 30] [--low 15] [--labels STORE]
 
 For every episode that ended `stuck`: its collisions; how often the heading
 reversed its turning direction over the last `--plans` planning steps
@@ -10,7 +10,10 @@ contact rule (sim.control.step_unicycle: closer than the radius and closer than
 before). "Pinned from the side" is blocked ahead with no obstacle on the
 heading line within 1 m (the ESDF stays above 5 cm along it): what holds the
 robot is beside its body, outside a forward camera's view (navcmpo.eval.outcomes,
-the classes every `navcmpo eval` records; scene-file evaluations included).
+the classes every `navcmpo eval` records; scene-file evaluations included). For
+the pinned ones, how far the heading turned and whether the robot backed off
+over those last plans. `--labels STORE` adds what the expert does in the
+store's frames that touch an obstacle: how often its trajectory backs off.
 
     python benchmarks/bench_stuck.py RESULTS.h5 --trace CKPT [--trace-episodes 2] [--trace-plans 15] [--trace-family F]
 
@@ -32,6 +35,7 @@ def main() -> None:
     ap.add_argument("results")
     ap.add_argument("--plans", type=int, default=30, help="last planning steps looked at")
     ap.add_argument("--low", type=int, default=15, help="fewer collisions than this: a low-contact episode")
+    ap.add_argument("--labels", metavar="STORE", help="an episodes store: how often its expert labels back off")
     ap.add_argument("--trace", metavar="CKPT", help="replay stuck episodes with this checkpoint, plan by plan")
     ap.add_argument("--trace-episodes", type=int, default=2)
     ap.add_argument("--trace-family", help="trace only stuck episodes of this family")
@@ -56,7 +60,7 @@ def main() -> None:
         reversals = int((np.diff(turning) != 0).sum())
         kind = end_outcome("stuck", geo, robot, pose)  # what `navcmpo eval` records since the taxonomy
         rows.append((r["collisions"], reversals, float(geo.esdf_point(pose[0], pose[1])) - robot.radius,
-                     kind != "stuck_free", kind == "stuck_ahead"))
+                     kind != "stuck_free", kind == "stuck_ahead", *_window_motion(r["path"][-window:])))
     n = len(rows)
     low = [x for x in rows if x[0] < args.low]
     pinned = [x for x in rows if x[3] and not x[4]]
@@ -72,8 +76,34 @@ def main() -> None:
     clear = sorted(x[2] for x in pinned)
     if clear:
         print(f"  clearance of the pinned ones: {clear[0]:.3f}-{clear[-1]:.3f} m (median {np.median(clear):.3f})")
+        turned = [x[5] for x in pinned]
+        print(f"  over those plans the pinned ones turned {min(turned):.2f}-{max(turned):.2f} rad (median "
+              f"{np.median(turned):.2f}; more than 90 degrees: {sum(t > np.pi / 2 for t in turned)}); backed off "
+              f"more than 5 cm: {sum(x[6] > 0.05 for x in pinned)}")
+    if args.labels:
+        backing_off(args.labels, robot)
     if args.trace:
         trace(args, records, attrs)
+
+
+def _window_motion(path) -> tuple[float, float]:
+    """(the heading's range in rad, the farthest the base moved back along its first heading in m) over `path`."""
+    path = np.asarray(path, dtype=np.float64)
+    heading = np.array([np.cos(path[0, 2]), np.sin(path[0, 2])])
+    return float(np.ptp(np.unwrap(path[:, 2]))), float(-min(0.0, ((path[:, :2] - path[0, :2]) @ heading).min()))
+
+
+def backing_off(store, robot) -> None:
+    """How often the expert's label trajectory backs off (a waypoint more than 5 cm behind the start) in the frames
+    whose nearest obstacle is within 5 cm of the body (OPP, from the centre), against the other frames."""
+    import zarr
+
+    labels = zarr.open_group(f"{store}/labels", mode="r")
+    behind = np.asarray(labels["traj_expert"][:])[..., 0].min(axis=1) < -0.05
+    touching = np.asarray(labels["opp"][:]).min(axis=1) < robot.radius + 0.05
+    print(f"{store}: {len(behind)} frames; within 5 cm of an obstacle: {touching.sum()} ({100 * touching.mean():.1f}%); "
+          f"the expert backs off in {100 * behind[touching].mean():.1f}% of those, {100 * behind[~touching].mean():.1f}% "
+          "of the others")
 
 
 def _geometries(attrs, cfg, robot, results):
