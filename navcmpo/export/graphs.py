@@ -113,6 +113,7 @@ def export_graph(module: nn.Module, args: tuple, path: Path, input_names: list[s
         # say) and be specialised with it
         with jvp_safe(), torch.fx.experimental._config.patch(use_duck_shape=False):
             graph = make_fx(module, tracing_mode="symbolic", _allow_non_fake_inputs=True)(*args)
+        graph.eval()  # the trace holds `module`'s eval behaviour; its new GraphModule starts in training mode
     finally:
         for p, g in zip(module.parameters(), grads):
             p.requires_grad_(g)
