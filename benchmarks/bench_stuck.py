@@ -55,12 +55,14 @@ def main() -> None:
     rows = []
     for r in stuck:
         geo, pose = geometry(r), np.asarray(r["path"][-1], dtype=np.float64)
-        dyaw = np.diff(np.unwrap(np.asarray(r["path"][-window:])[:, 2]))
+        last = np.asarray(r["path"][-window:], dtype=np.float64)
+        yaw = np.unwrap(last[:, 2])
+        dyaw = np.diff(yaw)
         turning = np.sign(dyaw[np.abs(dyaw) > 1e-4])
         reversals = int((np.diff(turning) != 0).sum())
         kind = end_outcome("stuck", geo, robot, pose)  # what `navcmpo eval` records since the taxonomy
         rows.append((r["collisions"], reversals, float(geo.esdf_point(pose[0], pose[1])) - robot.radius,
-                     kind != "stuck_free", kind == "stuck_ahead", *_window_motion(r["path"][-window:])))
+                     kind != "stuck_free", kind == "stuck_ahead", float(np.ptp(yaw)), _backed_off(last)))
     n = len(rows)
     low = [x for x in rows if x[0] < args.low]
     pinned = [x for x in rows if x[3] and not x[4]]
@@ -81,24 +83,31 @@ def main() -> None:
               f"{np.median(turned):.2f}; more than 90 degrees: {sum(t > np.pi / 2 for t in turned)}); backed off "
               f"more than 5 cm: {sum(x[6] > 0.05 for x in pinned)}")
     if args.labels:
-        backing_off(args.labels, robot)
+        from navcmpo.errors import NavcmpoError
+
+        try:
+            backing_off(args.labels)
+        except NavcmpoError as exc:
+            raise SystemExit(f"error: --labels: {exc}") from None
     if args.trace:
         trace(args, records, attrs)
 
 
-def _window_motion(path) -> tuple[float, float]:
-    """(the heading's range in rad, the farthest the base moved back along its first heading in m) over `path`."""
-    path = np.asarray(path, dtype=np.float64)
+def _backed_off(path: np.ndarray) -> float:
+    """The farthest the base moved back along its first heading over `path` (poses x, y, yaw), metres."""
     heading = np.array([np.cos(path[0, 2]), np.sin(path[0, 2])])
-    return float(np.ptp(np.unwrap(path[:, 2]))), float(-min(0.0, ((path[:, :2] - path[0, :2]) @ heading).min()))
+    return float(-min(0.0, ((path[:, :2] - path[0, :2]) @ heading).min()))
 
 
-def backing_off(store, robot) -> None:
+def backing_off(store) -> None:
     """How often the expert's label trajectory backs off (a waypoint more than 5 cm behind the start) in the frames
-    whose nearest obstacle is within 5 cm of the body (OPP, from the centre), against the other frames."""
-    import zarr
+    whose nearest obstacle is within 5 cm of the store's robot (OPP, from the centre), against the other frames."""
+    from navcmpo.artifacts import open_zarr
+    from navcmpo.sim.robots import get_robot
 
-    labels = zarr.open_group(f"{store}/labels", mode="r")
+    root = open_zarr(store, "navcmpo.episodes")
+    robot = get_robot(str(root.attrs.get("robot") or "dingo"))
+    labels = root["labels"]
     behind = np.asarray(labels["traj_expert"][:])[..., 0].min(axis=1) < -0.05
     touching = np.asarray(labels["opp"][:]).min(axis=1) < robot.radius + 0.05
     print(f"{store}: {len(behind)} frames; within 5 cm of an obstacle: {touching.sum()} ({100 * touching.mean():.1f}%); "
