@@ -51,7 +51,7 @@ def _true_scores(env, cands: np.ndarray, geodesic: bool) -> np.ndarray:
 
 def _agent(policy, rank: str):
     from navcmpo.eval.agents import PolicyAgent
-    from navcmpo.models.policy import _against
+    from navcmpo.models.policy import rank as ranking
 
     class RankedAgent(PolicyAgent):
         """The checkpoint's candidates, executed by another ranking than its critic's."""
@@ -59,9 +59,8 @@ def _agent(policy, rank: str):
         def _pick(self, result, env):
             cands = np.asarray(result.candidates)[0]
             scores = _true_scores(env, cands, rank == "geodesic")
-            if self.policy.cfg.plan.hold_turn:  # the same turn hysteresis as the critic's pick
-                scores = np.where(_against(cands[None], [self.turn])[0], -np.inf, scores)
-            return cands[int(np.argmax(scores))]
+            hold = [self.turn] if self.policy.cfg.plan.hold_turn else None  # the critic's pick's turn hysteresis
+            return cands[int(ranking(cands[None], scores[None], hold)[0])]
 
     return PolicyAgent(policy) if rank == "critic" else RankedAgent(policy)
 

@@ -352,6 +352,8 @@ class PlanConfig(Section):
     fallback: float | None = Field(None, allow_inf_nan=False, description="NavDP's rule: turn in place when the best critic score is below this (None = off)")
     hold_turn: bool = Field(True, description="hysteresis: while the last executed plan turns the robot in place one "
                             "way, candidates that turn it in place the other way are not chosen (unless all do)")
+    guard: bool = Field(False, description="with the local grid (sim.memory): candidates whose first metre pushes the "
+                        "body onto what the grid holds are not chosen, unless all do (navcmpo.sim.memory.drives_into)")
 
 
 class AggregateConfig(Section):

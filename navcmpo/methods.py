@@ -34,8 +34,8 @@ METHODS = {
 
 
 def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None, fallback=None,
-                 hold_turn=None) -> dict:
-    """steps, candidates, cgtr, eta, delta, fallback, hold_turn a policy of config `cfg` plans with: each given
+                 hold_turn=None, guard=None) -> dict:
+    """steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard a policy of config `cfg` plans with: each given
     value (None = not given), else cfg.plan's, else the method's default (fallback None = off).
 
     The one place plan settings are resolved, so the one place they are range-checked: eval, serve, profile,
@@ -50,7 +50,8 @@ def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=No
            "cgtr": bool(cgtr), "eta": _real(pc.eta if eta is None else eta, "eta", 0.0, True),
            "delta": _real(pc.delta if delta is None else delta, "delta", 0.0, False),
            "fallback": None if fallback is None else _real(fallback, "fallback"),
-           "hold_turn": bool(pc.hold_turn if hold_turn is None else hold_turn)}
+           "hold_turn": bool(pc.hold_turn if hold_turn is None else hold_turn),
+           "guard": bool(pc.guard if guard is None else guard)}
 
 
 def _whole(value, name: str) -> int:

@@ -166,7 +166,7 @@ class PolicyAgent(Agent):
         self.step += 1
         with torch.no_grad():
             self.last_result = self.policy.plan(batch_of_one(self._odom(obs, env)), seed=seed, last_turn=[self.turn],
-                                                details=self.details, **self.plan)
+                                                radius=env.robot.radius, details=self.details, **self.plan)
         traj = self._pick(self.last_result, env)
         self.turn = int(turn_side(traj))  # the plan's hysteresis (plan.hold_turn) reads it next step
         if self.odo is not None:

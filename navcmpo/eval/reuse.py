@@ -69,6 +69,8 @@ def evaluation_key(env_cfg, policy: str, meta: dict, files: list) -> str | None:
             "families": meta["families"], "settings": {k: meta["settings"].get(k) for k in OUTCOME_SETTINGS},
             "sim": recipe_config(config["sim"]), "labels": recipe_config(config["labels"]),
             "scene_files": scene_files}
+    if meta["settings"].get("guard"):  # keys of runs made before the guard stay as they were
+        blob["settings"]["guard"] = True
     if meta.get("task", "pointgoal") != "pointgoal":  # point-goal keys stay those of the runs made before tasks
         blob["task"] = {"task": meta["task"]}
         if meta["task"] == "nogoal":

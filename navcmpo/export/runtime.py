@@ -21,7 +21,7 @@ import torch
 
 from navcmpo.errors import NavcmpoError
 from navcmpo.export.manifest import KIND, MANIFEST, require_onnx, weights_sha256
-from navcmpo.models.policy import PlanResult, check_goals, nogoal_scores, rank
+from navcmpo.models.policy import PlanResult, check_goals, guard_mask, nogoal_scores, rank
 
 
 def read_manifest(export_dir) -> dict:
@@ -114,7 +114,7 @@ class OnnxPlanner:
                                f"(navcmpo export ... --{k} {v}) or plan with --runtime torch")
 
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None, profile: bool = False,
-             seed: int | None = None, fallback=None, hold_turn=None, last_turn=None,
+             seed: int | None = None, fallback=None, hold_turn=None, last_turn=None, guard=None, radius=None,
              generator: torch.Generator | None = None, details: bool = False, noise=None, **unsupported) -> PlanResult:
         """NavPolicy.plan for the exported settings: obs (B, ...) -> PlanResult (trajectory, candidates, scores,
         index; timings_ms with `profile`). Stage 2's arguments (sigma, chains) are PyTorch's only."""
@@ -160,7 +160,8 @@ class OnnxPlanner:
             cands, scores = self._run("score", {"z": z, "memory": memory, "goal_token": goal})
         t2 = time.perf_counter()
         scores = nogoal_scores(cands, scores, np.asarray(obs["goal"], np.float64))
-        index = rank(cands, scores, last_turn if hold else None)
+        blocked = guard_mask(self.cfg, obs, cands, radius) if (self.cfg.plan.guard if guard is None else guard) else None
+        index = rank(cands, scores, last_turn if hold else None, blocked)
         best = cands[np.arange(B), index]
         turn = np.zeros(B, bool)
         if fallback is not None:

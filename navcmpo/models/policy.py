@@ -282,7 +282,8 @@ class NavPolicy(nn.Module):
     @torch.no_grad()
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None,
              profile: bool = False, seed: int | None = None, fallback: float | None = None,
-             hold_turn: bool | None = None, last_turn=None, generator: torch.Generator | None = None,
+             hold_turn: bool | None = None, last_turn=None, guard: bool | None = None, radius: float | None = None,
+             generator: torch.Generator | None = None,
              sigma: float = 0.0, stochastic: int = 0, noise_clip: float = 3.0, return_chain: bool = False,
              cond: Condition | None = None, details: bool = False, noise: torch.Tensor | None = None) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
@@ -297,6 +298,9 @@ class NavPolicy(nn.Module):
         candidates that turn in place against it are passed over unless all do: where
         the goal lies behind an obstacle, left and right candidates score alike and
         a fresh choice every step would turn the robot back and forth on the spot.
+        `guard` (else cfg.plan.guard), for a policy that reads the local grid: candidates that push a body of
+        `radius` metres (else the radius of the robot the checkpoint's data was driven with) onto what the
+        grid holds are passed over first, unless all do (sim.memory.drives_into).
         Stage 2 plans through here too: `generator` (instead of `seed`), `sigma` / `stochastic` /
         `noise_clip` make the chain's last steps Gaussian (IterativeGenerator.sample), `return_chain`
         keeps the chosen candidates' Chain, `cond` is a Condition already encoded from `obs`.
@@ -306,7 +310,7 @@ class NavPolicy(nn.Module):
         plan is the same with or without it).
         """
         dev = self.device
-        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn)
+        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard)
         K, T, use_cgtr, eta, delta = res["candidates"], res["steps"], res["cgtr"], res["eta"], res["delta"]
         was_training = self.training
         self.eval()
@@ -351,7 +355,8 @@ class NavPolicy(nn.Module):
         cands_np = cands.cpu().numpy()  # the result's copy, also what the turn hysteresis reads
         scores_np = nogoal_scores(cands_np, self.critic(z, critic_mem).view(B, K).cpu().numpy(), goal, given)
         scores = torch.as_tensor(scores_np, device=dev)
-        index = torch.as_tensor(rank(cands_np, scores_np, last_turn if res["hold_turn"] else None), device=dev)
+        blocked = guard_mask(self.cfg, obs, cands_np, radius) if res["guard"] else None
+        index = torch.as_tensor(rank(cands_np, scores_np, last_turn if res["hold_turn"] else None, blocked), device=dev)
         best = cands[torch.arange(B, device=dev), index]
         if chain is not None:
             chain = chain.select(torch.arange(B, device=dev) * K + index)
@@ -416,26 +421,43 @@ def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray,
     return np.where(nogoal[:, None], scores + penalty, scores).astype(scores.dtype)
 
 
-def rank(cands: np.ndarray, scores: np.ndarray, last_turn=None) -> np.ndarray:
+def guard_mask(cfg, obs: dict, cands: np.ndarray, radius: float | None = None) -> np.ndarray | None:
+    """(B, K) the candidates plan.guard passes over (sim.memory.drives_into on the observation's grid, a body
+    of `radius` metres, else the data's robot's); None for a policy that reads no grid."""
+    if obs.get("grid") is None:
+        return None
+    from navcmpo.sim.memory import drives_into
+    from navcmpo.sim.robots import get_robot
+
+    radius = get_robot(cfg.data.robot).radius if radius is None else float(radius)
+    return drives_into(_tensor(obs["grid"], "cpu").numpy(), cands, cfg.sim.memory_cell, radius)
+
+
+def rank(cands: np.ndarray, scores: np.ndarray, last_turn=None, blocked=None) -> np.ndarray:
     """(B,) the chosen candidate of each environment: the best critic score (B, K), passing over candidates
-    (B, K, W, 3) that turn in place opposite to `last_turn` (B,) unless all of a row would (plan.hold_turn;
-    None = no hold). The ranking of NavPolicy.plan and of the ONNX planner (navcmpo.export.runtime)."""
+    (B, K, W, 3) that `blocked` (B, K) flags (plan.guard: sim.memory.drives_into; None = none) unless all of a
+    row are, then over those that turn in place opposite to `last_turn` (B,) unless all the rest would
+    (plan.hold_turn; None = no hold). The ranking of NavPolicy.plan and of the ONNX planner
+    (navcmpo.export.runtime)."""
     ranked = np.asarray(scores, dtype=np.float64)
+    passed = np.zeros(ranked.shape, dtype=bool)
+    if blocked is not None:
+        blocked = np.asarray(blocked, dtype=bool)
+        passed = blocked & ~blocked.all(1, keepdims=True)
     if last_turn is not None:
-        ranked = np.where(_against(cands, last_turn), -np.inf, ranked)
-    return ranked.argmax(1)
+        against = _against(cands, last_turn)
+        passed = passed | (against & ~(against | passed).all(1, keepdims=True))
+    return np.where(passed, -np.inf, ranked).argmax(1)
 
 
 def _against(cands: np.ndarray, turn) -> np.ndarray:
-    """(B, K) bool: candidates (B, K, W, 3) that turn in place opposite to `turn` (B,), none where all of a
-    row would."""
+    """(B, K) bool: candidates (B, K, W, 3) that turn in place opposite to `turn` (B,)."""
     from navcmpo.sim.control import turn_side
 
     turn = np.asarray(turn, dtype=np.int8).reshape(-1, 1)
     if len(turn) != cands.shape[0]:
         raise ValueError(f"last_turn has {len(turn)} entries for {cands.shape[0]} environments")
-    against = (turn != 0) & (turn_side(cands) == -turn)
-    return against & ~against.all(1, keepdims=True)
+    return (turn != 0) & (turn_side(cands) == -turn)
 
 
 def batch_of_one(obs: dict) -> dict:

@@ -76,6 +76,10 @@ stage2:
   critic_candidates: null
 plan:
   candidates: 16
+  # pass over candidates that push the body onto what the local grid holds: on the two grid checkpoints,
+  # paired on the benchmark's episodes, dingo 85/87% against 79/80%, go2 (Stage 1) 85/78% against 79/68%,
+  # side-pinned stuck 0/4 against 10/12 (docs/results.md, "A way out when blocked")
+  guard: true
 aggregate:
   # quickstart: 4 rounds of 96 episodes, the expert driving half the steps in the first, none after
   episodes: 96

@@ -311,7 +311,7 @@ class PlanningService:
                     mem.camera = camera
                 obs["grid"] = np.stack([mem.push(d, odo.pose) for mem, d, odo in zip(s.memories, depth, s.odometry)])
             t0 = time.perf_counter()
-            result = self.policy.plan(obs, seed=seed, last_turn=s.turns, **self.plan_kwargs)
+            result = self.policy.plan(obs, seed=seed, last_turn=s.turns, radius=self.robot.radius, **self.plan_kwargs)
             plan_ms = 1e3 * (time.perf_counter() - t0)
             best = result.trajectory.astype(np.float64)
             for i in range(B):

@@ -22,6 +22,7 @@ prior map, only this episode's own sensing, and the server builds it from the fr
     back_project(depth, camera, sim) -> (N, 3) base-frame points               what one frame contributes
     pixel_rays(camera, u, v) -> (P, 3) base-frame rays per metre of depth      through given pixels
     pixel_goal(camera, xy, h, w) -> (2,) the pixel (u, v) of a floor point     a pixel goal (off-screen: the edge)
+    drives_into(grid, cands, cell, radius) -> (B, K) bool                       plans that push into what it holds
 """
 
 from __future__ import annotations
@@ -145,3 +146,33 @@ class DepthMemory:
         depths = np.stack([f[0] for f in self._frames])
         rel = poses_to_robot(np.stack([f[1] for f in self._frames]), pose)
         return local_grid(depths, rel, self.camera, self.sim)
+
+
+GUARD_REACH = 1.0  # metres of a plan's path checked (about 2 s of driving; the robot replans every 0.5 s)
+
+
+def drives_into(grid, cands, cell: float, radius: float, reach: float = GUARD_REACH) -> np.ndarray:
+    """(B, K) bool: the candidates (B, K, W, >=2) robot-frame plans whose path, over its first `reach` metres
+    from the robot, brings the body disc of `radius` onto the grid's (B, 2, G, G) occupied cells: some
+    waypoint lies closer to an occupied cell's centre than the radius and than the robot stands now, by more
+    than half a cell (the grid's resolution). A robot already touching something may still leave it; a plan
+    that presses on is what is flagged (plan.guard). None where the grid holds nothing."""
+    grid = np.asarray(grid)
+    xy = np.asarray(cands, dtype=np.float64)[..., :2]
+    B, K, W = xy.shape[:3]
+    g = grid.shape[-1]
+    centres = (np.arange(g) - g / 2 + 0.5) * cell
+    path = np.concatenate([np.zeros((B, K, 1, 2)), xy], axis=2)  # (B, K, W + 1, 2), from the robot
+    seg = np.linalg.norm(np.diff(path, axis=2), axis=-1)
+    within = np.concatenate([np.ones((B, K, 1), bool), np.cumsum(seg, axis=2) <= reach], axis=2)
+    out = np.zeros((B, K), dtype=bool)
+    for b in range(B):
+        rows, cols = np.nonzero(grid[b, 0] > 0.5)
+        if not len(rows):
+            continue
+        occ = np.stack([centres[rows], centres[cols]], axis=1)  # (N, 2)
+        d = np.sqrt(((path[b][:, :, None, :] - occ) ** 2).sum(-1)).min(-1)  # (K, W + 1)
+        limit = min(float(d[0, 0]), radius) - 0.5 * cell
+        out[b] = ((d[:, 1:] < limit) & within[b, :, 1:]).any(1)
+    return out
+

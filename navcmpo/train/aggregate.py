@@ -111,7 +111,8 @@ class _Roller:
                 chosen = expert
             else:
                 seed = int(np.random.SeedSequence([noise_seed, step]).generate_state(1)[0])
-                chosen = self.policy.plan(batch_of_one(obs), seed=seed, last_turn=turn, **self.plan).trajectory[0]
+                chosen = self.policy.plan(batch_of_one(obs), seed=seed, last_turn=turn, radius=self.env.robot.radius,
+                                          **self.plan).trajectory[0]
             turn[0] = int(turn_side(chosen))
             return chosen
 

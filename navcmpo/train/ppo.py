@@ -75,6 +75,7 @@ class ChainActor:
         self.sigma = max(s2cfg.sigma, s2cfg.sigma_min)
         self.noise_clip = s2cfg.noise_clip
         self.clamp = (s2cfg.logprob_min, s2cfg.logprob_max)
+        self.radius = get_robot(robot or s2cfg.robot).radius  # the body plan.guard keeps off the grid's obstacles
         self.waypoints = s2cfg.logprob_waypoints or executed_waypoints(policy.cfg, get_robot(robot or s2cfg.robot))
 
     def draw_noise(self, n: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,7 +94,8 @@ class ChainActor:
         cond = self.policy.encode_obs(obs) if cond is None else cond
         E = cond.memory.shape[0]
         noise, xi = self.draw_noise(E, generator) if noise is None else noise
-        res = self.policy.plan(obs, candidates=self.candidates, last_turn=last_turn, cond=cond, noise=noise)
+        res = self.policy.plan(obs, candidates=self.candidates, last_turn=last_turn, radius=self.radius, cond=cond,
+                               noise=noise)
         index = torch.as_tensor(res.index, device=noise.device)
         z, chain = self.explore(cond, noise[torch.arange(E, device=noise.device), index], xi)
         res.trajectory = self.policy.denormalize(z).cpu().numpy()

@@ -176,14 +176,34 @@ def test_hold_turn_passes_over_candidates_that_turn_in_place_against_the_last_pl
 
 
 def test_hold_turn_keeps_the_ranking_where_every_candidate_turns_against():
-    from navcmpo.models.policy import _against
+    from navcmpo.models.policy import rank
 
     s = 0.1 * torch.arange(1, 5, dtype=torch.float32)[:, None]
     left, right, ahead = (torch.cat([x * s, y * s, 0 * s], 1) for x, y in ((0, 1), (0, -1), (1, 0)))
-    cands = torch.stack([torch.stack([left, right, ahead]), torch.stack([left, left, left])])  # (B=2, K=3, W, 3)
-    against = _against(cands.numpy(), [-1, -1])
-    assert against.tolist() == [[True, False, False], [False, False, False]]
-    assert not _against(cands.numpy(), [0, 0]).any()
+    cands = torch.stack([torch.stack([left, right, ahead]), torch.stack([left, left, left])]).numpy()  # (B=2, K=3, W, 3)
+    scores = np.array([[3.0, 2.0, 1.0], [1.0, 3.0, 2.0]])
+    assert rank(cands, scores, [-1, -1]).tolist() == [1, 1]  # row 0: left passed over; row 1: all turn left
+    assert rank(cands, scores, [0, 0]).tolist() == [0, 1]
+
+
+def test_the_guard_passes_over_plans_that_push_into_the_grid_before_the_turn_hold():
+    from navcmpo.models.policy import rank
+    from navcmpo.sim.memory import drives_into
+
+    g, cell = 32, 0.1
+    grid = np.zeros((1, 2, g, g), np.float32)
+    grid[0, 0, 14:18, 19] = 1.0  # a wall 0.35 m to the left (cells x -0.2..0.2 m, y 0.3..0.4 m): centres 0.35 m off
+    s = 0.1 * np.arange(1, 11)[:, None]
+    left, right, ahead = (np.concatenate([x * s, y * s, 0 * s], 1) for x, y in ((0, 1), (0, -1), (1, 0)))
+    cands = np.stack([left, right, ahead])[None]  # (1, 3, W, 3)
+    blocked = drives_into(grid, cands, cell, radius=0.3)
+    assert blocked.tolist() == [[True, False, False]]  # into the wall; away from it; along it, no closer
+    assert not drives_into(np.zeros_like(grid), cands, cell, radius=0.3).any()
+    assert not drives_into(grid, cands, cell, radius=0.3, reach=0.05).any()  # the wall is further along the path
+    scores = np.array([[3.0, 2.0, 1.0]])
+    assert rank(cands, scores, blocked=blocked).tolist() == [1]
+    assert rank(cands, scores, [1], blocked=blocked).tolist() == [2]  # then the hold: right turns against left
+    assert rank(cands, scores, blocked=np.ones_like(blocked)).tolist() == [0]  # all blocked: the critic's choice
 
 
 def test_a_forked_critic_scores_plans_with_its_own_projections():
