@@ -171,7 +171,12 @@ def drives_into(grid, cands, cell: float, radius: float, reach: float = GUARD_RE
         if not len(rows):
             continue
         occ = np.stack([centres[rows], centres[cols]], axis=1)  # (N, 2)
-        d = np.sqrt(((path[b][:, :, None, :] - occ) ** 2).sum(-1)).min(-1)  # (K, W + 1)
+        occ = occ[(occ ** 2).sum(1) <= (reach + radius + cell) ** 2]  # farther cells are beyond every limit
+        if not len(occ):
+            continue
+        p = path[b].reshape(-1, 2)
+        d2 = (p ** 2).sum(1)[:, None] + (occ ** 2).sum(1)[None] - 2.0 * p @ occ.T  # squared distances, one product
+        d = np.sqrt(np.maximum(d2.min(1), 0.0)).reshape(K, W + 1)
         limit = min(float(d[0, 0]), radius) - 0.5 * cell
         out[b] = ((d[:, 1:] < limit) & within[b, :, 1:]).any(1)
     return out

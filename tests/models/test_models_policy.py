@@ -297,3 +297,26 @@ def test_a_nogoal_policy_plans_without_a_goal_and_a_point_goal_policy_refuses():
     point_only, _ = _policy("navcmp")
     with pytest.raises(ValueError, match=r"trained for point goals only .*model.goal_kinds=\[point, none\]"):
         point_only.plan(obs, seed=0)
+
+
+def test_the_guarded_plan_never_executes_a_blocked_candidate_while_another_is_free():
+    """plan(guard=True) on a grid with a wall across the critic's first choice: the same candidates and scores,
+    and the executed one is the best the guard leaves (sim.memory.drives_into with the given radius)."""
+    from navcmpo.sim.memory import drives_into
+
+    policy, cfg = _policy("navcmp", "sim.memory=2", "sim.memory_cells=32")
+    batch = synthetic_batch(cfg, 1, seed=5)
+    obs = {k: batch[k] for k in ("rgb", "depth", "goal")}
+    grid = torch.zeros_like(batch["grid"])
+    free = policy.plan({**obs, "grid": grid}, seed=0, candidates=8, hold_turn=False)
+    x, y = free.trajectory[0, 4, :2]  # a wall of cells around the chosen plan's fifth waypoint
+    i, j = int(np.floor(x / cfg.sim.memory_cell + 16)), int(np.floor(y / cfg.sim.memory_cell + 16))
+    grid[0, 0, max(i - 1, 0):i + 2, max(j - 1, 0):j + 2] = 1.0
+    off = policy.plan({**obs, "grid": grid}, seed=0, candidates=8, hold_turn=False, guard=False)
+    on = policy.plan({**obs, "grid": grid}, seed=0, candidates=8, hold_turn=False, guard=True, radius=0.3)
+    np.testing.assert_array_equal(on.candidates, off.candidates)
+    np.testing.assert_array_equal(on.scores, off.scores)
+    blocked = drives_into(grid.numpy(), on.candidates, cfg.sim.memory_cell, 0.3)[0]
+    assert blocked[off.index[0]] and not blocked.all()
+    assert not blocked[on.index[0]]
+    assert on.scores[0, on.index[0]] == on.scores[0][~blocked].max()
