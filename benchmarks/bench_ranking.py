@@ -13,7 +13,7 @@ checkpoint's own candidates, and picks the executed one three ways:
   the last), computed in the simulator's scene;
 - `geodesic`: the same score with the goal progress measured along the
   geodesic field the expert plans on (a stronger privileged target).
-All three keep the plan's turn hold (plan.hold_turn).
+All three keep the plan's turn hold and guard (plan.hold_turn, plan.guard).
 The last two are oracles (they read the map): they bound what a better critic
 could give from the same candidates, and the gap between them is what the
 score definition itself costs. Differences are paired on the same episodes.
@@ -51,16 +51,24 @@ def _true_scores(env, cands: np.ndarray, geodesic: bool) -> np.ndarray:
 
 def _agent(policy, rank: str):
     from navcmpo.eval.agents import PolicyAgent
-    from navcmpo.models.policy import rank as ranking
+    from navcmpo.methods import resolve_plan
+    from navcmpo.models.policy import guard_mask, rank as ranking
 
     class RankedAgent(PolicyAgent):
         """The checkpoint's candidates, executed by another ranking than its critic's."""
 
+        def _plan(self, obs, env):
+            self._obs = obs  # the grid the guard reads (this benchmark plans on the simulator's poses)
+            return super()._plan(obs, env)
+
         def _pick(self, result, env):
             cands = np.asarray(result.candidates)[0]
             scores = _true_scores(env, cands, rank == "geodesic")
-            hold = [self.turn] if self.policy.cfg.plan.hold_turn else None  # the critic's pick's turn hysteresis
-            return cands[int(ranking(cands[None], scores[None], hold)[0])]
+            plan = resolve_plan(self.policy.cfg, **self.plan)  # the critic's pick's turn hysteresis and guard
+            hold = [self.turn] if plan["hold_turn"] else None
+            blocked = guard_mask(self.policy.cfg, {k: v[None] for k, v in self._obs.items()}, cands[None],
+                                 env.robot.radius) if plan["guard"] else None
+            return cands[int(ranking(cands[None], scores[None], hold, blocked)[0])]
 
     return PolicyAgent(policy) if rank == "critic" else RankedAgent(policy)
 

@@ -185,7 +185,8 @@ def _plan_key(cell: Cell) -> tuple:
     res = _resolved(cell)
     refine = res["cgtr"] and res["eta"] > 0  # NavPolicy.plan skips a zero step: eta 0 plans as CGTR off
     return (str(Path(cell.policy).resolve()), cell.robot, res["steps"], res["candidates"], refine,
-            res["eta"] if refine else None, res["delta"] if refine else None, res["fallback"], res["hold_turn"])
+            res["eta"] if refine else None, res["delta"] if refine else None, res["fallback"], res["hold_turn"],
+            res["guard"])
 
 
 def _chain_job(cfg_doc: dict, variant: Variant, episodes: str, out: str, lines) -> tuple[str, float]:

@@ -90,7 +90,7 @@ def open_loop(policy, store, frames: int = 256, candidates: int = 16, near: int 
         res = policy.plan(obs, candidates=candidates, seed=seed + lo, cgtr=cgtr)
         label = np.stack([it["traj"].numpy() for it in items])
         err = np.linalg.norm(res.candidates[..., :near, :2] - label[:, None, :near, :2], axis=-1).mean(-1)  # (F,K)
-        chosen, rows_f = res.scores.argmax(1), np.arange(len(items))
+        chosen, rows_f = res.index, np.arange(len(items))  # the executed choice (the guard may pass over the best)
         rows["err_chosen"] += err[rows_f, chosen].tolist()
         rows["err_best"] += err.min(1).tolist()
         rows["opp_min"] += [float(it["opp"].min()) for it in items]

@@ -67,5 +67,5 @@ def start_line(server, service, token: bool) -> str:
     p = h["plan"]
     return (f"navcmpo serve: {h['method']} checkpoint {h['id']} on {server.url} ({where}; {guard}); "
             f"input {h['input']['height']}x{h['input']['width']}, {p['steps']} steps, K={p['candidates']}, "
-            f"CGTR {'on' if p['cgtr'] else 'off'}, camera {service.camera_forward:.2f} m ahead of the base{poses}; "
+            f"CGTR {'on' if p['cgtr'] else 'off'}{', guard on' if p['guard'] and grid else ''}, camera {service.camera_forward:.2f} m ahead of the base{poses}; "
             f"{server.workers} workers, {server.connection_limit} connections, {server.timeout} s timeout")

@@ -156,7 +156,9 @@ def drives_into(grid, cands, cell: float, radius: float, reach: float = GUARD_RE
     from the robot, brings the body disc of `radius` onto the grid's (B, 2, G, G) occupied cells: some
     waypoint lies closer to an occupied cell's centre than the radius and than the robot stands now, by more
     than half a cell (the grid's resolution). A robot already touching something may still leave it; a plan
-    that presses on is what is flagged (plan.guard). None where the grid holds nothing."""
+    that presses on is what is flagged (plan.guard); rows of a grid that holds nothing are all False. The
+    measure is to cell centres: a plan is flagged where it brings the body's edge about half a cell into an
+    occupied cell (the guard's measured figures, docs/results.md, are with this threshold)."""
     grid = np.asarray(grid)
     xy = np.asarray(cands, dtype=np.float64)[..., :2]
     B, K, W = xy.shape[:3]

@@ -204,6 +204,8 @@ def test_the_guard_passes_over_plans_that_push_into_the_grid_before_the_turn_hol
     assert rank(cands, scores, blocked=blocked).tolist() == [1]
     assert rank(cands, scores, [1], blocked=blocked).tolist() == [2]  # then the hold: right turns against left
     assert rank(cands, scores, blocked=np.ones_like(blocked)).tolist() == [0]  # all blocked: the critic's choice
+    # the hold passes over what turns against only while something else is left: right, not the blocked left
+    assert rank(cands[:, :2], scores[:, :2], [1], blocked=blocked[:, :2]).tolist() == [1]
 
 
 def test_a_forked_critic_scores_plans_with_its_own_projections():
