@@ -17,7 +17,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from shelves import WALL_H, WALL_T, _boxes, subdivided
+from shelves import WALL_H, WALL_T, _boxes, write_mesh
 
 PARTITION = 0.12  # interior walls
 DOOR_CLEAR = 1.2  # the square inside each door that furniture leaves free, metres
@@ -121,13 +121,7 @@ def offices_mesh(seed: int = 0, length: float = 24.0):
 
 def write_offices(path, seed: int = 0, faces: int | None = None, length: float = 24.0) -> Path:
     """Write building `seed` to `path` (format by suffix: .obj, .ply, .glb ...); returns the path."""
-    mesh = offices_mesh(seed, length)
-    if faces:
-        mesh = subdivided(mesh, faces, seed)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(str(path))
-    return path
+    return write_mesh(offices_mesh(seed, length), path, faces, seed)
 
 
 def main() -> None:

@@ -133,15 +133,20 @@ def subdivided(mesh, faces: int, seed: int = 0):
     return out
 
 
-def write_shelves(path, seed: int = 0, faces: int | None = None, **layout) -> Path:
-    """Write building `seed` to `path` (format by suffix: .obj, .ply, .glb ...); returns the path."""
-    mesh = shelves_mesh(seed, **layout)
+def write_mesh(mesh, path, faces: int | None = None, seed: int = 0) -> Path:
+    """Write a building's mesh to `path` (format by suffix: .obj, .ply, .glb ...), subdivided to at least `faces`
+    faces where given (its jitter seeded by `seed`); returns the path."""
     if faces:
         mesh = subdivided(mesh, faces, seed)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     mesh.export(str(path))
     return path
+
+
+def write_shelves(path, seed: int = 0, faces: int | None = None, **layout) -> Path:
+    """Write building `seed` to `path` (format by suffix: .obj, .ply, .glb ...); returns the path."""
+    return write_mesh(shelves_mesh(seed, **layout), path, faces, seed)
 
 
 def main() -> None:
