@@ -33,6 +33,9 @@ METHODS = {
 }
 
 
+PLAN_SETTINGS = ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard")  # resolve_plan's keys
+
+
 def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None, fallback=None,
                  hold_turn=None, guard=None) -> dict:
     """steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard a policy of config `cfg` plans with: each given

@@ -508,7 +508,7 @@ def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int, odo
            "hold_turn": None, "guard": None, "odometry": None, "threads": None}
     if ckpt_cfg is not None:
         res = resolve_plan(ckpt_cfg, **plan)
-        out.update({k: res[k] for k in ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard")})
+        out.update(res)
         out["guard"] = res["guard"] and bool(ckpt_cfg.sim.memory)  # without the grid it has nothing to read
         out["odometry"] = odometry if ckpt_cfg.sim.odometry or ckpt_cfg.sim.memory else None  # the grid's poses too
         if workers > 1 or ray:

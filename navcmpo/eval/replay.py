@@ -14,6 +14,7 @@ import numpy as np
 
 from navcmpo.errors import NavcmpoError
 from navcmpo.eval.recording import refuse_existing, require_rerun
+from navcmpo.methods import PLAN_SETTINGS
 
 
 def replay_eval_episode(results: str | Path, index: int, out: str | Path, *, policy: str | None = None,
@@ -46,7 +47,7 @@ def replay_eval_episode(results: str | Path, index: int, out: str | Path, *, pol
         raise NavcmpoError(f"{results} was evaluated with {policy}, which is not here; pass --policy CHECKPOINT_DIR")
     cfg = config_from_dict(attrs["config"])
     settings = {k[len("settings_"):]: v for k, v in attrs.items() if k.startswith("settings_")}
-    plan = {k: settings.get(k) for k in ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard")}
+    plan = {k: settings.get(k) for k in PLAN_SETTINGS}
     k = sum(r["family"] == stored["family"] for r in records[:index])  # its index within its family's set
     spec = EpisodeSpec(index, stored["family"], int(stored["scene"]), k, tuple(np.asarray(stored["start"]).tolist()),
                        tuple(np.asarray(stored["goal"]).tolist()), float(stored["geodesic_length"]),

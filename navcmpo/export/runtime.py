@@ -21,6 +21,7 @@ import torch
 
 from navcmpo.errors import NavcmpoError
 from navcmpo.export.manifest import KIND, MANIFEST, require_onnx, weights_sha256
+from navcmpo.methods import resolve_plan
 from navcmpo.models.policy import PlanResult, check_goals, guard_mask, nogoal_scores, rank
 
 
@@ -160,7 +161,7 @@ class OnnxPlanner:
             cands, scores = self._run("score", {"z": z, "memory": memory, "goal_token": goal})
         t2 = time.perf_counter()
         scores = nogoal_scores(cands, scores, np.asarray(obs["goal"], np.float64))
-        blocked = guard_mask(self.cfg, obs, cands, radius) if (self.cfg.plan.guard if guard is None else guard) else None
+        blocked = guard_mask(self.cfg, obs, cands, radius) if resolve_plan(self.cfg, guard=guard)["guard"] else None
         index = rank(cands, scores, last_turn if hold else None, blocked)
         best = cands[np.arange(B), index]
         turn = np.zeros(B, bool)
