@@ -3,8 +3,8 @@
     python benchmarks/bench_onnx.py --policy runs/quickstart/ckpt_navcmp_r4 --out runs/onnx/qs [--observations 100]
     python benchmarks/bench_onnx.py --preset paper --out runs/onnx/paper      # a random-weight checkpoint of a preset
 
-1. Export (`navcmpo export`) with the chain unrolled and looped, and with int8 encoders (kept in OUT; a rerun
-   reuses them).
+1. Export (`navcmpo export`) of each chain in `--chains` (unrolled, looped), each also with int8 encoders
+   (kept in OUT; a rerun reuses them). The paper preset's unrolled trace is slow on 2 cores: `--chains looped`.
 2. Agreement: each planner and PyTorch's plan the same recorded observations (an expert drive, as export's
    verification) with the same noise, one at a time: the largest waypoint difference over all candidates (m),
    the largest score difference, and how often both chose the same candidate.
@@ -68,11 +68,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     policy, cfg = load_policy(ckpt)
     planners = {"torch": policy}
-    for chain in args.chains.split(","):
+    chains = [c.strip() for c in args.chains.split(",") if c.strip()]
+    if not chains or set(chains) - {"unrolled", "looped"}:
+        raise SystemExit(f"error: --chains {args.chains}: give unrolled, looped or both, e.g. --chains looped")
+    for chain in chains:
         planners[f"onnx {chain}"] = load_onnx_planner(ckpt, _export(ckpt, args.out / chain, chain, None),
                                                       threads=args.threads)
-    q = _export(ckpt, args.out / "int8", "unrolled", "int8")
-    planners["onnx unrolled int8"] = load_onnx_planner(ckpt, q, threads=args.threads, int8=True)
+    for chain in chains:
+        # the unrolled int8 export keeps its folder name from before the looped one existed
+        q = _export(ckpt, args.out / ("int8" if chain == "unrolled" else f"int8_{chain}"), chain, "int8")
+        planners[f"onnx {chain} int8"] = load_onnx_planner(ckpt, q, threads=args.threads, int8=True)
     records = recorded_observations(cfg, args.observations)
     print(f"{ckpt} ({cfg.preset} preset, {cfg.generator.method}), {len(records)} recorded observations, "
           f"{args.threads} thread(s)")
