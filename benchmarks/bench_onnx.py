@@ -4,7 +4,8 @@
     python benchmarks/bench_onnx.py --preset paper --out runs/onnx/paper      # a random-weight checkpoint of a preset
 
 1. Export (`navcmpo export`) of each chain in `--chains` (unrolled, looped), each also with int8 encoders
-   (kept in OUT; a rerun reuses them). The paper preset's unrolled trace is slow on 2 cores: `--chains looped`.
+   (kept in OUT; a rerun reuses them). For the paper preset use `--chains looped`: on 2 cores its unrolled
+   trace had not finished after 9 minutes, and the looped export took 15.
 2. Agreement: each planner and PyTorch's plan the same recorded observations (an expert drive, as export's
    verification) with the same noise, one at a time: the largest waypoint difference over all candidates (m),
    the largest score difference, and how often both chose the same candidate.
@@ -54,8 +55,11 @@ def main() -> None:
     ap.add_argument("--observations", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=50)
-    ap.add_argument("--chains", default="unrolled,looped")
+    ap.add_argument("--chains", default="unrolled,looped", help="the chains to export, each also with int8 encoders")
     args = ap.parse_args()
+    chains = [c.strip() for c in args.chains.split(",") if c.strip()]
+    if not chains or set(chains) - {"unrolled", "looped"}:
+        raise SystemExit(f"error: --chains {args.chains}: give unrolled, looped or both, e.g. --chains looped")
 
     import torch
 
@@ -68,9 +72,6 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     policy, cfg = load_policy(ckpt)
     planners = {"torch": policy}
-    chains = [c.strip() for c in args.chains.split(",") if c.strip()]
-    if not chains or set(chains) - {"unrolled", "looped"}:
-        raise SystemExit(f"error: --chains {args.chains}: give unrolled, looped or both, e.g. --chains looped")
     for chain in chains:
         planners[f"onnx {chain}"] = load_onnx_planner(ckpt, _export(ckpt, args.out / chain, chain, None),
                                                       threads=args.threads)

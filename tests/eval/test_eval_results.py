@@ -82,3 +82,28 @@ def test_table_looks_like_the_paper(tmp_path):
     sr, spl_v = (float(x) for x in rows[0][header.index("Average SR / SPL")].split(" / "))
     assert sr == pytest.approx(100 * summary["average"]["sr"], abs=0.05)
     json.dumps(summary)  # plain JSON types only
+
+
+def test_compare_seeds_pairs_each_seed_and_refuses_what_cannot_pair(tmp_path, tiny_cfg):
+    import subprocess
+    import sys
+
+    base = synthetic_records()  # 4 of 6 succeed
+    better = [dict(r, success=True) for r in base]  # +2 of 6
+    worse = [dict(r, success=r["success"] and r["index"] != 1) for r in base]  # -1 of 6
+    files = {}
+    for name, recs, robot in [("base", base, "dingo"), ("better", better, "dingo"), ("worse", worse, "dingo"),
+                              ("go2", base, "go2")]:
+        files[name] = str(write_results(tmp_path / f"{name}.h5", recs, dict(META, robot=robot), tiny_cfg.to_dict()))
+    script = [sys.executable, "benchmarks/compare_seeds.py"]
+    out = subprocess.run([*script, "--a", files["better"], files["worse"], "--b", files["base"], files["base"]],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    rows = out.stdout.splitlines()[2:4]
+    assert [r.split()[3] for r in rows] == ["+33.3", "-16.7"]
+    assert "mean over 2 seeds: +8.3 points" in out.stdout
+    for a, b, why in [([files["better"]], [files["base"], files["base"]], "one of each per seed"),
+                      ([files["go2"]], [files["base"]], "pair runs of one robot"),
+                      ([str(tmp_path / "missing.h5")], [files["base"]], "does not exist")]:
+        bad = subprocess.run([*script, "--a", *a, "--b", *b], capture_output=True, text=True)
+        assert bad.returncode != 0 and why in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr

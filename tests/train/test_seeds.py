@@ -30,18 +30,6 @@ def test_two_seeds_are_trained_paired_and_summarised_and_a_rerun_keeps_them(tiny
     assert sum("kept" in ln for ln in again) == 5  # the init's evaluation, two runs and their evaluations
     with pytest.raises(NavcmpoError, match="distinct training seeds"):
         run_seeds(cfg, tiny_init, tmp_path / "s", [1, 1])
-    # two recipes seed by seed (benchmarks/compare_seeds.py): here the seeds' runs against the init, twice
-    s = tmp_path / "s"
-    out = subprocess.run([sys.executable, "benchmarks/compare_seeds.py", "--a", str(s / "eval_seed0.h5"),
-                          str(s / "eval_seed3.h5"), "--b", str(s / "eval_init.h5"), str(s / "eval_init.h5")],
-                         capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    pct = lambda x: f"{100 * x:+.1f}"  # noqa: E731
-    assert f"mean over 2 seeds: {pct(doc['mean_diff'])} points" in out.stdout
-    assert [ln.split()[3] for ln in out.stdout.splitlines()[2:4]] == [pct(r["diff"]) for r in doc["seeds"]]
-    odd = subprocess.run([sys.executable, "benchmarks/compare_seeds.py", "--a", str(s / "eval_seed0.h5"), "--b",
-                          str(s / "eval_init.h5"), str(s / "eval_init.h5")], capture_output=True, text=True)
-    assert odd.returncode != 0 and "one of each per seed" in odd.stderr
 
 
 def test_the_t_interval_over_seeds():
