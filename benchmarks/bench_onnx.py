@@ -1,7 +1,7 @@
 """The ONNX export against PyTorch: the same plans, and the planning step's time, side by side. Prints figures.
 
     python benchmarks/bench_onnx.py --policy runs/quickstart/ckpt_navcmp_r4 --out runs/onnx/qs [--observations 100]
-    python benchmarks/bench_onnx.py --preset paper --out runs/onnx/paper      # a random-weight checkpoint of a preset
+    python benchmarks/bench_onnx.py --preset paper --out runs/onnx/paper --chains looped   # a random-weight checkpoint
 
 1. Export (`navcmpo export`) of each chain in `--chains` (unrolled, looped), each also with int8 encoders
    (kept in OUT; a rerun reuses them). For the paper preset use `--chains looped`: on 2 cores its unrolled
