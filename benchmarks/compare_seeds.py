@@ -26,9 +26,9 @@ def main() -> None:
     from navcmpo.errors import NavcmpoError
     from navcmpo.eval.metrics import paired_difference
     from navcmpo.eval.results import read_results
+    from navcmpo.seeds import points as pct
     from navcmpo.seeds import t_interval
 
-    pct = lambda x: "-" if x is None else f"{100 * x:+.1f}"  # noqa: E731
     la, lb = args.label_a, args.label_b
     print(f"{la} against {lb}, seed by seed (paired on the same episodes)")
     print(f"pair  SR {la} %  SR {lb} %  difference  95% interval     only {la} / only {lb}")
@@ -54,6 +54,7 @@ def main() -> None:
         print(f"one seed: {pct(mean)} points, no interval over seeds (give three seeds for a claim)")
     else:
         print(f"mean over {len(diffs)} seeds: {pct(mean)} points, 95% t-interval [{pct(lo)}, {pct(hi)}]")
+
 
 if __name__ == "__main__":
     main()

@@ -86,16 +86,20 @@ def run_seeds(cfg, init, out, seeds: list[int], *, log: Callable[[str], None] | 
     return doc
 
 
+def points(x: float | None) -> str:
+    """A difference of rates in signed percentage points ("-" for a missing interval bound)."""
+    return "-" if x is None else f"{100 * x:+.1f}"
+
+
 def seeds_table(summary: dict) -> str:
     """The per-seed rows and the mean over seeds, as a plain-text table."""
-    pct = lambda x: "-" if x is None else f"{100 * x:+.1f}"  # noqa: E731
     lines = [f"{summary['robot']}, {summary['episodes']} episodes; init {summary['init']}: "
              f"SR {100 * summary['init_sr']:.1f}%",
              "seed  SR %   vs init  95% interval     only Stage 2 / only init  train min"]
     for r in summary["seeds"]:
         minutes = "-" if r["train_minutes"] is None else f"{r['train_minutes']:.1f}"
-        lines.append(f"{r['seed']:<5} {100 * r['sr']:5.1f}  {pct(r['diff']):>7}  [{pct(r['lo'])}, {pct(r['hi'])}]"
+        lines.append(f"{r['seed']:<5} {100 * r['sr']:5.1f}  {points(r['diff']):>7}  [{points(r['lo'])}, {points(r['hi'])}]"
                      f"   {r['only_stage2']:>4} / {r['only_stage1']:<4}                {minutes}")
-    lines.append(f"mean over {len(summary['seeds'])} seeds: {pct(summary['mean_diff'])} points, 95% t-interval "
-                 f"[{pct(summary['mean_lo'])}, {pct(summary['mean_hi'])}]")
+    lines.append(f"mean over {len(summary['seeds'])} seeds: {points(summary['mean_diff'])} points, 95% t-interval "
+                 f"[{points(summary['mean_lo'])}, {points(summary['mean_hi'])}]")
     return "\n".join(lines)

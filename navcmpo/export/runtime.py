@@ -68,6 +68,7 @@ class OnnxPlanner:
 
         self.cfg, self.manifest, self.int8 = cfg, manifest, int8
         self.settings = manifest["plan"]
+        self.guard = resolve_plan(cfg)["guard"]  # the checkpoint's, as PyTorch's planner resolves it
         self.chain = manifest["chain"]
         self.device = torch.device("cpu")
         options = ort.SessionOptions()
@@ -161,7 +162,7 @@ class OnnxPlanner:
             cands, scores = self._run("score", {"z": z, "memory": memory, "goal_token": goal})
         t2 = time.perf_counter()
         scores = nogoal_scores(cands, scores, np.asarray(obs["goal"], np.float64))
-        blocked = guard_mask(self.cfg, obs, cands, radius) if resolve_plan(self.cfg, guard=guard)["guard"] else None
+        blocked = guard_mask(self.cfg, obs, cands, radius) if (self.guard if guard is None else guard) else None
         index = rank(cands, scores, last_turn if hold else None, blocked)
         best = cands[np.arange(B), index]
         turn = np.zeros(B, bool)
