@@ -33,17 +33,17 @@ METHODS = {
 }
 
 
-PLAN_SETTINGS = ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard")  # resolve_plan's keys
+PLAN_SETTINGS = ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard", "guard_margin")  # resolve_plan's keys
 
 
 def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None, fallback=None,
-                 hold_turn=None, guard=None) -> dict:
-    """steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard a policy of config `cfg` plans with: each given
+                 hold_turn=None, guard=None, guard_margin=None) -> dict:
+    """steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard, guard_margin a policy of config `cfg` plans with: each given
     value (None = not given), else cfg.plan's, else the method's default (fallback None = off).
 
     The one place plan settings are resolved, so the one place they are range-checked: eval, serve, profile,
     aggregate and Stage 2 refuse steps or candidates below 1, a negative or non-finite eta, delta <= 0 and a
-    non-finite fallback alike (NavcmpoError, one line)."""
+    non-finite fallback and a negative guard margin alike (NavcmpoError, one line)."""
     pc = cfg.plan
     if cgtr is None:
         cgtr = pc.cgtr if pc.cgtr is not None else METHODS[cfg.generator.method].cgtr
@@ -54,7 +54,8 @@ def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=No
            "delta": _real(pc.delta if delta is None else delta, "delta", 0.0, False),
            "fallback": None if fallback is None else _real(fallback, "fallback"),
            "hold_turn": bool(pc.hold_turn if hold_turn is None else hold_turn),
-           "guard": bool(pc.guard if guard is None else guard)}
+           "guard": bool(pc.guard if guard is None else guard),
+           "guard_margin": _real(pc.guard_margin if guard_margin is None else guard_margin, "guard-margin", 0.0, True)}
 
 
 def _whole(value, name: str) -> int:

@@ -68,7 +68,8 @@ class OnnxPlanner:
 
         self.cfg, self.manifest, self.int8 = cfg, manifest, int8
         self.settings = manifest["plan"]
-        self.guard = resolve_plan(cfg)["guard"]  # the checkpoint's, as PyTorch's planner resolves it
+        plan = resolve_plan(cfg)  # the checkpoint's guard, as PyTorch's planner resolves it
+        self.guard, self.guard_margin = plan["guard"], plan["guard_margin"]
         self.chain = manifest["chain"]
         self.device = torch.device("cpu")
         options = ort.SessionOptions()
@@ -117,7 +118,7 @@ class OnnxPlanner:
 
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None, profile: bool = False,
              seed: int | None = None, fallback=None, hold_turn=None, last_turn=None, guard=None, radius=None,
-             generator: torch.Generator | None = None, details: bool = False, noise=None, **unsupported) -> PlanResult:
+             guard_margin=None, generator: torch.Generator | None = None, details: bool = False, noise=None, **unsupported) -> PlanResult:
         """NavPolicy.plan for the exported settings: obs (B, ...) -> PlanResult (trajectory, candidates, scores,
         index; timings_ms with `profile`). Stage 2's arguments (sigma, chains) are PyTorch's only."""
         if unsupported:
@@ -162,7 +163,8 @@ class OnnxPlanner:
             cands, scores = self._run("score", {"z": z, "memory": memory, "goal_token": goal})
         t2 = time.perf_counter()
         scores = nogoal_scores(cands, scores, np.asarray(obs["goal"], np.float64))
-        blocked = guard_mask(self.cfg, obs, cands, radius) if (self.guard if guard is None else guard) else None
+        margin = self.guard_margin if guard_margin is None else float(guard_margin)
+        blocked = guard_mask(self.cfg, obs, cands, radius, margin) if (self.guard if guard is None else guard) else None
         index = rank(cands, scores, last_turn if hold else None, blocked)
         best = cands[np.arange(B), index]
         turn = np.zeros(B, bool)

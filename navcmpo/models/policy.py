@@ -283,7 +283,7 @@ class NavPolicy(nn.Module):
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None,
              profile: bool = False, seed: int | None = None, fallback: float | None = None,
              hold_turn: bool | None = None, last_turn=None, guard: bool | None = None, radius: float | None = None,
-             generator: torch.Generator | None = None,
+             guard_margin: float | None = None, generator: torch.Generator | None = None,
              sigma: float = 0.0, stochastic: int = 0, noise_clip: float = 3.0, return_chain: bool = False,
              cond: Condition | None = None, details: bool = False, noise: torch.Tensor | None = None) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
@@ -299,8 +299,9 @@ class NavPolicy(nn.Module):
         the goal lies behind an obstacle, left and right candidates score alike and
         a fresh choice every step would turn the robot back and forth on the spot.
         `guard` (else cfg.plan.guard), for a policy that reads the local grid: candidates that push a body of
-        `radius` metres (else the radius of the robot the checkpoint's data was driven with) onto what the
-        grid holds are passed over first, unless all do (sim.memory.drives_into).
+        `radius` metres (else the radius of the robot the checkpoint's data was driven with) and `guard_margin`
+        more (else cfg.plan.guard_margin) onto what the grid holds are passed over first, unless all do
+        (sim.memory.drives_into).
         Stage 2 plans through here too: `generator` (instead of `seed`), `sigma` / `stochastic` /
         `noise_clip` make the chain's last steps Gaussian (IterativeGenerator.sample), `return_chain`
         keeps the chosen candidates' Chain, `cond` is a Condition already encoded from `obs`.
@@ -310,7 +311,7 @@ class NavPolicy(nn.Module):
         plan is the same with or without it).
         """
         dev = self.device
-        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard)
+        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard, guard_margin)
         K, T, use_cgtr, eta, delta = res["candidates"], res["steps"], res["cgtr"], res["eta"], res["delta"]
         was_training = self.training
         self.eval()
@@ -355,7 +356,7 @@ class NavPolicy(nn.Module):
         cands_np = cands.cpu().numpy()  # the result's copy, also what the turn hysteresis reads
         scores_np = nogoal_scores(cands_np, self.critic(z, critic_mem).view(B, K).cpu().numpy(), goal, given)
         scores = torch.as_tensor(scores_np, device=dev)
-        blocked = guard_mask(self.cfg, obs, cands_np, radius) if res["guard"] else None
+        blocked = guard_mask(self.cfg, obs, cands_np, radius, res["guard_margin"]) if res["guard"] else None
         index = torch.as_tensor(rank(cands_np, scores_np, last_turn if res["hold_turn"] else None, blocked), device=dev)
         best = cands[torch.arange(B, device=dev), index]
         if chain is not None:
@@ -421,16 +422,18 @@ def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray,
     return np.where(nogoal[:, None], scores + penalty, scores).astype(scores.dtype)
 
 
-def guard_mask(cfg, obs: dict, cands: np.ndarray, radius: float | None = None) -> np.ndarray | None:
+def guard_mask(cfg, obs: dict, cands: np.ndarray, radius: float | None = None,
+               margin: float = 0.0) -> np.ndarray | None:
     """(B, K) the candidates plan.guard passes over (sim.memory.drives_into on the observation's grid, a body
-    of `radius` metres, else the data's robot's); None for a policy that reads no grid."""
+    of `radius` metres, else the data's robot's, with `margin` metres more: plan.guard_margin); None for a
+    policy that reads no grid."""
     if obs.get("grid") is None:
         return None
     from navcmpo.sim.memory import drives_into
     from navcmpo.sim.robots import get_robot
 
     radius = get_robot(cfg.data.robot).radius if radius is None else float(radius)
-    return drives_into(_tensor(obs["grid"], "cpu").numpy(), cands, cfg.sim.memory_cell, radius)
+    return drives_into(_tensor(obs["grid"], "cpu").numpy(), cands, cfg.sim.memory_cell, radius + float(margin))
 
 
 def rank(cands: np.ndarray, scores: np.ndarray, last_turn=None, blocked=None) -> np.ndarray:

@@ -65,6 +65,7 @@ CKPT = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "models" 
     (["--steps", "-1"], ["--steps -1: must be a whole number of at least 1"]),
     (["--eta", "-1"], ["--eta -1.0: must be at least 0"]),
     (["--fallback", "inf"], ["--fallback inf: must be a finite number"]),
+    (["--guard-margin", "-0.1"], ["--guard-margin -0.1: must be at least 0"]),
     (["--set", "plan.eta=nan"], ["plan.eta", "finite"]),
     (["--set", "plan.delta=0"], ["plan.delta"]),
     (["--odometry", "guess"], ["eval.odometry"]),

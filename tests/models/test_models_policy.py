@@ -208,6 +208,26 @@ def test_the_guard_passes_over_plans_that_push_into_the_grid_before_the_turn_hol
     assert rank(cands[:, :2], scores[:, :2], [1], blocked=blocked[:, :2]).tolist() == [1]
 
 
+def test_the_guard_margin_widens_the_body_it_keeps_off_the_grid():
+    from navcmpo.errors import NavcmpoError
+    from navcmpo.methods import resolve_plan
+    from navcmpo.sim.memory import drives_into
+
+    g, cell = 32, 0.1
+    grid = np.zeros((1, 2, g, g), np.float32)
+    grid[0, 0, 21, 19] = 1.0  # one occupied cell centred 0.55 m ahead, 0.35 m to the left
+    s = 0.1 * np.arange(1, 11)[:, None]
+    ahead, right = (np.concatenate([x * s, y * s, 0 * s], 1) for x, y in ((1, 0), (0, -1)))
+    cands = np.stack([ahead, right])[None]  # ahead passes the cell 0.35 m off; right moves away from it
+    assert drives_into(grid, cands, cell, radius=0.3).tolist() == [[False, False]]  # the edge 5 cm clear
+    assert drives_into(grid, cands, cell, radius=0.3 + 0.15).tolist() == [[True, False]]
+    _, cfg = _policy()
+    assert resolve_plan(cfg)["guard_margin"] == cfg.plan.guard_margin
+    assert resolve_plan(cfg, guard_margin=0.15)["guard_margin"] == 0.15
+    with pytest.raises(NavcmpoError, match="--guard-margin -0.1: must be at least 0"):
+        resolve_plan(cfg, guard_margin=-0.1)
+
+
 def test_a_forked_critic_scores_plans_with_its_own_projections():
     policy, cfg = _policy()
     policy.fork_critic()
