@@ -67,7 +67,7 @@ def _agent(policy, rank: str):
             plan = resolve_plan(self.policy.cfg, **self.plan)  # the critic's pick's turn hysteresis and guard
             hold = [self.turn] if plan["hold_turn"] else None
             blocked = guard_mask(self.policy.cfg, {k: v[None] for k, v in self._obs.items()}, cands[None],
-                                 env.robot.radius) if plan["guard"] else None
+                                 env.robot.radius, plan["guard_margin"]) if plan["guard"] else None
             return cands[int(ranking(cands[None], scores[None], hold, blocked)[0])]
 
     return PolicyAgent(policy) if rank == "critic" else RankedAgent(policy)

@@ -357,6 +357,11 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
             "families": families + ([CUSTOM] if files else []),
             "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry, cfg.cluster),
             "scene_specs": {(CUSTOM, s.seed): s.to_json() for s in files}}  # for the maps
+    if plan.get("guard_margin") and not meta["settings"]["guard"]:
+        import warnings
+
+        warnings.warn("--guard-margin is not used: the guard is off (pass --guard) or the checkpoint reads no "
+                      "local grid (sim.memory)", stacklevel=2)
     if ckpt_cfg is not None:  # what ran the planner: PyTorch or ONNX Runtime on an export
         meta["settings"]["runtime"] = ev.runtime
         meta["settings"]["export"] = ev.export if ev.runtime != "torch" else None

@@ -170,7 +170,7 @@ def load_http_agent(spec: str, cfg, plan: dict | None = None) -> tuple[HttpAgent
 
     given = [k for k, v in (plan or {}).items() if v is not None]
     if given:
-        raise NavcmpoError(f"--{given[0]} is decided by the server for --policy {spec}; pass it to `navcmpo serve`")
+        raise NavcmpoError(f"--{given[0].replace('_', '-')} is decided by the server for --policy {spec}; pass it to `navcmpo serve`")
     if cfg.eval.odometry == "none":
         raise NavcmpoError(f"--odometry none: a server is sent poses (true) or estimates them from its replies "
                            f"(estimated); for --policy {spec} choose one of those")

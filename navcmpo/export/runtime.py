@@ -163,7 +163,8 @@ class OnnxPlanner:
             cands, scores = self._run("score", {"z": z, "memory": memory, "goal_token": goal})
         t2 = time.perf_counter()
         scores = nogoal_scores(cands, scores, np.asarray(obs["goal"], np.float64))
-        margin = self.guard_margin if guard_margin is None else float(guard_margin)
+        margin = self.guard_margin if guard_margin is None else \
+            resolve_plan(self.cfg, guard_margin=guard_margin)["guard_margin"]  # range-checked as PyTorch's
         blocked = guard_mask(self.cfg, obs, cands, radius, margin) if (self.guard if guard is None else guard) else None
         index = rank(cands, scores, last_turn if hold else None, blocked)
         best = cands[np.arange(B), index]

@@ -55,6 +55,11 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def _guard(plan: dict) -> str:
+    margin = plan.get("guard_margin") or 0.0
+    return f", guard on (+{margin:g} m)" if margin else ", guard on"
+
+
 def start_line(server, service, token: bool) -> str:
     """The one line `navcmpo serve` prints when it listens."""
     h = service.health()
@@ -67,5 +72,5 @@ def start_line(server, service, token: bool) -> str:
     p = h["plan"]
     return (f"navcmpo serve: {h['method']} checkpoint {h['id']} on {server.url} ({where}; {guard}); "
             f"input {h['input']['height']}x{h['input']['width']}, {p['steps']} steps, K={p['candidates']}, "
-            f"CGTR {'on' if p['cgtr'] else 'off'}{', guard on' if p['guard'] and grid else ''}, camera {service.camera_forward:.2f} m ahead of the base{poses}; "
+            f"CGTR {'on' if p['cgtr'] else 'off'}{_guard(p) if p['guard'] and grid else ''}, camera {service.camera_forward:.2f} m ahead of the base{poses}; "
             f"{server.workers} workers, {server.connection_limit} connections, {server.timeout} s timeout")

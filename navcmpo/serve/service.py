@@ -350,9 +350,11 @@ class PlanningService:
                 "config": self.served_config().to_dict()}
 
     def served_config(self):
-        """The checkpoint's config with the plan this server runs (steps, candidates, CGTR, eta) written in."""
+        """The checkpoint's config with the plan this server runs written in (what an evaluation over HTTP
+        records as its settings)."""
         res = self.plan
         cfg = self.cfg.model_copy(deep=True)
         cfg.generator.steps = res["steps"]
-        cfg.plan.candidates, cfg.plan.cgtr, cfg.plan.eta = res["candidates"], res["cgtr"], res["eta"]
+        for key in ("candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard", "guard_margin"):
+            setattr(cfg.plan, key, res[key])
         return cfg

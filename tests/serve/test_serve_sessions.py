@@ -308,3 +308,17 @@ def test_an_image_goal_checkpoint_answers_navdps_imagegoal_step(tmp_path):
         assert r.status_code == 400 and "goal: missing" in r.json()["error"]
     with pytest.raises(ValueError, match="one request serves one goal kind"):
         step_request(rgb, depth[..., 0], np.array([[1.0, 0.0], [np.nan, np.nan]]))
+
+
+def test_the_served_config_carries_the_plan_the_server_runs(tmp_path):
+    """An evaluation over HTTP records its settings from /health's config: the served plan, not the checkpoint's."""
+    from navcmpo.config import load_config
+    from navcmpo.models.policy import build_policy
+    from navcmpo.serve.service import PlanningService
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny")
+    service = PlanningService(build_policy(cfg, STATS).eval(), cfg, {"guard": True, "guard_margin": 0.2, "eta": 0.3})
+    plan = service.served_config().plan
+    assert (plan.guard, plan.guard_margin, plan.eta) == (True, 0.2, 0.3)
+    assert cfg.plan.guard_margin == 0.0  # the checkpoint's own config is left as it was
