@@ -14,6 +14,9 @@ the classes every `navcmpo eval` records; scene-file evaluations included). For
 the pinned ones, how far the heading turned and whether the robot backed off
 over those last plans. `--labels STORE` adds what the expert does in the
 store's frames that touch an obstacle: how often its trajectory backs off.
+For the episodes that ended at a contact (the no-goal task's `collision`): the bearing
+of the nearest obstacle at the final pose from the heading, how many lie outside the
+camera's horizontal field of view, and how far the robot drove over its last 2 s.
 
     python benchmarks/bench_stuck.py RESULTS.h5 --trace CKPT [--trace-episodes 2] [--trace-plans 15] [--trace-family F]
 
@@ -52,6 +55,7 @@ def main() -> None:
     window = int(round(args.plans * cfg.sim.plan_interval_s * cfg.sim.control_hz))
     stuck = [r for r in records if r["termination"] == "stuck"]
     geometry = _geometries(attrs, cfg, robot, args.results)
+    contacts(args.results, records, geometry, robot, cfg)
     rows = []
     for r in stuck:
         geo, pose = geometry(r), np.asarray(r["path"][-1], dtype=np.float64)
@@ -91,6 +95,29 @@ def main() -> None:
             raise SystemExit(f"error: --labels: {exc}") from None
     if args.trace:
         trace(args, records, attrs)
+
+
+def contacts(results, records, geometry, robot, cfg) -> None:
+    """Where the obstacle lay when an episode ended at a contact: its bearing from the heading at the final
+    pose (the lowest ESDF on a ring 5 cm outside the body, every 5 degrees) against the camera's field of view."""
+    ended = [r for r in records if r["termination"] == "collision"]
+    if not ended:
+        return
+    ring = np.radians(np.arange(-180, 180, 5))
+    bearings, driven = [], []
+    for r in ended:
+        geo, path = geometry(r), np.asarray(r["path"], dtype=np.float64)
+        x, y, yaw = path[-1]
+        d = [float(geo.esdf_point(x + (robot.radius + 0.05) * np.cos(yaw + a), y + (robot.radius + 0.05) * np.sin(yaw + a)))
+             for a in ring]
+        bearings.append(float(np.degrees(ring[int(np.argmin(d))])))
+        last = path[-int(round(2.0 * cfg.sim.control_hz)):]
+        driven.append(float(np.linalg.norm(np.diff(last[:, :2], axis=0), axis=1).sum()))
+    side = np.abs(bearings)
+    outside = int((side > robot.hfov_deg / 2).sum())
+    print(f"{results}: {len(ended)} of {len(records)} episodes ended at a contact; the nearest obstacle {side.min():.0f}-{side.max():.0f} degrees "
+          f"off the heading (median {np.median(side):.0f}), outside the camera's {robot.hfov_deg:.0f}-degree view "
+          f"in {outside}; driven over the last 2 s: {min(driven):.2f}-{max(driven):.2f} m")
 
 
 def _backed_off(path: np.ndarray) -> float:
