@@ -1,4 +1,4 @@
-"""How the stuck episodes of an eval run ended. Prints figures only.
+"""How the stuck episodes of an eval run ended, and where the obstacle lay at each contact. Prints figures only.
 
     python benchmarks/bench_stuck.py RESULTS.h5 [--plans 30] [--low 15] [--labels STORE]
 
@@ -15,7 +15,7 @@ the pinned ones, how far the heading turned and whether the robot backed off
 over those last plans. `--labels STORE` adds what the expert does in the
 store's frames that touch an obstacle: how often its trajectory backs off.
 For the episodes that ended at a contact (the no-goal task's `collision`): the bearing
-of the nearest obstacle at the final pose from the heading, how many lie outside the
+from the camera of the nearest obstacle at the final pose, how many lie outside the
 camera's horizontal field of view, and how far the robot drove over its last 2 s.
 
     python benchmarks/bench_stuck.py RESULTS.h5 --trace CKPT [--trace-episodes 2] [--trace-plans 15] [--trace-family F]
@@ -98,8 +98,9 @@ def main() -> None:
 
 
 def contacts(results, records, geometry, robot, cfg) -> None:
-    """Where the obstacle lay when an episode ended at a contact: its bearing from the heading at the final
-    pose (the lowest ESDF on a ring 5 cm outside the body, every 5 degrees) against the camera's field of view."""
+    """Where the obstacle lay when an episode ended at a contact: the bearing from the camera (`camera_forward`
+    ahead of the base) of the lowest ESDF on a ring 5 cm outside the body (every 5 degrees) at the final pose,
+    against the camera's horizontal field of view."""
     ended = [r for r in records if r["termination"] == "collision"]
     if not ended:
         return
@@ -108,16 +109,19 @@ def contacts(results, records, geometry, robot, cfg) -> None:
     for r in ended:
         geo, path = geometry(r), np.asarray(r["path"], dtype=np.float64)
         x, y, yaw = path[-1]
-        d = [float(geo.esdf_point(x + (robot.radius + 0.05) * np.cos(yaw + a), y + (robot.radius + 0.05) * np.sin(yaw + a)))
-             for a in ring]
-        bearings.append(float(np.degrees(ring[int(np.argmin(d))])))
-        last = path[-int(round(2.0 * cfg.sim.control_hz)):]
+        px, py = x + (robot.radius + 0.05) * np.cos(yaw + ring), y + (robot.radius + 0.05) * np.sin(yaw + ring)
+        i = int(np.argmin([float(geo.esdf_point(a, b)) for a, b in zip(px, py)]))
+        cx, cy = x + robot.camera_forward * np.cos(yaw), y + robot.camera_forward * np.sin(yaw)
+        bearing = np.arctan2(py[i] - cy, px[i] - cx) - yaw
+        bearings.append(float(np.degrees(np.arctan2(np.sin(bearing), np.cos(bearing)))))
+        last = path[-(int(round(2.0 * cfg.sim.control_hz)) + 1):]  # 2 s of control steps
         driven.append(float(np.linalg.norm(np.diff(last[:, :2], axis=0), axis=1).sum()))
     side = np.abs(bearings)
     outside = int((side > robot.hfov_deg / 2).sum())
-    print(f"{results}: {len(ended)} of {len(records)} episodes ended at a contact; the nearest obstacle {side.min():.0f}-{side.max():.0f} degrees "
-          f"off the heading (median {np.median(side):.0f}), outside the camera's {robot.hfov_deg:.0f}-degree view "
-          f"in {outside}; driven over the last 2 s: {min(driven):.2f}-{max(driven):.2f} m")
+    print(f"{results}: {len(ended)} of {len(records)} episodes ended at a contact; the nearest obstacle "
+          f"{side.min():.0f}-{side.max():.0f} degrees off the camera's axis (median {np.median(side):.0f}), beyond "
+          f"its half field of view ({robot.hfov_deg / 2:.0f} degrees) in {outside}; driven over the last 2 s: "
+          f"{min(driven):.2f}-{max(driven):.2f} m")
 
 
 def _backed_off(path: np.ndarray) -> float:

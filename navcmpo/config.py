@@ -354,9 +354,9 @@ class PlanConfig(Section):
                             "way, candidates that turn it in place the other way are not chosen (unless all do)")
     guard: bool = Field(False, description="with the local grid (sim.memory): candidates whose first metre pushes the "
                         "body onto what the grid holds are not chosen, unless all do (navcmpo.sim.memory.drives_into)")
-    guard_margin: float = Field(0.0, ge=0, allow_inf_nan=False, description="metres the guard adds to the "
-                                "body's radius: a plan is passed over where it brings the body this much nearer "
-                                "what the grid holds than the radius alone allows (0 = the radius)")
+    guard_margin: float = Field(0.0, ge=0, allow_inf_nan=False, description="metres added to the body "
+                                "radius the guard uses: a plan is passed over where a waypoint comes within radius + "
+                                "margin (less half a cell) of an occupied cell's centre (0 = the radius alone)")
 
 
 class AggregateConfig(Section):
