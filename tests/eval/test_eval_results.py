@@ -107,3 +107,34 @@ def test_compare_seeds_pairs_each_seed_and_refuses_what_cannot_pair(tmp_path, ti
                       ([str(tmp_path / "missing.h5")], [files["base"]], "does not exist")]:
         bad = subprocess.run([*script, "--a", *a, "--b", *b], capture_output=True, text=True)
         assert bad.returncode != 0 and why in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+
+
+def test_bench_stuck_places_each_contact_against_the_cameras_view(capsys):
+    """A wall beside the body lies beyond dingo's 68-degree view from its camera; one ahead lies within it."""
+    import importlib.util
+    from pathlib import Path
+
+    from navcmpo.config import load_config
+    from navcmpo.sim.robots import get_robot
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_stuck.py"
+    spec = importlib.util.spec_from_file_location("bench_stuck", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    class Wall:  # the ESDF of a half-plane: x <= at (ahead) or y <= at (to the left)
+        def __init__(self, axis, at):
+            self.axis, self.at = axis, at
+
+        def esdf_point(self, x, y):
+            return self.at - (x if self.axis == 0 else y)
+
+    drive = np.stack([np.linspace(-1.0, 0.0, 30), np.zeros(30), np.zeros(30)], 1)  # 1 m ahead along x, ending at 0
+    records = [{"termination": "collision", "path": drive, "wall": Wall(1, 0.35)},
+               {"termination": "collision", "path": drive, "wall": Wall(0, 0.36)},
+               {"termination": "timeout", "path": drive, "wall": None}]
+    bench.contacts("run.h5", records, lambda r: r["wall"], get_robot("dingo"), load_config("tiny"))
+    out = capsys.readouterr().out
+    assert "run.h5: 2 of 3 episodes ended at a contact" in out
+    assert "0-113 degrees off the camera's axis" in out and "(34 degrees) in 1;" in out
+    assert "driven over the last 2 s: 0.69-0.69 m" in out  # 20 control steps of 1/29 m
