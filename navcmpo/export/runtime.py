@@ -68,8 +68,7 @@ class OnnxPlanner:
 
         self.cfg, self.manifest, self.int8 = cfg, manifest, int8
         self.settings = manifest["plan"]
-        plan = resolve_plan(cfg)  # the checkpoint's guard, as PyTorch's planner resolves it
-        self.guard, self.guard_margin = plan["guard"], plan["guard_margin"]
+        self.own_plan = resolve_plan(cfg)  # the checkpoint's guard and margin, as PyTorch's planner resolves them
         self.chain = manifest["chain"]
         self.device = torch.device("cpu")
         options = ort.SessionOptions()
@@ -163,9 +162,9 @@ class OnnxPlanner:
             cands, scores = self._run("score", {"z": z, "memory": memory, "goal_token": goal})
         t2 = time.perf_counter()
         scores = nogoal_scores(cands, scores, np.asarray(obs["goal"], np.float64))
-        margin = self.guard_margin if guard_margin is None else \
-            resolve_plan(self.cfg, guard_margin=guard_margin)["guard_margin"]  # range-checked as PyTorch's
-        blocked = guard_mask(self.cfg, obs, cands, radius, margin) if (self.guard if guard is None else guard) else None
+        res = self.own_plan if guard is None and guard_margin is None else \
+            resolve_plan(self.cfg, guard=guard, guard_margin=guard_margin)  # range-checked as PyTorch's
+        blocked = guard_mask(self.cfg, obs, cands, radius, res["guard_margin"]) if res["guard"] else None
         index = rank(cands, scores, last_turn if hold else None, blocked)
         best = cands[np.arange(B), index]
         turn = np.zeros(B, bool)
