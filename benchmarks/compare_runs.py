@@ -1,6 +1,7 @@
 """The SR difference between two eval runs of the same episodes, with its 95% interval. Prints figures only.
 
     python benchmarks/compare_runs.py A.h5 B.h5 [--label-a A] [--label-b B]
+    python benchmarks/compare_runs.py A_seed0.h5,A_seed7.h5 B_seed0.h5,B_seed7.h5   # 200 episodes, pooled
 
 Both results files must hold the same episode set (same families, episodes and seed, e.g. one checkpoint
 with and without --no-cgtr). Prints the SR of each, the difference A - B with Newcombe's interval (the
@@ -8,7 +9,8 @@ runs treated as independent, which is conservative for paired episodes), and the
 episodes only A solved, only B solved, both. The point-, image- and pixel-goal tasks run the same episodes to the
 same goals and compare with each other (the goal given one way against another). Two runs of the no-goal task (`eval --task nogoal`) are compared
 on the area explored and the time survived instead: each mean, the ratio of the areas, and the paired
-per-start differences with their 95% t-intervals.
+per-start differences with their 95% t-intervals. Several files joined by commas are pooled, their episodes in
+order (A's i-th file against B's i-th): e.g. the benchmark's 100 episodes and 100 of another seed.
 """
 
 from __future__ import annotations
@@ -18,8 +20,8 @@ import argparse
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("a")
-    ap.add_argument("b")
+    ap.add_argument("a", help="a results file, or several joined by commas (pooled)")
+    ap.add_argument("b", help="the same episodes' results for the other policy, in the same order")
     ap.add_argument("--label-a", default=None)
     ap.add_argument("--label-b", default=None)
     args = ap.parse_args()
@@ -28,8 +30,14 @@ def main() -> None:
     from navcmpo.eval.metrics import paired_difference
     from navcmpo.eval.results import read_results
 
-    (ra, attrs_a), (rb, attrs_b) = read_results(args.a), read_results(args.b)
     la, lb = args.label_a or args.a, args.label_b or args.b
+    if len(args.a.split(",")) != len(args.b.split(",")):
+        raise SystemExit(f"error: {la} and {lb} name different numbers of results files; give each run's files in "
+                         "the same order, one per episode set")
+    try:
+        (ra, attrs_a), (rb, attrs_b) = _pooled(args.a, la, read_results), _pooled(args.b, lb, read_results)
+    except NavcmpoError as exc:
+        raise SystemExit(f"error: {exc}") from None
     if (attrs_a["task"] == "nogoal") != (attrs_b["task"] == "nogoal"):  # a goal given as a point, image or pixel
         raise SystemExit(f"error: {la} is a {attrs_a['task']} run and {lb} a {attrs_b['task']} run; compare runs of "
                          "one task, or of two ways of giving the same goals (pointgoal, imagegoal, pixelgoal)")
@@ -43,6 +51,20 @@ def main() -> None:
     print(f"{la}: SR {100 * c['sr_a']:.1f}% ({a}/{n});  {lb}: SR {100 * c['sr_b']:.1f}% ({b}/{n})")
     print(f"difference {la} - {lb}: {100 * c['diff']:+.1f} points, 95% interval [{100 * c['lo']:+.1f}, {100 * c['hi']:+.1f}]")
     print(f"paired: only {la} {c['only_a']}, only {lb} {c['only_b']}, both {c['both']}, neither {c['neither']}")
+
+
+def _pooled(paths: str, label: str, read_results):
+    """The records of the comma-joined results files, in order, and the first file's attrs; files of different
+    tasks are an error."""
+    records, attrs = [], None
+    for path in (p for p in paths.split(",") if p):
+        recs, at = read_results(path)
+        if attrs is not None and at["task"] != attrs["task"]:
+            raise SystemExit(f"error: {label} pools a {attrs['task']} run with a {at['task']} run ({path}); pool "
+                             "runs of one task")
+        records += recs
+        attrs = attrs or at
+    return records, attrs
 
 
 def _exploration(ra, rb, la: str, lb: str) -> None:

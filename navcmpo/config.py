@@ -220,7 +220,12 @@ class Stage1Config(Section):
     grad_clip: float = Field(1.0, gt=0)
     ema_decay: float = Field(0.0, ge=0, lt=1, description="0 disables EMA")
     nogoal_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained without a goal where "
-                                "model.goal_kinds has none (its critic labels score safety only)")
+                                "model.goal_kinds has none (its critic labels score safety, and progress with "
+                                "nogoal_explore)")
+    nogoal_explore: float = Field(0.0, ge=0, description="no-goal items: their critic labels add this weight x the "
+                                  "distance (m) from a trajectory's last waypoint to the nearest position the robot "
+                                  "held over its odometry window (sim.odometry) and now, so that moving on into space "
+                                  "it has not just passed scores above turning back; 0 = safety alone")
     image_share: float = Field(0.25, ge=0, lt=1, description="chance of an item trained with an image goal where "
                                "model.goal_kinds has image, among the items that have a later frame of the same "
                                "expert-driven episode at least one trajectory horizon along its path and were not "

@@ -15,7 +15,8 @@ An item is one frame f of an episode (tensors; N = cfg.sim.rgb_history, A augmen
   always take their episode goal: their path is not the expert's.
   With "none" in cfg.model.goal_kinds a share cfg.stage1.nogoal_share of the items has no goal: `goal` and
   `goal_world` NaN, their critic labels safety alone (NavDP trains its no-goal branch on the same
-  trajectories).
+  trajectories), plus with cfg.stage1.nogoal_explore that weight x labels.trail_distance to the odometry
+  window's positions and the frame's own (moving on, not back).
   With "image" in cfg.model.goal_kinds a share cfg.stage1.image_share of the items that can take a later
   goal and have not been drawn without one has an image goal: `goal_image` (H,W,3) float32 is the RGB of a later frame drawn as
   for later goals (NavDP's image goals are later frames of the same trajectory; with cfg.stage1.image_near from
@@ -58,7 +59,7 @@ import os
 import numpy as np
 import torch
 
-from navcmpo.data.labels import critic_from_unsafe, episode_bounds
+from navcmpo.data.labels import critic_from_unsafe, episode_bounds, trail_distance
 from navcmpo.errors import NavcmpoError
 from navcmpo.frames import arc_length, poses_to_robot, world_to_robot
 from navcmpo.sim.memory import DepthCamera, local_grid, pixel_goal
@@ -307,12 +308,20 @@ class NavDataset(torch.utils.data.Dataset):
         goal = np.stack([world_to_robot(g, p) for g, p in zip(goal_world, poses)])
         traj = self._rows(h["traj"], frames).astype(np.float64)
         aug = self._rows(h["traj_aug"], frames).astype(np.float64)
-        crit_e = critic_from_unsafe(self.unsafe_expert[frames], traj, goal, self.lambda_c, self.lambda_g)
-        crit_a = critic_from_unsafe(self.unsafe_aug[frames], aug, goal[:, None], self.lambda_c, self.lambda_g)
+        past = poses_to_robot(self.poses[self.odom_frames[items]], poses[:, None]) if self.cfg.sim.odometry else None
+        lambda_e = self.cfg.stage1.nogoal_explore if none.any() else 0.0
+        explore_e = explore_a = None
+        if lambda_e:  # the trail: the odometry window's positions and the robot's own (the frame's origin)
+            trail = np.zeros((len(items), 1, 2))
+            if past is not None:
+                trail = np.concatenate([past[..., :2], trail], axis=1)
+            explore_e, explore_a = trail_distance(traj, trail), trail_distance(aug, trail)
+        crit_e = critic_from_unsafe(self.unsafe_expert[frames], traj, goal, self.lambda_c, self.lambda_g,
+                                    explore_e, lambda_e)
+        crit_a = critic_from_unsafe(self.unsafe_aug[frames], aug, goal[:, None], self.lambda_c, self.lambda_g,
+                                    explore_a, lambda_e)
         opp = self._rows(h["opp"], frames)
-        odom = None
-        if self.cfg.sim.odometry:
-            odom = poses_to_robot(self.poses[self.odom_frames[items]], poses[:, None]).astype(np.float32)
+        odom = None if past is None else past.astype(np.float32)
         grid = self._grids(h, items, poses) if self.cfg.sim.memory else None
         goal_image = image_xy = None
         if "image" in kinds:

@@ -35,7 +35,7 @@ from navcmpo.data.augment import augment_trajectories
 from navcmpo.frames import arc_length, per_row, poses_to_world
 
 __all__ = ["augment_trajectories", "critic_from_unsafe", "critic_scores", "label_store", "obstacle_tree", "opp_labels",
-           "unsafe_fraction"]
+           "trail_distance", "unsafe_fraction"]
 
 _PAIR_BUDGET = 2_000_000  # (pose, point) pairs held at once by opp_labels
 
@@ -90,13 +90,28 @@ def unsafe_fraction(traj_world: np.ndarray, tree, d_safe: float) -> np.ndarray:
     return (d < d_safe).reshape(xy.shape[:-1]).mean(axis=-1)
 
 
-def critic_from_unsafe(unsafe, traj, goal_xy, lambda_c: float, lambda_g: float) -> np.ndarray:
+def critic_from_unsafe(unsafe, traj, goal_xy, lambda_c: float, lambda_g: float, explore=None,
+                       lambda_e: float = 0.0) -> np.ndarray:
     """Critic score from unsafe fractions (...), waypoints (..., W, 2+) and goal (..., 2) in one frame; where the
-    goal is NaN (no goal: exploration) the score is safety alone."""
+    goal is NaN (no goal: exploration) the score is safety, plus `lambda_e` x `explore` (...) where given
+    (trail_distance: how far the trajectory moves on from where the robot has been)."""
     traj = np.asarray(traj, dtype=np.float64)
     goal = np.asarray(goal_xy, dtype=np.float64)
     gain = np.linalg.norm(goal - traj[..., 0, :2], axis=-1) - np.linalg.norm(goal - traj[..., -1, :2], axis=-1)
-    return -lambda_c * np.asarray(unsafe) + lambda_g * np.where(np.isnan(gain), 0.0, gain)
+    nogoal = np.isnan(gain)
+    progress = lambda_e * np.asarray(explore, dtype=np.float64) if explore is not None and lambda_e else 0.0
+    return -lambda_c * np.asarray(unsafe) + np.where(nogoal, progress, lambda_g * np.where(nogoal, 0.0, gain))
+
+
+def trail_distance(traj, trail) -> np.ndarray:
+    """(B, ..., W, 2+) waypoints and (B, P, 2+) positions the robot held (its trail), both in the robot frame ->
+    (B, ...) metres from each trajectory's last waypoint to the nearest trail position: what a no-goal
+    trajectory adds to where the robot has been."""
+    end = np.asarray(traj, dtype=np.float64)[..., -1, :2]
+    trail = np.asarray(trail, dtype=np.float64)[..., :2]
+    lead = end.reshape(len(end), -1, 2)  # (B, S, 2)
+    d = np.linalg.norm(lead[:, :, None, :] - trail[:, None, :, :], axis=-1).min(-1)
+    return d.reshape(end.shape[:-1])
 
 
 def critic_scores(traj_world, tree, goal_xy, d_safe: float, lambda_c: float = 5.0, lambda_g: float = 0.1) -> np.ndarray:

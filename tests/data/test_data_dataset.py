@@ -141,6 +141,41 @@ def test_a_share_of_the_items_has_no_goal_where_the_policy_trains_without_one(ma
     assert critic_from_unsafe(0.25, np.zeros((24, 2)), [np.nan, np.nan], 5.0, 0.1) == pytest.approx(-1.25)
 
 
+def test_nogoal_critic_labels_reward_moving_on_from_the_odometry_trail(make_store, tiny_cfg):
+    """stage1.nogoal_explore w: a no-goal item's critic labels add w x the distance from each trajectory's last
+    waypoint to the nearest of the odometry window's positions and the robot's own; items with a goal keep
+    theirs, and a trajectory that turns back along the trail scores below one that moves on."""
+    from navcmpo.data.labels import trail_distance
+
+    path, cfg = _labelled(make_store, tiny_cfg)
+    sim = cfg.sim.model_copy(update={"odometry": 4})
+    base = cfg.model_copy(update={"sim": sim, "model": cfg.model.model_copy(update={"goal_kinds": ["point", "none"]}),
+                                  "stage1": cfg.stage1.model_copy(update={"nogoal_share": 0.5})})
+    explore = base.model_copy(update={"stage1": base.stage1.model_copy(update={"nogoal_explore": 0.5})})
+    ds, ref = NavDataset(path, explore), NavDataset(path, base)
+    ds.reseed(3)
+    ref.reseed(3)
+    picked = list(range(30, 90))
+    items, plain = ds.__getitems__(picked), ref.__getitems__(picked)
+    moved = 0
+    for it, p in zip(items, plain):
+        if torch.isfinite(it["goal"]).all():  # a goal: the labels do not change
+            assert float(it["critic_expert"]) == float(p["critic_expert"])
+            continue
+        trail = np.concatenate([it["odom"].numpy()[None, :, :2].astype(np.float64), np.zeros((1, 1, 2))], axis=1)
+        want_e = float(p["critic_expert"]) + 0.5 * trail_distance(it["traj"].numpy()[None].astype(np.float64), trail)[0]
+        want_a = p["critic_aug"].numpy() + 0.5 * trail_distance(it["traj_aug"].numpy()[None].astype(np.float64), trail)[0]
+        assert float(it["critic_expert"]) == pytest.approx(want_e, abs=1e-5)
+        np.testing.assert_allclose(it["critic_aug"].numpy(), want_a, atol=1e-5)
+        moved += float(it["critic_expert"]) > float(p["critic_expert"]) + 1e-3
+    assert moved >= 5  # the expert moves on: its labels gain
+    trail = np.array([[[-1.0, 0.0], [-0.5, 0.0], [0.0, 0.0]]])  # came from behind
+    on = np.stack([np.linspace(0.1, 2.4, 24), np.zeros(24)], 1)  # straight on
+    back = np.stack([np.linspace(0.1, -1.0, 24), np.full(24, 0.2)], 1)  # back along the trail
+    d = trail_distance(np.stack([on, back])[None], trail)[0]
+    np.testing.assert_allclose(d, [2.4, np.hypot(0.0, 0.2)], atol=1e-9)
+
+
 def test_later_goals_come_from_the_same_episode(make_store, tiny_cfg):
     path, cfg = _labelled(make_store, tiny_cfg)
     ds = NavDataset(path, cfg, episodes=[1], later_goal_prob=1.0)

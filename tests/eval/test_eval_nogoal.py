@@ -126,6 +126,16 @@ def test_eval_nogoal_writes_time_and_area_and_a_table(tmp_path, nogoal_ckpt):
     mixed = subprocess.run([sys.executable, str(script), str(outs["turn"]), str(tmp_path / "p.h5")],
                            capture_output=True, text=True)
     assert mixed.returncode != 0 and "compare runs of one task" in mixed.stderr
+    # episode sets pooled: each run's files joined by commas, in the same order
+    turn, straight, p = str(outs["turn"]), str(outs["straight"]), str(tmp_path / "p.h5")
+    pooled = subprocess.run([sys.executable, str(script), f"{turn},{turn}", f"{straight},{straight}"],
+                            capture_output=True, text=True)
+    assert pooled.returncode == 0, pooled.stderr
+    assert "(4 starts)" in pooled.stdout
+    for a, b, says in ((f"{turn},{turn}", straight, "different numbers of results files"),
+                       (f"{turn},{p}", f"{straight},{straight}", "pool runs of one task")):
+        bad = subprocess.run([sys.executable, str(script), a, b], capture_output=True, text=True)
+        assert bad.returncode != 0 and says in bad.stderr
 
 
 def test_what_cannot_explore_is_refused_before_running(tmp_path, odometry_ckpt):
