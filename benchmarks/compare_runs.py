@@ -31,11 +31,12 @@ def main() -> None:
     from navcmpo.eval.results import read_results
 
     la, lb = args.label_a or args.a, args.label_b or args.b
-    if len(args.a.split(",")) != len(args.b.split(",")):
-        raise SystemExit(f"error: {la} and {lb} name different numbers of results files; give each run's files in "
-                         "the same order, one per episode set")
+    files_a, files_b = ([p for p in arg.split(",") if p] for arg in (args.a, args.b))
+    if not files_a or not files_b or len(files_a) != len(files_b):
+        raise SystemExit(f"error: {la} and {lb} name {len(files_a)} and {len(files_b)} results files; give each "
+                         "run's files, the same number in the same order, one per episode set")
     try:
-        (ra, attrs_a), (rb, attrs_b) = _pooled(args.a, la, read_results), _pooled(args.b, lb, read_results)
+        (ra, attrs_a), (rb, attrs_b) = _pooled(files_a, la, read_results), _pooled(files_b, lb, read_results)
     except NavcmpoError as exc:
         raise SystemExit(f"error: {exc}") from None
     if (attrs_a["task"] == "nogoal") != (attrs_b["task"] == "nogoal"):  # a goal given as a point, image or pixel
@@ -46,22 +47,30 @@ def main() -> None:
             return _exploration(ra, rb, la, lb)
         c = paired_difference(ra, rb)
     except NavcmpoError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        pooled = "; pooled, give both sides' files in the same order" if len(files_a) > 1 else ""
+        raise SystemExit(f"error: {exc}{pooled}") from None
     n, a, b = c["n"], c["only_a"] + c["both"], c["only_b"] + c["both"]
     print(f"{la}: SR {100 * c['sr_a']:.1f}% ({a}/{n});  {lb}: SR {100 * c['sr_b']:.1f}% ({b}/{n})")
     print(f"difference {la} - {lb}: {100 * c['diff']:+.1f} points, 95% interval [{100 * c['lo']:+.1f}, {100 * c['hi']:+.1f}]")
     print(f"paired: only {la} {c['only_a']}, only {lb} {c['only_b']}, both {c['both']}, neither {c['neither']}")
 
 
-def _pooled(paths: str, label: str, read_results):
-    """The records of the comma-joined results files, in order, and the first file's attrs; files of different
-    tasks are an error."""
-    records, attrs = [], None
-    for path in (p for p in paths.split(",") if p):
+def _pooled(paths: list[str], label: str, read_results):
+    """The records of the results files, in order, and the first file's attrs; files of different tasks, or
+    that hold an episode twice (the same run pooled with itself), are an error."""
+    from navcmpo.eval.metrics import episode_key
+
+    records, attrs, seen = [], None, set()
+    for path in paths:
         recs, at = read_results(path)
         if attrs is not None and at["task"] != attrs["task"]:
             raise SystemExit(f"error: {label} pools a {attrs['task']} run with a {at['task']} run ({path}); pool "
                              "runs of one task")
+        keys = {episode_key(r) for r in recs}
+        if keys & seen:
+            raise SystemExit(f"error: {path} holds episodes {label} already pools; pool runs of different episode "
+                             "sets (another --seed)")
+        seen |= keys
         records += recs
         attrs = attrs or at
     return records, attrs

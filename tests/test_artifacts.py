@@ -104,6 +104,24 @@ def test_partial_store_is_refused_and_resumable(tmp_path, tiny_cfg):
     A.open_zarr(path, "navcmpo.episodes")
 
 
+def test_a_no_goal_progress_weight_of_0_keeps_the_recipe_it_was(tiny_cfg):
+    """stage1.nogoal_explore 0, or set without no-goal items, is the recipe before the key existed; a weight on
+    a model trained without a goal is another recipe."""
+    def ckpt_id(kinds, explore=None):
+        cfg = tiny_cfg.to_dict()
+        cfg["model"]["goal_kinds"] = kinds
+        if explore is None:
+            cfg["stage1"].pop("nogoal_explore")
+        else:
+            cfg["stage1"]["nogoal_explore"] = explore
+        return A.recipe_id("navcmpo.checkpoint", cfg, [])
+
+    for kinds in (["point"], ["point", "none"]):
+        assert ckpt_id(kinds, 0.0) == ckpt_id(kinds)
+    assert ckpt_id(["point"], 0.5) == ckpt_id(["point"])
+    assert ckpt_id(["point", "none"], 0.5) != ckpt_id(["point", "none"])
+
+
 def test_killed_writer_leaves_no_complete_store(tmp_path, tiny_cfg):
     path = tmp_path / "ep.zarr"
     script = textwrap.dedent(f"""

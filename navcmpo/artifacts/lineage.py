@@ -22,7 +22,7 @@ EXECUTION_KEYS = frozenset({"workers", "num_workers", "threads", "device", "clus
 def recipe_config(config: dict) -> dict:
     """`config` without execution-only settings: what decides an artifact's content. A sim section without the
     local grid (sim.memory 0) leaves out the grid's keys, and a model for point goals only its goal kinds and
-    stage1.nogoal_share, a stage1.nogoal_explore of 0, a model without image (pixel) goals stage1.image_share (pixel_share), an unset stage1.image_near, and a point-goal evaluation its task and explore_cell, so that each is the recipe it was
+    stage1.nogoal_share, a stage1.nogoal_explore of 0 (or without no goal), a model without image (pixel) goals stage1.image_share (pixel_share), an unset stage1.image_near, and a point-goal evaluation its task and explore_cell, so that each is the recipe it was
     before those keys existed."""
     out = {k: recipe_config(v) if isinstance(v, dict) else v for k, v in config.items() if k not in EXECUTION_KEYS}
     if out.get("memory") == 0 and "memory_cells" in out:
@@ -37,7 +37,7 @@ def recipe_config(config: dict) -> dict:
         kinds = out["model"].get("goal_kinds", ["point"])
         if "goal_kinds" not in out["model"]:
             out["stage1"].pop("nogoal_share", None)
-        if not out["stage1"].get("nogoal_explore"):  # 0: safety alone, as before the key existed
+        if "none" not in kinds or not out["stage1"].get("nogoal_explore"):  # it changes nothing: as before the key
             out["stage1"].pop("nogoal_explore", None)
         for kind, key in (("image", "image_share"), ("pixel", "pixel_share")):
             if kind not in kinds:

@@ -59,7 +59,7 @@ import os
 import numpy as np
 import torch
 
-from navcmpo.data.labels import critic_from_unsafe, episode_bounds, trail_distance
+from navcmpo.data.labels import critic_from_unsafe, episode_bounds, odometry_trail, trail_distance
 from navcmpo.errors import NavcmpoError
 from navcmpo.frames import arc_length, poses_to_robot, world_to_robot
 from navcmpo.sim.memory import DepthCamera, local_grid, pixel_goal
@@ -311,10 +311,8 @@ class NavDataset(torch.utils.data.Dataset):
         past = poses_to_robot(self.poses[self.odom_frames[items]], poses[:, None]) if self.cfg.sim.odometry else None
         lambda_e = self.cfg.stage1.nogoal_explore if none.any() else 0.0
         explore_e = explore_a = None
-        if lambda_e:  # the trail: the odometry window's positions and the robot's own (the frame's origin)
-            trail = np.zeros((len(items), 1, 2))
-            if past is not None:
-                trail = np.concatenate([past[..., :2], trail], axis=1)
+        if lambda_e:
+            trail = odometry_trail(past, len(items))
             explore_e, explore_a = trail_distance(traj, trail), trail_distance(aug, trail)
         crit_e = critic_from_unsafe(self.unsafe_expert[frames], traj, goal, self.lambda_c, self.lambda_g,
                                     explore_e, lambda_e)

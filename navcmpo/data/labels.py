@@ -35,7 +35,7 @@ from navcmpo.data.augment import augment_trajectories
 from navcmpo.frames import arc_length, per_row, poses_to_world
 
 __all__ = ["augment_trajectories", "critic_from_unsafe", "critic_scores", "label_store", "obstacle_tree", "opp_labels",
-           "trail_distance", "unsafe_fraction"]
+           "odometry_trail", "trail_distance", "unsafe_fraction"]
 
 _PAIR_BUDGET = 2_000_000  # (pose, point) pairs held at once by opp_labels
 
@@ -101,6 +101,13 @@ def critic_from_unsafe(unsafe, traj, goal_xy, lambda_c: float, lambda_g: float, 
     nogoal = np.isnan(gain)
     progress = lambda_e * np.asarray(explore, dtype=np.float64) if explore is not None and lambda_e else 0.0
     return -lambda_c * np.asarray(unsafe) + np.where(nogoal, progress, lambda_g * np.where(nogoal, 0.0, gain))
+
+
+def odometry_trail(past, n: int) -> np.ndarray:
+    """(n, P + 1, 2) the positions a robot held: its odometry window `past` (n, P, 2+) in its robot frame (None:
+    no odometry) and its own, the origin."""
+    here = np.zeros((n, 1, 2))
+    return here if past is None else np.concatenate([np.asarray(past, dtype=np.float64)[..., :2], here], axis=1)
 
 
 def trail_distance(traj, trail) -> np.ndarray:

@@ -59,13 +59,13 @@ def difference_interval(s1: int, n1: int, s2: int, n2: int) -> tuple[float, floa
     return d, float(d - np.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2)), float(d + np.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2))
 
 
-def _episode_key(record: dict) -> tuple:
+def episode_key(record: dict) -> tuple:
     return (record["family"], tuple(np.round(record["start"], 4)), tuple(np.round(record["goal"], 4)))
 
 
 def same_episodes(records_a: Sequence[dict], records_b: Sequence[dict]) -> bool:
     """Whether two runs' records are the same episodes (family, start, goal) in the same order."""
-    return [_episode_key(r) for r in records_a] == [_episode_key(r) for r in records_b]
+    return [episode_key(r) for r in records_a] == [episode_key(r) for r in records_b]
 
 
 def paired_difference(records_a: Sequence[dict], records_b: Sequence[dict]) -> dict:

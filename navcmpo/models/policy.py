@@ -241,7 +241,8 @@ class NavPolicy(nn.Module):
             z = z.clone()
             z[refine] = self.cgtr(z[refine], self.critic_memory(frozen)[refine], pc.eta, pc.delta).detach()
         traj = self.denormalize(z).view(B, S, z.shape[1], 3).cpu().numpy()
-        true = scorer(traj, batch["pose"].cpu().numpy(), batch["scene"].cpu().numpy(), batch["goal_world"].cpu().numpy())
+        true = scorer(traj, batch["pose"].cpu().numpy(), batch["scene"].cpu().numpy(), batch["goal_world"].cpu().numpy(),
+                      batch["odom"].cpu().numpy() if "odom" in batch else None)
         pred = self.critic(z, self.critic_memory(cond).repeat_interleave(S, 0)).view(B, S)
         return F.mse_loss(pred, torch.as_tensor(true, dtype=pred.dtype, device=pred.device))
 

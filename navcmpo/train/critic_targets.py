@@ -16,16 +16,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from navcmpo.data.labels import critic_from_unsafe, obstacle_tree, to_world, unsafe_fraction
+from navcmpo.data.labels import critic_from_unsafe, obstacle_tree, odometry_trail, to_world, trail_distance,
+                                 unsafe_fraction
 
 
 class TrueScorer:
     """Scores robot-frame trajectories of training items on their scene's obstacle points."""
 
-    def __init__(self, store, labels_attrs: dict):
+    def __init__(self, store, labels_attrs: dict, nogoal_explore: float = 0.0):
         self.store = str(store)
         self.d_safe = float(labels_attrs["d_safe"])
         self.lambda_c, self.lambda_g = float(labels_attrs["lambda_c"]), float(labels_attrs["lambda_g"])
+        self.lambda_e = float(nogoal_explore)  # as the loader labels no-goal items (stage1.nogoal_explore)
         self._trees: dict[int, object] = {}
         self._root = None
 
@@ -47,10 +49,16 @@ class TrueScorer:
             out[m] = unsafe_fraction(world[m], self._tree(int(k)), self.d_safe)
         return out
 
-    def __call__(self, traj: np.ndarray, pose: np.ndarray, scene: np.ndarray, goal_world: np.ndarray) -> np.ndarray:
-        """traj (B, S, W, 3) robot frame, pose (B, 3) world, scene (B,), goal_world (B, 2) -> scores (B, S)."""
-        return self.scores(traj, pose, goal_world, self.unsafe(traj, pose, scene))
+    def __call__(self, traj: np.ndarray, pose: np.ndarray, scene: np.ndarray, goal_world: np.ndarray,
+                 odom: np.ndarray | None = None) -> np.ndarray:
+        """traj (B, S, W, 3) robot frame, pose (B, 3) world, scene (B,), goal_world (B, 2) -> scores (B, S);
+        `odom` (B, P, 3) the items' odometry windows (robot frame; None: no odometry), which no-goal items'
+        progress term measures from."""
+        return self.scores(traj, pose, goal_world, self.unsafe(traj, pose, scene), odom)
 
-    def scores(self, traj: np.ndarray, pose: np.ndarray, goal_world: np.ndarray, unsafe: np.ndarray) -> np.ndarray:
+    def scores(self, traj: np.ndarray, pose: np.ndarray, goal_world: np.ndarray, unsafe: np.ndarray,
+               odom: np.ndarray | None = None) -> np.ndarray:
         """The critic score of trajectories whose unsafe fractions (B, S) are known (labels.critic_from_unsafe)."""
-        return critic_from_unsafe(unsafe, to_world(traj, pose), goal_world[:, None], self.lambda_c, self.lambda_g)
+        explore = trail_distance(traj, odometry_trail(odom, len(traj))) if self.lambda_e else None
+        return critic_from_unsafe(unsafe, to_world(traj, pose), goal_world[:, None], self.lambda_c, self.lambda_g,
+                                  explore, self.lambda_e)

@@ -248,7 +248,7 @@ def _train(cfg, data: Path, out: Path, info, device: str, resume: bool, overwrit
     if cfg.stage1.critic_samples:
         from navcmpo.train.critic_targets import TrueScorer
 
-        run.scorer = TrueScorer(data, dataset.labels_attrs)
+        run.scorer = TrueScorer(data, dataset.labels_attrs, cfg.stage1.nogoal_explore)
     order = BatchOrder(len(dataset), cfg.stage1.batch_size, cfg.seed, info.rank, info.world, _repeats(cfg, dataset))
     loader = torch.utils.data.DataLoader(
         _SeededBatches(dataset, cfg.seed, info.rank), batch_sampler=_Batches(order, start, cfg.stage1.iters),

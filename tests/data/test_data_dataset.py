@@ -169,6 +169,35 @@ def test_nogoal_critic_labels_reward_moving_on_from_the_odometry_trail(make_stor
         np.testing.assert_allclose(it["critic_aug"].numpy(), want_a, atol=1e-5)
         moved += float(it["critic_expert"]) > float(p["critic_expert"]) + 1e-3
     assert moved >= 5  # the expert moves on: its labels gain
+    # a trail that passes where a trajectory ends: put the oldest odometry pose of a no-goal item there
+    for i, (it, p) in enumerate(zip(items, plain)):
+        if not torch.isfinite(it["goal"]).all():
+            break
+    item = picked[i]
+    end = robot_to_world(it["traj"].numpy()[-1, :2].astype(np.float64), it["pose"].numpy())
+    ds.poses = ds.poses.copy()
+    ds.poses[ds.odom_frames[item, 0], :2] = end
+    ds.reseed(3)
+    again = ds.__getitems__(picked)[i]
+    assert float(again["critic_expert"]) == pytest.approx(float(p["critic_expert"]), abs=1e-4)  # no progress left
+    # image and pixel goals are goals: their labels are those of the position they show
+    kinds = {"goal_kinds": ["point", "none", "image", "pixel"]}
+    every = [base.model_copy(update={"model": base.model.model_copy(update=kinds),
+                                     "stage1": base.stage1.model_copy(update={"nogoal_explore": w, "image_share": 0.4,
+                                                                              "pixel_share": 0.5})})
+             for w in (0.0, 0.5)]
+    runs = []
+    for c in every:
+        d = NavDataset(path, c)
+        d.reseed(5)
+        runs.append(d.__getitems__(picked))
+    given = 0
+    for a, b in zip(*runs):
+        if torch.isfinite(a["goal_image_xy"]).all() or torch.isfinite(a["goal_pixel_xy"]).all():
+            given += 1
+            assert float(a["critic_expert"]) == float(b["critic_expert"])
+            assert torch.equal(a["critic_aug"], b["critic_aug"])
+    assert given >= 5
     trail = np.array([[[-1.0, 0.0], [-0.5, 0.0], [0.0, 0.0]]])  # came from behind
     on = np.stack([np.linspace(0.1, 2.4, 24), np.zeros(24)], 1)  # straight on
     back = np.stack([np.linspace(0.1, -1.0, 24), np.full(24, 0.2)], 1)  # back along the trail

@@ -128,14 +128,24 @@ def test_eval_nogoal_writes_time_and_area_and_a_table(tmp_path, nogoal_ckpt):
     assert mixed.returncode != 0 and "compare runs of one task" in mixed.stderr
     # episode sets pooled: each run's files joined by commas, in the same order
     turn, straight, p = str(outs["turn"]), str(outs["straight"]), str(tmp_path / "p.h5")
-    pooled = subprocess.run([sys.executable, str(script), f"{turn},{turn}", f"{straight},{straight}"],
+    for name, policy in (("turn7", "random-turn"), ("straight7", "straight")):  # another seed's starts
+        more = runner.invoke(app, ["eval", "--task", "nogoal", "--policy", policy,
+                                   "--preset", "tiny", "--scene", "cluttered-easy", "--episodes", "2", "--seed", "7",
+                                   "--out", str(tmp_path / f"{name}.h5")])
+        assert more.exit_code == 0, more.output
+    turn7, straight7 = str(tmp_path / "turn7.h5"), str(tmp_path / "straight7.h5")
+    pooled = subprocess.run([sys.executable, str(script), f"{turn},{turn7}", f"{straight},{straight7}"],
                             capture_output=True, text=True)
     assert pooled.returncode == 0, pooled.stderr
     assert "(4 starts)" in pooled.stdout
-    for a, b, says in ((f"{turn},{turn}", straight, "different numbers of results files"),
-                       (f"{turn},{p}", f"{straight},{straight}", "pool runs of one task")):
+    for a, b, says in ((f"{turn},{turn7}", straight, "name 2 and 1 results files"),
+                       (",", ",", "name 0 and 0 results files"),
+                       (f"{turn},{turn}", f"{straight},{straight}", "holds episodes"),
+                       (f"{turn},{p}", f"{straight},{straight7}", "pool runs of one task"),
+                       (f"{turn7},{turn}", f"{straight},{straight7}", "in the same order"),
+                       (str(tmp_path / "missing.h5"), straight, "does not exist")):
         bad = subprocess.run([sys.executable, str(script), a, b], capture_output=True, text=True)
-        assert bad.returncode != 0 and says in bad.stderr
+        assert bad.returncode != 0 and says in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 
 
 def test_what_cannot_explore_is_refused_before_running(tmp_path, odometry_ckpt):
