@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from navcmpo.data.labels import critic_from_unsafe, obstacle_tree, odometry_trail, to_world, trail_distance,
-                                 unsafe_fraction
+from navcmpo.data.labels import (critic_from_unsafe, obstacle_tree, odometry_trail, to_world, trail_distance,
+                                 unsafe_fraction)
 
 
 class TrueScorer:

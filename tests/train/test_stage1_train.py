@@ -148,10 +148,12 @@ def test_a_shared_critic_checkpoint_starts_a_forked_critic_run_as_its_copy(label
         train_stage1(_cfg("navcmp", "stage1.iters=1"), labelled_tiny, tmp_path / "s", init=forked, progress=False)
 
 
-def test_critic_learns_scores_of_generated_samples(labelled_tiny, tmp_path):
+@pytest.mark.parametrize("extra", [(), ("model.goal_kinds=[point, none]", "stage1.nogoal_share=0.5",
+                                     "stage1.nogoal_explore=0.5", "sim.odometry=2")], ids=["point", "nogoal"])
+def test_critic_learns_scores_of_generated_samples(labelled_tiny, tmp_path, extra):
     import json
 
-    out = train_stage1(_cfg("navcmp", "stage1.iters=2", "stage1.critic_samples=2", "stage1.log_every=1"),
+    out = train_stage1(_cfg("navcmp", "stage1.iters=2", "stage1.critic_samples=2", "stage1.log_every=1", *extra),
                        labelled_tiny, tmp_path / "s", progress=False)
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert all(np.isfinite(r["critic_samples"]) and r["critic_samples"] >= 0 for r in rows)
