@@ -73,8 +73,8 @@ def budget_preset(budget: str | None, preset: str | None) -> tuple[str, str]:
     """(preset, budget label) of --budget / --preset: quick is the default preset, full the paper preset; a
     preset alone is its own budget. An unknown budget, or a preset that contradicts the budget, is a one-line error."""
     if budget is not None and budget not in BUDGETS:
-        raise NavcmpoError(f"--budget {budget!r}: unknown; valid: quick (the default preset, 70-75 minutes on 2 idle "
-                           "cores), full (the paper preset, for a GPU)")
+        raise NavcmpoError(f"--budget {budget!r}: unknown; valid: quick (the default preset, about 85 minutes on 2 "
+                           "idle cores), full (the paper preset, for a GPU)")
     if budget is None:
         preset = preset or BUDGETS["quick"]
         return preset, {p: b for b, p in BUDGETS.items()}.get(preset, f"preset {preset}")

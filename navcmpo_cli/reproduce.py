@@ -13,7 +13,7 @@ from navcmpo_cli.common import DryRunOpt, SetOpt, dry_run_exit, echo_table, hand
 @handle_errors
 def reproduce_command(
     out: Path = typer.Option(..., "--out", help="Directory for every artifact, results.json, results.md and the figures."),
-    budget: Optional[str] = typer.Option(None, "--budget", help="quick: the default preset's reproduce sizes, 70-75 minutes on 2 idle cores, about 2 hours on slow ones (docs/tutorials/reproduce.md; the default); full: the paper preset, for a GPU."),
+    budget: Optional[str] = typer.Option(None, "--budget", help="quick: the default preset's reproduce sizes, about 85 minutes on 2 idle cores, over 2 hours on slow ones (docs/tutorials/reproduce.md; the default); full: the paper preset, for a GPU."),
     methods: Optional[str] = typer.Option(None, "--methods", help="Comma list of the main table's methods: navdp, flownav, mp1, navcmp (default: the preset's reproduce.methods, all four)."),
     stage2: Optional[bool] = typer.Option(None, "--stage2/--no-stage2", help="Also the Stage 2 rows on stage2.robot: navcmpo, without BC, without critic adaptation (default: the preset's reproduce.stage2)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Variant chains trained at once, one process each (default 1: on 2 cores keep 1)."),
