@@ -111,7 +111,7 @@ profile:
 reproduce:
   # `navcmpo reproduce --budget quick`: every method (and navcmp without OPP) trains the quickstart's chain
   # smaller, 1200 iterations + 3 DAgger rounds of 96 episodes x 600 (the quickstart's 1800 + 4 x 900 with
-  # their rollouts take about 20 minutes a method), so that 5 chains (50-55 min), 11 learned-policy evaluations
+  # their rollouts take about 20 minutes a method), so that 5 chains (50-55 min; 63.5 with the grid), 11 learned-policy evaluations
   # of 100 episodes (1-3 min each), expert, straight and the profile took 70-75 minutes from a fresh clone on 2
   # idle cores without the grid, 83.5 with it (docs/tutorials/reproduce.md, per step); steps 3, eta 0.2 and 0.8 are left
   # out (the full budget has them)
