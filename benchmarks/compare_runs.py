@@ -28,7 +28,6 @@ def main() -> None:
 
     from navcmpo.errors import NavcmpoError
     from navcmpo.eval.metrics import paired_difference
-    from navcmpo.eval.results import read_results
 
     la, lb = args.label_a or args.a, args.label_b or args.b
     files_a, files_b = ([p for p in arg.split(",") if p] for arg in (args.a, args.b))
@@ -36,7 +35,7 @@ def main() -> None:
         raise SystemExit(f"error: {la} and {lb} name {len(files_a)} and {len(files_b)} results files; give each "
                          "run's files, the same number in the same order, one per episode set")
     try:
-        (ra, attrs_a), (rb, attrs_b) = _pooled(files_a, la, read_results), _pooled(files_b, lb, read_results)
+        (ra, attrs_a), (rb, attrs_b) = _pooled(files_a, la), _pooled(files_b, lb)
     except NavcmpoError as exc:
         raise SystemExit(f"error: {exc}") from None
     if (attrs_a["task"] == "nogoal") != (attrs_b["task"] == "nogoal"):  # a goal given as a point, image or pixel
@@ -55,10 +54,11 @@ def main() -> None:
     print(f"paired: only {la} {c['only_a']}, only {lb} {c['only_b']}, both {c['both']}, neither {c['neither']}")
 
 
-def _pooled(paths: list[str], label: str, read_results):
+def _pooled(paths: list[str], label: str):
     """The records of the results files, in order, and the first file's attrs; files of different tasks, or
     that hold an episode twice (the same run pooled with itself), are an error."""
     from navcmpo.eval.metrics import episode_key
+    from navcmpo.eval.results import read_results
 
     records, attrs, seen = [], None, set()
     for path in paths:

@@ -100,7 +100,7 @@ def critic_from_unsafe(unsafe, traj, goal_xy, lambda_c: float, lambda_g: float, 
     gain = np.linalg.norm(goal - traj[..., 0, :2], axis=-1) - np.linalg.norm(goal - traj[..., -1, :2], axis=-1)
     nogoal = np.isnan(gain)
     progress = lambda_e * np.asarray(explore, dtype=np.float64) if explore is not None and lambda_e else 0.0
-    return -lambda_c * np.asarray(unsafe) + np.where(nogoal, progress, lambda_g * np.where(nogoal, 0.0, gain))
+    return -lambda_c * np.asarray(unsafe) + np.where(nogoal, progress, lambda_g * np.nan_to_num(gain))
 
 
 def odometry_trail(past, n: int) -> np.ndarray:
