@@ -12,7 +12,8 @@ heading line within 1 m (the ESDF stays above 5 cm along it): what holds the
 robot is beside its body, outside a forward camera's view (navcmpo.eval.outcomes,
 the classes every `navcmpo eval` records; scene-file evaluations included). For
 the pinned ones, how far the heading turned and whether the robot backed off
-over those last plans. `--labels STORE` adds what the expert does in the
+over those last plans; for those stuck in free space, how far the heading turned net in one direction
+(spinning on the spot: the plan keeps asking for a turn that the next plan asks for again). `--labels STORE` adds what the expert does in the
 store's frames that touch an obstacle: how often its trajectory backs off.
 For the episodes that ended at a contact (the no-goal task's `collision`): the bearing
 from the camera of the nearest obstacle at the final pose, how many lie outside the
@@ -66,7 +67,8 @@ def main() -> None:
         reversals = int((np.diff(turning) != 0).sum())
         kind = end_outcome("stuck", geo, robot, pose)  # what `navcmpo eval` records since the taxonomy
         rows.append((r["collisions"], reversals, float(geo.esdf_point(pose[0], pose[1])) - robot.radius,
-                     kind != "stuck_free", kind == "stuck_ahead", float(np.ptp(yaw)), _backed_off(last)))
+                     kind != "stuck_free", kind == "stuck_ahead", float(np.ptp(yaw)), _backed_off(last),
+                     float(yaw[-1] - yaw[0])))
     n = len(rows)
     low = [x for x in rows if x[0] < args.low]
     pinned = [x for x in rows if x[3] and not x[4]]
@@ -86,6 +88,11 @@ def main() -> None:
         print(f"  over those plans the pinned ones turned {min(turned):.2f}-{max(turned):.2f} rad (median "
               f"{np.median(turned):.2f}; more than 90 degrees: {sum(t > np.pi / 2 for t in turned)}); backed off "
               f"more than 5 cm: {sum(x[6] > 0.05 for x in pinned)}")
+    free = [x for x in rows if not x[3]]
+    if free:
+        net = np.degrees(np.abs([x[7] for x in free]))
+        print(f"  stuck in free space: {len(free)}; over those plans they turned {net.min():.0f}-{net.max():.0f} "
+              f"degrees net in one direction (median {np.median(net):.0f}); a full turn or more: {int((net >= 360).sum())}")
     if args.labels:
         from navcmpo.errors import NavcmpoError
 

@@ -135,3 +135,50 @@ def test_a_blend_averages_a_fine_tune_with_its_init_and_refuses_another_network(
     with pytest.raises(NavcmpoError, match="outside"):
         blend_checkpoints(tmp_path / "x", tuned, init, 1.5)
     assert not (tmp_path / "x").exists()
+
+
+def test_stage2_parts_mix_a_runs_generator_and_critic_with_its_inits_and_refuse_a_stranger(tmp_path):
+    from navcmpo.models.checkpoint import load_weights, mix_stage2_parts, read_checkpoint_meta
+
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    policy = build_policy(cfg, STATS)
+    init = save_checkpoint(tmp_path / "init", policy, cfg, STATS)
+    policy.fork_critic()  # as Stage 2 does, then both decoders move
+    with torch.no_grad():
+        for p in list(policy.decoder.parameters()) + list(policy.critic_decoder.parameters()):
+            p.add_(0.05 * torch.randn_like(p))
+    tuned = save_checkpoint(tmp_path / "tuned", policy, policy.cfg, STATS, iteration=9, method="navcmpo")
+    a, b = load_weights(tuned), load_weights(init)
+    obs = _obs(cfg, seed=1)
+
+    def plan(ckpt):
+        res = load_policy(ckpt)[0].plan(obs, seed=7)
+        return res.candidates, res.scores
+
+    for gen in ("init", "tuned"):
+        for critic in ("init", "tuned"):
+            out = mix_stage2_parts(tmp_path / f"{gen}_{critic}", tuned, init, gen, critic)
+            w = load_weights(out)
+            for k in b:
+                if k.startswith("decoder."):
+                    assert torch.equal(w[k], (b if gen == "init" else a)[k])
+                    assert torch.equal(w["critic_" + k], b[k] if critic == "init" else a["critic_" + k])
+                else:
+                    assert torch.equal(w[k], b[k])
+            doc = read_checkpoint_meta(out)
+            assert doc["parts"] == {"generator": gen, "critic": critic} and doc["iteration"] == 9
+            assert doc["method"] == "navcmpo"
+    for ends, ckpt in (("init_init", init), ("tuned_tuned", tuned)):  # the corners plan as the two runs
+        for x, y in zip(plan(tmp_path / ends), plan(ckpt)):
+            np.testing.assert_allclose(x, y, atol=1e-5)
+    assert not np.allclose(plan(tmp_path / "tuned_init")[1], plan(tuned)[1], atol=1e-4)
+    with pytest.raises(NavcmpoError, match="critic of its own"):
+        mix_stage2_parts(tmp_path / "x", init, init, "init", "tuned")
+    torch.manual_seed(3)
+    stranger = save_checkpoint(tmp_path / "stranger", build_policy(cfg, STATS), cfg, STATS)
+    with pytest.raises(NavcmpoError, match="not a Stage 2 run of"):
+        mix_stage2_parts(tmp_path / "x", tuned, stranger, "init", "tuned")
+    with pytest.raises(NavcmpoError, match="generator part 'stage1'; valid: init, tuned"):
+        mix_stage2_parts(tmp_path / "x", tuned, init, "stage1", "tuned")
+    assert not (tmp_path / "x").exists()
