@@ -14,7 +14,6 @@
     load_policy(dir, device) -> (policy, cfg)
     load_weights(dir) -> state dict                      load_trainer_state(dir) -> {"tensors", "meta"} | None
     blend_checkpoints(dir, tuned, init, share) -> dir    (1 - share) x tuned's weights + share x init's
-    mix_stage2_parts(dir, tuned, init, generator, critic) -> dir   a Stage 2 run's generator / critic or its init's
     trained_iterations(dir) -> int | None                metrics_path(dir) -> Path
     existing_files(dir) -> [Path]
 
@@ -240,42 +239,3 @@ def blend_checkpoints(directory, tuned, init, share: float) -> Path:
                            iteration=doc.get("iteration"), method=doc.get("method"),
                            parents=[parent_ref(str(tuned), doc), parent_ref(str(init), docs[1])],
                            extra={"blend": {"init_share": share}})
-
-
-STAGE2_PARTS = ("init", "tuned")  # where mix_stage2_parts takes a part from
-_GENERATOR, _CRITIC = "decoder.", "critic_decoder."  # the tensors of the generator (with NavDP's shared critic) and of the forked critic
-
-
-def mix_stage2_parts(directory, tuned, init, generator: str, critic: str) -> Path:
-    """A checkpoint of the Stage 2 run `tuned` (its critic forked: stage2.critic_update) of the Stage 1
-    checkpoint `init`, whose generator (the trajectory decoder) is `generator`'s and whose critic (the forked
-    decoder) is `critic`'s, each "init" or "tuned": the 2 x 2 that tells what of Stage 2's change its
-    generator and its critic each carry. The init's critic is its shared decoder, which scores exactly as a
-    copy of it does (NavPolicy.fork_critic), so ("init", "init") plans as `init` and ("tuned", "tuned") as
-    `tuned`. Stage 2 trains only these two parts: every other tensor must be the same in both. Config,
-    stats, method and iteration are `tuned`'s; the parents are both; config.json records the parts."""
-    for name, value in (("generator", generator), ("critic", critic)):
-        if value not in STAGE2_PARTS:
-            raise NavcmpoError(f"{name} part {value!r}; valid: {', '.join(STAGE2_PARTS)}")
-    tuned, init = Path(tuned), Path(init)
-    docs = [read_checkpoint_meta(tuned), read_checkpoint_meta(init)]
-    a, b = load_weights(tuned), load_weights(init)
-    if not any(k.startswith(_CRITIC) for k in a) or any(k.startswith(_CRITIC) for k in b):
-        raise NavcmpoError(f"{tuned} must be a Stage 2 run with a critic of its own (stage2.critic_update) and "
-                           f"{init} the Stage 1 checkpoint it started from")
-    shared = [k for k in b if not k.startswith(_GENERATOR)]
-    if any(k not in a or a[k].shape != b[k].shape or not torch.equal(a[k], b[k]) for k in shared) or \
-            any(k not in b for k in a if not k.startswith(_CRITIC)):
-        raise NavcmpoError(f"{tuned} is not a Stage 2 run of {init}: tensors outside the generator and the critic "
-                           "differ; mix a Stage 2 run with the checkpoint it started from")
-    weights = dict(a)
-    for k in (k for k in b if k.startswith(_GENERATOR)):
-        if generator == "init":
-            weights[k] = b[k]
-        if critic == "init":
-            weights[_CRITIC + k[len(_GENERATOR):]] = b[k].clone()  # its own storage: safetensors saves no aliases
-    doc = docs[0]
-    return save_checkpoint(directory, None, stored_config(doc, tuned), doc["stats"], weights=weights,
-                           iteration=doc.get("iteration"), method=doc.get("method"),
-                           parents=[parent_ref(str(tuned), doc), parent_ref(str(init), docs[1])],
-                           extra={"parts": {"generator": generator, "critic": critic}})
