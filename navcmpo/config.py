@@ -362,6 +362,9 @@ class PlanConfig(Section):
     guard_margin: float = Field(0.0, ge=0, allow_inf_nan=False, description="metres added to the body "
                                 "radius the guard uses: a plan is passed over where a waypoint comes within radius + "
                                 "margin (less half a cell) of an occupied cell's centre (0 = the radius alone)")
+    nogoal_guard_margin: float = Field(0.0, ge=0, allow_inf_nan=False, description="the guard's margin for plans "
+                                       "without a goal (no-goal exploration, where a contact ends the episode); "
+                                       "plan.guard_margin is that of plans to a point, image or pixel goal")
 
 
 class AggregateConfig(Section):

@@ -33,13 +33,15 @@ METHODS = {
 }
 
 
-PLAN_SETTINGS = ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard", "guard_margin")  # resolve_plan's keys
+PLAN_SETTINGS = ("steps", "candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard", "guard_margin",
+                 "nogoal_guard_margin")  # resolve_plan's keys
 
 
 def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=None, fallback=None,
-                 hold_turn=None, guard=None, guard_margin=None) -> dict:
-    """steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard, guard_margin a policy of config `cfg` plans with: each given
-    value (None = not given), else cfg.plan's, else the method's default (fallback None = off).
+                 hold_turn=None, guard=None, guard_margin=None, nogoal_guard_margin=None) -> dict:
+    """steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard, guard_margin, nogoal_guard_margin a policy of
+    config `cfg` plans with: each given value (None = not given), else cfg.plan's, else the method's default
+    (fallback None = off). The command line's --guard-margin gives both margins.
 
     The one place plan settings are resolved, so the one place they are range-checked: eval, serve, profile,
     aggregate and Stage 2 refuse steps or candidates below 1, a negative or non-finite eta, delta <= 0 and a
@@ -55,7 +57,9 @@ def resolve_plan(cfg, steps=None, candidates=None, cgtr=None, eta=None, delta=No
            "fallback": None if fallback is None else _real(fallback, "fallback"),
            "hold_turn": bool(pc.hold_turn if hold_turn is None else hold_turn),
            "guard": bool(pc.guard if guard is None else guard),
-           "guard_margin": _real(pc.guard_margin if guard_margin is None else guard_margin, "guard-margin", 0.0, True)}
+           "guard_margin": _real(pc.guard_margin if guard_margin is None else guard_margin, "guard-margin", 0.0, True),
+           "nogoal_guard_margin": _real(pc.nogoal_guard_margin if nogoal_guard_margin is None else nogoal_guard_margin,
+                                        "guard-margin", 0.0, True)}
 
 
 def _whole(value, name: str) -> int:

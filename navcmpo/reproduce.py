@@ -186,7 +186,7 @@ def _plan_key(cell: Cell) -> tuple:
     refine = res["cgtr"] and res["eta"] > 0  # NavPolicy.plan skips a zero step: eta 0 plans as CGTR off
     return (str(Path(cell.policy).resolve()), cell.robot, res["steps"], res["candidates"], refine,
             res["eta"] if refine else None, res["delta"] if refine else None, res["fallback"], res["hold_turn"],
-            res["guard"], res["guard_margin"] if res["guard"] else None)
+            res["guard"], (res["guard_margin"], res["nogoal_guard_margin"]) if res["guard"] else None)
 
 
 def _chain_job(cfg_doc: dict, variant: Variant, episodes: str, out: str, lines) -> tuple[str, float]:

@@ -53,7 +53,7 @@ def eval_command(
     fallback: Optional[float] = typer.Option(None, "--fallback", help="NavDP's rule: turn in place when the best critic score is below this (e.g. -3)."),
     hold_turn: Optional[bool] = typer.Option(None, "--hold-turn/--no-hold-turn", help="Hysteresis: keep turning in place the way the last plan turned (default: the checkpoint's plan.hold_turn)."),
     guard: Optional[bool] = typer.Option(None, "--guard/--no-guard", help="With the local grid: pass over candidates that push the body onto what the grid holds, unless all do (default: the checkpoint's plan.guard)."),
-    guard_margin: Optional[float] = typer.Option(None, "--guard-margin", help="Metres the guard adds to the body's radius (default: the checkpoint's plan.guard_margin)."),
+    guard_margin: Optional[float] = typer.Option(None, "--guard-margin", help="Metres the guard adds to the body's radius, for plans with a goal and without (default: the checkpoint's plan.guard_margin and plan.nogoal_guard_margin)."),
     odometry: Optional[str] = typer.Option(None, "--odometry", help="What a checkpoint that reads odometry (or places its local grid with it) gets: true (the simulator's poses, default), estimated (dead reckoning along its own plans, what `navcmpo serve` gives a client that sends no pose_data) or none."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Processes (or Ray tasks at once), one simulator each."),
     runtime: Optional[str] = RuntimeOpt,
@@ -98,7 +98,8 @@ def eval_command(
     if out is None:
         raise NavcmpoError("--out RESULTS.h5 is required (where the per-episode results go)")
     plan = {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta, "fallback": fallback,
-            "hold_turn": hold_turn, "guard": guard, "guard_margin": guard_margin}
+            "hold_turn": hold_turn, "guard": guard, "guard_margin": guard_margin,
+            "nogoal_guard_margin": guard_margin}
     from navcmpo.artifacts import read_json
     from navcmpo.eval.policy_spec import is_checkpoint_spec
     from navcmpo.eval.results import table_rows

@@ -20,7 +20,7 @@ def serve_command(
     cgtr: Optional[bool] = typer.Option(None, "--cgtr/--no-cgtr", help="Critic-guided refinement on or off."),
     eta: Optional[float] = typer.Option(None, "--eta", help="CGTR step size."),
     guard: Optional[bool] = typer.Option(None, "--guard/--no-guard", help="With the local grid: pass over candidates that push the body onto what the grid holds, unless all do (default: the checkpoint's plan.guard)."),
-    guard_margin: Optional[float] = typer.Option(None, "--guard-margin", help="Metres the guard adds to the body's radius (default: the checkpoint's plan.guard_margin)."),
+    guard_margin: Optional[float] = typer.Option(None, "--guard-margin", help="Metres the guard adds to the body's radius, for plans with a goal and without (default: the checkpoint's plan.guard_margin and plan.nogoal_guard_margin)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch intra-op threads (default: torch's)."),
     token: Optional[str] = typer.Option(None, "--token", envvar="NAVCMPO_SERVE_TOKEN", show_envvar=True,
@@ -78,7 +78,8 @@ def serve_command(
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
     service = load_service(policy, {"steps": steps, "candidates": candidates, "cgtr": cgtr, "eta": eta, "guard": guard,
-                                    "guard_margin": guard_margin},
+                                    "guard_margin": guard_margin,
+                                    "nogoal_guard_margin": guard_margin},
                            device=check_device(device), camera_forward=camera_forward, robot=robot,
                            max_sessions=max_sessions, session_idle_s=session_idle_s, export=export,
                            threads=threads, int8=runtime == "onnx-int8")

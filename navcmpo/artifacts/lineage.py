@@ -22,7 +22,7 @@ EXECUTION_KEYS = frozenset({"workers", "num_workers", "threads", "device", "clus
 def recipe_config(config: dict) -> dict:
     """`config` without execution-only settings: what decides an artifact's content. A sim section without the
     local grid (sim.memory 0) leaves out the grid's keys, and a model for point goals only its goal kinds and
-    stage1.nogoal_share, a stage1.nogoal_explore of 0 (or without no goal), a model without image (pixel) goals stage1.image_share (pixel_share), an unset stage1.image_near, and a point-goal evaluation its task and explore_cell, so that each is the recipe it was
+    stage1.nogoal_share, a stage1.nogoal_explore of 0 (or without no goal), a model without image (pixel) goals stage1.image_share (pixel_share), an unset stage1.image_near, a plan.nogoal_guard_margin of 0 (or without no goal), and a point-goal evaluation its task and explore_cell, so that each is the recipe it was
     before those keys existed."""
     out = {k: recipe_config(v) if isinstance(v, dict) else v for k, v in config.items() if k not in EXECUTION_KEYS}
     if out.get("memory") == 0 and "memory_cells" in out:
@@ -44,6 +44,9 @@ def recipe_config(config: dict) -> dict:
                 out["stage1"].pop(key, None)
         if "image" not in kinds or out["stage1"].get("image_near") is None:  # as before the key existed
             out["stage1"].pop("image_near", None)
+    if isinstance(out.get("model"), dict) and isinstance(out.get("plan"), dict):
+        if "none" not in out["model"].get("goal_kinds", ["point"]) or not out["plan"].get("nogoal_guard_margin"):
+            out["plan"].pop("nogoal_guard_margin", None)  # it plans nothing there: as before the key
     return out
 
 

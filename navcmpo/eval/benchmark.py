@@ -357,7 +357,7 @@ def prepare_benchmark(cfg, policy: str, *, families: list[str] | None = None, ep
             "families": families + ([CUSTOM] if files else []),
             "settings": settings(ckpt_cfg, plan, episodes, ev.scenes_per_family, workers, ev.odometry, cfg.cluster),
             "scene_specs": {(CUSTOM, s.seed): s.to_json() for s in files}}  # for the maps
-    if plan.get("guard_margin") and not meta["settings"]["guard"]:
+    if (plan.get("guard_margin") or plan.get("nogoal_guard_margin")) and not meta["settings"]["guard"]:
         import warnings
 
         warnings.warn("--guard-margin is not used: the guard is off (pass --guard) or the checkpoint reads no "
@@ -510,12 +510,14 @@ def settings(ckpt_cfg, plan: dict, episodes: int, scenes: int, workers: int, odo
     out = {"episodes_per_family": int(episodes), "scenes_per_family": int(scenes), "workers": int(workers),
            "backend": "ray" if ray else "local",
            "steps": None, "candidates": None, "cgtr": None, "eta": None, "delta": None, "fallback": None,
-           "hold_turn": None, "guard": None, "guard_margin": None, "odometry": None, "threads": None}
+           "hold_turn": None, "guard": None, "guard_margin": None, "nogoal_guard_margin": None, "odometry": None,
+           "threads": None}
     if ckpt_cfg is not None:
         res = resolve_plan(ckpt_cfg, **plan)
         out.update(res)
         out["guard"] = res["guard"] and bool(ckpt_cfg.sim.memory)  # without the grid it has nothing to read
         out["guard_margin"] = res["guard_margin"] if out["guard"] else None
+        out["nogoal_guard_margin"] = res["nogoal_guard_margin"] if out["guard"] else None
         out["odometry"] = odometry if ckpt_cfg.sim.odometry or ckpt_cfg.sim.memory else None  # the grid's poses too
         if workers > 1 or ray:
             out["threads"] = worker_threads(workers, cluster)

@@ -48,6 +48,8 @@ def replay_eval_episode(results: str | Path, index: int, out: str | Path, *, pol
     cfg = config_from_dict(attrs["config"])
     settings = {k[len("settings_"):]: v for k, v in attrs.items() if k.startswith("settings_")}
     plan = {k: settings.get(k) for k in PLAN_SETTINGS}
+    if "nogoal_guard_margin" not in settings:  # a file from before it: every plan had guard_margin
+        plan["nogoal_guard_margin"] = plan["guard_margin"]
     k = sum(r["family"] == stored["family"] for r in records[:index])  # its index within its family's set
     spec = EpisodeSpec(index, stored["family"], int(stored["scene"]), k, tuple(np.asarray(stored["start"]).tolist()),
                        tuple(np.asarray(stored["goal"]).tolist()), float(stored["geodesic_length"]),

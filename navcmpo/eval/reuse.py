@@ -71,8 +71,10 @@ def evaluation_key(env_cfg, policy: str, meta: dict, files: list) -> str | None:
             "scene_files": scene_files}
     if meta["settings"].get("guard"):  # keys of runs made before the guard stay as they were
         blob["settings"]["guard"] = True
-        if meta["settings"].get("guard_margin"):  # and those made before its margin
-            blob["settings"]["guard_margin"] = meta["settings"]["guard_margin"]
+        # and those made before its margin; a no-goal run's plans have the no-goal margin (before it, guard_margin)
+        key = "nogoal_guard_margin" if meta.get("task") == "nogoal" else "guard_margin"
+        if meta["settings"].get(key):
+            blob["settings"]["guard_margin"] = meta["settings"][key]
     if meta.get("task", "pointgoal") != "pointgoal":  # point-goal keys stay those of the runs made before tasks
         blob["task"] = {"task": meta["task"]}
         if meta["task"] == "nogoal":

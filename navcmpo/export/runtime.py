@@ -22,7 +22,7 @@ import torch
 from navcmpo.errors import NavcmpoError
 from navcmpo.export.manifest import KIND, MANIFEST, require_onnx, weights_sha256
 from navcmpo.methods import resolve_plan
-from navcmpo.models.policy import PlanResult, check_goals, guard_mask, nogoal_scores, rank
+from navcmpo.models.policy import PlanResult, check_goals, guard_margins, guard_mask, nogoal_scores, rank
 
 
 def read_manifest(export_dir) -> dict:
@@ -117,7 +117,8 @@ class OnnxPlanner:
 
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None, profile: bool = False,
              seed: int | None = None, fallback=None, hold_turn=None, last_turn=None, guard=None, radius=None,
-             guard_margin=None, generator: torch.Generator | None = None, details: bool = False, noise=None, **unsupported) -> PlanResult:
+             guard_margin=None, nogoal_guard_margin=None, generator: torch.Generator | None = None, details: bool = False,
+             noise=None, **unsupported) -> PlanResult:
         """NavPolicy.plan for the exported settings: obs (B, ...) -> PlanResult (trajectory, candidates, scores,
         index; timings_ms with `profile`). Stage 2's arguments (sigma, chains) are PyTorch's only."""
         if unsupported:
@@ -162,9 +163,11 @@ class OnnxPlanner:
             cands, scores = self._run("score", {"z": z, "memory": memory, "goal_token": goal})
         t2 = time.perf_counter()
         scores = nogoal_scores(cands, scores, np.asarray(obs["goal"], np.float64))
-        res = self.own_plan if guard is None and guard_margin is None else \
-            resolve_plan(self.cfg, guard=guard, guard_margin=guard_margin)  # range-checked as PyTorch's
-        blocked = guard_mask(self.cfg, obs, cands, radius, res["guard_margin"]) if res["guard"] else None
+        res = self.own_plan if guard is None and guard_margin is None and nogoal_guard_margin is None else \
+            resolve_plan(self.cfg, guard=guard, guard_margin=guard_margin,
+                         nogoal_guard_margin=nogoal_guard_margin)  # range-checked as PyTorch's
+        blocked = guard_mask(self.cfg, obs, cands, radius, guard_margins(res, np.asarray(obs["goal"], np.float64))) \
+            if res["guard"] else None
         index = rank(cands, scores, last_turn if hold else None, blocked)
         best = cands[np.arange(B), index]
         turn = np.zeros(B, bool)

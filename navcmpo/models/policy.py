@@ -284,7 +284,8 @@ class NavPolicy(nn.Module):
     def plan(self, obs: dict, candidates=None, steps=None, cgtr=None, eta=None, delta=None,
              profile: bool = False, seed: int | None = None, fallback: float | None = None,
              hold_turn: bool | None = None, last_turn=None, guard: bool | None = None, radius: float | None = None,
-             guard_margin: float | None = None, generator: torch.Generator | None = None,
+             guard_margin: float | None = None, nogoal_guard_margin: float | None = None,
+             generator: torch.Generator | None = None,
              sigma: float = 0.0, stochastic: int = 0, noise_clip: float = 3.0, return_chain: bool = False,
              cond: Condition | None = None, details: bool = False, noise: torch.Tensor | None = None) -> PlanResult:
         """Plan for B environments at once: encode once, K candidates each, T steps, CGTR, rank.
@@ -301,7 +302,8 @@ class NavPolicy(nn.Module):
         a fresh choice every step would turn the robot back and forth on the spot.
         `guard` (else cfg.plan.guard), for a policy that reads the local grid: candidates that push a body of
         `radius` metres (else the radius of the robot the checkpoint's data was driven with) and `guard_margin`
-        more (else cfg.plan.guard_margin) onto what the grid holds are passed over first, unless all do
+        more (else cfg.plan.guard_margin; `nogoal_guard_margin`, else cfg.plan.nogoal_guard_margin, for the
+        environments without a goal) onto what the grid holds are passed over first, unless all do
         (sim.memory.drives_into).
         Stage 2 plans through here too: `generator` (instead of `seed`), `sigma` / `stochastic` /
         `noise_clip` make the chain's last steps Gaussian (IterativeGenerator.sample), `return_chain`
@@ -312,7 +314,8 @@ class NavPolicy(nn.Module):
         plan is the same with or without it).
         """
         dev = self.device
-        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard, guard_margin)
+        res = resolve_plan(self.cfg, steps, candidates, cgtr, eta, delta, fallback, hold_turn, guard, guard_margin,
+                           nogoal_guard_margin)
         K, T, use_cgtr, eta, delta = res["candidates"], res["steps"], res["cgtr"], res["eta"], res["delta"]
         was_training = self.training
         self.eval()
@@ -357,7 +360,7 @@ class NavPolicy(nn.Module):
         cands_np = cands.cpu().numpy()  # the result's copy, also what the turn hysteresis reads
         scores_np = nogoal_scores(cands_np, self.critic(z, critic_mem).view(B, K).cpu().numpy(), goal, given)
         scores = torch.as_tensor(scores_np, device=dev)
-        blocked = guard_mask(self.cfg, obs, cands_np, radius, res["guard_margin"]) if res["guard"] else None
+        blocked = guard_mask(self.cfg, obs, cands_np, radius, guard_margins(res, goal, given)) if res["guard"] else None
         index = torch.as_tensor(rank(cands_np, scores_np, last_turn if res["hold_turn"] else None, blocked), device=dev)
         best = cands[torch.arange(B, device=dev), index]
         if chain is not None:
@@ -407,15 +410,28 @@ def check_goals(goal: np.ndarray, kinds, given: dict[str, np.ndarray] | None = N
                          "--set 'model.goal_kinds=[point, none]'")
 
 
+def nogoal_rows(goal: np.ndarray, given: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """(B,) bool: the environments without a goal: no point (NaN) and no image or pixel goal (`given`,
+    given_rows)."""
+    nogoal = np.isnan(np.asarray(goal)).any(1)
+    for rows in (given or {}).values():
+        nogoal = nogoal & ~np.asarray(rows, dtype=bool)
+    return nogoal
+
+
+def guard_margins(res: dict, goal: np.ndarray, given: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """(B,) the guard's margin of each environment of a resolved plan `res` (resolve_plan): nogoal_guard_margin
+    where it has no goal, guard_margin where it has one."""
+    return np.where(nogoal_rows(goal, given), res["nogoal_guard_margin"], res["guard_margin"])
+
+
 def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray,
                   given: dict[str, np.ndarray] | None = None) -> np.ndarray:
     """The critic scores (B, K) to rank, where an environment has no goal (NaN, and no image or pixel goal:
     `given`, given_rows)
     with NavDP's rule: candidates (B, K, W, 3) whose last waypoint lies less than 1 m from the robot get -10
     (exploring means moving away; a critic of safety alone favours standing)."""
-    nogoal = np.isnan(np.asarray(goal)).any(1)
-    for rows in (given or {}).values():
-        nogoal = nogoal & ~np.asarray(rows, dtype=bool)
+    nogoal = nogoal_rows(goal, given)
     if not nogoal.any():
         return scores
     reach = np.linalg.norm(np.asarray(cands)[..., -1, :2], axis=-1)
@@ -424,17 +440,18 @@ def nogoal_scores(cands: np.ndarray, scores: np.ndarray, goal: np.ndarray,
 
 
 def guard_mask(cfg, obs: dict, cands: np.ndarray, radius: float | None = None,
-               margin: float = 0.0) -> np.ndarray | None:
+               margin=0.0) -> np.ndarray | None:
     """(B, K) the candidates plan.guard passes over (sim.memory.drives_into on the observation's grid, a body
-    of `radius` metres, else the data's robot's, with `margin` metres more: plan.guard_margin); None for a
-    policy that reads no grid."""
+    of `radius` metres, else the data's robot's, with `margin` metres more, one for all or (B,) one per
+    environment: guard_margins); None for a policy that reads no grid."""
     if obs.get("grid") is None:
         return None
     from navcmpo.sim.memory import drives_into
     from navcmpo.sim.robots import get_robot
 
     radius = get_robot(cfg.data.robot).radius if radius is None else float(radius)
-    return drives_into(_tensor(obs["grid"], "cpu").numpy(), cands, cfg.sim.memory_cell, radius + float(margin))
+    return drives_into(_tensor(obs["grid"], "cpu").numpy(), cands, cfg.sim.memory_cell,
+                       radius + np.asarray(margin, dtype=np.float64))
 
 
 def rank(cands: np.ndarray, scores: np.ndarray, last_turn=None, blocked=None) -> np.ndarray:

@@ -56,8 +56,10 @@ def is_loopback(host: str) -> bool:
 
 
 def _guard(plan: dict) -> str:
-    margin = plan.get("guard_margin") or 0.0
-    return f", guard on (+{margin:g} m)" if margin else ", guard on"
+    margin, nogoal = plan.get("guard_margin") or 0.0, plan.get("nogoal_guard_margin") or 0.0
+    if margin == nogoal:
+        return f", guard on (+{margin:g} m)" if margin else ", guard on"
+    return f", guard on (+{margin:g} m, +{nogoal:g} m without a goal)"
 
 
 def start_line(server, service, token: bool) -> str:

@@ -355,6 +355,7 @@ class PlanningService:
         res = self.plan
         cfg = self.cfg.model_copy(deep=True)
         cfg.generator.steps = res["steps"]
-        for key in ("candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard", "guard_margin"):
+        for key in ("candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard", "guard_margin",
+                    "nogoal_guard_margin"):
             setattr(cfg.plan, key, res[key])
         return cfg

@@ -151,9 +151,10 @@ class DepthMemory:
 GUARD_REACH = 1.0  # metres of a plan's path checked (about 2 s of driving; the robot replans every 0.5 s)
 
 
-def drives_into(grid, cands, cell: float, radius: float, reach: float = GUARD_REACH) -> np.ndarray:
+def drives_into(grid, cands, cell: float, radius, reach: float = GUARD_REACH) -> np.ndarray:
     """(B, K) bool: the candidates (B, K, W, >=2) robot-frame plans whose path, over its first `reach` metres
-    from the robot, brings the body disc of `radius` onto the grid's (B, 2, G, G) occupied cells: some
+    from the robot, brings the body disc of `radius` (metres; or (B,), one per row) onto the grid's
+    (B, 2, G, G) occupied cells: some
     waypoint lies closer to an occupied cell's centre than the radius and than the robot stands now, by more
     than half a cell (the grid's resolution). A robot already touching something may still leave it; a plan
     that presses on is what is flagged (plan.guard); rows of a grid that holds nothing are all False. The
@@ -168,7 +169,9 @@ def drives_into(grid, cands, cell: float, radius: float, reach: float = GUARD_RE
     seg = np.linalg.norm(np.diff(path, axis=2), axis=-1)
     within = np.concatenate([np.ones((B, K, 1), bool), np.cumsum(seg, axis=2) <= reach], axis=2)
     out = np.zeros((B, K), dtype=bool)
+    radii = np.broadcast_to(np.asarray(radius, dtype=np.float64), (B,))
     for b in range(B):
+        radius = float(radii[b])
         rows, cols = np.nonzero(grid[b, 0] > 0.5)
         if not len(rows):
             continue

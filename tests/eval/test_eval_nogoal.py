@@ -162,3 +162,31 @@ def test_what_cannot_explore_is_refused_before_running(tmp_path, odometry_ckpt):
     # the point-goal evaluation key is that of the runs before tasks; a no-goal one differs
     point = prepare_benchmark(load_config("tiny"), "straight").meta["evaluation_key"]
     assert prepare_benchmark(cfg, "straight").meta["evaluation_key"] != point
+
+
+def test_the_nogoal_guard_margin_is_what_a_nogoal_evaluation_records_and_keys(tmp_path):
+    """A no-goal run records both margins and is keyed by the no-goal one (its plans' margin), a point-goal run by
+    guard_margin alone."""
+    import torch
+
+    from navcmpo.eval.benchmark import prepare_benchmark
+    from navcmpo.models.checkpoint import save_checkpoint
+    from navcmpo.models.policy import build_policy
+    from tests.synthetic import STATS
+
+    cfg = load_config("tiny", overrides=["model.goal_kinds=[point, none]", "sim.memory=2", "sim.memory_cells=16",
+                                         "plan.guard=true", "plan.nogoal_guard_margin=0.3"])
+    torch.manual_seed(0)
+    ckpt = str(save_checkpoint(tmp_path / "ckpt", build_policy(cfg, STATS).eval(), cfg, STATS))
+    tasks = {t: load_config("tiny", overrides=[f"eval.task={t}"]) for t in ("pointgoal", "nogoal")}
+
+    def meta(task, **plan):
+        return prepare_benchmark(tasks[task], ckpt, plan=plan, scene_cache=tmp_path / "cache").meta
+
+    settings = meta("nogoal")["settings"]
+    assert (settings["guard"], settings["guard_margin"], settings["nogoal_guard_margin"]) == (True, 0.0, 0.3)
+    key = {t: meta(t)["evaluation_key"] for t in tasks}
+    assert meta("nogoal", nogoal_guard_margin=0.0)["evaluation_key"] != key["nogoal"]
+    assert meta("nogoal", guard_margin=0.2)["evaluation_key"] == key["nogoal"]  # no plan of it has a goal
+    assert meta("pointgoal", nogoal_guard_margin=0.0)["evaluation_key"] == key["pointgoal"]
+    assert meta("pointgoal", guard_margin=0.2)["evaluation_key"] != key["pointgoal"]

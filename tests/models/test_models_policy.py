@@ -321,6 +321,42 @@ def test_a_nogoal_policy_plans_without_a_goal_and_a_point_goal_policy_refuses():
         point_only.plan(obs, seed=0)
 
 
+def test_plans_without_a_goal_get_the_nogoal_guard_margin(monkeypatch):
+    """plan.nogoal_guard_margin for the environments without a goal, plan.guard_margin for those with one, in one
+    batch; drives_into takes a radius per row; --guard-margin's resolve gives both."""
+    from navcmpo.methods import resolve_plan
+    from navcmpo.models import policy as P
+    from navcmpo.sim.memory import drives_into
+
+    g, cell = 32, 0.1
+    grid = np.zeros((2, 2, g, g), np.float32)
+    grid[:, 0, 21, 19] = 1.0  # one occupied cell centred 0.55 m ahead, 0.35 m to the left
+    s = 0.1 * np.arange(1, 11)[:, None]
+    ahead = np.concatenate([s, 0 * s, 0 * s], 1)
+    cands = np.stack([ahead[None], ahead[None]])  # (2, 1, W, 3)
+    assert drives_into(grid, cands, cell, radius=np.array([0.3, 0.45])).tolist() == [[False], [True]]
+    _, cfg = _policy("navcmp", "plan.nogoal_guard_margin=0.3")
+    res = resolve_plan(cfg)
+    assert (res["guard_margin"], res["nogoal_guard_margin"]) == (0.0, 0.3)
+    both = resolve_plan(cfg, guard_margin=0.1, nogoal_guard_margin=0.1)
+    assert (both["guard_margin"], both["nogoal_guard_margin"]) == (0.1, 0.1)
+    goal = np.array([[2.0, 0.0], [np.nan, np.nan], [np.nan, np.nan]])
+    image = {"image": np.array([False, False, True])}  # an image goal is a goal
+    assert P.guard_margins(res, goal, image).tolist() == [0.0, 0.3, 0.0]
+
+    policy, cfg = _policy("navcmp", "sim.memory=2", "sim.memory_cells=32", "model.goal_kinds=[point, none]",
+                          "plan.guard=true", "plan.nogoal_guard_margin=0.3")
+    batch = synthetic_batch(cfg, 2, seed=5)
+    obs = {k: batch[k].numpy() for k in ("rgb", "depth", "goal", "grid")}
+    obs["goal"][1] = np.nan
+    seen = []
+    real = P.guard_mask
+    monkeypatch.setattr(P, "guard_mask", lambda c, o, k, r, m: seen.append(np.asarray(m).tolist()) or real(c, o, k, r, m))
+    policy.plan(obs, seed=0, candidates=4)
+    policy.plan(obs, seed=0, candidates=4, guard_margin=0.1, nogoal_guard_margin=0.1)
+    assert seen == [[0.0, 0.3], [0.1, 0.1]]
+
+
 def test_the_guarded_plan_never_executes_a_blocked_candidate_while_another_is_free():
     """plan(guard=True) on a grid with a wall across the critic's first choice: the same candidates and scores,
     and the executed one is the best the guard leaves (sim.memory.drives_into with the given radius)."""
