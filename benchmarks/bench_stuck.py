@@ -22,7 +22,7 @@ camera's horizontal field of view, and how far the robot drove over its last 2 s
     python benchmarks/bench_stuck.py RESULTS.h5 --trace CKPT [--trace-episodes 2] [--trace-plans 15] [--trace-family F]
 
 replays the first stuck episodes with the checkpoint that ran them (the same per-step noise seeds and turn
-hold as `navcmpo eval`, the checkpoint's plan settings) and prints, for their last plans, the clearance, the
+hold as `navcmpo eval`, the plan settings the results file records) and prints, for their last plans, the clearance, the
 bearings of the nearest obstacle and of the goal, and the target bearing (first waypoint 0.4 m out) of the
 chosen plan, of the expert's plan from the same pose and the range over the candidates.
 """
@@ -190,11 +190,12 @@ def _bearing(traj) -> float:
 def trace(args, records, attrs) -> None:
     from navcmpo.eval.agents import PolicyAgent
     from navcmpo.eval.episodes import benchmark_episodes
+    from navcmpo.eval.replay import recorded_plan
     from navcmpo.models.checkpoint import load_policy
     from navcmpo.sim.env import NavEnv
 
     policy, cfg = load_policy(args.trace)
-    agent = PolicyAgent(policy)  # as navcmpo eval plans: per-step seeds, turn hold
+    agent = PolicyAgent(policy, recorded_plan(attrs))  # as navcmpo eval planned: its settings, per-step seeds
     robot = str(attrs.get("robot") or "dingo")
     ecfg = cfg.model_copy(update={"eval": cfg.eval.model_copy(update={
         "scenes_per_family": int(attrs["settings_scenes_per_family"])})})

@@ -104,7 +104,8 @@ def eval_command(
     from navcmpo.eval.policy_spec import is_checkpoint_spec
     from navcmpo.eval.results import table_rows
 
-    given = [f"--{k.replace('_', '-')}" for k, v in {**plan, "odometry": odometry}.items() if v is not None]
+    given = [f"--{k.replace('_', '-')}" for k, v in {**plan, "odometry": odometry}.items()
+             if v is not None and k != "nogoal_guard_margin"]  # --guard-margin gives both margins
     if given and not is_checkpoint_spec(policy):
         typer.echo(f"note: {', '.join(given)} ignored: `{policy}` is not a learned policy", err=True)
     others = [read_json(path, "navcmpo.eval_summary") for path in table_with or []]

@@ -122,6 +122,23 @@ def test_a_no_goal_progress_weight_of_0_keeps_the_recipe_it_was(tiny_cfg):
     assert ckpt_id(["point", "none"], 0.5) != ckpt_id(["point", "none"])
 
 
+def test_a_no_goal_guard_margin_of_0_or_without_no_goal_keeps_the_recipe_it_was(tiny_cfg):
+    """plan.nogoal_guard_margin 0, or set on a model without no-goal planning, is the recipe before the key existed."""
+    def ckpt_id(kinds, margin=None):
+        cfg = tiny_cfg.to_dict()
+        cfg["model"]["goal_kinds"] = kinds
+        if margin is None:
+            cfg["plan"].pop("nogoal_guard_margin")
+        else:
+            cfg["plan"]["nogoal_guard_margin"] = margin
+        return A.recipe_id("navcmpo.checkpoint", cfg, [])
+
+    for kinds in (["point"], ["point", "none"]):
+        assert ckpt_id(kinds, 0.0) == ckpt_id(kinds)
+    assert ckpt_id(["point"], 0.3) == ckpt_id(["point"])
+    assert ckpt_id(["point", "none"], 0.3) != ckpt_id(["point", "none"])
+
+
 def test_killed_writer_leaves_no_complete_store(tmp_path, tiny_cfg):
     path = tmp_path / "ep.zarr"
     script = textwrap.dedent(f"""

@@ -17,6 +17,16 @@ from navcmpo.eval.recording import refuse_existing, require_rerun
 from navcmpo.methods import PLAN_SETTINGS
 
 
+def recorded_plan(attrs: dict) -> dict:
+    """The NavPolicy.plan settings a results file's episodes were planned with (its settings_* attributes; None
+    where it records none: the checkpoint's own)."""
+    settings = {k[len("settings_"):]: v for k, v in attrs.items() if k.startswith("settings_")}
+    plan = {k: settings.get(k) for k in PLAN_SETTINGS}
+    if "nogoal_guard_margin" not in settings:  # a file from before it: every plan had guard_margin
+        plan["nogoal_guard_margin"] = plan["guard_margin"]
+    return plan
+
+
 def replay_eval_episode(results: str | Path, index: int, out: str | Path, *, policy: str | None = None,
                         overwrite: bool = False) -> dict:
     """Run episode `index` of an eval results file again as the evaluation ran it, recording it to `out`.
@@ -47,9 +57,7 @@ def replay_eval_episode(results: str | Path, index: int, out: str | Path, *, pol
         raise NavcmpoError(f"{results} was evaluated with {policy}, which is not here; pass --policy CHECKPOINT_DIR")
     cfg = config_from_dict(attrs["config"])
     settings = {k[len("settings_"):]: v for k, v in attrs.items() if k.startswith("settings_")}
-    plan = {k: settings.get(k) for k in PLAN_SETTINGS}
-    if "nogoal_guard_margin" not in settings:  # a file from before it: every plan had guard_margin
-        plan["nogoal_guard_margin"] = plan["guard_margin"]
+    plan = recorded_plan(attrs)
     k = sum(r["family"] == stored["family"] for r in records[:index])  # its index within its family's set
     spec = EpisodeSpec(index, stored["family"], int(stored["scene"]), k, tuple(np.asarray(stored["start"]).tolist()),
                        tuple(np.asarray(stored["goal"]).tolist()), float(stored["geodesic_length"]),

@@ -151,6 +151,9 @@ def _known_config(stored: dict, where: Path) -> dict:
     for (section, key), (to_section, to_key) in _MOVED.items():
         if key in stored.get(section, {}):
             stored.setdefault(to_section, {})[to_key] = stored[section].pop(key)
+    plan = stored.get("plan")
+    if isinstance(plan, dict) and "guard_margin" in plan and "nogoal_guard_margin" not in plan:
+        plan["nogoal_guard_margin"] = plan["guard_margin"]  # before the key, every plan had guard_margin
     current = NavcmpoConfig().to_dict()
     out = {}
     for section, value in stored.items():

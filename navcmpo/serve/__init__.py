@@ -55,9 +55,10 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def _guard(plan: dict) -> str:
+def _guard(plan: dict, nogoal_plans: bool) -> str:
+    """The start line's guard, with the margin of plans without a goal where the policy makes those."""
     margin, nogoal = plan.get("guard_margin") or 0.0, plan.get("nogoal_guard_margin") or 0.0
-    if margin == nogoal:
+    if not nogoal_plans or margin == nogoal:
         return f", guard on (+{margin:g} m)" if margin else ", guard on"
     return f", guard on (+{margin:g} m, +{nogoal:g} m without a goal)"
 
@@ -74,5 +75,5 @@ def start_line(server, service, token: bool) -> str:
     p = h["plan"]
     return (f"navcmpo serve: {h['method']} checkpoint {h['id']} on {server.url} ({where}; {guard}); "
             f"input {h['input']['height']}x{h['input']['width']}, {p['steps']} steps, K={p['candidates']}, "
-            f"CGTR {'on' if p['cgtr'] else 'off'}{_guard(p) if p['guard'] and grid else ''}, camera {service.camera_forward:.2f} m ahead of the base{poses}; "
+            f"CGTR {'on' if p['cgtr'] else 'off'}{_guard(p, 'none' in h['goal_kinds']) if p['guard'] and grid else ''}, camera {service.camera_forward:.2f} m ahead of the base{poses}; "
             f"{server.workers} workers, {server.connection_limit} connections, {server.timeout} s timeout")

@@ -135,3 +135,22 @@ def test_a_blend_averages_a_fine_tune_with_its_init_and_refuses_another_network(
     with pytest.raises(NavcmpoError, match="outside"):
         blend_checkpoints(tmp_path / "x", tuned, init, 1.5)
     assert not (tmp_path / "x").exists()
+
+
+def test_a_checkpoint_from_before_the_no_goal_margin_plans_without_a_goal_with_its_guard_margin(tmp_path):
+    """Before plan.nogoal_guard_margin every plan had plan.guard_margin: a stored config without the key reads
+    it so; one with the key keeps its own. The results files of that time replay the same way."""
+    from navcmpo.eval.replay import recorded_plan
+    from navcmpo.models.checkpoint import CONFIG, read_checkpoint_meta, stored_config
+
+    cfg = load_config("tiny", overrides=["plan.guard_margin=0.2"])
+    out = save_checkpoint(tmp_path / "ckpt", build_policy(cfg, STATS), cfg, STATS)
+    doc = json.loads((out / CONFIG).read_text())
+    assert doc["config"]["plan"].pop("nogoal_guard_margin") == 0.0
+    (out / CONFIG).write_text(json.dumps(doc))
+    old = resolve_plan(stored_config(read_checkpoint_meta(out), out))
+    assert (old["guard_margin"], old["nogoal_guard_margin"]) == (0.2, 0.2)
+    assert resolve_plan(load_policy(out)[1])["nogoal_guard_margin"] == 0.2
+    assert resolve_plan(cfg)["nogoal_guard_margin"] == 0.0  # a config that has the key keeps it
+    assert recorded_plan({"settings_guard": True, "settings_guard_margin": 0.3})["nogoal_guard_margin"] == 0.3
+    assert recorded_plan({"settings_guard_margin": 0.0, "settings_nogoal_guard_margin": 0.3})["nogoal_guard_margin"] == 0.3

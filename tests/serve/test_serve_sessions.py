@@ -318,7 +318,17 @@ def test_the_served_config_carries_the_plan_the_server_runs(tmp_path):
     from tests.synthetic import STATS
 
     cfg = load_config("tiny")
-    service = PlanningService(build_policy(cfg, STATS).eval(), cfg, {"guard": True, "guard_margin": 0.2, "eta": 0.3})
+    service = PlanningService(build_policy(cfg, STATS).eval(), cfg, {"guard": True, "guard_margin": 0.2, "eta": 0.3,
+                                                                      "nogoal_guard_margin": 0.4})
     plan = service.served_config().plan
-    assert (plan.guard, plan.guard_margin, plan.eta) == (True, 0.2, 0.3)
+    assert (plan.guard, plan.guard_margin, plan.nogoal_guard_margin, plan.eta) == (True, 0.2, 0.4, 0.3)
     assert cfg.plan.guard_margin == 0.0  # the checkpoint's own config is left as it was
+
+
+def test_the_start_line_names_the_no_goal_margin_only_for_a_policy_that_plans_without_a_goal():
+    from navcmpo.serve import _guard
+
+    plan = {"guard_margin": 0.0, "nogoal_guard_margin": 0.3}
+    assert _guard(plan, True) == ", guard on (+0 m, +0.3 m without a goal)"
+    assert _guard(plan, False) == ", guard on"
+    assert _guard({"guard_margin": 0.2, "nogoal_guard_margin": 0.2}, True) == ", guard on (+0.2 m)"
