@@ -80,7 +80,7 @@ plan:
   # paired on the benchmark's episodes, dingo 85/87% against 79/80%, go2 (Stage 1) 85/78% against 79/68%,
   # side-pinned stuck 0/4 against 10/12 (docs/results.md, "A way out when blocked")
   guard: true
-  # without a goal, where a contact ends the episode, the guard keeps a body 0.3 m wider off the grid: chosen
+  # without a goal, where a contact ends the episode, the guard keeps a radius 0.3 m larger off the grid: chosen
   # on a seed no other choice uses, then 102.6 s survived on the benchmark against 97.8 s (docs/results.md,
   # "No goal"); plans to a goal keep guard_margin 0
   nogoal_guard_margin: 0.3
