@@ -104,39 +104,24 @@ def test_partial_store_is_refused_and_resumable(tmp_path, tiny_cfg):
     A.open_zarr(path, "navcmpo.episodes")
 
 
-def test_a_no_goal_progress_weight_of_0_keeps_the_recipe_it_was(tiny_cfg):
-    """stage1.nogoal_explore 0, or set without no-goal items, is the recipe before the key existed; a weight on
-    a model trained without a goal is another recipe."""
-    def ckpt_id(kinds, explore=None):
+@pytest.mark.parametrize("section, key, value", [("stage1", "nogoal_explore", 0.5),
+                                                 ("plan", "nogoal_guard_margin", 0.3)])
+def test_a_no_goal_setting_of_0_or_without_no_goal_keeps_the_recipe_it_was(tiny_cfg, section, key, value):
+    """stage1.nogoal_explore or plan.nogoal_guard_margin at 0, or set on a model without no-goal planning, is the
+    recipe before the key existed; a value on a model that plans without a goal is another recipe."""
+    def ckpt_id(kinds, v=None):
         cfg = tiny_cfg.to_dict()
         cfg["model"]["goal_kinds"] = kinds
-        if explore is None:
-            cfg["stage1"].pop("nogoal_explore")
+        if v is None:
+            cfg[section].pop(key)
         else:
-            cfg["stage1"]["nogoal_explore"] = explore
+            cfg[section][key] = v
         return A.recipe_id("navcmpo.checkpoint", cfg, [])
 
     for kinds in (["point"], ["point", "none"]):
         assert ckpt_id(kinds, 0.0) == ckpt_id(kinds)
-    assert ckpt_id(["point"], 0.5) == ckpt_id(["point"])
-    assert ckpt_id(["point", "none"], 0.5) != ckpt_id(["point", "none"])
-
-
-def test_a_no_goal_guard_margin_of_0_or_without_no_goal_keeps_the_recipe_it_was(tiny_cfg):
-    """plan.nogoal_guard_margin 0, or set on a model without no-goal planning, is the recipe before the key existed."""
-    def ckpt_id(kinds, margin=None):
-        cfg = tiny_cfg.to_dict()
-        cfg["model"]["goal_kinds"] = kinds
-        if margin is None:
-            cfg["plan"].pop("nogoal_guard_margin")
-        else:
-            cfg["plan"]["nogoal_guard_margin"] = margin
-        return A.recipe_id("navcmpo.checkpoint", cfg, [])
-
-    for kinds in (["point"], ["point", "none"]):
-        assert ckpt_id(kinds, 0.0) == ckpt_id(kinds)
-    assert ckpt_id(["point"], 0.3) == ckpt_id(["point"])
-    assert ckpt_id(["point", "none"], 0.3) != ckpt_id(["point", "none"])
+    assert ckpt_id(["point"], value) == ckpt_id(["point"])
+    assert ckpt_id(["point", "none"], value) != ckpt_id(["point", "none"])
 
 
 def test_killed_writer_leaves_no_complete_store(tmp_path, tiny_cfg):
