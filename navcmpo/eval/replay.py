@@ -56,13 +56,12 @@ def replay_eval_episode(results: str | Path, index: int, out: str | Path, *, pol
     if is_checkpoint_spec(policy) and "://" not in policy and not Path(policy).is_dir():
         raise NavcmpoError(f"{results} was evaluated with {policy}, which is not here; pass --policy CHECKPOINT_DIR")
     cfg = config_from_dict(attrs["config"])
-    settings = {k[len("settings_"):]: v for k, v in attrs.items() if k.startswith("settings_")}
     plan = recorded_plan(attrs)
     k = sum(r["family"] == stored["family"] for r in records[:index])  # its index within its family's set
     spec = EpisodeSpec(index, stored["family"], int(stored["scene"]), k, tuple(np.asarray(stored["start"]).tolist()),
                        tuple(np.asarray(stored["goal"]).tolist()), float(stored["geodesic_length"]),
                        episode_seed(stored["family"], int(attrs["seed"]), k))
-    with _torch_threads(settings.get("threads") if is_checkpoint_spec(policy) else None):
+    with _torch_threads(attrs.get("settings_threads") if is_checkpoint_spec(policy) else None):
         (record,) = run_specs(cfg, [spec], policy, plan, str(attrs["robot"]), 1, record={index: str(out)})
     same = (record["termination"] == stored["termination"] and record["path"].shape == stored["path"].shape
             and bool(np.allclose(record["path"], stored["path"], atol=1e-6)))

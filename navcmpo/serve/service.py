@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from navcmpo.methods import PLAN_SETTINGS
 from navcmpo.serve.protocol import ProtocolError, integer, number
 from navcmpo.sim.control import turn_side
 from navcmpo.sim.history import FrameHistory, PlanOdometry
@@ -355,7 +356,7 @@ class PlanningService:
         res = self.plan
         cfg = self.cfg.model_copy(deep=True)
         cfg.generator.steps = res["steps"]
-        for key in ("candidates", "cgtr", "eta", "delta", "fallback", "hold_turn", "guard", "guard_margin",
-                    "nogoal_guard_margin"):
-            setattr(cfg.plan, key, res[key])
+        for key in PLAN_SETTINGS:
+            if key != "steps":  # the generator's, above; every other plan setting is cfg.plan's
+                setattr(cfg.plan, key, res[key])
         return cfg
